@@ -1,0 +1,767 @@
+"""Configuration: YAML → frozen, validated dataclasses.
+
+Every problem in a configuration is collected and reported at once as ``dotted.key: message``
+through :class:`~bemtrack_cli.errors.ConfigError`; a user error never surfaces as a traceback.
+
+Public names: :func:`load_config`, :func:`parse_config`, :func:`config_digest`, :data:`SECTIONS`,
+:class:`Config` and its section dataclasses.
+
+Geometric checks of the contour (self-intersection, degenerate edges) are the mesher's job, not
+this module's: here a contour is only "a list of at least three finite (x, y) pairs".
+"""
+
+from __future__ import annotations
+
+import copy
+import difflib
+import hashlib
+import json
+import math
+import numbers
+import os
+import re
+from dataclasses import dataclass, fields, is_dataclass
+from pathlib import Path
+from typing import Any, Callable, Iterable, Mapping, Sequence
+
+import numpy as np
+import yaml
+
+from .errors import ConfigError, InputError
+from .io import read_points_file
+
+__all__ = [
+    "SECTIONS", "Config", "TemplateConfig", "MeshConfig", "MaterialConfig", "InitConfig",
+    "EdgesConfig", "ErrorConfig", "ClassifierConfig", "OptimizerConfig", "TrackConfig",
+    "OverlayConfig", "load_config", "parse_config", "config_digest",
+]
+
+#: Top-level sections, in the order they are validated and written by ``Config.to_dict``.
+SECTIONS = ("template", "mesh", "material", "init", "edges", "error", "classifier", "optimizer",
+            "track", "overlay", "fiducials")
+
+# Keys holding file paths: left out of digests so that moving a project folder (which changes
+# the resolved absolute paths) does not make its artifacts stale. The contour itself is digested
+# by value, so editing the contour file still does.
+_PATH_KEYS = {"template": ("contour_file",), "classifier": ("model",)}
+
+# A list of thousands of bad points would bury the other problems; list the first few only.
+_MAX_ITEM_PROBLEMS = 10
+
+
+# --------------------------------------------------------------------------------------------
+# Dataclasses
+# --------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True, eq=False)
+class TemplateConfig:
+    contour: np.ndarray                         # (n, 2) float64, reference px, as given
+    contour_file: str | None = None             # resolved path the contour was read from
+    match: tuple[tuple[int, int], ...] | None = None   # inclusive vertex ranges; None = all
+    corner_angle_deg: float = 30.0
+    spacing: float = 1.0
+
+
+@dataclass(frozen=True)
+class MeshConfig:
+    nodes: int
+
+
+@dataclass(frozen=True)
+class MaterialConfig:
+    E: float
+    nu: float
+    plane: str = "stress"
+    thickness: float | None = None
+    pixel_size: float | None = None
+    equilibrium: str = "full"
+
+
+@dataclass(frozen=True)
+class InitConfig:
+    x: float = 0.0
+    y: float = 0.0
+    rotation_deg: float = 0.0
+    scale: float = 1.0
+
+
+@dataclass(frozen=True)
+class EdgesConfig:
+    low: float = 50.0
+    high: float = 150.0
+    sigma: float = 1.0
+    subpixel: bool = True
+
+
+@dataclass(frozen=True)
+class ErrorConfig:
+    measure: str = "cauchy"
+    scale: float = 1.0
+
+
+@dataclass(frozen=True)
+class ClassifierConfig:
+    kind: str = "none"
+    samples: int = 5
+    intensity: float | None = None
+    threshold: float | None = None
+    model: str | None = None
+    hidden: int = 10
+
+
+@dataclass(frozen=True)
+class OptimizerConfig:
+    method: str = "gn"
+    max_iter: int = 50
+    tol: float = 1e-3
+    regularization: float = 0.0
+    modes: int | None = None
+
+
+@dataclass(frozen=True)
+class TrackConfig:
+    quality_radius: float = 2.0
+    min_quality: float = 0.5
+    on_bad_frame: str = "error"
+
+
+@dataclass(frozen=True)
+class OverlayConfig:
+    traction_scale: float | None = None
+    show_edges: bool = True
+
+
+@dataclass(frozen=True, eq=False)
+class Config:
+    template: TemplateConfig
+    mesh: MeshConfig
+    material: MaterialConfig
+    init: InitConfig
+    edges: EdgesConfig
+    error: ErrorConfig
+    classifier: ClassifierConfig
+    optimizer: OptimizerConfig
+    track: TrackConfig
+    overlay: OverlayConfig
+    fiducials: np.ndarray                       # (k, 2) float64, reference px
+    source: str = "<config>"
+    base_dir: Path = Path(".")
+
+    def to_dict(self) -> dict[str, Any]:
+        """The effective configuration as plain JSON-able data (defaults filled in)."""
+        return {name: _plain(getattr(self, name)) for name in SECTIONS}
+
+
+def _plain(value: Any) -> Any:
+    if is_dataclass(value):
+        return {f.name: _plain(getattr(value, f.name)) for f in fields(value)}
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, (tuple, list)):
+        return [_plain(item) for item in value]
+    if isinstance(value, Path):
+        return str(value)
+    return value
+
+
+# --------------------------------------------------------------------------------------------
+# Public entry points
+# --------------------------------------------------------------------------------------------
+
+def load_config(path: str | os.PathLike, overrides: Sequence[str] = ()) -> Config:
+    """Read, override and validate a YAML config file.
+
+    ``overrides`` are ``--set`` strings ``dotted.key=value``; each value is parsed as YAML and
+    applied to the raw data (creating missing sections) before validation.
+    """
+    source = str(path)
+    parsed_overrides = _parse_overrides(overrides)
+    data = _read_yaml(Path(path), source)
+    if data is None:
+        raise ConfigError(source, ["file is empty (expected a mapping with the sections "
+                                   + ", ".join(SECTIONS[:3]) + ", ...)"])
+    if isinstance(data, Mapping):
+        data = _apply_overrides(data, parsed_overrides)
+    base_dir = Path(os.path.abspath(path)).parent
+    return parse_config(data, source=source, base_dir=base_dir)
+
+
+def parse_config(data: Mapping, source: str = "<config>",
+                 base_dir: Path | None = None) -> Config:
+    """Validate already-loaded config data; relative paths resolve against ``base_dir``."""
+    if not isinstance(data, Mapping):
+        raise ConfigError(source, [
+            f"top level must be a mapping of sections ({', '.join(SECTIONS[:3])}, ...), "
+            f"got {_type_name(data)}"])
+    base_dir = Path(os.path.abspath(base_dir if base_dir is not None else Path.cwd()))
+    problems: list[str] = []
+    root = _Section(problems, "", data, SECTIONS)
+    template = _parse_template(root, base_dir)
+    config = Config(
+        template=template,
+        mesh=_parse_mesh(root),
+        material=_parse_material(root),
+        init=_parse_init(root),
+        edges=_parse_edges(root),
+        error=_parse_error(root),
+        classifier=_parse_classifier(root, base_dir),
+        optimizer=_parse_optimizer(root),
+        track=_parse_track(root),
+        overlay=_parse_overlay(root),
+        fiducials=_parse_fiducials(root),
+        source=source,
+        base_dir=base_dir,
+    )
+    if problems:
+        raise ConfigError(source, problems)
+    return config
+
+
+def config_digest(config: Config, sections: Iterable[str]) -> str:
+    """sha256 hex of the canonical JSON of the named sections of the effective config.
+
+    Ties an artifact to the config parts that made it. File paths are left out (see
+    ``_PATH_KEYS``); the contour is included by value.
+    """
+    names = [sections] if isinstance(sections, str) else list(sections)
+    unknown = [name for name in names if name not in SECTIONS]
+    if unknown:
+        raise ValueError(f"unknown config section(s) {unknown}; expected some of {list(SECTIONS)}")
+    effective = config.to_dict()
+    view = {name: _without_paths(name, effective[name]) for name in names}
+    # json.dumps writes floats with repr(), which round-trips exactly.
+    text = json.dumps(view, sort_keys=True, separators=(",", ":"), allow_nan=False)
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+def _without_paths(section: str, value: Any) -> Any:
+    if section not in _PATH_KEYS:
+        return value
+    return {key: item for key, item in value.items() if key not in _PATH_KEYS[section]}
+
+
+# --------------------------------------------------------------------------------------------
+# YAML reading and --set overrides
+# --------------------------------------------------------------------------------------------
+
+class _Loader(yaml.SafeLoader):
+    """SafeLoader that reads ``1e6`` as a float (YAML 1.2) and refuses duplicate keys.
+
+    PyYAML follows YAML 1.1, where ``1e6`` (no dot) is a *string*; users write it for E.
+    Duplicate keys would otherwise silently keep the last value.
+    """
+
+    def construct_mapping(self, node, deep=False):
+        seen = set()
+        for key_node, _ in node.value:
+            if not isinstance(key_node, yaml.ScalarNode) or key_node.tag.endswith(":merge"):
+                continue
+            key = self.construct_object(key_node, deep=True)
+            if key in seen:
+                raise yaml.constructor.ConstructorError(
+                    "while constructing a mapping", node.start_mark,
+                    f"found duplicate key {key!r}", key_node.start_mark)
+            seen.add(key)
+        return super().construct_mapping(node, deep=deep)
+
+
+_Loader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9_]+)[eE][-+]?[0-9]+$"),
+    list("-+0123456789."))
+
+
+def _read_yaml(path: Path, source: str) -> Any:
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(source, ["config file not found"]) from None
+    except IsADirectoryError:
+        raise ConfigError(source, ["is a directory, not a config file"]) from None
+    except UnicodeDecodeError:
+        raise ConfigError(source, ["not a UTF-8 text file"]) from None
+    except OSError as exc:
+        raise ConfigError(source, [f"cannot read config file ({exc.strerror or exc})"]) from None
+    try:
+        return yaml.load(text, Loader=_Loader)
+    except yaml.MarkedYAMLError as exc:
+        mark = exc.problem_mark or exc.context_mark
+        where = f"{source}:{mark.line + 1}:{mark.column + 1}" if mark else source
+        problem = exc.problem or exc.context or "invalid YAML"
+        raise ConfigError(source, [f"{where}: YAML syntax error: {problem}"]) from None
+    except yaml.YAMLError as exc:
+        raise ConfigError(source, [f"{source}: YAML syntax error: {exc}"]) from None
+
+
+def _parse_overrides(overrides: Sequence[str]) -> list[tuple[str, list[str], Any]]:
+    """Split ``dotted.key=value`` strings into (text, key parts, YAML value)."""
+    problems, parsed = [], []
+    for text in overrides:
+        key, sep, raw_value = str(text).partition("=")
+        parts = [part.strip() for part in key.split(".")]
+        if not sep or not all(parts):
+            problems.append(f"{text!r}: expected dotted.key=value, e.g. material.E=1e6")
+            continue
+        try:
+            value = yaml.load(raw_value, Loader=_Loader)
+        except yaml.YAMLError as exc:
+            reason = getattr(exc, "problem", None) or exc
+            problems.append(f"{text!r}: value is not valid YAML ({reason})")
+            continue
+        parsed.append((str(text), parts, value))
+    if problems:
+        raise ConfigError("--set", problems)
+    return parsed
+
+
+def _apply_overrides(data: Mapping, overrides: list[tuple[str, list[str], Any]]) -> dict:
+    data = copy.deepcopy(dict(data))
+    problems = []
+    for text, parts, value in overrides:
+        node = data
+        for depth, part in enumerate(parts[:-1]):
+            child = node.get(part)
+            if child is None:               # missing or empty section: create it
+                child = node[part] = {}
+            elif not isinstance(child, dict):
+                problems.append(f"{text!r}: cannot set {'.'.join(parts)} because "
+                                f"{'.'.join(parts[:depth + 1])} is not a mapping")
+                break
+            node = child
+        else:
+            node[parts[-1]] = value
+    if problems:
+        raise ConfigError("--set", problems)
+    return data
+
+
+# --------------------------------------------------------------------------------------------
+# Validator helpers
+# --------------------------------------------------------------------------------------------
+
+_MISSING = object()   # key absent: use the default
+_INVALID = object()   # key present but wrong (a problem was recorded); never reaches a user
+
+Check = Callable[[float], "str | None"]   # returns "must be ..." or None when the value is fine
+
+
+class _Section:
+    """One mapping of the config; reads typed values and records ``dotted.key: message``."""
+
+    def __init__(self, problems: list[str], name: str, raw: Any, known: Sequence[str]):
+        self.problems = problems
+        self.name = name
+        # A section that is not a mapping is one problem, not one per required key in it.
+        self.broken = raw is not None and not isinstance(raw, Mapping)
+        self.raw = self._as_mapping(raw)
+        for key in self.raw:
+            if key not in known:
+                self.problem(key, "unknown key" + _did_you_mean(key, known))
+
+    def _as_mapping(self, raw: Any) -> dict:
+        if raw is None:                     # `init:` with nothing under it
+            return {}
+        if isinstance(raw, Mapping):
+            return dict(raw)
+        self.problems.append(f"{self.name}: expected a mapping of keys, got {_show(raw)}")
+        return {}
+
+    def sub(self, name: str, known: Sequence[str]) -> "_Section":
+        return _Section(self.problems, self.key_path(name), self.raw.get(name), known)
+
+    def key_path(self, key: Any) -> str:
+        return f"{self.name}.{key}" if self.name else str(key)
+
+    def problem(self, key: Any, message: str) -> None:
+        self.problems.append(f"{self.key_path(key)}: {message}")
+
+    def section_problem(self, message: str) -> None:
+        self.problems.append(f"{self.name}: {message}")
+
+    def present(self, key: str) -> Any:
+        """The raw value, or _MISSING; an explicit null counts as absent here."""
+        value = self.raw.get(key)
+        return _MISSING if value is None else value
+
+    def _lookup(self, key: str, required: str | None) -> Any:
+        if key in self.raw:
+            return self.raw[key]
+        if required and self.broken:
+            return _INVALID
+        if required:
+            self.problem(key, f"required ({required})")
+            return _INVALID
+        return _MISSING
+
+    def _checked(self, key: str, value: Any, raw: Any, check: Check | None) -> Any:
+        message = check(value) if check else None
+        if message:
+            self.problem(key, f"{message}, got {_show(raw)}")
+            return _INVALID
+        return value
+
+    def number(self, key: str, default: Any = _MISSING, *, required: str | None = None,
+               check: Check | None = None, nullable: bool = False) -> Any:
+        raw = self._lookup(key, required)
+        if raw is _MISSING or raw is _INVALID:
+            return default if raw is _MISSING else raw
+        if raw is None and nullable:
+            return None
+        value = _as_number(raw)
+        if value is None:
+            self.problem(key, f"expected a number, got {_show(raw)}")
+            return _INVALID
+        if not math.isfinite(value):
+            self.problem(key, f"expected a finite number, got {_show(raw)}")
+            return _INVALID
+        return self._checked(key, value, raw, check)
+
+    def integer(self, key: str, default: Any = _MISSING, *, required: str | None = None,
+                check: Check | None = None, nullable: bool = False) -> Any:
+        raw = self._lookup(key, required)
+        if raw is _MISSING or raw is _INVALID:
+            return default if raw is _MISSING else raw
+        if raw is None and nullable:
+            return None
+        value = _as_integer(raw)
+        if value is None:
+            self.problem(key, f"expected an integer, got {_show(raw)}")
+            return _INVALID
+        return self._checked(key, value, raw, check)
+
+    def choice(self, key: str, default: str, options: Sequence[str]) -> Any:
+        raw = self._lookup(key, None)
+        if raw is _MISSING:
+            return default
+        if isinstance(raw, str) and raw in options:
+            return raw
+        listed = ", ".join(repr(option) for option in options)
+        hint = _did_you_mean(raw, options) if isinstance(raw, str) else ""
+        self.problem(key, f"must be one of {listed}, got {_show(raw)}{hint}")
+        return _INVALID
+
+    def boolean(self, key: str, default: bool) -> Any:
+        raw = self._lookup(key, None)
+        if raw is _MISSING:
+            return default
+        if isinstance(raw, bool):
+            return raw
+        self.problem(key, f"expected true or false, got {_show(raw)}")
+        return _INVALID
+
+    def path(self, key: str, base_dir: Path) -> Any:
+        """An optional file path, resolved against ``base_dir`` (existence not checked)."""
+        raw = self._lookup(key, None)
+        if raw is _MISSING or raw is None:
+            return None
+        if not isinstance(raw, str) or not raw.strip():
+            self.problem(key, f"expected a file path, got {_show(raw)}")
+            return _INVALID
+        return _resolve(base_dir, raw)
+
+
+def _resolve(base_dir: Path, path: str) -> str:
+    expanded = Path(path).expanduser()
+    return os.path.abspath(expanded if expanded.is_absolute() else base_dir / expanded)
+
+
+def _as_number(raw: Any) -> float | None:
+    # bool is a subclass of int, but `E: true` is a mistake, not 1 Pa.
+    if isinstance(raw, bool) or not isinstance(raw, numbers.Real):
+        return None
+    return float(raw)
+
+
+def _as_integer(raw: Any) -> int | None:
+    if isinstance(raw, bool):
+        return None
+    if isinstance(raw, numbers.Integral):
+        return int(raw)
+    if isinstance(raw, float) and raw.is_integer():      # `nodes: 90.0` is still 90
+        return int(raw)
+    return None
+
+
+def _did_you_mean(word: Any, options: Sequence[str]) -> str:
+    matches = difflib.get_close_matches(str(word), list(options), n=1)
+    return f" (did you mean {matches[0]!r}?)" if matches else ""
+
+
+def _show(value: Any) -> str:
+    """A value as the user wrote it (YAML spelling for true/false/null, short)."""
+    if isinstance(value, bool):
+        text = "true" if value else "false"
+    elif value is None:
+        text = "null"
+    elif isinstance(value, float) and value.is_integer() and abs(value) < 1e15:
+        text = str(int(value))
+    else:
+        text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _type_name(value: Any) -> str:
+    names = {list: "a list", str: "a string", int: "a number", float: "a number", bool: "a boolean"}
+    return names.get(type(value), type(value).__name__)
+
+
+def _greater(bound: float) -> Check:
+    return lambda v: None if v > bound else f"must be > {_show(bound)}"
+
+
+def _at_least(bound: float) -> Check:
+    return lambda v: None if v >= bound else f"must be >= {_show(bound)}"
+
+
+def _open_interval(low: float, high: float) -> Check:
+    return lambda v: None if low < v < high else f"must be in ({_show(low)}, {_show(high)})"
+
+
+def _closed_interval(low: float, high: float) -> Check:
+    return lambda v: None if low <= v <= high else f"must be in [{_show(low)}, {_show(high)}]"
+
+
+def _integer_range(low: int, high: int) -> Check:
+    return lambda v: None if low <= v <= high else f"must be in {low}..{high}"
+
+
+def _even_nodes(value: int) -> str | None:
+    if value >= 6 and value % 2 == 0:
+        return None
+    return "must be an even integer >= 6 (2 nodes per quadratic element)"
+
+
+def _number_pair(item: Any) -> tuple[float, float] | None:
+    if not isinstance(item, (list, tuple)) or len(item) != 2:
+        return None
+    pair = tuple(_as_number(v) for v in item)
+    if any(v is None or not math.isfinite(v) for v in pair):
+        return None
+    return pair
+
+
+def _integer_pair(item: Any) -> tuple[int, int] | None:
+    if not isinstance(item, (list, tuple)) or len(item) != 2:
+        return None
+    pair = tuple(_as_integer(v) for v in item)
+    return None if any(v is None for v in pair) else pair
+
+
+def _read_only(array: np.ndarray) -> np.ndarray:
+    # The dataclasses are frozen; make the arrays they hold immutable too.
+    array.setflags(write=False)
+    return array
+
+
+def _point_list(section: _Section, key: str, raw: Any) -> Any:
+    """A list of [x, y] numbers as a read-only (n, 2) float64 array, or _INVALID."""
+    if not isinstance(raw, (list, tuple)):
+        section.problem(key, f"expected a list of [x, y] points, got {_show(raw)}")
+        return _INVALID
+    rows, bad = [], 0
+    for index, item in enumerate(raw):
+        pair = _number_pair(item)
+        if pair is not None:
+            rows.append(pair)
+            continue
+        bad += 1
+        if bad <= _MAX_ITEM_PROBLEMS:
+            section.problem(f"{key}[{index}]", f"expected [x, y] numbers, got {_show(item)}")
+    if bad > _MAX_ITEM_PROBLEMS:
+        section.problem(key, f"{bad - _MAX_ITEM_PROBLEMS} more bad points not listed")
+    if bad:
+        return _INVALID
+    return _read_only(np.asarray(rows, dtype=np.float64).reshape(-1, 2))
+
+
+# --------------------------------------------------------------------------------------------
+# Sections
+# --------------------------------------------------------------------------------------------
+
+_TEMPLATE_KEYS = ("contour", "contour_file", "match", "corner_angle_deg", "spacing")
+
+
+def _parse_template(root: _Section, base_dir: Path) -> TemplateConfig:
+    section = root.sub("template", _TEMPLATE_KEYS)
+    contour, contour_file = _parse_contour(section, base_dir)
+    count = len(contour) if isinstance(contour, np.ndarray) else None
+    return TemplateConfig(
+        contour=contour,
+        contour_file=contour_file,
+        match=_parse_match(section, count),
+        corner_angle_deg=section.number("corner_angle_deg", 30.0, check=_closed_interval(0, 180)),
+        spacing=section.number("spacing", 1.0, check=_greater(0)),
+    )
+
+
+def _parse_contour(section: _Section, base_dir: Path) -> tuple[Any, Any]:
+    """The contour array (from the list or the file) and the resolved file path."""
+    if section.broken:
+        return _INVALID, None
+    inline, file_value = section.present("contour"), section.present("contour_file")
+    if inline is _MISSING and file_value is _MISSING:
+        section.section_problem("give template.contour or template.contour_file")
+        return _INVALID, None
+    if inline is not _MISSING and file_value is not _MISSING:
+        section.section_problem("give either contour or contour_file, not both")
+        return _INVALID, None
+    if inline is not _MISSING:
+        return _enough_points(section, "contour", _point_list(section, "contour", inline)), None
+    contour_file = section.path("contour_file", base_dir)
+    if contour_file is _INVALID:
+        return _INVALID, _INVALID
+    try:
+        points = _read_only(read_points_file(contour_file))
+    except InputError as exc:
+        section.problem("contour_file", str(exc))
+        return _INVALID, contour_file
+    if not np.isfinite(points).all():
+        section.problem("contour_file", f"{contour_file}: contains non-finite coordinates")
+        return _INVALID, contour_file
+    return _enough_points(section, "contour_file", points), contour_file
+
+
+def _enough_points(section: _Section, key: str, contour: Any) -> Any:
+    if isinstance(contour, np.ndarray) and len(contour) < 3:
+        section.problem(key, f"needs at least 3 points, got {len(contour)}")
+        return _INVALID
+    return contour
+
+
+def _parse_match(section: _Section, count: int | None) -> Any:
+    """Inclusive (first, last) vertex ranges; first > last wraps past the last vertex."""
+    raw = section.present("match")
+    if raw is _MISSING:
+        return None
+    if not isinstance(raw, (list, tuple)):
+        section.problem("match", f"expected a list of [first, last] vertex-index ranges, "
+                                 f"got {_show(raw)}")
+        return _INVALID
+    if not raw:
+        section.problem("match", "needs at least one [first, last] range "
+                                 "(leave it out to use the whole contour)")
+        return _INVALID
+    ranges, valid = [], True
+    for index, item in enumerate(raw):
+        pair = _integer_pair(item)
+        if pair is None:
+            section.problem(f"match[{index}]",
+                            f"expected [first, last] vertex indices, got {_show(item)}")
+            valid = False
+            continue
+        for vertex in pair:
+            if count is not None and not 0 <= vertex < count:
+                section.problem(f"match[{index}]",
+                                f"index {vertex} out of range 0..{count - 1}")
+                valid = False
+        ranges.append(pair)
+    return tuple(ranges) if valid else _INVALID
+
+
+def _parse_mesh(root: _Section) -> MeshConfig:
+    section = root.sub("mesh", ("nodes",))
+    return MeshConfig(nodes=section.integer(
+        "nodes", required="even number of boundary nodes, 2 per quadratic element",
+        check=_even_nodes))
+
+
+def _parse_material(root: _Section) -> MaterialConfig:
+    section = root.sub("material", ("E", "nu", "plane", "thickness", "pixel_size",
+                                    "equilibrium"))
+    return MaterialConfig(
+        E=section.number("E", required="Young's modulus in Pa, > 0", check=_greater(0)),
+        nu=section.number("nu", required="Poisson's ratio, in (-1, 0.5)",
+                          check=_open_interval(-1, 0.5)),
+        plane=section.choice("plane", "stress", ("stress", "strain")),
+        thickness=section.number("thickness", None, check=_greater(0), nullable=True),
+        pixel_size=section.number("pixel_size", None, check=_greater(0), nullable=True),
+        equilibrium=section.choice("equilibrium", "full", ("full", "force")),
+    )
+
+
+def _parse_init(root: _Section) -> InitConfig:
+    section = root.sub("init", ("x", "y", "rotation_deg", "scale"))
+    return InitConfig(
+        x=section.number("x", 0.0),
+        y=section.number("y", 0.0),
+        rotation_deg=section.number("rotation_deg", 0.0),
+        scale=section.number("scale", 1.0, check=_greater(0)),
+    )
+
+
+def _parse_edges(root: _Section) -> EdgesConfig:
+    section = root.sub("edges", ("low", "high", "sigma", "subpixel"))
+    low = section.number("low", 50.0, check=_at_least(0))
+    high = section.number("high", 150.0)
+    if isinstance(low, float) and isinstance(high, float) and not high > low:
+        section.problem("high", f"must be greater than edges.low ({_show(low)}), got {_show(high)}")
+        high = _INVALID
+    return EdgesConfig(
+        low=low,
+        high=high,
+        sigma=section.number("sigma", 1.0, check=_at_least(0)),
+        subpixel=section.boolean("subpixel", True),
+    )
+
+
+def _parse_error(root: _Section) -> ErrorConfig:
+    section = root.sub("error", ("measure", "scale"))
+    return ErrorConfig(
+        measure=section.choice("measure", "cauchy", ("lse", "cauchy")),
+        scale=section.number("scale", 1.0, check=_greater(0)),
+    )
+
+
+def _parse_classifier(root: _Section, base_dir: Path) -> ClassifierConfig:
+    section = root.sub("classifier", ("kind", "samples", "intensity", "threshold", "model",
+                                      "hidden"))
+    kind = section.choice("kind", "none", ("none", "intensity", "nn"))
+    intensity = section.number("intensity", None, nullable=True)
+    threshold = section.number("threshold", None, check=_greater(0), nullable=True)
+    if kind == "intensity":
+        for key, value in (("intensity", intensity), ("threshold", threshold)):
+            if value is None:
+                section.problem(key, "required when classifier.kind is 'intensity'")
+    return ClassifierConfig(
+        kind=kind,
+        samples=section.integer("samples", 5, check=_integer_range(1, 50)),
+        intensity=intensity,
+        threshold=threshold,
+        model=section.path("model", base_dir),
+        hidden=section.integer("hidden", 10, check=_at_least(1)),
+    )
+
+
+def _parse_optimizer(root: _Section) -> OptimizerConfig:
+    section = root.sub("optimizer", ("method", "max_iter", "tol", "regularization", "modes"))
+    return OptimizerConfig(
+        method=section.choice("method", "gn", ("gn", "bfgs")),
+        max_iter=section.integer("max_iter", 50, check=_at_least(1)),
+        tol=section.number("tol", 1e-3, check=_greater(0)),
+        regularization=section.number("regularization", 0.0, check=_at_least(0)),
+        modes=section.integer("modes", None, check=_at_least(1), nullable=True),
+    )
+
+
+def _parse_track(root: _Section) -> TrackConfig:
+    section = root.sub("track", ("quality_radius", "min_quality", "on_bad_frame"))
+    return TrackConfig(
+        quality_radius=section.number("quality_radius", 2.0, check=_greater(0)),
+        min_quality=section.number("min_quality", 0.5, check=_closed_interval(0, 1)),
+        on_bad_frame=section.choice("on_bad_frame", "error", ("error", "skip")),
+    )
+
+
+def _parse_overlay(root: _Section) -> OverlayConfig:
+    section = root.sub("overlay", ("traction_scale", "show_edges"))
+    return OverlayConfig(
+        traction_scale=section.number("traction_scale", None, check=_greater(0), nullable=True),
+        show_edges=section.boolean("show_edges", True),
+    )
+
+
+def _parse_fiducials(root: _Section) -> Any:
+    raw = root.present("fiducials")
+    if raw is _MISSING:
+        return _read_only(np.zeros((0, 2), dtype=np.float64))
+    return _point_list(root, "fiducials", raw)

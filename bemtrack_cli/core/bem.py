@@ -1,0 +1,307 @@
+"""Boundary element method for 2-D linear elasticity (paper Sect. 3, corrected per NUMERICS.md).
+
+Kelvin kernels with P = source (collocation) point, Q = field point, r_,i = (x_i(Q) − x_i(P))/r.
+F′ u = G t with u (4N,) ordered node by node and t (6N,) ordered element by element, local node by
+local node. The rigid-body diagonal gives F′ without free terms or principal values.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .mesh import Mesh, element_geometry, shape_functions
+from .quadrature import gauss_legendre, gauss_unit, log_gauss
+
+
+@dataclass(frozen=True)
+class Material:
+    E: float
+    nu: float
+    plane: str = "stress"   # 'stress' (the paper's model) or 'strain'
+
+    @property
+    def mu(self) -> float:
+        """Shear modulus from the TRUE ν (plane stress keeps μ; only ν is replaced in the kernels)."""
+        return self.E / (2.0 * (1.0 + self.nu))
+
+    @property
+    def kernel_nu(self) -> float:
+        """Poisson ratio that goes into the plane-strain-form kernels: ν̄ = ν/(1+ν) for plane stress."""
+        return self.nu / (1.0 + self.nu) if self.plane == "stress" else self.nu
+
+
+# --- kernels -------------------------------------------------------------------------------
+
+def _constants(material: Material):
+    nu = material.kernel_nu
+    c1 = 1.0 / (8.0 * np.pi * material.mu * (1.0 - nu))
+    c2 = 3.0 - 4.0 * nu
+    c3 = -1.0 / (4.0 * np.pi * (1.0 - nu))
+    c4 = 1.0 - 2.0 * nu
+    return c1, c2, c3, c4
+
+
+def kelvin_kernels(d: np.ndarray, normal: np.ndarray, material: Material):
+    """U_lk and T_lk for offsets d = x(Q) − x(P) (n, 2) and outward normals at Q (n, 2).
+
+    Returns U, T of shape (n, 2, 2), first index l = load direction at P, second k = component at Q.
+    T is not symmetric in (l, k).
+    """
+    c1, c2, c3, c4 = _constants(material)
+    r = np.hypot(d[:, 0], d[:, 1])
+    rh = d / r[:, None]
+    drdn = np.einsum("ij,ij->i", rh, normal)
+    eye = np.eye(2)
+    rr = rh[:, :, None] * rh[:, None, :]
+    U = c1 * (c2 * np.log(1.0 / r)[:, None, None] * eye + rr)
+    antisym = rh[:, :, None] * normal[:, None, :] - normal[:, :, None] * rh[:, None, :]
+    T = (c3 / r)[:, None, None] * (drdn[:, None, None] * (c4 * eye + 2.0 * rr) - c4 * antisym)
+    return U, T
+
+
+# --- regular (non-coincident) integration with adaptive subdivision -------------------------
+
+def _adaptive_pieces(points: np.ndarray, element_nodes: np.ndarray, ratio: float, max_depth: int = 48):
+    """Split [-1, 1] per (point, element) pair until each piece is ≤ ratio × its distance to the point.
+
+    points: (p, 2) the source point of each pair; element_nodes: (p, 3, 2).
+    Returns (pair index, a, b) of the accepted pieces.
+    """
+    pair = np.arange(len(points))
+    a = np.full(len(points), -1.0)
+    b = np.full(len(points), 1.0)
+    probe = np.linspace(0.0, 1.0, 7)
+    done_pair, done_a, done_b = [], [], []
+    for depth in range(max_depth):
+        xi = a[:, None] + (b - a)[:, None] * probe[None, :]
+        x, _, _ = element_geometry(element_nodes[pair][:, None], xi)
+        length = np.sum(np.linalg.norm(np.diff(x, axis=1), axis=2), axis=1)
+        dist = np.min(np.linalg.norm(x - points[pair][:, None, :], axis=2), axis=1)
+        ok = (length <= ratio * dist) | (depth == max_depth - 1)
+        done_pair.append(pair[ok]); done_a.append(a[ok]); done_b.append(b[ok])
+        if ok.all():
+            break
+        pair, a, b = pair[~ok], a[~ok], b[~ok]
+        mid = 0.5 * (a + b)
+        pair = np.concatenate([pair, pair])
+        a, b = np.concatenate([a, mid]), np.concatenate([mid, b])
+    return np.concatenate(done_pair), np.concatenate(done_a), np.concatenate(done_b)
+
+
+def _regular_integrals(points: np.ndarray, elem_of_pair: np.ndarray, mesh: Mesh, material: Material,
+                       n_gauss: int, ratio: float):
+    """∫ U N_b J dξ and ∫ T N_b J dξ for each (point, element) pair; shapes (p, 2, 3, 2)."""
+    element_nodes = mesh.nodes[mesh.elements[elem_of_pair]]
+    piece_pair, a, b = _adaptive_pieces(points, element_nodes, ratio)
+    g, w = gauss_legendre(n_gauss)
+    xi = (0.5 * (a + b))[:, None] + (0.5 * (b - a))[:, None] * g[None, :]
+    weight = (0.5 * (b - a))[:, None] * w[None, :]
+    q_pair = np.repeat(piece_pair, n_gauss)
+    xi, weight = xi.ravel(), weight.ravel()
+    order = np.argsort(q_pair, kind="stable")
+    q_pair, xi, weight = q_pair[order], xi[order], weight[order]
+    x, jac, normal = element_geometry(element_nodes[q_pair], xi)
+    U, T = kelvin_kernels(x - points[q_pair], normal, material)
+    nj = shape_functions(xi) * (jac * weight)[:, None]              # (q, 3)
+    starts = np.flatnonzero(np.r_[True, q_pair[1:] != q_pair[:-1]])
+    u_int = np.add.reduceat(U[:, :, None, :] * nj[:, None, :, None], starts, axis=0)
+    t_int = np.add.reduceat(T[:, :, None, :] * nj[:, None, :, None], starts, axis=0)
+    return u_int, t_int
+
+
+# --- coincident (singular) integration -------------------------------------------------------
+
+def _coincident_sides(local: int):
+    """For a source at local node `local`, the sides (ξ at τ=0, dξ/dτ) that map τ ∈ [0,1] outwards."""
+    return {0: [(-1.0, 2.0)], 1: [(0.0, 1.0), (0.0, -1.0)], 2: [(1.0, -2.0)]}[local]
+
+
+def _coincident_integrals(mesh: Mesh, material: Material, n_gauss: int):
+    """Integrals over the elements that contain their collocation node.
+
+    Returns (node i, element e, local a, G block (2, 3, 2), F block (2, 3, 2) with the b = a column 0).
+    """
+    c1, c2, _, _ = _constants(material)
+    g_tau, w_tau = gauss_unit(n_gauss)
+    lg_tau, lw_tau = log_gauss(8)
+    records = []
+    for e, elem in enumerate(mesh.elements):
+        en = mesh.nodes[elem]
+        for a, node in enumerate(elem):
+            g_block = np.zeros((2, 3, 2))
+            f_block = np.zeros((2, 3, 2))
+            p = en[a]
+            for xi0, h in _coincident_sides(a):
+                # Smooth parts with ordinary Gauss in τ.
+                xi = xi0 + h * g_tau
+                x, jac, normal = element_geometry(np.broadcast_to(en, (len(xi), 3, 2)), xi)
+                d = x - p
+                r = np.hypot(d[:, 0], d[:, 1])
+                rh = d / r[:, None]
+                shp = shape_functions(xi) * (jac * abs(h) * w_tau)[:, None]
+                smooth_u = c1 * (-c2 * np.log(r / g_tau)[:, None, None] * np.eye(2)
+                                 + rh[:, :, None] * rh[:, None, :])
+                g_block += np.einsum("qlk,qb->lbk", smooth_u, shp)
+                _, T = kelvin_kernels(d, normal, material)
+                f_block += np.einsum("qlk,qb->lbk", T, shp)
+                # ln(1/τ) part with the log-weighted rule.
+                xi_l = xi0 + h * lg_tau
+                _, jac_l, _ = element_geometry(np.broadcast_to(en, (len(xi_l), 3, 2)), xi_l)
+                shp_l = shape_functions(xi_l) * (jac_l * abs(h) * lw_tau)[:, None]
+                g_block += c1 * c2 * np.einsum("lk,qb->lbk", np.eye(2), shp_l)
+            f_block[:, a, :] = 0.0  # the coincident node's own term comes from the rigid-body diagonal
+            records.append((int(node), e, a, g_block, f_block))
+    return records
+
+
+# --- assembly ---------------------------------------------------------------------------------
+
+def assemble(mesh: Mesh, material: Material, n_gauss: int = 12, ratio: float = 1.0):
+    """F′ (4N, 4N) with the rigid-body diagonal, and G (4N, 6N)."""
+    n_nodes, n_el = len(mesh.nodes), mesh.n_elements
+    i_idx, e_idx = np.meshgrid(np.arange(n_nodes), np.arange(n_el), indexing="ij")
+    i_idx, e_idx = i_idx.ravel(), e_idx.ravel()
+    touching = np.any(mesh.elements[e_idx] == i_idx[:, None], axis=1)
+    i_reg, e_reg = i_idx[~touching], e_idx[~touching]
+
+    G = np.zeros((n_nodes, 2, n_el, 3, 2))
+    F = np.zeros((n_nodes, 2, n_nodes, 2))
+    chunk = max(1, 40000)
+    for s in range(0, len(i_reg), chunk):
+        i_c, e_c = i_reg[s:s + chunk], e_reg[s:s + chunk]
+        u_int, t_int = _regular_integrals(mesh.nodes[i_c], e_c, mesh, material, n_gauss, ratio)
+        G[i_c, :, e_c] = u_int
+        _scatter_f(F, i_c, mesh.elements[e_c], t_int)
+
+    for node, e, _a, g_block, f_block in _coincident_integrals(mesh, material, max(n_gauss, 12)):
+        G[node, :, e] = g_block
+        _scatter_f(F, np.array([node]), mesh.elements[[e]], f_block[None])
+
+    F = F.reshape(2 * n_nodes, 2 * n_nodes)
+    G = G.reshape(2 * n_nodes, 6 * n_el)
+    _rigid_body_diagonal(F)
+    return F, G
+
+
+def _scatter_f(F: np.ndarray, rows: np.ndarray, elem_nodes: np.ndarray, t_int: np.ndarray) -> None:
+    """Add per-pair ∫T N_b blocks (p, 2, 3, 2) into F (rows, 2, 2N, 2) at (row, element node b)."""
+    n_nodes = F.shape[2]
+    flat = F.reshape(-1)
+    l, b, k = np.meshgrid(np.arange(2), np.arange(3), np.arange(2), indexing="ij")
+    idx = ((rows[:, None, None, None] * 2 + l[None]) * n_nodes + elem_nodes[:, None, :, None]) * 2 + k[None]
+    flat += np.bincount(idx.ravel(), weights=t_int.ravel(), minlength=flat.size)
+
+
+def _rigid_body_diagonal(F: np.ndarray) -> None:
+    """F′_ii = −Σ_{j≠i} F′_ij (2×2 blocks): rigid translations produce no traction."""
+    n = F.shape[0] // 2
+    blocks = F.reshape(n, 2, n, 2)
+    idx = np.arange(n)
+    blocks[idx, :, idx, :] = 0.0
+    blocks[idx, :, idx, :] = -blocks.sum(axis=2)
+
+
+# --- Neumann solve, equilibrium ----------------------------------------------------------------
+
+def neumann_operator(F: np.ndarray, G: np.ndarray, n_rigid: int = 3):
+    """A = V diag(1/w) Uᵀ G with the n_rigid smallest singular values of F′ dropped.
+
+    Returns (A, singular values of F′ in descending order).
+    """
+    U, w, Vt = np.linalg.svd(F)
+    keep = len(w) - n_rigid
+    A = (Vt[:keep].T / w[:keep]) @ (U[:, :keep].T @ G)
+    return A, w
+
+
+def element_moments(mesh: Mesh, n_gauss: int = 8):
+    """∫ N_b J dξ, ∫ N_b x J dξ and ∫ N_b y J dξ for every element and local node; each (N, 3)."""
+    g, w = gauss_legendre(n_gauss)
+    en = mesh.nodes[mesh.elements]
+    x, jac, _ = element_geometry(en[:, None], np.broadcast_to(g, (len(en), len(g))))
+    shp = shape_functions(g)                                   # (q, 3)
+    jw = jac * w                                               # (N, q)
+    m0 = jw @ shp
+    mx = (jw * x[..., 0]) @ shp
+    my = (jw * x[..., 1]) @ shp
+    return m0, mx, my
+
+
+def equilibrium_matrix(mesh: Mesh, mode: str = "full") -> np.ndarray:
+    """P (6N, 3) (or (6N, 2) for mode='force'): Pᵀ t = (F_x, F_y, M) of the boundary tractions."""
+    m0, mx, my = element_moments(mesh)
+    n_el = mesh.n_elements
+    P = np.zeros((n_el, 3, 2, 3))
+    P[:, :, 0, 0] = m0
+    P[:, :, 1, 1] = m0
+    P[:, :, 0, 2] = -my
+    P[:, :, 1, 2] = mx
+    P = P.reshape(6 * n_el, 3)
+    if mode == "force":
+        return P[:, :2]
+    if mode != "full":
+        raise ValueError(f"equilibrium mode must be 'full' or 'force', got {mode!r}")
+    return P
+
+
+def equilibrium_basis(P: np.ndarray) -> np.ndarray:
+    """Z = Q2 from the complete QR of P: an orthonormal basis of {t : Pᵀ t = 0}."""
+    Q, _ = np.linalg.qr(P, mode="complete")
+    return Q[:, P.shape[1]:]
+
+
+def traction_displacement_mass(mesh: Mesh, n_gauss: int = 8) -> np.ndarray:
+    """M (6N, 4N) with tᵀ M u = ∫ t·u dΓ for interpolated t and u (twice the strain energy)."""
+    g, w = gauss_legendre(n_gauss)
+    en = mesh.nodes[mesh.elements]
+    _, jac, _ = element_geometry(en[:, None], np.broadcast_to(g, (len(en), len(g))))
+    shp = shape_functions(g)
+    mass = np.einsum("eq,qb,qc->ebc", jac * w, shp, shp)       # (N, 3, 3)
+    n_el, n_nodes = mesh.n_elements, len(mesh.nodes)
+    M = np.zeros((n_el, 3, 2, n_nodes, 2))
+    e_idx = np.arange(n_el)
+    for c in range(3):
+        for k in range(2):
+            np.add.at(M, (e_idx[:, None], np.arange(3)[None, :], k, mesh.elements[:, c][:, None], k),
+                      mass[:, :, c])
+    return M.reshape(6 * n_el, 2 * n_nodes)
+
+
+# --- interpolation and interior points --------------------------------------------------------
+
+def boundary_interpolation(mesh: Mesh, element: np.ndarray, xi: np.ndarray) -> np.ndarray:
+    """Φ (2M, 4N): displacement of boundary points (element, ξ) from nodal displacements."""
+    n_nodes = len(mesh.nodes)
+    shp = shape_functions(xi)
+    Phi = np.zeros((len(element), 2, n_nodes, 2))
+    rows = np.arange(len(element))
+    for b in range(3):
+        cols = mesh.elements[element, b]
+        for k in range(2):
+            np.add.at(Phi, (rows, k, cols, k), shp[:, b])
+    return Phi.reshape(2 * len(element), 2 * n_nodes)
+
+
+def somigliana_operators(points: np.ndarray, mesh: Mesh, material: Material,
+                         n_gauss: int = 8, ratio: float = 0.5):
+    """S_U (2p, 6N) and S_T (2p, 4N) with u(p) = S_U t − S_T u for interior points p.
+
+    Near the boundary the subdivision is graded toward the nearest point, and the nearest node's
+    displacement is subtracted (∮T = −I), which keeps the identity accurate to ~1e-13 even at a
+    hundredth of an element length from the boundary (NUMERICS §5).
+    """
+    n_pts, n_el, n_nodes = len(points), mesh.n_elements, len(mesh.nodes)
+    p_idx, e_idx = np.meshgrid(np.arange(n_pts), np.arange(n_el), indexing="ij")
+    p_idx, e_idx = p_idx.ravel(), e_idx.ravel()
+    u_int, t_int = _regular_integrals(points[p_idx], e_idx, mesh, material, n_gauss, ratio)
+    SU = np.zeros((n_pts, 2, n_el, 3, 2))
+    SU[p_idx, :, e_idx] = u_int
+    ST = np.zeros((n_pts, 2, n_nodes, 2))
+    _scatter_f(ST, p_idx, mesh.elements[e_idx], t_int)
+    nearest = np.argmin(np.linalg.norm(points[:, None, :] - mesh.nodes[None], axis=2), axis=1)
+    # u(p) = u(x0) + ∫U t − ∫T (u − u(x0))  ⇒  S_T[:, x0] −= I + Σ_j S_T[:, j]
+    correction = np.eye(2)[None] + ST.sum(axis=2)
+    ST[np.arange(n_pts), :, nearest, :] -= correction
+    return SU.reshape(2 * n_pts, 6 * n_el), ST.reshape(2 * n_pts, 2 * n_nodes)

@@ -1,0 +1,97 @@
+"""Planar geometry helpers: orientation, self-intersection, point-in-polygon, the similarity pose.
+
+All points are ``(n, 2)`` float64 ``(x, y)`` arrays (x = column, y = row).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def signed_area(polygon: np.ndarray) -> float:
+    """Shoelace signed area; positive means counter-clockwise in (x, y) numbers."""
+    x, y = polygon[:, 0], polygon[:, 1]
+    return 0.5 * float(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
+
+
+def turning_angles_deg(polygon: np.ndarray) -> np.ndarray:
+    """Absolute turning angle at each vertex of a closed polygon, in degrees (0 = straight on)."""
+    incoming = polygon - np.roll(polygon, 1, axis=0)
+    outgoing = np.roll(polygon, -1, axis=0) - polygon
+    cross = incoming[:, 0] * outgoing[:, 1] - incoming[:, 1] * outgoing[:, 0]
+    dot = np.einsum("ij,ij->i", incoming, outgoing)
+    return np.degrees(np.abs(np.arctan2(cross, dot)))
+
+
+def _orient(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    return (b[..., 0] - a[..., 0]) * (c[..., 1] - a[..., 1]) - (b[..., 1] - a[..., 1]) * (c[..., 0] - a[..., 0])
+
+
+def self_intersections(polygon: np.ndarray) -> list[tuple[int, int]]:
+    """Pairs (i, j) of non-adjacent edges that cross; edge i joins vertex i to vertex i+1."""
+    n = len(polygon)
+    start = polygon
+    end = np.roll(polygon, -1, axis=0)
+    i, j = np.triu_indices(n, k=2)
+    keep = ~((i == 0) & (j == n - 1))  # first and last edges share vertex 0
+    i, j = i[keep], j[keep]
+    a, b, c, d = start[i], end[i], start[j], end[j]
+    d1, d2 = _orient(c, d, a), _orient(c, d, b)
+    d3, d4 = _orient(a, b, c), _orient(a, b, d)
+    crossing = (d1 * d2 < 0) & (d3 * d4 < 0)
+    # Touching (one orientation exactly zero) is also invalid for a boundary: check collinear overlap.
+    scale = max(float(np.ptp(polygon)), 1.0)
+    eps = 1e-12 * scale * scale
+
+    def on_segment(p, q, r, o):  # r lies on segment pq given orientation o ~ 0
+        return (np.abs(o) <= eps) & (np.minimum(p[:, 0], q[:, 0]) - 1e-12 <= r[:, 0]) & (
+            r[:, 0] <= np.maximum(p[:, 0], q[:, 0]) + 1e-12) & (
+            np.minimum(p[:, 1], q[:, 1]) - 1e-12 <= r[:, 1]) & (r[:, 1] <= np.maximum(p[:, 1], q[:, 1]) + 1e-12)
+
+    touching = on_segment(c, d, a, d1) | on_segment(c, d, b, d2) | on_segment(a, b, c, d3) | on_segment(a, b, d, d4)
+    hits = crossing | touching
+    return [(int(p), int(q)) for p, q in zip(i[hits], j[hits])]
+
+
+def points_in_polygon(points: np.ndarray, polygon: np.ndarray) -> np.ndarray:
+    """Boolean mask of points strictly inside a closed polygon (even-odd rule, vectorised)."""
+    px = points[:, 0][:, None]
+    py = points[:, 1][:, None]
+    x0, y0 = polygon[:, 0][None, :], polygon[:, 1][None, :]
+    x1, y1 = np.roll(polygon[:, 0], -1)[None, :], np.roll(polygon[:, 1], -1)[None, :]
+    straddles = (y0 > py) != (y1 > py)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x_cross = x0 + (py - y0) * (x1 - x0) / (y1 - y0)
+    return np.count_nonzero(straddles & (px < x_cross), axis=1) % 2 == 1
+
+
+def distance_to_polyline(points: np.ndarray, polyline: np.ndarray, closed: bool = True) -> np.ndarray:
+    """Euclidean distance of each point to a polyline (closed by default), vectorised in chunks."""
+    a = polyline if closed else polyline[:-1]
+    b = np.roll(polyline, -1, axis=0) if closed else polyline[1:]
+    seg = b - a
+    seg_len2 = np.maximum(np.einsum("ij,ij->i", seg, seg), 1e-300)
+    out = np.empty(len(points))
+    chunk = max(1, 2_000_000 // max(len(a), 1))
+    for s in range(0, len(points), chunk):
+        p = points[s:s + chunk, None, :]
+        t = np.clip(np.einsum("pij,ij->pi", p - a[None], seg) / seg_len2, 0.0, 1.0)
+        nearest = a[None] + t[..., None] * seg[None]
+        out[s:s + chunk] = np.sqrt(np.min(np.sum((p - nearest) ** 2, axis=-1), axis=1))
+    return out
+
+
+def rotation(theta: float) -> np.ndarray:
+    """2x2 rotation matrix R(θ) acting on (x, y) column vectors."""
+    c, s = np.cos(theta), np.sin(theta)
+    return np.array([[c, -s], [s, c]])
+
+
+def apply_pose(points: np.ndarray, x: float, y: float, theta: float, scale: float) -> np.ndarray:
+    """r' = X + S·R(θ)·r for reference points r (already deformed if wanted)."""
+    return np.array([x, y]) + scale * points @ rotation(theta).T
+
+
+def invert_pose(points: np.ndarray, x: float, y: float, theta: float, scale: float) -> np.ndarray:
+    """Reference coordinates of image points under the pose (inverse of apply_pose)."""
+    return (points - np.array([x, y])) @ rotation(theta) / scale

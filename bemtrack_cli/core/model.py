@@ -1,0 +1,137 @@
+"""The precomputed deformation model (`bemtrack precompute`): everything that does not change per frame.
+
+Deformation parameterisation (NUMERICS §4). rank(A Z) = 4N − 3 < 6N − 3, so optimising over the
+traction parameters y is rank-deficient. We use instead the orthonormal basis of the displacements
+that tractions can produce (the left singular vectors of A Z), rotated into eigen-modes of the strain
+energy ½∫t·u dΓ (computed with the minimum-norm traction of each displacement). A deformation is then
+
+    u_nodes = D c,   t = T c,   strain energy / thickness = ½ E Σ λ_i c_i²
+
+with c in pixels, D orthonormal and λ_i dimensionless, sorted from the softest mode up. The fitted
+shape does not depend on E; E, thickness and pixel size only scale the reported tractions.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import GeometryError
+from . import bem
+from .geometry import distance_to_polyline, points_in_polygon
+from .mesh import Mesh, match_mask, sample_boundary
+
+
+@dataclass(frozen=True, eq=False)
+class Model:
+    mesh: Mesh
+    material: bem.Material
+    equilibrium: str
+    A: np.ndarray                 # (4N, 6N) u = A t
+    P: np.ndarray                 # (6N, 3) equilibrium constraints (6N, 2) for 'force'
+    Z: np.ndarray                 # (6N, 6N − k) basis of equilibrated tractions
+    singular_values: np.ndarray   # of F′, descending
+    modes: np.ndarray             # (4N, m) orthonormal nodal displacement modes D
+    mode_tractions: np.ndarray    # (6N, m) traction of each unit mode (units of E)
+    mode_energy: np.ndarray       # (m,) λ_i, dimensionless stiffness of each mode
+    template_points: np.ndarray   # (M, 2) reference template points on the mesh boundary
+    template_element: np.ndarray  # (M,) element of each template point
+    template_xi: np.ndarray       # (M,) local coordinate of each template point
+    template_map: np.ndarray      # (2M, m) template point displacements = template_map @ c
+    fiducials: np.ndarray         # (F, 2) reference fiducials
+    fiducial_map: np.ndarray      # (2F, m)
+    fiducial_on_boundary: np.ndarray  # (F,) bool
+
+    @property
+    def n_modes(self) -> int:
+        return self.modes.shape[1]
+
+
+def deformation_modes(A: np.ndarray, Z: np.ndarray, mass: np.ndarray, rel_tol: float = 1e-9):
+    """Orthonormal displacement modes ordered by strain energy, their tractions and stiffnesses.
+
+    Returns (D (4N, r), T (6N, r), λ (r,) in units of E), r = rank(A Z).
+    """
+    AZ = A @ Z
+    Us, sigma, Vst = np.linalg.svd(AZ, full_matrices=False)
+    rank = int(np.count_nonzero(sigma > rel_tol * sigma[0]))
+    Us, sigma, Vs = Us[:, :rank], sigma[:rank], Vst[:rank].T
+    min_norm_traction = Z @ (Vs / sigma)                 # (6N, r): traction giving u = Us e_i
+    stiffness = min_norm_traction.T @ mass @ Us          # ∫ t·u dΓ between modes
+    stiffness = 0.5 * (stiffness + stiffness.T)
+    energy, rot = np.linalg.eigh(stiffness)
+    return Us @ rot, min_norm_traction @ rot, energy
+
+
+def _boundary_polyline(mesh: Mesh, spacing: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    points, element, xi, _ = sample_boundary(mesh, spacing)
+    return points, element, xi
+
+
+def classify_fiducials(mesh: Mesh, fiducials: np.ndarray, tol: float = 1e-6):
+    """Split fiducials into boundary points (with element, ξ) and interior points; reject outside ones."""
+    fine, element, xi = _boundary_polyline(mesh, spacing=min(0.05, mesh.perimeter / 2000))
+    dist = distance_to_polyline(fiducials, fine)
+    on_boundary = dist <= tol * mesh.perimeter + 1e-9
+    inside = points_in_polygon(fiducials, fine)
+    outside = np.flatnonzero(~inside & ~on_boundary)
+    if outside.size:
+        listed = ", ".join(f"{i} ({fiducials[i, 0]:g}, {fiducials[i, 1]:g})" for i in outside[:5])
+        raise GeometryError(f"fiducials outside the template contour: {listed}; fiducials must lie "
+                            "inside the body or on its boundary (reference coordinates)")
+    nearest = np.argmin(np.linalg.norm(fiducials[:, None] - fine[None], axis=2), axis=1)
+    return on_boundary, element[nearest], xi[nearest]
+
+
+def build_model(mesh: Mesh, material: bem.Material, *, equilibrium: str = "full", spacing: float = 1.0,
+                match=None, fiducials: np.ndarray | None = None, n_modes: int | None = None) -> Model:
+    """Assemble, solve and reduce everything the tracker needs (the paper's off-line part)."""
+    F, G = bem.assemble(mesh, material)
+    A, sv = bem.neumann_operator(F, G)
+    P = bem.equilibrium_matrix(mesh, equilibrium)
+    Z = bem.equilibrium_basis(P)
+    mass = bem.traction_displacement_mass(mesh)
+    D, T, energy = deformation_modes(A, Z, mass)
+    energy = energy / material.E
+    if n_modes is not None:
+        D, T, energy = D[:, :n_modes], T[:, :n_modes], energy[:n_modes]
+
+    points, element, xi, arclength = sample_boundary(mesh, spacing)
+    keep = match_mask(mesh, arclength, match)
+    if not keep.any():
+        raise GeometryError("template.match selects no part of the contour")
+    points, element, xi = points[keep], element[keep], xi[keep]
+    template_map = bem.boundary_interpolation(mesh, element, xi) @ D
+
+    fiducials = np.zeros((0, 2)) if fiducials is None else np.asarray(fiducials, dtype=np.float64)
+    fid_map = np.zeros((2 * len(fiducials), D.shape[1]))
+    on_boundary = np.zeros(len(fiducials), dtype=bool)
+    if len(fiducials):
+        on_boundary, f_elem, f_xi = classify_fiducials(mesh, fiducials)
+        rows_b = np.flatnonzero(on_boundary)
+        rows_i = np.flatnonzero(~on_boundary)
+        fid_map = fid_map.reshape(len(fiducials), 2, -1)
+        if rows_b.size:
+            phi = bem.boundary_interpolation(mesh, f_elem[rows_b], f_xi[rows_b]) @ D
+            fid_map[rows_b] = phi.reshape(len(rows_b), 2, -1)
+        if rows_i.size:
+            SU, ST = bem.somigliana_operators(fiducials[rows_i], mesh, material)
+            fid_map[rows_i] = (SU @ T - ST @ D).reshape(len(rows_i), 2, -1)
+        fid_map = fid_map.reshape(2 * len(fiducials), -1)
+
+    return Model(mesh=mesh, material=material, equilibrium=equilibrium, A=A, P=P, Z=Z,
+                 singular_values=sv, modes=D, mode_tractions=T, mode_energy=energy,
+                 template_points=points, template_element=element, template_xi=xi,
+                 template_map=template_map, fiducials=fiducials, fiducial_map=fid_map,
+                 fiducial_on_boundary=on_boundary)
+
+
+def nodal_tractions(model: Model, coeffs: np.ndarray) -> np.ndarray:
+    """Tractions (N, 3, 2) per element and local node for mode amplitudes c (units of E)."""
+    return (model.mode_tractions @ coeffs).reshape(-1, 3, 2)
+
+
+def nodal_displacements(model: Model, coeffs: np.ndarray) -> np.ndarray:
+    """Nodal displacements (2N, 2) in reference px."""
+    return (model.modes @ coeffs).reshape(-1, 2)

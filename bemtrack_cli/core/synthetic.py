@@ -1,0 +1,579 @@
+"""Synthetic image sequences with ground truth from a plane-stress FEM (not from the tracker's BEM).
+
+A body (reference contour, fiducials, material, clamped and loaded edges) is solved once per unit
+load with ``core.fem`` (P2 triangles); frame k then shows the body deformed by ``load_k`` times that
+field and moved by a similarity pose ``r′ = X + S·R(θ)·(r + u)``, rendered anti-aliased (polygons
+filled at 4× supersampling, area-downsampled), blurred and noised. The sets follow Table 1 of
+Greminger & Nelson (2008): ``control``, ``occlusion`` (a tube of another grey sliding over the base,
+covering 30–40 % of the boundary), ``spurious`` (background objects and lines, some with the
+object's grey on differently lit patches, some touching or crossing the body) and ``training``
+(4 frames with other poses, loads and clutter, for the edge classifier).
+
+Everything is deterministic for a seed: the scene plan and the pixel noise draw from two streams
+spawned from ``SeedSequence([seed, body, set])``. Coordinates: (x, y) = (col, row).
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+import cv2
+import numpy as np
+
+from . import fem
+
+__all__ = [
+    "BODY_NAMES",
+    "SET_NAMES",
+    "Body",
+    "Pose",
+    "FrameTruth",
+    "BodyModel",
+    "gripper_body",
+    "cell_body",
+    "get_body",
+    "body_model",
+    "apply_pose",
+    "render",
+    "covered_fraction",
+    "make_sequence",
+    "sequence_parameters",
+]
+
+SET_NAMES = ("control", "occlusion", "spurious", "training")
+IMAGE_SHAPE = (480, 640)  # rows, cols: non-square on purpose
+INIT_POSE_XY = (320.0, 240.0)
+OBJECT_GREY = 60.0
+BACKGROUND_GREY = 200.0
+OCCLUDER_GREY = 130.0
+PIPETTE_GREY = 40.0
+BLUR_SIGMA = 1.0
+NOISE_SIGMA = 3.0
+SUPERSAMPLE = 4
+CONTOUR_SPACING = 1.0  # px between truth contour samples (reference length)
+SEQUENCE_FRAMES = 8
+TRAINING_FRAMES = 4
+OCCLUDED_FRACTION_RANGE = (0.32, 0.38)  # slides within the required 30–40 %
+MAX_ROTATION_DEG, MAX_SHIFT_PX, MAX_SCALE_CHANGE = 4.0, 15.0, 0.02
+
+
+# --------------------------------------------------------------------------------------- bodies
+@dataclass(frozen=True)
+class Body:
+    """A test body in reference px. Edge i runs from ``contour[i]`` to ``contour[i + 1]``."""
+
+    name: str
+    contour: np.ndarray  # (n, 2), counter-clockwise (positive shoelace area)
+    fiducials: np.ndarray  # (f, 2), reference px
+    E: float
+    nu: float
+    clamped_edges: tuple[int, ...]
+    loaded_edges: tuple[int, ...]
+    traction_direction: np.ndarray  # (2,) unit traction on the loaded edges (uniform)
+    tip_deflection: float  # px: largest boundary displacement at load factor 1
+    mesh_size: float  # px: FEM element size for the sample data
+
+    def edge(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        return self.contour[i], self.contour[(i + 1) % len(self.contour)]
+
+
+def gripper_body() -> Body:
+    """The compliant gripper jaw of configs/gripper.yaml: clamped at its base, pushed on its finger."""
+    contour = np.array([[-160, -25], [110, -25], [150, -60], [175, -45], [135, 25], [-160, 25]], float)
+    finger_start, finger_end = contour[2], contour[3]
+    along = (finger_end - finger_start) / np.linalg.norm(finger_end - finger_start)
+    outward = np.array([along[1], -along[0]])  # right-hand normal of a CCW edge points out
+    return Body(
+        name="gripper",
+        contour=contour,
+        fiducials=np.array([[-130, 0], [-60, 0], [0, 0], [60, 0], [110, 0], [150, -45]], float),
+        E=2.0e11,
+        nu=0.3,
+        clamped_edges=(5,),  # x = −160, vertices 5 → 0
+        loaded_edges=(2,),  # finger's outer edge, (150, −60) → (175, −45)
+        traction_direction=-outward,  # a pressure: the gripped part pushes the finger back
+        tip_deflection=12.0,
+        mesh_size=5.0,
+    )
+
+
+def cell_body(radius: float = 60.0, sides: int = 96) -> Body:
+    """A round cell held on its left (clamped arc ±20°) and indented from the right (±7.5° arc)."""
+    angles = 2.0 * np.pi * np.arange(sides) / sides
+    contour = radius * np.column_stack([np.cos(angles), np.sin(angles)])
+    mid_angles = np.rad2deg(angles + np.pi / sides)
+    wrapped = (mid_angles + 180.0) % 360.0 - 180.0  # in (−180, 180]
+    clamped = tuple(int(i) for i in np.flatnonzero(np.abs(np.abs(wrapped) - 180.0) <= 20.0))
+    loaded = tuple(int(i) for i in np.flatnonzero(np.abs(wrapped) <= 7.5))
+    fiducials = np.array([[0, 0], [30, 0], [-30, 0], [0, 30], [0, -30], [45, 0]], float)
+    return Body(
+        name="cell",
+        contour=contour,
+        fiducials=fiducials,
+        E=1.0e4,
+        nu=0.45,
+        clamped_edges=clamped,
+        loaded_edges=loaded,
+        traction_direction=np.array([-1.0, 0.0]),  # the pipette pushes towards −x
+        tip_deflection=8.0,
+        mesh_size=4.0,
+    )
+
+
+_BODIES: dict[str, Callable[[], Body]] = {"gripper": gripper_body, "cell": cell_body}
+BODY_NAMES = tuple(_BODIES)
+
+
+def get_body(name: str) -> Body:
+    if name not in _BODIES:
+        raise ValueError(f"unknown body {name!r}; allowed: {', '.join(BODY_NAMES)}")
+    return _BODIES[name]()
+
+
+# --------------------------------------------------------------------------------------- FEM truth
+@dataclass(frozen=True)
+class BodyModel:
+    """A body's FEM field per unit load factor and its truth contour samples (reference px)."""
+
+    body: Body
+    unit_field: fem.FemField  # field of traction ``traction_max`` on the loaded edges (load = 1)
+    traction_max: float  # Pa (per unit thickness): traction magnitude at load factor 1
+    reference_contour: np.ndarray  # (m, 2) FEM boundary polygon, CCW from vertex 0, ~1 px spacing
+
+    def displacement(self, reference_xy: np.ndarray, load: float) -> np.ndarray:
+        return self.unit_field.displacement(reference_xy) * float(load)
+
+
+def _dense_boundary(field_: fem.FemField, spacing: float) -> np.ndarray:
+    """The FEM boundary polygon: every boundary facet cut into an even number of pieces ≤ spacing.
+
+    Even so that the P2 mid-side nodes, like the vertices, are samples of the truth contour.
+    """
+    loop = field_.points[fem.boundary_loop(field_.points, field_.triangles)]
+    ends = np.roll(loop, -1, axis=0)
+    pieces = 2 * np.maximum(1, np.ceil(np.linalg.norm(ends - loop, axis=1) / (2 * spacing)).astype(int))
+    return np.vstack([a + np.arange(k)[:, None] / k * (b - a) for a, b, k in zip(loop, ends, pieces)])
+
+
+def _solve_unit_traction(body: Body, mesh_size: float) -> fem.FemField:
+    points, triangles = fem.mesh_polygon(body.contour, mesh_size)
+    loads = [fem.TractionEdge(*body.edge(i), body.traction_direction) for i in body.loaded_edges]
+    clamps = [body.edge(i) for i in body.clamped_edges]
+    return fem.solve_plane_stress(points, triangles, body.E, body.nu, clamps, loads)
+
+
+@functools.lru_cache(maxsize=8)
+def body_model(body_name: str, mesh_size: float | None = None) -> BodyModel:
+    """Solve the body once for a unit traction and scale it to the body's tip deflection.
+
+    Cached: the sequences of one body share one solve (the problem is linear in the load).
+    """
+    body = get_body(body_name)
+    unit = _solve_unit_traction(body, body.mesh_size if mesh_size is None else float(mesh_size))
+    contour = _dense_boundary(unit, CONTOUR_SPACING)
+    peak = float(np.max(np.linalg.norm(unit.displacement(contour), axis=1)))
+    traction_max = body.tip_deflection / peak
+    return BodyModel(body, unit.scaled(traction_max), traction_max, contour)
+
+
+# --------------------------------------------------------------------------------------- poses
+@dataclass(frozen=True)
+class Pose:
+    x: float
+    y: float
+    rotation_deg: float
+    scale: float
+
+
+def apply_pose(points_xy: np.ndarray, pose: Pose) -> np.ndarray:
+    """r′ = X + S·R(θ)·r with R(θ) = [[cos θ, −sin θ], [sin θ, cos θ]] acting on (x, y)."""
+    theta = np.deg2rad(pose.rotation_deg)
+    rotation = np.array([[np.cos(theta), -np.sin(theta)], [np.sin(theta), np.cos(theta)]])
+    return np.array([pose.x, pose.y]) + pose.scale * (np.asarray(points_xy, float) @ rotation.T)
+
+
+def _drift(rng: np.random.Generator, limit: float, t: np.ndarray) -> np.ndarray:
+    """A smooth path from 0: a ramp (1 − cos πt)/2 plus a bump sin(πt)/2, never beyond ±limit."""
+    ramp, bump = rng.uniform(-0.6, 0.6) * limit, rng.uniform(-0.8, 0.8) * limit
+    return ramp * (1.0 - np.cos(np.pi * t)) / 2.0 + bump * np.sin(np.pi * t) / 2.0
+
+
+def _drifting_poses(rng: np.random.Generator, n_frames: int) -> list[Pose]:
+    t = np.linspace(0.0, 1.0, n_frames)
+    dx, dy = _drift(rng, MAX_SHIFT_PX, t), _drift(rng, MAX_SHIFT_PX, t)
+    rotation, scale = _drift(rng, MAX_ROTATION_DEG, t), 1.0 + _drift(rng, MAX_SCALE_CHANGE, t)
+    x0, y0 = INIT_POSE_XY
+    return [Pose(float(x0 + dx[k]), float(y0 + dy[k]), float(rotation[k]), float(scale[k])) for k in range(n_frames)]
+
+
+def _random_poses(rng: np.random.Generator, n_frames: int) -> list[Pose]:
+    """Frame 0 at the init pose, the others independent draws within the drift limits."""
+    x0, y0 = INIT_POSE_XY
+    poses = [Pose(x0, y0, 0.0, 1.0)]
+    for _ in range(n_frames - 1):
+        dx, dy = rng.uniform(-MAX_SHIFT_PX, MAX_SHIFT_PX, 2)
+        poses.append(Pose(float(x0 + dx), float(y0 + dy), float(rng.uniform(-MAX_ROTATION_DEG, MAX_ROTATION_DEG)),
+                          float(1.0 + rng.uniform(-MAX_SCALE_CHANGE, MAX_SCALE_CHANGE))))
+    return poses
+
+
+# --------------------------------------------------------------------------------------- rendering
+def render(
+    polygons_with_intensities: Sequence[tuple[np.ndarray, float]],
+    shape: tuple[int, int] = IMAGE_SHAPE,
+    blur: float = BLUR_SIGMA,
+    noise: float = NOISE_SIGMA,
+    rng: np.random.Generator | None = None,
+    background: float = BACKGROUND_GREY,
+    supersample: int = SUPERSAMPLE,
+) -> np.ndarray:
+    """Paint opaque polygons in order, anti-aliased; then Gaussian blur, add noise, round to uint8.
+
+    Each polygon is filled on a ``supersample``× canvas (a fine pixel is inside when its centre is,
+    even-odd rule) and area-averaged back, so a pixel's grey is the covered-area mix. Pixel (col, row)
+    has its centre at (x, y) = (col, row). ``rng`` is required when ``noise > 0``.
+    """
+    rows, cols = shape
+    canvas = np.full((rows * supersample, cols * supersample), background, dtype=np.float32)
+    for polygon, grey in polygons_with_intensities:
+        # Supersampled pixel j covers [j/s − 1/2, (j+1)/s − 1/2) in image x; its centre is x_ss = j.
+        fine = (np.asarray(polygon, float) + 0.5) * supersample - 0.5
+        canvas[_centres_inside(fine, canvas.shape)] = grey
+    image = cv2.resize(canvas, (cols, rows), interpolation=cv2.INTER_AREA).astype(np.float64)
+    if blur > 0:
+        image = cv2.GaussianBlur(image, (0, 0), sigmaX=blur, sigmaY=blur, borderType=cv2.BORDER_REPLICATE)
+    if noise > 0:
+        if rng is None:
+            raise ValueError("render: noise > 0 needs an explicit numpy.random.Generator (rng)")
+        image = image + rng.normal(0.0, noise, size=image.shape)
+    return np.clip(np.rint(image), 0, 255).astype(np.uint8)
+
+
+def _centres_inside(polygon: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """Boolean mask of the pixels whose centres (integer x, y) lie inside the polygon (even-odd).
+
+    An exact scanline fill. cv2.fillPoly was measured to include pixels up to ~0.45 px outside
+    the edge (a 1 % area excess for a 30 px ellipse at 4× supersampling, ~0.1 px outward shift of
+    the rendered edge), too much bias for sub-pixel ground truth; this rule has none.
+    """
+    rows, cols = shape
+    a, b = polygon, np.roll(polygon, -1, axis=0)
+    y_lo, y_hi = np.minimum(a[:, 1], b[:, 1]), np.maximum(a[:, 1], b[:, 1])
+    first = np.clip(np.ceil(y_lo), 0, rows).astype(int)  # rows j with y_lo ≤ j < y_hi (half-open:
+    last = np.clip(np.ceil(y_hi), 0, rows).astype(int)  # a vertex on a row is counted once)
+    counts = np.maximum(last - first, 0)
+    edge = np.repeat(np.arange(a.shape[0]), counts)
+    row = np.repeat(first, counts) + (np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts))
+    slope = (b[edge, 0] - a[edge, 0]) / (b[edge, 1] - a[edge, 1])
+    x = a[edge, 0] + (row - a[edge, 1]) * slope
+    order = np.lexsort((x, row))
+    row, x = row[order], x[order]
+    # Crossings pair up within a row (an even count per row for a closed polygon).
+    starts, ends = slice(0, None, 2), slice(1, None, 2)
+    start_col = np.clip(np.ceil(x[starts]), 0, cols).astype(int)
+    end_col = np.clip(np.ceil(x[ends]), 0, cols).astype(int)
+    steps = np.zeros((rows, cols + 1), dtype=np.int32)
+    np.add.at(steps, (row[starts], start_col), 1)
+    np.add.at(steps, (row[ends], end_col), -1)
+    return np.cumsum(steps, axis=1)[:, :cols] > 0
+
+
+def _ellipse(center, radii, angle_deg: float = 0.0, sides: int = 48) -> np.ndarray:
+    t = 2.0 * np.pi * np.arange(sides) / sides
+    local = np.column_stack([radii[0] * np.cos(t), radii[1] * np.sin(t)])
+    return apply_pose(local, Pose(center[0], center[1], angle_deg, 1.0))
+
+
+def _bar(start, end, width: float) -> np.ndarray:
+    """A thin rectangle around the segment start → end."""
+    start, end = np.asarray(start, float), np.asarray(end, float)
+    along = (end - start) / np.linalg.norm(end - start)
+    side = 0.5 * width * np.array([-along[1], along[0]])
+    return np.array([start - side, end - side, end + side, start + side])
+
+
+def _rectangle(x0, y0, x1, y1) -> np.ndarray:
+    return np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]], float)
+
+
+# --------------------------------------------------------------------------------------- occlusion
+def covered_fraction(contour_xy: np.ndarray, occluder_xy: np.ndarray) -> float:
+    """Fraction of a closed contour's length whose points lie inside the occluder polygon.
+
+    Each sub-segment counts by its midpoint; the contour is ~1 px dense, so this is good to ~0.1 %.
+    """
+    ends = np.roll(contour_xy, -1, axis=0)
+    lengths = np.linalg.norm(ends - contour_xy, axis=1)
+    midpoints = 0.5 * (contour_xy + ends)
+    inside = np.array([cv2.pointPolygonTest(occluder_xy.astype(np.float32), (float(x), float(y)), False) >= 0
+                       for x, y in midpoints])
+    return float(np.sum(lengths[inside]) / np.sum(lengths))
+
+
+def _base_occluder(contour_xy: np.ndarray, base_xy: np.ndarray, target: float) -> tuple[np.ndarray, float]:
+    """A tall image-aligned tube from the left reaching over the body's base to cover ``target``.
+
+    The tube's right end is found by bisection on the covered fraction (monotone in that end).
+    """
+    lo_x, lo_y = contour_xy.min(axis=0)
+    hi_x, hi_y = contour_xy.max(axis=0)
+    margin = 40.0
+    top, bottom = min(lo_y, base_xy[1]) - margin, max(hi_y, base_xy[1]) + margin
+    left = lo_x - 3.0 * margin
+
+    def tube(end_x: float) -> np.ndarray:
+        return _rectangle(left, top, end_x, bottom)
+
+    a, b = lo_x, hi_x
+    for _ in range(40):
+        mid = 0.5 * (a + b)
+        a, b = (mid, b) if covered_fraction(contour_xy, tube(mid)) < target else (a, mid)
+    occluder = tube(0.5 * (a + b))
+    return occluder, covered_fraction(contour_xy, occluder)
+
+
+# --------------------------------------------------------------------------------------- clutter
+@dataclass(frozen=True)
+class _Clutter:
+    """A spurious scene item: a polygon, its grey, its slow drift (px/frame) and its layer."""
+
+    kind: str
+    polygon: np.ndarray
+    grey: float
+    velocity: np.ndarray
+    in_front: bool  # drawn over the body (lines crossing it) or behind it (background objects)
+
+    def at(self, frame: int) -> np.ndarray:
+        return self.polygon + frame * self.velocity
+
+    def describe(self) -> dict:
+        return {"kind": self.kind, "grey": round(self.grey, 3), "in_front": self.in_front,
+                "velocity_px_per_frame": np.round(self.velocity, 4).tolist(),
+                "polygon_frame0": np.round(self.polygon, 3).tolist()}
+
+
+def _slow_velocity(rng: np.random.Generator) -> np.ndarray:
+    """Half the items stay fixed, the others drift by at most 0.6 px per frame."""
+    if rng.random() < 0.5:
+        return np.zeros(2)
+    return rng.uniform(-0.6, 0.6, 2)
+
+
+def _clutter(rng: np.random.Generator, contour_xy: np.ndarray, shape: tuple[int, int]) -> list[_Clutter]:
+    """Background objects and thin lines whose greys overlap the object's (Fig. 18 of the paper).
+
+    - two lit patches (grey 120–160), each holding a blob of exactly the object's grey, so that
+      the blob's edge has the object's inner side but a different outer side;
+    - blobs of greys in 40–220, two of them touching the body (behind it, centred just outside
+      the boundary), the others free;
+    - thin lines of greys in 40–220, two crossing the body (in front of it), one elsewhere.
+    """
+    rows, cols = shape
+    items: list[_Clutter] = []
+    centroid = contour_xy.mean(axis=0)
+    normals = _outward_normals(contour_xy)
+
+    def free_spot(pad: float) -> np.ndarray:
+        # Somewhere in the frame but away from the body's bounding box, so it does not hide it.
+        lo, hi = contour_xy.min(axis=0) - pad, contour_xy.max(axis=0) + pad
+        for _ in range(200):
+            spot = rng.uniform([pad, pad], [cols - pad, rows - pad])
+            if np.any(spot < lo) or np.any(spot > hi):
+                return spot
+        return np.array([pad, pad])
+
+    for _ in range(2):
+        center = free_spot(50.0)
+        size = rng.uniform(70.0, 110.0, 2)
+        patch = _rectangle(*(center - size / 2), *(center + size / 2))
+        velocity = _slow_velocity(rng)
+        items.append(_Clutter("lit_patch", patch, rng.uniform(120.0, 160.0), velocity, False))
+        blob = _ellipse(center, rng.uniform(14.0, 24.0, 2), rng.uniform(0, 180))
+        items.append(_Clutter("object_grey_blob_on_patch", blob, OBJECT_GREY, velocity, False))
+
+    touch_index = rng.choice(contour_xy.shape[0], size=2, replace=False)
+    for index in touch_index:
+        radius = rng.uniform(10.0, 22.0)
+        center = contour_xy[index] + normals[index] * 0.8 * radius  # overlaps the edge a little
+        items.append(_Clutter("touching_blob", _ellipse(center, (radius, radius * rng.uniform(0.6, 1.0)),
+                                                         rng.uniform(0, 180)),
+                              rng.uniform(40.0, 220.0), _slow_velocity(rng) * 0.3, False))
+    for _ in range(3):
+        center = free_spot(30.0)
+        items.append(_Clutter("blob", _ellipse(center, rng.uniform(8.0, 28.0, 2), rng.uniform(0, 180)),
+                              rng.uniform(40.0, 220.0), _slow_velocity(rng), False))
+
+    for _ in range(2):
+        through = centroid + rng.uniform(-0.3, 0.3, 2) * np.ptp(contour_xy, axis=0)
+        angle = np.deg2rad(rng.uniform(30.0, 150.0))  # steep enough to cross the body's width
+        half = rng.uniform(60.0, 120.0) * np.array([np.cos(angle), np.sin(angle)])
+        items.append(_Clutter("crossing_line", _bar(through - half, through + half, rng.uniform(1.5, 3.0)),
+                              rng.choice([rng.uniform(40.0, 90.0), rng.uniform(150.0, 220.0)]),
+                              _slow_velocity(rng) * 0.5, True))
+    start = free_spot(20.0)
+    end = np.clip(start + rng.uniform(-150.0, 150.0, 2), 0, [cols - 1, rows - 1])
+    if np.linalg.norm(end - start) > 10.0:
+        items.append(_Clutter("line", _bar(start, end, rng.uniform(1.5, 3.0)), rng.uniform(40.0, 220.0),
+                              _slow_velocity(rng), False))
+    return items
+
+
+def _outward_normals(contour_xy: np.ndarray) -> np.ndarray:
+    """Unit outward normals at the vertices of a CCW (positive-area) closed polygon."""
+    tangent = np.roll(contour_xy, -1, axis=0) - np.roll(contour_xy, 1, axis=0)
+    tangent /= np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-12)
+    return np.column_stack([tangent[:, 1], -tangent[:, 0]])
+
+
+# --------------------------------------------------------------------------------------- sequences
+@dataclass
+class FrameTruth:
+    """One rendered frame and its truth (image coordinates, px)."""
+
+    image: np.ndarray  # (rows, cols) uint8
+    pose: Pose
+    load: float  # load factor in [0, 1]; traction = load × BodyModel.traction_max
+    fiducials_xy: np.ndarray  # (f, 2) = pose(ref + u_FEM(ref))
+    contour_xy: np.ndarray  # (m, 2) deformed FEM boundary polygon, CCW from vertex 0
+    covered_fraction: float | None = None  # occlusion set: share of the boundary under the tube
+
+
+@dataclass
+class _FramePlan:
+    pose: Pose
+    load: float
+    fiducials_xy: np.ndarray
+    contour_xy: np.ndarray
+    layers: list[tuple[np.ndarray, float]]
+    covered_fraction: float | None = None
+
+
+@dataclass
+class _SequencePlan:
+    frames: list[_FramePlan]
+    noise_rng: np.random.Generator
+    parameters: dict = field(default_factory=dict)
+
+
+def _check_names(body_name: str, set_name: str) -> None:
+    if body_name not in _BODIES:
+        raise ValueError(f"unknown body {body_name!r}; allowed: {', '.join(BODY_NAMES)}")
+    if set_name not in SET_NAMES:
+        raise ValueError(f"unknown set {set_name!r}; allowed: {', '.join(SET_NAMES)}")
+
+
+def _pipette(model: BodyModel, pose: Pose, load: float) -> np.ndarray:
+    """A thin bar along the load direction whose end sits on the indented boundary (drawn behind)."""
+    body = model.body
+    starts = np.array([body.edge(i)[0] for i in body.loaded_edges])
+    ends = np.array([body.edge(i)[1] for i in body.loaded_edges])
+    contact_ref = 0.5 * (starts.mean(axis=0) + ends.mean(axis=0))
+    contact = contact_ref + model.displacement(contact_ref[None], load)[0]
+    push = body.traction_direction / np.linalg.norm(body.traction_direction)
+    width = 0.8 * float(np.sum(np.linalg.norm(ends - starts, axis=1)))  # a bit narrower than the load
+    # Start 3 px inside the body (hidden behind it) so the bar visibly touches the boundary.
+    bar_ref = _bar(contact + 3.0 * push, contact - 260.0 * push, width)
+    return apply_pose(bar_ref, pose)
+
+
+def _plan_sequence(body_name: str, set_name: str, seed: int, mesh_size: float | None) -> _SequencePlan:
+    _check_names(body_name, set_name)
+    model = body_model(body_name, mesh_size)
+    body = model.body
+    seeds = np.random.SeedSequence([int(seed), BODY_NAMES.index(body_name), SET_NAMES.index(set_name)])
+    plan_rng, noise_rng = (np.random.default_rng(s) for s in seeds.spawn(2))
+
+    if set_name == "training":
+        n_frames = TRAINING_FRAMES
+        poses = _random_poses(plan_rng, n_frames)
+        loads = np.concatenate([[0.0], plan_rng.uniform(0.2, 1.0, n_frames - 1)])
+    else:
+        n_frames = SEQUENCE_FRAMES
+        poses = _drifting_poses(plan_rng, n_frames)
+        loads = np.linspace(0.0, 1.0, n_frames)
+
+    clutter: list[_Clutter] = []
+    clutter_log: list[list[dict]] = []
+    frames: list[_FramePlan] = []
+    targets = np.linspace(*OCCLUDED_FRACTION_RANGE, n_frames)
+    for k, (pose, load) in enumerate(zip(poses, loads)):
+        contour = apply_pose(model.reference_contour + model.displacement(model.reference_contour, load), pose)
+        fiducials = apply_pose(body.fiducials + model.displacement(body.fiducials, load), pose)
+        if set_name == "spurious" and k == 0:
+            clutter = _clutter(plan_rng, contour, IMAGE_SHAPE)
+            clutter_log.append([c.describe() for c in clutter])
+        elif set_name == "training":
+            clutter = _clutter(plan_rng, contour, IMAGE_SHAPE)  # new clutter every training frame
+            clutter_log.append([c.describe() for c in clutter])
+        frame_index = 0 if set_name == "training" else k  # training clutter does not drift
+        behind = [(c.at(frame_index), c.grey) for c in clutter if not c.in_front]
+        in_front = [(c.at(frame_index), c.grey) for c in clutter if c.in_front]
+        layers = behind
+        if body.name == "cell":
+            layers = layers + [(_pipette(model, pose, load), PIPETTE_GREY)]
+        layers = layers + [(contour, OBJECT_GREY)] + in_front
+        covered = None
+        if set_name == "occlusion":
+            base = apply_pose(np.mean([body.edge(i)[0] for i in body.clamped_edges], axis=0)[None], pose)[0]
+            occluder, covered = _base_occluder(contour, base, targets[k])
+            layers = layers + [(occluder, OCCLUDER_GREY)]
+        frames.append(_FramePlan(pose, float(load), fiducials, contour, layers, covered))
+
+    parameters = {
+        "generator": "bemtrack_cli.core.synthetic",
+        "body": body.name,
+        "set": set_name,
+        "seed": int(seed),
+        "seed_sequence_entropy": [int(seed), BODY_NAMES.index(body_name), SET_NAMES.index(set_name)],
+        "frames": n_frames,
+        "image_shape_rows_cols": list(IMAGE_SHAPE),
+        "object_grey": OBJECT_GREY,
+        "background_grey": BACKGROUND_GREY,
+        "blur_sigma_px": BLUR_SIGMA,
+        "noise_sigma_grey": NOISE_SIGMA,
+        "supersample": SUPERSAMPLE,
+        "contour_spacing_px": CONTOUR_SPACING,
+        "pose_model": "r' = X + S R(theta) (r + u), R = [[cos, -sin], [sin, cos]] on (x, y)",
+        "fem": {
+            "element": "ElementVector(ElementTriP2), plane stress, unit thickness",
+            "mesh_size_px": float(body.mesh_size if mesh_size is None else mesh_size),
+            "nodes": int(model.unit_field.points.shape[0]),
+            "triangles": int(model.unit_field.triangles.shape[0]),
+            "E": body.E,
+            "nu": body.nu,
+            "clamped_edges": list(body.clamped_edges),
+            "loaded_edges": list(body.loaded_edges),
+            "traction_direction": body.traction_direction.tolist(),
+            "traction_max": model.traction_max,
+            "max_boundary_displacement_at_load_1_px": body.tip_deflection,
+        },
+        "reference_contour": body.contour.tolist(),
+        "reference_fiducials": body.fiducials.tolist(),
+        "poses": [vars(f.pose) | {"load": f.load} for f in frames],
+    }
+    if set_name == "occlusion":
+        parameters["occluder"] = {"grey": OCCLUDER_GREY, "covered_fraction": [f.covered_fraction for f in frames],
+                                  "polygons": [np.round(f.layers[-1][0], 3).tolist() for f in frames]}
+    if clutter_log:
+        parameters["clutter"] = clutter_log if set_name == "training" else clutter_log[0]
+    if body.name == "cell":
+        parameters["pipette_grey"] = PIPETTE_GREY
+    return _SequencePlan(frames, noise_rng, parameters)
+
+
+def make_sequence(body_name: str, set_name: str, seed: int = 0, *, mesh_size: float | None = None) -> list[FrameTruth]:
+    """Render one set (``control`` | ``occlusion`` | ``spurious`` | ``training``) of a body.
+
+    ``mesh_size`` overrides the body's FEM element size (coarser is faster, for tests).
+    Frame 0 of every set shows the undeformed body at the init pose (320, 240, 0°, 1).
+    """
+    plan = _plan_sequence(body_name, set_name, seed, mesh_size)
+    return [FrameTruth(render(f.layers, IMAGE_SHAPE, BLUR_SIGMA, NOISE_SIGMA, plan.noise_rng), f.pose, f.load,
+                       f.fiducials_xy, f.contour_xy, f.covered_fraction) for f in plan.frames]
+
+
+def sequence_parameters(body_name: str, set_name: str, seed: int = 0, *, mesh_size: float | None = None) -> dict:
+    """The generator's parameters for one set (JSON-ready): seed, material, load, poses, clutter."""
+    return _plan_sequence(body_name, set_name, seed, mesh_size).parameters

@@ -1,0 +1,111 @@
+# bemtrack example configuration: every key, with its meaning, units and default.
+#
+# Coordinates: points are (x, y) in pixels, x to the right, y down (image convention).
+# Pose convention: r' = X + S * R(theta) * (r + u), where r is a reference point, u its elastic
+# displacement, theta = init.rotation_deg, S = init.scale and X = (init.x, init.y).
+# Any key can be overridden on the command line: --set material.E=1e6 --set error.measure=lse
+# Relative paths (template.contour_file, classifier.model) are resolved against this file's folder.
+
+template:
+  # The object's outline in reference coordinates (px): a list of [x, y] vertices, at least 3.
+  # Either orientation is accepted (the mesher makes it counter-clockwise). REQUIRED: give
+  # exactly one of `contour` or `contour_file`.
+  contour: [[-60, -30], [60, -30], [60, 30], [-60, 30]]
+  # contour_file: outline.csv     # CSV `x,y` (optional header) or whitespace `x y` lines.
+  # Which parts of the contour are matched to image edges: a list of inclusive [first, last]
+  # vertex-index ranges; first > last wraps past the last vertex back to vertex 0.
+  # Default null = the whole contour. Example: [[0, 1], [3, 0]] skips the right-hand side.
+  match: null
+  # A vertex whose turning angle exceeds this (degrees, 0..180) is a corner. Default 30.
+  corner_angle_deg: 30
+  # Distance between template points along the matched contour, px (> 0). Default 1.
+  spacing: 1.0
+
+mesh:
+  # Number of boundary nodes, 2 per quadratic boundary element (even, >= 6). REQUIRED.
+  nodes: 40
+
+material:
+  # Young's modulus, Pa (> 0). REQUIRED. Tractions are reported in the same units as E.
+  E: 1.0e6
+  # Poisson's ratio, strictly inside (-1, 0.5). REQUIRED.
+  nu: 0.45
+  # Plane elasticity model: stress (thin plate) | strain (long prism). Default stress.
+  plane: stress
+  # Out-of-plane thickness, mm (> 0), used to turn tractions into forces. Default null (unknown).
+  thickness: null
+  # Image scale, mm per pixel (> 0), used to report physical forces. Default null (unknown).
+  pixel_size: null
+  # Equilibrium constraints on the tractions: full (both forces and the moment) | force (the
+  # paper's two force constraints only). Default full.
+  equilibrium: full
+
+init:
+  # Pose of the template on the first tracked frame.
+  x: 0.0              # translation X, px. Default 0.
+  y: 0.0              # translation Y, px. Default 0.
+  rotation_deg: 0.0   # rotation theta, degrees. Default 0.
+  scale: 1.0          # scale S (> 0). Default 1.
+
+edges:
+  # Canny edge detector.
+  low: 50             # lower hysteresis threshold on gradient magnitude (>= 0). Default 50.
+  high: 150           # upper hysteresis threshold (> low). Default 150.
+  sigma: 1.0          # Gaussian pre-blur, px (>= 0; 0 = none). Default 1.
+  subpixel: true      # refine edge positions to sub-pixel accuracy. Default true.
+
+error:
+  # Error measure between template points and their nearest edges: lse (least squares) |
+  # cauchy (robust to occlusion and spurious edges). Default cauchy.
+  measure: cauchy
+  # Residual scale of the Cauchy measure rho(r) = log(1 + (r/scale)^2 / 2), px (> 0). Default 1.
+  scale: 1.0
+
+classifier:
+  # Edge classifier rejecting spurious edges: none | intensity | nn (neural network). Default none.
+  kind: none
+  # Intensity samples per side along the edge normal (integer 1..50). Default 5.
+  samples: 5
+  # Intensity classifier: the object's expected intensity C (gray level). Default null;
+  # required when kind is intensity.
+  intensity: null
+  # Intensity classifier: tolerance H on |intensity - C| (> 0). Default null; required when
+  # kind is intensity.
+  threshold: null
+  # NN classifier: path of the trained classifier (clf.npz), written by `bemtrack
+  # train-classifier`. Default null.
+  model: null
+  # NN classifier: number of hidden units (integer >= 1). Default 10.
+  hidden: 10
+
+optimizer:
+  # Minimiser: gn (Gauss-Newton) | bfgs. Default gn.
+  method: gn
+  # Maximum iterations per frame (integer >= 1). Default 50.
+  max_iter: 50
+  # Convergence tolerance on the step, px (> 0). Default 0.001.
+  tol: 1.0e-3
+  # Weight of the strain-energy penalty on the tractions (>= 0; 0 = none). Default 0.
+  regularization: 0.0
+  # Number of lowest-energy deformation modes kept (integer >= 1); null = all. Default null.
+  modes: null
+
+track:
+  # A template point counts as supported if an edge lies within this distance, px (> 0). Default 2.
+  quality_radius: 2.0
+  # A frame whose fraction of supported template points is below this (0..1) is flagged.
+  # Default 0.5.
+  min_quality: 0.5
+  # What to do with a flagged frame: error (stop with a message) | skip (record and go on).
+  # Default error.
+  on_bad_frame: error
+
+overlay:
+  # Length of drawn traction arrows, px per unit of E (> 0); null = automatic. Default null.
+  traction_scale: null
+  # Draw the detected edge pixels under the contour. Default true.
+  show_edges: true
+
+# Points followed through the sequence and written to fiducials.csv: a list of [x, y] in
+# reference coordinates (interior or boundary). Default [] (none).
+fiducials: [[0, 0], [-40, 0], [40, 0]]
