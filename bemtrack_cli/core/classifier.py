@@ -38,7 +38,7 @@ __all__ = [
     "CLASSIFIER_KINDS", "LAYOUTS", "MlpWeights",
     "intensity_keep", "mlp_predict", "nn_keep", "classify_edges",
     "weights_to_arrays", "weights_from_arrays", "check_samples",
-    "training_pairs", "train_mlp",
+    "training_pairs", "train_mlp", "weights_from_sklearn",
     "distance_to_polygon", "points_in_polygon", "synthetic_cluttered_scene",
 ]
 
@@ -383,9 +383,26 @@ def _stratified_split(y: np.ndarray, holdout: float, seed: int) -> tuple[np.ndar
     return np.sort(np.concatenate(train)), np.sort(np.concatenate(test))
 
 
+def weights_from_sklearn(model, mean: np.ndarray, scale: np.ndarray, *, layout: str = "pair"
+                         ) -> MlpWeights:
+    """Copy a fitted one-hidden-layer logistic ``MLPClassifier`` into :class:`MlpWeights`.
+
+    ``model`` must have been fitted on ``(X − mean) / scale``.
+    """
+    if getattr(model, "activation", None) != "logistic" or len(model.coefs_) != 2:
+        raise ValueError("only a one-hidden-layer MLPClassifier with activation='logistic' "
+                         "can be copied")
+    n_inputs, hidden = model.coefs_[0].shape
+    n_samples = n_inputs // 2 if layout == "pair" else n_inputs
+    return weights_from_arrays(dict(
+        W1=model.coefs_[0], b1=model.intercepts_[0], W2=model.coefs_[1], b2=model.intercepts_[1],
+        mean=np.asarray(mean, dtype=np.float64), scale=np.asarray(scale, dtype=np.float64),
+        n_samples=n_samples, hidden=hidden, activation="logistic", layout=layout))
+
+
 def train_mlp(X: np.ndarray, y: np.ndarray, hidden: int = 10, seed: int = 0, holdout: float = 0.2,
-              *, layout: str = "pair", alpha: float = 1e-4, max_iter: int = 500
-              ) -> tuple[MlpWeights, dict]:
+              *, layout: str = "pair", alpha: float = 1e-2, balance: bool = True,
+              max_iter: int = 500) -> tuple[MlpWeights, dict]:
     """Train the edge network on ``training_pairs`` output; returns ``(weights, report)``.
 
     Inputs are standardised (mean/scale stored in the weights); the network is scikit-learn's
@@ -394,6 +411,10 @@ def train_mlp(X: np.ndarray, y: np.ndarray, hidden: int = 10, seed: int = 0, hol
     training; ``report`` gives ``positives``, ``negatives`` (of all ``X``), and ``accuracy``,
     ``precision``, ``recall`` on that held-out part (on the training data when ``holdout=0``,
     flagged by ``evaluated_on``). ``layout`` must match how ``X`` was built.
+
+    ``balance`` weights the two classes equally (a cluttered frame has ~10 negatives per positive,
+    and an unweighted fit then drops object edges first); ``alpha`` is the L2 penalty, which at
+    1e-2 generalises from two training frames noticeably better than sklearn's 1e-4.
     """
     try:
         from sklearn.neural_network import MLPClassifier
@@ -426,13 +447,14 @@ def train_mlp(X: np.ndarray, y: np.ndarray, hidden: int = 10, seed: int = 0, hol
     with warnings.catch_warnings():
         # lbfgs stopping at max_iter is expected and harmless here; the report shows the quality.
         warnings.simplefilter("ignore", ConvergenceWarning)
-        model.fit((X[train_idx] - mean) / scale, y[train_idx])
+        y_train = y[train_idx]
+        sample_weight = None
+        if balance:
+            share = np.mean(y_train == 1)
+            sample_weight = np.where(y_train == 1, 0.5 / share, 0.5 / (1.0 - share))
+        model.fit((X[train_idx] - mean) / scale, y_train, sample_weight=sample_weight)
 
-    n_samples = X.shape[1] // 2 if layout == "pair" else X.shape[1]
-    weights = MlpWeights(W1=model.coefs_[0].copy(), b1=model.intercepts_[0].copy(),
-                         W2=model.coefs_[1].copy(), b2=model.intercepts_[1].copy(),
-                         mean=mean, scale=scale, n_samples=n_samples, hidden=hidden,
-                         activation="logistic", layout=layout)
+    weights = weights_from_sklearn(model, mean, scale, layout=layout)
 
     eval_idx = test_idx if len(test_idx) else train_idx
     predicted = (mlp_predict(weights, X[eval_idx]) > 0.5).astype(np.int64)
@@ -475,10 +497,14 @@ def _blob(rng: np.random.Generator, center_xy: np.ndarray, radius: float) -> np.
 
 
 def _clutter_value(rng: np.random.Generator) -> float:
-    """Clutter on the plain background: 40–220 but outside the object's own band 45–85."""
+    """Clutter on the plain background: 20–220 but at least ~15 levels from the object's band.
+
+    The object spans about 50–70 (60 ± 8 ramp ± texture); a blob inside 35–95 on the object's
+    own background would be the object as far as any edge-sample classifier can tell.
+    """
     while True:
-        value = rng.uniform(40.0, 220.0)
-        if not 45.0 <= value <= 85.0 and abs(value - BACKGROUND_INTENSITY) > 25.0:
+        value = rng.uniform(20.0, 220.0)
+        if not 35.0 <= value <= 95.0 and abs(value - BACKGROUND_INTENSITY) > 25.0:
             return value
 
 
@@ -512,9 +538,9 @@ def synthetic_cluttered_scene(rng: np.random.Generator | int, shape: tuple[int, 
     """A cluttered frame ``(image uint8 (rows, cols), object_boundary_xy (m, 2))``.
 
     The object is a dark gripper-jaw polygon (intensity ≈ 60 with a ±8 gradient and mild
-    texture) on a light background (200). Clutter: blobs with intensities 40–220 (outside the
-    object's band 45–85 and the background's ±25), some drawn under the object so they touch it;
-    thin lines (1–3 px, any intensity 40–220) that may end on the object; and ``n_decoys``
+    texture) on a light background (200). Clutter: blobs with intensities 20–220 (outside the
+    object's band widened to 35–95, and the background's ±25), some drawn under the object so
+    they touch it; thin lines (1–3 px, any intensity 40–220) that may end on the object; and ``n_decoys``
     look-alikes — a region of the object's own intensity lying on a different background
     (dark 10–35 or mid 100–125), so only the *pair* of sides differs from the object's edge.
     The frame is blurred (Gaussian ``blur_sigma``) and gets Gaussian noise ``noise_sigma``.
@@ -540,8 +566,11 @@ def synthetic_cluttered_scene(rng: np.random.Generator | int, shape: tuple[int, 
             if far_from_object(spot, radius):
                 break
         patch_value = rng.uniform(10.0, 35.0) if rng.random() < 0.5 else rng.uniform(100.0, 125.0)
-        _fill(canvas, _blob(rng, spot, radius), patch_value)
-        _fill(canvas, _blob(rng, spot, 0.5 * radius), OBJECT_INTENSITY + rng.uniform(-5, 5))
+        patch = _blob(rng, spot, radius)
+        _fill(canvas, patch, patch_value)
+        # The patch shrunk about its centre stays inside it (star-shaped), so the look-alike
+        # never touches the plain background and never has the object's own pair of sides.
+        _fill(canvas, spot + 0.5 * (patch - spot), OBJECT_INTENSITY + rng.uniform(-5, 5))
 
     for index in range(n_blobs):
         radius = rng.uniform(0.04, 0.09) * min(rows, cols)

@@ -26,8 +26,9 @@ FALLBACK_NORMAL = np.array([1.0, 0.0])
 # Gradients below this magnitude (intensity units per pixel) have no usable direction.
 _MIN_GRADIENT = 1e-6
 
-# cv2.remap takes 2-D maps whose sides must stay below SHRT_MAX; the flat list of sample
-# positions is folded into rows of this width.
+# cv2.remap takes 2-D maps whose sides must stay below SHRT_MAX; with more edge pixels than
+# that, the flat list of sample positions is folded into rows of _REMAP_ROW.
+_MAX_MAP_SIDE = 32767
 _REMAP_ROW = 1024
 
 
@@ -108,13 +109,24 @@ def sample_along_normals(image: np.ndarray, points_xy: np.ndarray, normals: np.n
         return empty, empty.copy()
 
     # Signed offsets +1..+K then -1..-K, so one remap output splits into S+ and S- by columns.
-    j = np.arange(1, n_samples + 1, dtype=np.float64) * step
+    # The maps are built in float32 (what remap takes) to halve the memory traffic of this step.
+    j = np.arange(1, n_samples + 1, dtype=np.float32) * np.float32(step)
     offsets = np.concatenate([j, -j])                                   # (2K,)
-    map_x = (points_xy[:, :1] + normals[:, :1] * offsets).astype(np.float32).ravel()
-    map_y = (points_xy[:, 1:] + normals[:, 1:] * offsets).astype(np.float32).ravel()
+    map_x = _offset_map(points_xy[:, 0], normals[:, 0], offsets)
+    map_y = _offset_map(points_xy[:, 1], normals[:, 1], offsets)
 
-    values = _remap_flat(source, map_x, map_y).reshape(n_points, 2 * n_samples)
+    if n_points < _MAX_MAP_SIDE:
+        values = cv2.remap(source, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    else:
+        values = _remap_flat(source, map_x.ravel(), map_y.ravel()).reshape(n_points, 2 * n_samples)
     return values[:, :n_samples], values[:, n_samples:]
+
+
+def _offset_map(start: np.ndarray, direction: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """``start[i] + direction[i]·offsets[j]`` as a C-contiguous float32 ``(n, len(offsets))``."""
+    out = np.multiply(direction.astype(np.float32)[:, None], offsets[None, :])
+    out += start.astype(np.float32)[:, None]
+    return out
 
 
 def _remap_flat(source: np.ndarray, map_x: np.ndarray, map_y: np.ndarray) -> np.ndarray:

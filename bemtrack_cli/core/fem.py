@@ -23,6 +23,7 @@ from scipy.spatial import Delaunay, cKDTree
 __all__ = [
     "mesh_polygon",
     "boundary_loop",
+    "points_in_polygon",
     "solve_plane_stress",
     "plane_stress_lame",
     "TractionEdge",
@@ -43,8 +44,8 @@ def _polygon_area(polygon: np.ndarray) -> float:
     return 0.5 * float(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
 
 
-def _points_in_polygon(points: np.ndarray, polygon: np.ndarray) -> np.ndarray:
-    """Even-odd ray casting, vectorised over points × edges."""
+def points_in_polygon(points: np.ndarray, polygon: np.ndarray) -> np.ndarray:
+    """Boolean (n,): is each point inside the polygon (even-odd ray casting, vectorised)."""
     a = polygon[None, :, :]
     b = np.roll(polygon, -1, axis=0)[None, :, :]
     px, py = points[:, None, 0], points[:, None, 1]
@@ -85,7 +86,7 @@ def _interior_lattice(polygon: np.ndarray, h: float) -> np.ndarray:
     gx, gy = np.meshgrid(cols, rows)
     gx = gx + 0.5 * h * (np.arange(rows.size) % 2)[:, None]  # shift odd rows for triangles
     lattice = np.column_stack([gx.ravel(), gy.ravel()])
-    lattice = lattice[_points_in_polygon(lattice, polygon)]
+    lattice = lattice[points_in_polygon(lattice, polygon)]
     far = _distance_to_segments(lattice, polygon, np.roll(polygon, -1, axis=0)) >= 0.6 * h
     return lattice[far]
 
@@ -105,7 +106,7 @@ def _triangulate_inside(points: np.ndarray, polygon: np.ndarray, h: float) -> np
     centroids = corners.mean(axis=1)
     e1, e2 = corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]
     signed_area = 0.5 * (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
-    keep = _points_in_polygon(centroids, polygon) & (np.abs(signed_area) > 1e-10 * h * h)
+    keep = points_in_polygon(centroids, polygon) & (np.abs(signed_area) > 1e-10 * h * h)
     triangles = triangles[keep]
     flip = signed_area[keep] < 0  # make every triangle counter-clockwise in (x, y)
     triangles[flip] = triangles[flip][:, [0, 2, 1]]
@@ -227,8 +228,9 @@ def solve_plane_stress(
     ``traction_edges``: ``TractionEdge`` loads. With no clamp the loads must be in equilibrium;
     three DOFs are then pinned to remove the rigid modes (the field is exact up to rigid motion).
     """
-    from skfem import Basis, ElementTriP2, ElementVector, FacetBasis, LinearForm, MeshTri, asm, condense, solve
-    from skfem.helpers import dot
+    # scikit-fem is imported here, not at module level: it is a test/dev extra, needed only by the
+    # synthetic-data generator, and the rest of the core must import without it.
+    from skfem import Basis, ElementTriP2, ElementVector, FacetBasis, MeshTri, asm, condense, solve
     from skfem.models.elasticity import linear_elasticity
 
     points = np.asarray(points, dtype=np.float64)
@@ -245,7 +247,7 @@ def solve_plane_stress(
         facets = _facets_on_segment(mesh, boundary, edge.start, edge.end, tol)
         if facets.size == 0:
             raise ValueError(f"solve_plane_stress: no boundary facets on traction edge {edge.start}→{edge.end}")
-        load += asm(_traction_form(LinearForm, dot, edge.traction), FacetBasis(mesh, element, facets=facets, intorder=6))
+        load += asm(_traction_form(edge.traction), FacetBasis(mesh, element, facets=facets, intorder=6))
 
     clamped = [_facets_on_segment(mesh, boundary, a, b, tol) for a, b in clamped_edges]
     if clamped and any(f.size == 0 for f in clamped):
@@ -258,7 +260,11 @@ def solve_plane_stress(
     return FemField(basis=basis, u=np.asarray(u, dtype=np.float64), E=float(E), nu=float(nu))
 
 
-def _traction_form(LinearForm, dot, traction: Traction):
+def _traction_form(traction: Traction):
+    """The facet linear form ∫ t·v ds for a constant or point/normal-dependent traction."""
+    from skfem import LinearForm
+    from skfem.helpers import dot
+
     if callable(traction):
         @LinearForm
         def form(v, w):
@@ -304,7 +310,7 @@ class FemField:
         values = np.zeros((2, query.shape[0]))
         dofs = self.basis.element_dofs[:, cells]  # (n_basis_functions, n)
         for k in range(self.basis.Nbfun):
-            phi = self.basis.elem.gbasis(mapping, local, k, tind=cells)[0].value  # (2, n, 1)
+            phi = np.asarray(self.basis.elem.gbasis(mapping, local, k, tind=cells)[0])  # (2, n, 1)
             values += phi[:, :, 0] * self.u[dofs[k]][None, :]
         return values.T
 

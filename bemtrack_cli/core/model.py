@@ -135,3 +135,33 @@ def nodal_tractions(model: Model, coeffs: np.ndarray) -> np.ndarray:
 def nodal_displacements(model: Model, coeffs: np.ndarray) -> np.ndarray:
     """Nodal displacements (2N, 2) in reference px."""
     return (model.modes @ coeffs).reshape(-1, 2)
+
+
+# --- artifact arrays (io.py writes them; no pickling) -----------------------------------------
+
+MODEL_FORMAT_VERSION = 1
+_MESH_FIELDS = ("nodes", "elements", "corner", "node_arclength", "contour", "vertex_arclength")
+_MODEL_FIELDS = ("A", "P", "Z", "singular_values", "modes", "mode_tractions", "mode_energy",
+                 "template_points", "template_element", "template_xi", "template_map",
+                 "fiducials", "fiducial_map", "fiducial_on_boundary")
+
+
+def model_to_arrays(model: Model) -> dict[str, np.ndarray]:
+    """Flat dict of arrays: DESIGN.md's contract names (nodes, elements, A, P, Z) and the rest."""
+    arrays = {name: getattr(model.mesh, name) for name in _MESH_FIELDS}
+    arrays.update({name: getattr(model, name) for name in _MODEL_FIELDS})
+    arrays["perimeter"] = np.array(model.mesh.perimeter)
+    arrays["flipped"] = np.array(model.mesh.flipped)
+    arrays["material"] = np.array([model.material.E, model.material.nu])
+    arrays["plane"] = np.array(model.material.plane)
+    arrays["equilibrium"] = np.array(model.equilibrium)
+    return arrays
+
+
+def model_from_arrays(arrays) -> Model:
+    mesh = Mesh(**{name: np.asarray(arrays[name]) for name in _MESH_FIELDS},
+                perimeter=float(arrays["perimeter"]), flipped=bool(arrays["flipped"]))
+    E, nu = (float(v) for v in arrays["material"])
+    material = bem.Material(E, nu, str(arrays["plane"]))
+    return Model(mesh=mesh, material=material, equilibrium=str(arrays["equilibrium"]),
+                 **{name: np.asarray(arrays[name]) for name in _MODEL_FIELDS})

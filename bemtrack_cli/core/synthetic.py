@@ -240,7 +240,13 @@ def render(
     for polygon, grey in polygons_with_intensities:
         # Supersampled pixel j covers [j/s − 1/2, (j+1)/s − 1/2) in image x; its centre is x_ss = j.
         fine = (np.asarray(polygon, float) + 0.5) * supersample - 0.5
-        canvas[_centres_inside(fine, canvas.shape)] = grey
+        # Work in the polygon's bounding box only: clutter items are small next to the frame.
+        lo = np.clip(np.floor(fine.min(axis=0)).astype(int), 0, [canvas.shape[1], canvas.shape[0]])
+        hi = np.clip(np.ceil(fine.max(axis=0)).astype(int) + 1, 0, [canvas.shape[1], canvas.shape[0]])
+        if np.any(hi <= lo):
+            continue  # entirely outside the frame
+        box = canvas[lo[1]:hi[1], lo[0]:hi[0]]
+        box[_centres_inside(fine - lo, box.shape)] = grey
     image = cv2.resize(canvas, (cols, rows), interpolation=cv2.INTER_AREA).astype(np.float64)
     if blur > 0:
         image = cv2.GaussianBlur(image, (0, 0), sigmaX=blur, sigmaY=blur, borderType=cv2.BORDER_REPLICATE)
@@ -307,8 +313,7 @@ def covered_fraction(contour_xy: np.ndarray, occluder_xy: np.ndarray) -> float:
     ends = np.roll(contour_xy, -1, axis=0)
     lengths = np.linalg.norm(ends - contour_xy, axis=1)
     midpoints = 0.5 * (contour_xy + ends)
-    inside = np.array([cv2.pointPolygonTest(occluder_xy.astype(np.float32), (float(x), float(y)), False) >= 0
-                       for x, y in midpoints])
+    inside = fem.points_in_polygon(midpoints, np.asarray(occluder_xy, float))
     return float(np.sum(lengths[inside]) / np.sum(lengths))
 
 

@@ -1,0 +1,156 @@
+"""Canny edges with sub-pixel refinement, and the nearest-edge field the error measures use.
+
+The paper matches template points to Canny edge *pixels* (Eq. 2). Integer pixels bias every
+point by up to half a pixel, so each Canny pixel is optionally moved to the peak of the gradient
+magnitude along its gradient direction (a parabola through three samples). The nearest edge to
+any sub-pixel query point is then found exactly with a KD-tree over the edge points.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from scipy.spatial import cKDTree
+
+
+@dataclass(frozen=True, eq=False)
+class EdgeMap:
+    pixels: np.ndarray     # (n, 2) int Canny pixels (x, y)
+    points: np.ndarray     # (n, 2) float edge positions (sub-pixel when refined)
+    normals: np.ndarray    # (n, 2) unit gradient directions (dark → bright)
+    magnitude: np.ndarray  # (n,) gradient magnitude at the pixel
+    shape: tuple[int, int]  # (rows, cols) of the image
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+    def subset(self, keep: np.ndarray) -> "EdgeMap":
+        return EdgeMap(self.pixels[keep], self.points[keep], self.normals[keep],
+                       self.magnitude[keep], self.shape)
+
+
+def smoothed_gradients(image: np.ndarray, sigma: float):
+    """Gaussian pre-blur (σ px, 0 = none) then 3×3 Sobel derivatives, as float32 (gx, gy)."""
+    img = image if image.dtype == np.float32 else image.astype(np.float32)
+    if sigma > 0:
+        img = cv2.GaussianBlur(img, (0, 0), sigmaX=sigma, sigmaY=sigma, borderType=cv2.BORDER_REPLICATE)
+    gx = cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=3, borderType=cv2.BORDER_REPLICATE)
+    gy = cv2.Sobel(img, cv2.CV_32F, 0, 1, ksize=3, borderType=cv2.BORDER_REPLICATE)
+    return gx, gy
+
+
+def _bilinear(field: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    rows, cols = field.shape
+    x = np.clip(xy[:, 0], 0, cols - 1.000001)
+    y = np.clip(xy[:, 1], 0, rows - 1.000001)
+    x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
+    fx, fy = x - x0, y - y0
+    top = field[y0, x0] * (1 - fx) + field[y0, x0 + 1] * fx
+    bottom = field[y0 + 1, x0] * (1 - fx) + field[y0 + 1, x0 + 1] * fx
+    return top * (1 - fy) + bottom * fy
+
+
+def detect_edges(image: np.ndarray, low: float, high: float, sigma: float = 1.0,
+                 subpixel: bool = True) -> EdgeMap:
+    """Canny edges of a grey image (any numeric range; thresholds are in Sobel-gradient units)."""
+    gx, gy = smoothed_gradients(image, sigma)
+    canny = cv2.Canny(_as_int16(gx), _as_int16(gy), float(low), float(high), L2gradient=True)
+    found = cv2.findNonZero(canny)
+    pixels = np.zeros((0, 2), np.int64) if found is None else found.reshape(-1, 2).astype(np.int64)
+    rows, cols = pixels[:, 1], pixels[:, 0]
+    g = np.column_stack([gx[rows, cols], gy[rows, cols]]).astype(np.float64)
+    magnitude = np.hypot(g[:, 0], g[:, 1])
+    normals = g / np.maximum(magnitude, 1e-12)[:, None]
+    points = pixels.astype(np.float64)
+    if subpixel and len(points):
+        points = points + _subpixel_offsets(gx, gy, points, normals, magnitude)[:, None] * normals
+    return EdgeMap(pixels, points, normals, magnitude, tuple(image.shape[:2]))
+
+
+def _as_int16(gradient: np.ndarray) -> np.ndarray:
+    """cv2.Canny on precomputed derivatives needs int16; clip only for >16-bit contrast."""
+    _, peak, _, _ = cv2.minMaxLoc(np.abs(gradient))
+    if peak >= 32767:
+        gradient = np.clip(gradient, -32767, 32767)
+    return gradient.astype(np.int16)
+
+
+def _magnitude_at(gx: np.ndarray, gy: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    return np.hypot(_bilinear(gx, xy), _bilinear(gy, xy))
+
+
+def _subpixel_offsets(gx, gy, points, normals, centre) -> np.ndarray:
+    """Offset along the normal of the gradient-magnitude peak (parabola through −1, 0, +1)."""
+    behind = _magnitude_at(gx, gy, points - normals)
+    ahead = _magnitude_at(gx, gy, points + normals)
+    curvature = behind - 2.0 * centre + ahead
+    with np.errstate(divide="ignore", invalid="ignore"):
+        offset = np.where(curvature < 0, 0.5 * (behind - ahead) / curvature, 0.0)
+    return np.clip(offset, -0.5, 0.5)
+
+
+_FIELD_IDS = itertools.count()
+
+
+class NearestEdge:
+    """Exact Euclidean nearest edge point for arbitrary (sub-pixel) query points (paper Eq. 2)."""
+
+    token: int   # unique per edge field, so solvers can cache queries safely
+
+    def __init__(self, points: np.ndarray, normals: np.ndarray | None = None):
+        self.points = np.asarray(points, dtype=np.float64)
+        self.normals = None if normals is None else np.asarray(normals, dtype=np.float64)
+        self._tree = cKDTree(self.points) if len(self.points) else None
+        self.token = next(_FIELD_IDS)
+
+    @classmethod
+    def from_edges(cls, edges: EdgeMap, keep: np.ndarray | None = None) -> "NearestEdge":
+        if keep is None:
+            return cls(edges.points, edges.normals)
+        return cls(edges.points[keep], edges.normals[keep])
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+    def query(self, xy: np.ndarray):
+        """(distances (M,), nearest edge points (M, 2), their normals (M, 2) or None)."""
+        dist, index = self._tree.query(xy, k=1)
+        normals = None if self.normals is None else self.normals[index]
+        return dist, self.points[index], normals
+
+
+class NearestEdgeGrid(NearestEdge):
+    """Nearest edge point by lookup in a distance-transform label map over a region of interest.
+
+    One cv2.distanceTransformWithLabels per frame (the pipeline's floor), then every query is an
+    O(1) array lookup instead of a KD-tree search. The label map is computed from pixel centres,
+    so for a sub-pixel query it may return an edge point a fraction of a pixel farther than the
+    true nearest one; the distance itself is always computed exactly to the returned point.
+    """
+
+    def __init__(self, points: np.ndarray, normals: np.ndarray | None, lo: np.ndarray, hi: np.ndarray):
+        self.points = np.asarray(points, dtype=np.float64)
+        self.normals = None if normals is None else np.asarray(normals, dtype=np.float64)
+        self._tree = None
+        self.token = next(_FIELD_IDS)
+        self.origin = np.floor(lo).astype(int)
+        size = np.ceil(hi).astype(int) - self.origin + 1            # (width, height)
+        px = np.clip(np.rint(self.points).astype(int) - self.origin, 0, size - 1)
+        mask = np.ones((size[1], size[0]), np.uint8)
+        mask[px[:, 1], px[:, 0]] = 0
+        _, labels = cv2.distanceTransformWithLabels(mask, cv2.DIST_L2, cv2.DIST_MASK_5,
+                                                    labelType=cv2.DIST_LABEL_PIXEL)
+        lut = np.zeros(int(labels.max()) + 1, dtype=np.int64)
+        lut[labels[px[:, 1], px[:, 0]]] = np.arange(len(self.points))   # one point per pixel wins
+        self._index = lut[labels]
+        self._size = size
+
+    def query(self, xy: np.ndarray):
+        ij = np.clip(np.rint(xy).astype(int) - self.origin, 0, self._size - 1)
+        index = self._index[ij[:, 1], ij[:, 0]]
+        nearest = self.points[index]
+        dist = np.hypot(xy[:, 0] - nearest[:, 0], xy[:, 1] - nearest[:, 1])
+        return dist, nearest, None if self.normals is None else self.normals[index]

@@ -1,0 +1,247 @@
+"""Fitting the deformable template to an edge field: pose (θ, S, X) + deformation modes c.
+
+Template transformation (paper Eq. 27): r' = X + S·R(θ)·(r + u), u = B c with B the precomputed
+template map (model.template_map). Internally the parameters are scaled so that a unit step in
+each moves template points by about one pixel: z = [θ·ρ, S·ρ, X_x, X_y, c…] with ρ the template's
+RMS radius. That makes damping, tolerances and BFGS steps meaningful in pixels.
+
+Two solvers minimise the same objective E = Σ ρ(d_i²) + α Σ λ_j c_j²:
+- ``gn``: Levenberg–Marquardt on iteratively reweighted residuals (Cauchy weights ρ'(d²)), nearest
+  edges re-found at every iteration;
+- ``bfgs``: the paper's BFGS (scipy), with analytic gradients or, for the paper-faithful
+  configuration, finite differences.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import minimize
+
+from .edges import NearestEdge
+from .error import ErrorMeasure
+from .geometry import rotation
+
+
+@dataclass(frozen=True)
+class Pose:
+    x: float
+    y: float
+    theta: float   # radians
+    scale: float
+
+
+@dataclass(frozen=True)
+class FitResult:
+    pose: Pose
+    coeffs: np.ndarray       # (m,) deformation mode amplitudes, px
+    cost: float
+    iterations: int
+    evaluations: int
+    converged: bool
+    message: str
+    distances: np.ndarray    # (M,) final point-to-nearest-edge distances, image px
+
+
+class TemplateProblem:
+    """The objective for one model; nearest edges come from a NearestEdge per frame."""
+
+    def __init__(self, ref_points: np.ndarray, template_map: np.ndarray, mode_energy: np.ndarray,
+                 measure: ErrorMeasure, regularization: float = 0.0, distance: str = "line",
+                 slide_tolerance: float = 1.0):
+        self.ref = np.asarray(ref_points, dtype=np.float64)
+        n_points = len(self.ref)
+        self.B = np.asarray(template_map, dtype=np.float64).reshape(n_points, 2, -1)
+        self.B_flat = self.B.reshape(2 * n_points, -1)
+        self.energy = np.asarray(mode_energy, dtype=np.float64)
+        self.measure = measure
+        self.alpha = float(regularization)
+        if distance not in ("line", "point"):
+            raise ValueError(f"distance must be 'line' or 'point', got {distance!r}")
+        self.distance = distance
+        self.slide_tolerance = float(slide_tolerance)
+        self._last_key = None
+        self._last_residuals = None
+        self.radius = float(np.sqrt(np.mean(np.sum((self.ref - self.ref.mean(0)) ** 2, axis=1))))
+        self.n_modes = self.B.shape[2]
+
+    # --- parameter packing ---
+    def pack(self, pose: Pose, coeffs: np.ndarray) -> np.ndarray:
+        return np.concatenate([[pose.theta * self.radius, pose.scale * self.radius, pose.x, pose.y],
+                               coeffs])
+
+    def unpack(self, z: np.ndarray) -> tuple[Pose, np.ndarray]:
+        return Pose(float(z[2]), float(z[3]), float(z[0] / self.radius), float(z[1] / self.radius)), z[4:]
+
+    # --- geometry ---
+    def deformed_reference(self, coeffs: np.ndarray) -> np.ndarray:
+        return self.ref + (self.B_flat @ coeffs).reshape(-1, 2)
+
+    def transform(self, z: np.ndarray) -> np.ndarray:
+        pose, coeffs = self.unpack(z)
+        q = self.deformed_reference(coeffs)
+        return np.array([pose.x, pose.y]) + pose.scale * q @ rotation(pose.theta).T
+
+    def jacobian(self, z: np.ndarray, n_params: int | None = None) -> np.ndarray:
+        """∂r'/∂z, shape (M, 2, n) (n = all parameters, or only the first n_params)."""
+        pose, coeffs = self.unpack(z)
+        q = self.deformed_reference(coeffs)
+        R = rotation(pose.theta)
+        dR = np.array([[-np.sin(pose.theta), -np.cos(pose.theta)],
+                       [np.cos(pose.theta), -np.sin(pose.theta)]])
+        n = 4 + self.n_modes if n_params is None else n_params
+        J = np.empty((len(q), 2, n))
+        J[:, :, 0] = pose.scale * q @ dR.T / self.radius
+        J[:, :, 1] = q @ R.T / self.radius
+        J[:, :, 2] = [1.0, 0.0]
+        J[:, :, 3] = [0.0, 1.0]
+        if n > 4:
+            J[:, :, 4:] = pose.scale * np.einsum("ij,mjk->mik", R, self.B)
+        return J
+
+    # --- objective ---
+    def residuals(self, z: np.ndarray, edges: NearestEdge):
+        """Residual 2-vectors r (M, 2), the frame they are expressed in, and squared distances (M,).
+
+        'point' (paper Eq. 2): r = r' − w, the offset to the nearest edge point.
+        'line': r = (nᵀe, slide(tᵀe)) in the edge's normal/tangent frame, with slide(s) =
+        sign(s)·max(0, |s| − δ): the distance to the edge's tangent line near the edge point, and
+        to the point beyond δ px along it. Edge points are ~1 px apart, so point-to-point distances
+        have a tangential floor that makes ICP-style iterations crawl; the line form removes it.
+        """
+        key = (edges.token, z.tobytes())
+        if self._last_key == key:      # LM re-evaluates an accepted trial point: reuse its query
+            return self._last_residuals
+        moved = self.transform(z)
+        _, nearest, normals = edges.query(moved)
+        e = moved - nearest
+        self._last_key = key
+        self._last_residuals = self._residuals_from(e, normals)
+        return self._last_residuals
+
+    def _residuals_from(self, e: np.ndarray, normals: np.ndarray | None):
+        if self.distance == "point" or normals is None:
+            return e, None, np.einsum("ij,ij->i", e, e)
+        tangents = np.column_stack([-normals[:, 1], normals[:, 0]])
+        along_normal = np.einsum("ij,ij->i", e, normals)
+        along_tangent = np.einsum("ij,ij->i", e, tangents)
+        sliding = np.abs(along_tangent) > self.slide_tolerance
+        slide = np.where(sliding, along_tangent - np.sign(along_tangent) * self.slide_tolerance, 0.0)
+        r = np.column_stack([along_normal, slide])
+        return r, (normals, tangents, sliding), along_normal**2 + slide**2
+
+    def residual_jacobian(self, z: np.ndarray, frame, n_params: int | None = None) -> np.ndarray:
+        """∂r/∂z (M, 2, n) for the residuals of ``residuals`` (edge association held fixed)."""
+        J = self.jacobian(z, n_params)
+        if frame is None:
+            return J
+        normals, tangents, sliding = frame
+        Jr = np.empty_like(J)
+        Jr[:, 0] = np.einsum("mi,mik->mk", normals, J)
+        Jr[:, 1] = np.einsum("mi,mik->mk", tangents, J) * sliding[:, None]
+        return Jr
+
+    def _objective(self, sq: np.ndarray, c: np.ndarray) -> float:
+        return float(np.sum(self.measure.rho(sq)) + self.alpha * np.dot(self.energy * c, c))
+
+    def cost(self, z: np.ndarray, edges: NearestEdge) -> float:
+        _, _, sq = self.residuals(z, edges)
+        return self._objective(sq, z[4:])
+
+    def cost_and_gradient(self, z: np.ndarray, edges: NearestEdge):
+        r, frame, sq = self.residuals(z, edges)
+        w = self.measure.weight(sq)
+        Jr = self.residual_jacobian(z, frame)
+        grad = 2.0 * np.einsum("mik,mi->k", Jr, r * w[:, None])
+        grad[4:] += 2.0 * self.alpha * self.energy * z[4:]
+        return self._objective(sq, z[4:]), grad
+
+
+def fit_gauss_newton(problem: TemplateProblem, edges: NearestEdge, z0: np.ndarray, *,
+                     max_iter: int = 50, tol: float = 1e-3, pose_iters: int = 5) -> tuple[np.ndarray, dict]:
+    """Levenberg–Marquardt / IRLS. A few pose-only iterations first absorb the inter-frame motion
+    so that the deformation modes are not spent on misalignment."""
+    z = np.array(z0, dtype=np.float64)
+    stats = {"iterations": 0, "evaluations": 0, "converged": False, "message": ""}
+    for n_active, budget in ((4, pose_iters), (len(z), max_iter)):
+        if budget <= 0:
+            continue
+        z, converged = _lm_stage(problem, edges, z, n_active, budget, tol, stats)
+        stats["converged"] = converged
+    stats["message"] = "converged" if stats["converged"] else f"no convergence in {max_iter} iterations"
+    return z, stats
+
+
+def _lm_stage(problem, edges, z, n_active, budget, tol, stats):
+    alpha_diag = np.zeros(n_active)
+    alpha_diag[4:] = problem.alpha * problem.energy[:max(0, n_active - 4)]
+    f = problem.cost(z, edges)
+    stats["evaluations"] += 1
+    damping = 1e-4
+    for _ in range(budget):
+        stats["iterations"] += 1
+        r, frame, sq = problem.residuals(z, edges)
+        w = problem.measure.weight(sq)
+        J = problem.residual_jacobian(z, frame, n_active).reshape(-1, n_active)
+        Jw = J * np.repeat(w, 2)[:, None]
+        H = Jw.T @ J + np.diag(alpha_diag)
+        g = Jw.T @ r.ravel() + alpha_diag * z[:n_active]
+        point_jacobian = problem.jacobian(z, n_active).reshape(-1, n_active)
+        improved = False
+        for _ in range(12):
+            A = H + damping * (np.diag(np.diag(H)) + 1e-9 * np.eye(n_active))
+            try:
+                step = -np.linalg.solve(A, g)
+            except np.linalg.LinAlgError:
+                damping *= 10
+                continue
+            z_new = z.copy()
+            z_new[:n_active] += step
+            f_new = problem.cost(z_new, edges)
+            stats["evaluations"] += 1
+            if f_new <= f:
+                improved = True
+                move = float(np.max(np.abs(point_jacobian @ step)))
+                z, f = z_new, f_new
+                damping = max(damping / 3.0, 1e-7)
+                break
+            damping *= 4.0
+        if not improved or move < tol:
+            # No descent step left (a local minimum within tolerance) or steps below tol px.
+            return z, True
+    return z, False
+
+
+def fit_bfgs(problem: TemplateProblem, edges: NearestEdge, z0: np.ndarray, *, max_iter: int = 500,
+             tol: float = 1e-3, finite_difference: bool = False) -> tuple[np.ndarray, dict]:
+    """The paper's BFGS; ``finite_difference=True`` is the paper-faithful configuration."""
+    if finite_difference:
+        result = minimize(problem.cost, z0, args=(edges,), method="BFGS",
+                          options={"maxiter": max_iter, "gtol": tol * len(problem.ref) * 1e-2})
+    else:
+        result = minimize(problem.cost_and_gradient, z0, args=(edges,), jac=True, method="BFGS",
+                          options={"maxiter": max_iter, "gtol": tol * len(problem.ref) * 1e-2})
+    # BFGS on a piecewise-smooth objective often ends on "precision loss" at the minimum: accept it
+    # when the gradient is small relative to the data.
+    converged = bool(result.success) or "precision" in str(result.message).lower()
+    return result.x, {"iterations": int(result.nit), "evaluations": int(result.nfev),
+                      "converged": converged, "message": str(result.message)}
+
+
+def fit(problem: TemplateProblem, edges: NearestEdge, pose: Pose, coeffs: np.ndarray, *,
+        method: str = "gn", max_iter: int = 50, tol: float = 1e-3,
+        finite_difference: bool = False) -> FitResult:
+    z0 = problem.pack(pose, coeffs)
+    if method == "gn":
+        z, stats = fit_gauss_newton(problem, edges, z0, max_iter=max_iter, tol=tol)
+    elif method == "bfgs":
+        z, stats = fit_bfgs(problem, edges, z0, max_iter=max(10 * max_iter, 200), tol=tol,
+                            finite_difference=finite_difference)
+    else:
+        raise ValueError(f"optimizer.method must be 'gn' or 'bfgs', got {method!r}")
+    _, _, sq = problem.residuals(z, edges)
+    new_pose, new_coeffs = problem.unpack(z)
+    return FitResult(pose=new_pose, coeffs=np.array(new_coeffs), cost=problem.cost(z, edges),
+                     iterations=stats["iterations"], evaluations=stats["evaluations"],
+                     converged=stats["converged"], message=stats["message"], distances=np.sqrt(sq))

@@ -1,0 +1,163 @@
+"""Frame-to-frame tracking: edges → (classifier) → nearest-edge field → fit → per-frame result.
+
+Pure: images come in as arrays, results go out as dataclasses; the CLI writes the files.
+Frame 0 starts from the configured pose with zero traction; every later frame from the previous
+good solution. A frame with no edges, or whose fit leaves too few template points on an edge, is
+reported as lost (a result, not an exception).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Iterable, Iterator
+
+import numpy as np
+
+from .edges import EdgeMap, NearestEdge, NearestEdgeGrid, detect_edges
+from .error import ErrorMeasure
+from .geometry import rotation
+from .model import Model
+from .optimize import FitResult, Pose, TemplateProblem, fit
+
+
+@dataclass(frozen=True)
+class TrackSettings:
+    edge_low: float = 50.0
+    edge_high: float = 150.0
+    edge_sigma: float = 1.0
+    subpixel: bool = True
+    measure: ErrorMeasure = ErrorMeasure("cauchy", 1.0)
+    method: str = "gn"
+    max_iter: int = 50
+    tol: float = 1e-3
+    regularization: float = 0.0
+    distance: str = "line"       # 'line' (edge tangent near the edge point) or 'point' (paper Eq. 2)
+    finite_difference: bool = False
+    quality_radius: float = 2.0
+    min_quality: float = 0.5
+    roi_margin: float = 60.0     # px around the previous template where edges are used
+    nearest: str = "grid"        # 'grid' (distance-transform labels) or 'kdtree' (exact)
+
+
+# classifier hook: (image, edges) -> boolean keep mask
+EdgeFilter = Callable[[np.ndarray, EdgeMap], np.ndarray]
+
+
+@dataclass(frozen=True, eq=False)
+class FrameResult:
+    label: int
+    pose: Pose
+    coeffs: np.ndarray
+    cost: float
+    iterations: int
+    converged: bool
+    lost: bool
+    quality: float           # fraction of template points within quality_radius of an edge
+    message: str
+    template_xy: np.ndarray  # (M, 2) deformed template points, image px
+    nodes_xy: np.ndarray     # (2N, 2) deformed mesh nodes, image px
+    fiducials_xy: np.ndarray  # (F, 2) image px
+    tractions: np.ndarray    # (N, 3, 2) boundary tractions in image axes, units of E
+    n_edges: int
+    n_rejected: int
+    kept_edges: np.ndarray = field(repr=False, default_factory=lambda: np.zeros((0, 2)))
+    rejected_edges: np.ndarray = field(repr=False, default_factory=lambda: np.zeros((0, 2)))
+    timings: dict = field(default_factory=dict)
+
+
+def make_problem(model: Model, settings: TrackSettings) -> TemplateProblem:
+    return TemplateProblem(model.template_points, model.template_map, model.mode_energy,
+                           settings.measure, settings.regularization, settings.distance)
+
+
+def _image_points(pose: Pose, ref_points: np.ndarray) -> np.ndarray:
+    return np.array([pose.x, pose.y]) + pose.scale * ref_points @ rotation(pose.theta).T
+
+
+def frame_geometry(model: Model, pose: Pose, coeffs: np.ndarray):
+    """Deformed template, nodes and fiducials in image coordinates; tractions in image axes."""
+    n_pts = len(model.template_points)
+    template = _image_points(pose, model.template_points + (model.template_map @ coeffs).reshape(n_pts, 2))
+    nodes = _image_points(pose, model.mesh.nodes + (model.modes @ coeffs).reshape(-1, 2))
+    fiducials = _image_points(pose, model.fiducials + (model.fiducial_map @ coeffs).reshape(-1, 2)) \
+        if len(model.fiducials) else np.zeros((0, 2))
+    tractions = (model.mode_tractions @ coeffs).reshape(-1, 3, 2) @ rotation(pose.theta).T
+    return template, nodes, fiducials, tractions
+
+
+def _edge_field(edges: EdgeMap, usable: np.ndarray, template: np.ndarray, settings: TrackSettings):
+    if settings.nearest == "kdtree":
+        return NearestEdge.from_edges(edges, usable)
+    # the grid must cover wherever template points may wander during the fit
+    lo = np.minimum(template.min(axis=0), edges.points[usable].min(axis=0)) - settings.roi_margin
+    hi = np.maximum(template.max(axis=0), edges.points[usable].max(axis=0)) + settings.roi_margin
+    return NearestEdgeGrid(edges.points[usable], edges.normals[usable], lo, hi)
+
+
+def _roi_edges(edges: EdgeMap, around: np.ndarray, margin: float) -> np.ndarray:
+    lo = around.min(axis=0) - margin
+    hi = around.max(axis=0) + margin
+    return np.all((edges.points >= lo) & (edges.points <= hi), axis=1)
+
+
+def track_frames(frames: Iterable[tuple[int, np.ndarray]], model: Model, settings: TrackSettings,
+                 init: Pose, edge_filter: EdgeFilter | None = None,
+                 start_coeffs: np.ndarray | None = None) -> Iterator[FrameResult]:
+    """Track (label, image) pairs in order; yields one FrameResult per frame."""
+    problem = make_problem(model, settings)
+    pose = init
+    coeffs = np.zeros(model.n_modes) if start_coeffs is None else np.asarray(start_coeffs, float)
+    for label, image in frames:
+        result = track_one(image, label, model, problem, settings, pose, coeffs, edge_filter)
+        if not result.lost:
+            pose, coeffs = result.pose, result.coeffs
+        yield result
+
+
+def track_one(image: np.ndarray, label: int, model: Model, problem: TemplateProblem,
+              settings: TrackSettings, pose: Pose, coeffs: np.ndarray,
+              edge_filter: EdgeFilter | None = None) -> FrameResult:
+    """Fit one frame starting from (pose, coeffs)."""
+    t0 = time.perf_counter()
+    edges = detect_edges(image, settings.edge_low, settings.edge_high, settings.edge_sigma,
+                         settings.subpixel)
+    t_edges = time.perf_counter()
+    keep = np.ones(len(edges), dtype=bool)
+    if edge_filter is not None and len(edges):
+        keep = np.asarray(edge_filter(image, edges), dtype=bool)
+    t_classify = time.perf_counter()
+    template, _, _, _ = frame_geometry(model, pose, coeffs)
+    usable = keep & _roi_edges(edges, template, settings.roi_margin)
+    kept, rejected = edges.points[keep], edges.points[~keep]
+
+    if not usable.any():
+        return _lost_result(label, model, pose, coeffs, len(edges), int((~keep).sum()), kept, rejected,
+                            "no edges near the template" if len(edges) else "no edges in frame",
+                            {"edges": t_edges - t0, "classify": t_classify - t_edges, "fit": 0.0})
+    field_ = _edge_field(edges, usable, template, settings)
+    result: FitResult = fit(problem, field_, pose, coeffs, method=settings.method,
+                            max_iter=settings.max_iter, tol=settings.tol,
+                            finite_difference=settings.finite_difference)
+    t_fit = time.perf_counter()
+    quality = float(np.mean(result.distances <= settings.quality_radius))
+    lost = quality < settings.min_quality
+    message = result.message if not lost else (
+        f"lost: only {quality:.0%} of template points within {settings.quality_radius:g} px of an edge")
+    template, nodes, fiducials, tractions = frame_geometry(model, result.pose, result.coeffs)
+    return FrameResult(label=label, pose=result.pose, coeffs=result.coeffs, cost=result.cost,
+                       iterations=result.iterations, converged=result.converged, lost=lost,
+                       quality=quality, message=message, template_xy=template, nodes_xy=nodes,
+                       fiducials_xy=fiducials, tractions=tractions, n_edges=len(edges),
+                       n_rejected=int((~keep).sum()), kept_edges=kept, rejected_edges=rejected,
+                       timings={"edges": t_edges - t0, "classify": t_classify - t_edges,
+                                "fit": t_fit - t_classify, "total": t_fit - t0})
+
+
+def _lost_result(label, model, pose, coeffs, n_edges, n_rejected, kept, rejected, message, timings):
+    template, nodes, fiducials, tractions = frame_geometry(model, pose, coeffs)
+    return FrameResult(label=label, pose=pose, coeffs=np.array(coeffs), cost=float("nan"), iterations=0,
+                       converged=False, lost=True, quality=0.0, message=message, template_xy=template,
+                       nodes_xy=nodes, fiducials_xy=fiducials, tractions=tractions, n_edges=n_edges,
+                       n_rejected=n_rejected, kept_edges=kept, rejected_edges=rejected,
+                       timings={**timings, "total": sum(timings.values())})
