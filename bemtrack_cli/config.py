@@ -91,12 +91,16 @@ class EdgesConfig:
     high: float = 150.0
     sigma: float = 1.0
     subpixel: bool = True
+    nearest: str = "grid"          # 'grid' (distance-transform labels) | 'kdtree' (exact)
 
 
 @dataclass(frozen=True)
 class ErrorConfig:
     measure: str = "cauchy"
     scale: float = 1.0
+    distance: str = "line"         # 'line' (edge tangent, beyond the paper) | 'point' (Eq. 2)
+    gate: float = 3.0              # px along the edge beyond which a point counts as unmatched
+    max_angle_deg: float | None = 45.0   # orientation gate; None = off (the paper)
 
 
 @dataclass(frozen=True)
@@ -114,8 +118,8 @@ class OptimizerConfig:
     method: str = "gn"
     max_iter: int = 50
     tol: float = 1e-3
-    regularization: float = 0.0
-    modes: int | None = None
+    regularization: float = 0.5
+    modes: int | None = 40
 
 
 @dataclass(frozen=True)
@@ -690,7 +694,7 @@ def _parse_init(root: _Section) -> InitConfig:
 
 
 def _parse_edges(root: _Section) -> EdgesConfig:
-    section = root.sub("edges", ("low", "high", "sigma", "subpixel"))
+    section = root.sub("edges", ("low", "high", "sigma", "subpixel", "nearest"))
     low = section.number("low", 50.0, check=_at_least(0))
     high = section.number("high", 150.0)
     if isinstance(low, float) and isinstance(high, float) and not high > low:
@@ -701,14 +705,19 @@ def _parse_edges(root: _Section) -> EdgesConfig:
         high=high,
         sigma=section.number("sigma", 1.0, check=_at_least(0)),
         subpixel=section.boolean("subpixel", True),
+        nearest=section.choice("nearest", "grid", ("grid", "kdtree")),
     )
 
 
 def _parse_error(root: _Section) -> ErrorConfig:
-    section = root.sub("error", ("measure", "scale"))
+    section = root.sub("error", ("measure", "scale", "distance", "gate", "max_angle_deg"))
     return ErrorConfig(
         measure=section.choice("measure", "cauchy", ("lse", "cauchy")),
         scale=section.number("scale", 1.0, check=_greater(0)),
+        distance=section.choice("distance", "line", ("line", "point")),
+        gate=section.number("gate", 3.0, check=_greater(0)),
+        max_angle_deg=section.number("max_angle_deg", 45.0, check=_closed_interval(0, 90),
+                                     nullable=True),
     )
 
 
@@ -738,8 +747,8 @@ def _parse_optimizer(root: _Section) -> OptimizerConfig:
         method=section.choice("method", "gn", ("gn", "bfgs")),
         max_iter=section.integer("max_iter", 50, check=_at_least(1)),
         tol=section.number("tol", 1e-3, check=_greater(0)),
-        regularization=section.number("regularization", 0.0, check=_at_least(0)),
-        modes=section.integer("modes", None, check=_at_least(1), nullable=True),
+        regularization=section.number("regularization", 0.5, check=_at_least(0)),
+        modes=section.integer("modes", 40, check=_at_least(1), nullable=True),
     )
 
 

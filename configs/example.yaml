@@ -53,6 +53,9 @@ edges:
   high: 150           # upper hysteresis threshold (> low). Default 150.
   sigma: 1.0          # Gaussian pre-blur, px (>= 0; 0 = none). Default 1.
   subpixel: true      # refine edge positions to sub-pixel accuracy. Default true.
+  # Nearest-edge search: grid (one distance-transform label map per frame, then O(1) lookups;
+  # fastest) | kdtree (exact Euclidean nearest edge point). Default grid.
+  nearest: grid
 
 error:
   # Error measure between template points and their nearest edges: lse (least squares) |
@@ -60,6 +63,17 @@ error:
   measure: cauchy
   # Residual scale of the Cauchy measure rho(r) = log(1 + (r/scale)^2 / 2), px (> 0). Default 1.
   scale: 1.0
+  # Distance from a template point to its nearest edge: line (to the edge's tangent line at the
+  # nearest edge point; converges in a few iterations) | point (to the edge pixel, the paper's
+  # Eq. 2). Default line.
+  distance: line
+  # With distance: line, a point whose nearest edge point lies more than this far along the edge
+  # (px, > 0) is beyond the end of that edge (occluded or missing) and is left unmatched at a
+  # constant cost instead of dragging the template along the edge. Default 3.
+  gate: 3.0
+  # Orientation gate, degrees in [0, 90]: a point whose nearest edge runs across it (normals more
+  # than this apart) is left unmatched; null = off (the paper). Default 45.
+  max_angle_deg: 45
 
 classifier:
   # Edge classifier rejecting spurious edges: none | intensity | nn (neural network). Default none.
@@ -85,10 +99,12 @@ optimizer:
   max_iter: 50
   # Convergence tolerance on the step, px (> 0). Default 0.001.
   tol: 1.0e-3
-  # Weight of the strain-energy penalty on the tractions (>= 0; 0 = none). Default 0.
-  regularization: 0.0
-  # Number of lowest-energy deformation modes kept (integer >= 1); null = all. Default null.
-  modes: null
+  # Weight of the elastic strain-energy penalty per template point (>= 0; 0 = none, the paper).
+  # Without it the edges do not fix how template points slide along straight edges, and the
+  # interior (fiducials) drifts. The fitted shape does not depend on E. Default 0.5.
+  regularization: 0.5
+  # Number of lowest-energy deformation modes kept (integer >= 1); null = all 4N-3. Default 40.
+  modes: 40
 
 track:
   # A template point counts as supported if an edge lies within this distance, px (> 0). Default 2.

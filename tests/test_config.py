@@ -62,14 +62,15 @@ def test_minimal_config_fills_in_every_default():
     assert config.material.thickness is None and config.material.pixel_size is None
     assert (config.init.x, config.init.y, config.init.rotation_deg, config.init.scale) == (
         0.0, 0.0, 0.0, 1.0)
-    assert (config.edges.low, config.edges.high, config.edges.sigma, config.edges.subpixel) == (
-        50.0, 150.0, 1.0, True)
-    assert (config.error.measure, config.error.scale) == ("cauchy", 1.0)
+    assert (config.edges.low, config.edges.high, config.edges.sigma, config.edges.subpixel,
+            config.edges.nearest) == (50.0, 150.0, 1.0, True, "grid")
+    assert (config.error.measure, config.error.scale, config.error.distance, config.error.gate,
+            config.error.max_angle_deg) == ("cauchy", 1.0, "line", 3.0, 45.0)
     assert config.classifier.kind == "none" and config.classifier.samples == 5
     assert config.classifier.hidden == 10 and config.classifier.model is None
     assert config.optimizer.method == "gn" and config.optimizer.max_iter == 50
-    assert config.optimizer.tol == 1e-3 and config.optimizer.modes is None
-    assert config.optimizer.regularization == 0.0
+    assert config.optimizer.tol == 1e-3 and config.optimizer.modes == 40
+    assert config.optimizer.regularization == 0.5
     assert (config.track.quality_radius, config.track.min_quality,
             config.track.on_bad_frame) == (2.0, 0.5, "error")
     assert config.overlay.traction_scale is None and config.overlay.show_edges is True
@@ -381,7 +382,14 @@ def test_classifier_model_path_resolved_but_not_checked(tmp_path):
 
 # ---------------------------------------------------------------------------- shipped configs
 
-@pytest.mark.parametrize("path", sorted(CONFIGS_DIR.glob("*.yaml")), ids=lambda p: p.name)
+def _tracker_configs():
+    """Every shipped YAML except evaluation suites (those have top-level ``variants``)."""
+    import yaml
+    return [p for p in sorted(CONFIGS_DIR.glob("*.yaml"))
+            if "variants" not in (yaml.safe_load(p.read_text()) or {})]
+
+
+@pytest.mark.parametrize("path", _tracker_configs(), ids=lambda p: p.name)
 def test_shipped_configs_parse(path):
     config = load_config(path)
     assert isinstance(config, Config)

@@ -49,7 +49,8 @@ class TemplateProblem:
 
     def __init__(self, ref_points: np.ndarray, template_map: np.ndarray, mode_energy: np.ndarray,
                  measure: ErrorMeasure, regularization: float = 0.0, distance: str = "line",
-                 slide_tolerance: float = 1.0):
+                 slide_tolerance: float = 1.0, ref_normals: np.ndarray | None = None,
+                 max_angle_deg: float | None = None, gate_distance: float = 3.0):
         self.ref = np.asarray(ref_points, dtype=np.float64)
         n_points = len(self.ref)
         self.B = np.asarray(template_map, dtype=np.float64).reshape(n_points, 2, -1)
@@ -63,6 +64,12 @@ class TemplateProblem:
         self.slide_tolerance = float(slide_tolerance)
         self._last_key = None
         self._last_residuals = None
+        # Orientation gate: a template point whose nearest edge runs across it (normals more than
+        # max_angle apart) is not matched; it costs ρ(gate_distance²) instead of pulling.
+        self.ref_normals = None if ref_normals is None else np.asarray(ref_normals, dtype=np.float64)
+        self.min_cos = None if max_angle_deg is None else float(np.cos(np.radians(max_angle_deg)))
+        self.gate_distance = float(gate_distance)
+        self.gate_sq = float(gate_distance) ** 2
         self.radius = float(np.sqrt(np.mean(np.sum((self.ref - self.ref.mean(0)) ** 2, axis=1))))
         self.n_modes = self.B.shape[2]
 
@@ -117,7 +124,7 @@ class TemplateProblem:
         _, nearest, normals = edges.query(moved)
         e = moved - nearest
         self._last_key = key
-        self._last_residuals = self._residuals_from(e, normals)
+        self._last_residuals = self._gate(z, *self._residuals_from(e, normals), normals)
         return self._last_residuals
 
     def _residuals_from(self, e: np.ndarray, normals: np.ndarray | None):
@@ -129,17 +136,37 @@ class TemplateProblem:
         sliding = np.abs(along_tangent) > self.slide_tolerance
         slide = np.where(sliding, along_tangent - np.sign(along_tangent) * self.slide_tolerance, 0.0)
         r = np.column_stack([along_normal, slide])
-        return r, (normals, tangents, sliding), along_normal**2 + slide**2
+        # Far along the tangent means the nearest edge *ends* before this point: the template point
+        # has no edge (occluded or missing), so it is left unmatched instead of dragging the
+        # template along the edge towards the edge's end.
+        matched = np.abs(along_tangent) <= self.gate_distance
+        sq = np.where(matched, along_normal**2 + slide**2, self.gate_sq)
+        return r * matched[:, None], (normals, tangents, sliding, matched), sq
+
+    def _gate(self, z, r, frame, sq, normals):
+        if self.min_cos is None or self.ref_normals is None or normals is None:
+            return r, frame, sq
+        theta = z[0] / self.radius
+        template_normals = self.ref_normals @ rotation(theta).T
+        matched = np.abs(np.einsum("ij,ij->i", template_normals, normals)) >= self.min_cos
+        if frame is not None:
+            matched &= frame[3]
+        r = r * matched[:, None]
+        sq = np.where(matched, sq, self.gate_sq)
+        frame = (None, None, None, matched) if frame is None else (*frame[:3], matched)
+        return r, frame, sq
 
     def residual_jacobian(self, z: np.ndarray, frame, n_params: int | None = None) -> np.ndarray:
         """∂r/∂z (M, 2, n) for the residuals of ``residuals`` (edge association held fixed)."""
         J = self.jacobian(z, n_params)
         if frame is None:
             return J
-        normals, tangents, sliding = frame
+        normals, tangents, sliding, matched = frame
+        if normals is None:                      # point distance with the orientation gate
+            return J * matched[:, None, None]
         Jr = np.empty_like(J)
-        Jr[:, 0] = np.einsum("mi,mik->mk", normals, J)
-        Jr[:, 1] = np.einsum("mi,mik->mk", tangents, J) * sliding[:, None]
+        Jr[:, 0] = np.einsum("mi,mik->mk", normals, J) * matched[:, None]
+        Jr[:, 1] = np.einsum("mi,mik->mk", tangents, J) * (sliding & matched)[:, None]
         return Jr
 
     def _objective(self, sq: np.ndarray, c: np.ndarray) -> float:
@@ -158,17 +185,35 @@ class TemplateProblem:
         return self._objective(sq, z[4:]), grad
 
 
+def annealing_scales(measure: ErrorMeasure, steps: int) -> list[float]:
+    """Cauchy scales from 2^(steps−1)·σ down to σ (graduated non-convexity); [σ] for LSE."""
+    if measure.kind == "lse" or steps <= 1:
+        return [measure.scale]
+    return [measure.scale * 2.0 ** k for k in range(steps - 1, -1, -1)]
+
+
 def fit_gauss_newton(problem: TemplateProblem, edges: NearestEdge, z0: np.ndarray, *,
-                     max_iter: int = 50, tol: float = 1e-3, pose_iters: int = 5) -> tuple[np.ndarray, dict]:
-    """Levenberg–Marquardt / IRLS. A few pose-only iterations first absorb the inter-frame motion
-    so that the deformation modes are not spent on misalignment."""
+                     max_iter: int = 50, tol: float = 1e-3, pose_iters: int = 5,
+                     anneal: int = 1) -> tuple[np.ndarray, dict]:
+    """Levenberg–Marquardt / IRLS.
+
+    A few pose-only iterations first absorb the inter-frame motion so that the deformation modes
+    are not spent on misalignment. With ``anneal`` > 1 the Cauchy scale starts 2^(anneal−1) times
+    wider and halves per stage: a wide basin first, the configured robustness at the end.
+    """
     z = np.array(z0, dtype=np.float64)
     stats = {"iterations": 0, "evaluations": 0, "converged": False, "message": ""}
-    for n_active, budget in ((4, pose_iters), (len(z), max_iter)):
-        if budget <= 0:
-            continue
-        z, converged = _lm_stage(problem, edges, z, n_active, budget, tol, stats)
-        stats["converged"] = converged
+    final = problem.measure
+    for k, scale in enumerate(annealing_scales(final, anneal)):
+        problem.measure = ErrorMeasure(final.kind, scale)
+        stages = ((4, pose_iters), (len(z), max_iter)) if k == 0 else ((len(z), max_iter),)
+        for n_active, budget in stages:
+            if budget <= 0:
+                continue
+            stage_tol = tol if scale == final.scale else max(tol, 0.01 * scale)
+            z, converged = _lm_stage(problem, edges, z, n_active, budget, stage_tol, stats)
+            stats["converged"] = converged
+    problem.measure = final
     stats["message"] = "converged" if stats["converged"] else f"no convergence in {max_iter} iterations"
     return z, stats
 
@@ -231,10 +276,10 @@ def fit_bfgs(problem: TemplateProblem, edges: NearestEdge, z0: np.ndarray, *, ma
 
 def fit(problem: TemplateProblem, edges: NearestEdge, pose: Pose, coeffs: np.ndarray, *,
         method: str = "gn", max_iter: int = 50, tol: float = 1e-3,
-        finite_difference: bool = False) -> FitResult:
+        finite_difference: bool = False, anneal: int = 1) -> FitResult:
     z0 = problem.pack(pose, coeffs)
     if method == "gn":
-        z, stats = fit_gauss_newton(problem, edges, z0, max_iter=max_iter, tol=tol)
+        z, stats = fit_gauss_newton(problem, edges, z0, max_iter=max_iter, tol=tol, anneal=anneal)
     elif method == "bfgs":
         z, stats = fit_bfgs(problem, edges, z0, max_iter=max(10 * max_iter, 200), tol=tol,
                             finite_difference=finite_difference)

@@ -17,6 +17,7 @@ import numpy as np
 from .edges import EdgeMap, NearestEdge, NearestEdgeGrid, detect_edges
 from .error import ErrorMeasure
 from .geometry import rotation
+from .mesh import element_geometry
 from .model import Model
 from .optimize import FitResult, Pose, TemplateProblem, fit
 
@@ -34,6 +35,8 @@ class TrackSettings:
     regularization: float = 0.0
     distance: str = "line"       # 'line' (edge tangent near the edge point) or 'point' (paper Eq. 2)
     finite_difference: bool = False
+    anneal: int = 1              # Cauchy scale stages (2^(k−1)·σ … σ); 1 = the paper's fixed scale
+    max_angle_deg: float | None = None  # orientation gate between template and edge normals
     quality_radius: float = 2.0
     min_quality: float = 0.5
     roi_margin: float = 60.0     # px around the previous template where edges are used
@@ -66,9 +69,17 @@ class FrameResult:
     timings: dict = field(default_factory=dict)
 
 
+def template_normals(model: Model) -> np.ndarray:
+    """Outward unit normals of the undeformed template points (reference frame)."""
+    element_nodes = model.mesh.nodes[model.mesh.elements[model.template_element]]
+    _, _, normals = element_geometry(element_nodes, model.template_xi)
+    return normals
+
+
 def make_problem(model: Model, settings: TrackSettings) -> TemplateProblem:
     return TemplateProblem(model.template_points, model.template_map, model.mode_energy,
-                           settings.measure, settings.regularization, settings.distance)
+                           settings.measure, settings.regularization, settings.distance,
+                           ref_normals=template_normals(model), max_angle_deg=settings.max_angle_deg)
 
 
 def _image_points(pose: Pose, ref_points: np.ndarray) -> np.ndarray:
@@ -138,7 +149,7 @@ def track_one(image: np.ndarray, label: int, model: Model, problem: TemplateProb
     field_ = _edge_field(edges, usable, template, settings)
     result: FitResult = fit(problem, field_, pose, coeffs, method=settings.method,
                             max_iter=settings.max_iter, tol=settings.tol,
-                            finite_difference=settings.finite_difference)
+                            finite_difference=settings.finite_difference, anneal=settings.anneal)
     t_fit = time.perf_counter()
     quality = float(np.mean(result.distances <= settings.quality_radius))
     lost = quality < settings.min_quality
