@@ -12,12 +12,8 @@ The numerics live in ``bemtrack_cli.core.synthetic``; this script only writes fi
 from __future__ import annotations
 
 import argparse
-import csv
-import json
 import sys
 from pathlib import Path
-
-import cv2
 
 try:
     import bemtrack_cli
@@ -25,43 +21,14 @@ except ImportError:  # run from a checkout without installing
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     import bemtrack_cli
 from bemtrack_cli.core import synthetic
+from bemtrack_cli.synth_cmd import REGENERATE, write_synthetic_set
 
-PNG_FLAGS = [cv2.IMWRITE_PNG_COMPRESSION, 9]
-COORD_FORMAT = "{:.4f}"  # 0.1 millipixel: far below any tracking error, keeps the CSVs small
-REGENERATE = "python scripts/make_sample_data.py --out sample_data"
-
-
-def write_csv(path: Path, header: list[str], rows) -> None:
-    with path.open("w", newline="") as stream:
-        writer = csv.writer(stream, lineterminator="\n")
-        writer.writerow(header)
-        writer.writerows(rows)
-
-
-def point_rows(frame: int, points) -> list[list]:
-    return [[frame, i, COORD_FORMAT.format(x), COORD_FORMAT.format(y)] for i, (x, y) in enumerate(points)]
 
 
 def write_set(folder: Path, body: str, set_name: str, seed: int) -> dict:
-    folder.mkdir(parents=True, exist_ok=True)
-    for stale in folder.glob("*.png"):
-        stale.unlink()
-    frames = synthetic.make_sequence(body, set_name, seed)
-    parameters = synthetic.sequence_parameters(body, set_name, seed)
-    parameters["package_version"] = bemtrack_cli.__version__
-    parameters["regenerate"] = REGENERATE
-    for k, frame in enumerate(frames):
-        if not cv2.imwrite(str(folder / f"{k:03d}.png"), frame.image, PNG_FLAGS):
-            raise SystemExit(f"Error: could not write {folder / f'{k:03d}.png'}")
-    write_csv(folder / "poses.csv", ["frame", "x", "y", "rotation_deg", "scale", "load"],
-              [[k, COORD_FORMAT.format(f.pose.x), COORD_FORMAT.format(f.pose.y), "{:.6f}".format(f.pose.rotation_deg),
-                "{:.8f}".format(f.pose.scale), "{:.6f}".format(f.load)] for k, f in enumerate(frames)])
-    write_csv(folder / "fiducials.csv", ["frame", "id", "x", "y"],
-              [row for k, f in enumerate(frames) for row in point_rows(k, f.fiducials_xy)])
-    write_csv(folder / "contour.csv", ["frame", "point", "x", "y"],
-              [row for k, f in enumerate(frames) for row in point_rows(k, f.contour_xy)])
-    (folder / "truth.json").write_text(json.dumps(parameters, indent=1) + "\n")
-    return {"frames": len(frames), "covered": [f.covered_fraction for f in frames]}
+    n = write_synthetic_set(body, set_name, folder, seed)
+    covered = [f.covered_fraction for f in synthetic.make_sequence(body, set_name, seed)]
+    return {"frames": n, "covered": covered}
 
 
 README = """# Synthetic sample sequences (FEM ground truth)

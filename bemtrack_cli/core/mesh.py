@@ -224,3 +224,14 @@ def match_mask(mesh: Mesh, arclength: np.ndarray, match) -> np.ndarray:
         else:  # wraps past vertex 0
             keep |= (arclength >= sa) | (arclength <= sb)
     return keep
+
+
+def boundary_from_nodes(nodes: np.ndarray, samples_per_element: int = 8) -> np.ndarray:
+    """Dense closed boundary through (deformed) nodes, each element a quadratic through 3 nodes."""
+    n_el = len(nodes) // 2
+    first = np.arange(n_el) * 2
+    element_nodes = nodes[np.column_stack([first, first + 1, (first + 2) % len(nodes)])]
+    xi = np.linspace(-1.0, 1.0, samples_per_element + 1)[:-1]
+    x, _, _ = element_geometry(np.repeat(element_nodes[:, None], len(xi), axis=1),
+                               np.broadcast_to(xi, (n_el, len(xi))))
+    return x.reshape(-1, 2)

@@ -144,7 +144,7 @@ def track_one(image: np.ndarray, label: int, model: Model, problem: TemplateProb
 
     if not usable.any():
         return _lost_result(label, model, pose, coeffs, len(edges), int((~keep).sum()), kept, rejected,
-                            "no edges near the template" if len(edges) else "no edges in frame",
+                            "lost: no edges near the template" if len(edges) else "lost: no edges in frame",
                             {"edges": t_edges - t0, "classify": t_classify - t_edges, "fit": 0.0})
     field_ = _edge_field(edges, usable, template, settings)
     result: FitResult = fit(problem, field_, pose, coeffs, method=settings.method,

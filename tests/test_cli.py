@@ -1,0 +1,218 @@
+"""The command line through click's CliRunner: outputs, contracts and every user-error path."""
+
+import csv
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from bemtrack_cli import pipeline
+from bemtrack_cli.cli import main
+from bemtrack_cli.config import load_config
+
+REPO = Path(__file__).resolve().parents[1]
+GRIPPER_CFG = REPO / "configs" / "gripper.yaml"
+CONTROL = REPO / "sample_data" / "gripper" / "control"
+
+CONTRACT_COLUMNS = {
+    "poses.csv": ["frame", "file", "x", "y", "rotation_deg", "scale", "cost", "iterations",
+                  "converged", "seconds"],
+    "nodes.csv": ["frame", "node", "x", "y"],
+    "tractions.csv": ["frame", "element", "local", "x", "y", "tx", "ty"],
+    "fiducials.csv": ["frame", "id", "x", "y"],
+    "contour.csv": ["frame", "point", "x", "y"],
+}
+
+
+def run(*args, expect=0):
+    result = CliRunner().invoke(main, [str(a) for a in args])
+    assert result.exit_code == expect, result.output
+    assert "Traceback" not in result.output
+    return result
+
+
+def rows(path):
+    with open(path, newline="") as stream:
+        return list(csv.DictReader(stream))
+
+
+def header(path):
+    with open(path, newline="") as stream:
+        return next(csv.reader(stream))
+
+
+@pytest.fixture(scope="module")
+def control_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("runs") / "control"
+    run("track", CONTROL, "--config", GRIPPER_CFG, "-o", out, "-q")
+    return out
+
+
+def test_mesh_command_writes_json_and_preview(tmp_path):
+    result = run("mesh", "--config", GRIPPER_CFG, "-o", tmp_path / "mesh.json")
+    assert "45 elements, 90 nodes, 6 corners" in result.output
+    mesh = json.loads((tmp_path / "mesh.json").read_text())
+    assert len(mesh["nodes"]) == 90 and len(mesh["elements"]) == 45
+    assert (tmp_path / "mesh.png").stat().st_size > 1000
+
+
+def test_precompute_writes_the_contract_arrays(tmp_path):
+    run("precompute", "--config", GRIPPER_CFG, "-o", tmp_path / "model.npz")
+    with np.load(tmp_path / "model.npz", allow_pickle=False) as data:
+        n = 45
+        assert data["nodes"].shape == (2 * n, 2) and data["elements"].shape == (n, 3)
+        assert data["A"].shape == (4 * n, 6 * n)
+        assert data["P"].shape == (6 * n, 3) and data["Z"].shape == (6 * n, 6 * n - 3)
+        assert "__meta__" in data.files
+
+
+def test_bad_config_is_one_error_and_exit_1(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(GRIPPER_CFG.read_text().replace("nu: 0.3", "nu: 0.5").replace("nodes: 90", "nodes: 91"))
+    result = run("mesh", "--config", bad, expect=1)
+    assert result.output.startswith("Error: ")
+    assert "material.nu: must be in (-1, 0.5), got 0.5" in result.output
+    assert "mesh.nodes: must be an even integer" in result.output
+
+
+def test_self_intersecting_contour_names_the_edges(tmp_path):
+    cfg = tmp_path / "bow.yaml"
+    cfg.write_text("template: {contour: [[0, 0], [40, 40], [40, 0], [0, 40]]}\nmesh: {nodes: 16}\n"
+                   "material: {E: 1000, nu: 0.3}\n")
+    result = run("precompute", "--config", cfg, expect=1)
+    assert "intersects itself: edge 0-1 crosses edge 2-3" in result.output
+
+
+def test_track_writes_every_contract_file(control_run):
+    for name, columns in CONTRACT_COLUMNS.items():
+        assert header(control_run / name)[:len(columns)] == columns
+    poses = rows(control_run / "poses.csv")
+    assert [int(r["frame"]) for r in poses] == list(range(8))
+    assert all(r["converged"] == "true" and r["lost"] == "false" for r in poses)
+    assert len(rows(control_run / "nodes.csv")) == 8 * 90
+    assert len(rows(control_run / "tractions.csv")) == 8 * 45 * 3
+    assert len(rows(control_run / "fiducials.csv")) == 8 * 6
+    assert "qx" in header(control_run / "tractions.csv")     # thickness given: N/m columns too
+    assert len(list((control_run / "overlays").glob("*.png"))) == 8
+    info = json.loads((control_run / "run.json").read_text())
+    assert info["status"] == "complete" and len(info["frames"]) == 8
+    assert info["versions"]["bemtrack"] and info["config"]["mesh"]["nodes"] == 90
+
+
+def test_tracked_control_set_matches_the_fem_truth(control_run):
+    result = run("evaluate", control_run, "--truth", CONTROL, "--json")
+    summary = json.loads(result.output)["summary"]
+    assert summary["fiducial_mean_px"] < 0.2          # deformed frames, fiducials inside the body
+    assert summary["fiducial_max_px"] < 0.5
+
+
+def test_non_empty_run_dir_needs_force(control_run, tmp_path):
+    out = tmp_path / "again"
+    shutil.copytree(control_run, out)
+    result = run("track", CONTROL, "--config", GRIPPER_CFG, "-o", out, "--frames", "0-1", expect=1)
+    assert "not empty; pass --force" in result.output
+    run("track", CONTROL, "--config", GRIPPER_CFG, "-o", out, "--frames", "0-1", "--force", "-q")
+    assert len(rows(out / "poses.csv")) == 2
+
+
+def test_frames_spec_orders_frames_and_set_overrides_config(tmp_path):
+    out = tmp_path / "back"
+    run("track", CONTROL, "--config", GRIPPER_CFG, "-o", out, "--frames", "2-0",
+        "--set", "optimizer.modes=12", "--set", "init.x=321", "-q")
+    assert [r["frame"] for r in rows(out / "poses.csv")] == ["2", "1", "0"]
+    info = json.loads((out / "run.json").read_text())
+    assert info["config"]["optimizer"]["modes"] == 12 and info["n_modes"] == 12
+    assert info["config"]["init"]["x"] == 321
+
+
+def test_stale_model_is_refused(tmp_path):
+    run("precompute", "--config", GRIPPER_CFG, "-o", tmp_path / "model.npz")
+    result = run("track", CONTROL, "--config", GRIPPER_CFG, "--set", "material.nu=0.25",
+                 "--model", tmp_path / "model.npz", "-o", tmp_path / "run", expect=1)
+    assert "stale" in result.output and "bemtrack precompute" in result.output
+
+
+def test_model_from_precompute_gives_the_same_track(control_run, tmp_path):
+    run("precompute", "--config", GRIPPER_CFG, "-o", tmp_path / "model.npz")
+    out = tmp_path / "with_model"
+    run("track", CONTROL, "--config", GRIPPER_CFG, "--model", tmp_path / "model.npz", "-o", out,
+        "--frames", "0-2", "-q")
+    ours = [r["x"] for r in rows(out / "fiducials.csv")]
+    reference = [r["x"] for r in rows(control_run / "fiducials.csv")][:len(ours)]
+    assert np.allclose(np.array(ours, float), np.array(reference, float), atol=1e-9)
+
+
+def test_interrupted_run_keeps_finished_frames_and_resumes(control_run, tmp_path):
+    out = tmp_path / "interrupted"
+    config = load_config(GRIPPER_CFG)
+
+    def stop_after_three(done, total, result):
+        if done == 3:
+            raise KeyboardInterrupt
+    with pytest.raises(KeyboardInterrupt):
+        pipeline.run_track(CONTROL, config, out, progress=stop_after_three)
+    assert len(rows(out / "poses.csv")) == 3
+    assert json.loads((out / "run.json").read_text())["status"] == "interrupted"
+    run("track", CONTROL, "--config", GRIPPER_CFG, "-o", out, "--resume", "-q")
+    assert [int(r["frame"]) for r in rows(out / "poses.csv")] == list(range(8))
+    resumed = np.array([[r["x"], r["y"]] for r in rows(out / "fiducials.csv")], float)
+    straight = np.array([[r["x"], r["y"]] for r in rows(control_run / "fiducials.csv")], float)
+    assert np.allclose(resumed, straight, atol=1e-9)
+    assert json.loads((out / "run.json").read_text())["status"] == "complete"
+
+
+@pytest.fixture
+def sequence_with_bad_frame(tmp_path):
+    seq = tmp_path / "seq"
+    seq.mkdir()
+    for k in range(3):
+        shutil.copy(CONTROL / f"{k:03d}.png", seq / f"{k:03d}.png")
+    (seq / "001.png").write_bytes(b"not a png at all")
+    return seq
+
+
+def test_unreadable_frame_names_the_file(sequence_with_bad_frame, tmp_path):
+    result = run("track", sequence_with_bad_frame, "--config", GRIPPER_CFG, "-o", tmp_path / "r",
+                 expect=1)
+    assert "001.png" in result.output and "--on-bad-frame skip" in result.output
+    assert len(rows(tmp_path / "r" / "poses.csv")) == 1      # frame 0 was kept
+
+
+def test_unreadable_frame_can_be_skipped_and_is_recorded(sequence_with_bad_frame, tmp_path):
+    result = run("track", sequence_with_bad_frame, "--config", GRIPPER_CFG, "-o", tmp_path / "r",
+                 "--on-bad-frame", "skip")
+    assert "1 skipped" in result.output
+    poses = rows(tmp_path / "r" / "poses.csv")
+    assert [p["frame"] for p in poses] == ["0", "1", "2"]
+    assert poses[1]["message"].startswith("skipped") and poses[1]["lost"] == "true"
+
+
+def test_frame_with_no_edges_is_reported_lost(tmp_path):
+    import cv2
+    seq = tmp_path / "seq"
+    seq.mkdir()
+    shutil.copy(CONTROL / "000.png", seq / "000.png")
+    cv2.imwrite(str(seq / "001.png"), np.full((480, 640), 200, np.uint8))
+    shutil.copy(CONTROL / "002.png", seq / "002.png")
+    result = run("track", seq, "--config", GRIPPER_CFG, "-o", tmp_path / "r")
+    assert "1 lost" in result.output
+    poses = rows(tmp_path / "r" / "poses.csv")
+    assert poses[1]["lost"] == "true" and "no edges" in poses[1]["message"]
+    assert poses[2]["lost"] == "false"           # picked up again from the last good solution
+
+
+def test_missing_sequence_and_bad_frame_spec(tmp_path):
+    result = run("track", tmp_path / "nowhere", "--config", GRIPPER_CFG, "-o", tmp_path / "r", expect=1)
+    assert "nowhere" in result.output
+    result = run("track", CONTROL, "--config", GRIPPER_CFG, "-o", tmp_path / "r2", "--frames", "0-12",
+                 expect=1)
+    assert "--frames" in result.output
+
+
+def test_nn_without_classifier_is_a_clear_error(tmp_path):
+    result = run("track", CONTROL, "--config", GRIPPER_CFG, "--set", "classifier.kind=nn",
+                 "-o", tmp_path / "r", expect=1)
+    assert "--classifier" in result.output and "train-classifier" in result.output

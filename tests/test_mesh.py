@@ -1,0 +1,71 @@
+"""Meshing: orientation, corners on element ends, arc-length spacing, template sampling, errors."""
+
+import numpy as np
+import pytest
+
+from render_helpers import GRIPPER
+from bemtrack_cli.core.geometry import signed_area
+from bemtrack_cli.core.mesh import build_mesh, match_mask, node_normals, sample_boundary
+from bemtrack_cli.errors import GeometryError
+
+
+def test_gripper_mesh_has_corners_on_element_ends_and_ccw_nodes():
+    mesh = build_mesh(GRIPPER, 90)
+    assert mesh.nodes.shape == (90, 2) and mesh.elements.shape == (45, 3)
+    corner_nodes = np.flatnonzero(mesh.corner)
+    assert len(corner_nodes) == 6 and np.all(corner_nodes % 2 == 0)     # element boundaries
+    for vertex in GRIPPER:
+        assert np.min(np.linalg.norm(mesh.nodes[corner_nodes] - vertex, axis=1)) < 1e-9
+    assert signed_area(mesh.nodes) > 0
+    # mid nodes halfway (by arc length) between their element's end nodes on straight sides
+    start, mid, end = (mesh.nodes[mesh.elements[:, k]] for k in range(3))
+    assert np.allclose(mid, 0.5 * (start + end), atol=1e-9)
+
+
+def test_clockwise_contour_is_reversed_and_match_ranges_follow():
+    clockwise = GRIPPER[::-1].copy()
+    mesh = build_mesh(clockwise, 90)
+    assert mesh.flipped and signed_area(mesh.contour) > 0
+    normals = node_normals(mesh)
+    centroid = mesh.nodes.mean(axis=0)
+    # outward normals point away from the body on the long straight sides
+    top = np.argmin(mesh.nodes[:, 1] + 1e-3 * np.abs(mesh.nodes[:, 0]))
+    assert np.dot(normals[top], mesh.nodes[top] - centroid) > 0
+    # the same physical edge selected in either orientation gives the same template points
+    pts_a, _, _, s_a = sample_boundary(build_mesh(GRIPPER, 90))
+    pts_b, _, _, s_b = sample_boundary(mesh)
+    keep_a = match_mask(build_mesh(GRIPPER, 90), s_a, [(0, 1)])       # edge from vertex 0 to 1
+    n = len(GRIPPER)
+    keep_b = match_mask(mesh, s_b, [(n - 2, n - 1)])                  # the same edge, reversed list
+    assert keep_a.sum() == keep_b.sum() > 100
+    assert np.allclose(np.sort(pts_a[keep_a][:, 0]), np.sort(pts_b[keep_b][:, 0]), atol=1e-6)
+
+
+def test_template_points_are_about_one_pixel_apart_on_the_boundary():
+    mesh = build_mesh(GRIPPER, 90)
+    points, element, xi, _ = sample_boundary(mesh, spacing=1.0)
+    gaps = np.linalg.norm(np.diff(np.vstack([points, points[:1]]), axis=0), axis=1)
+    assert 0.8 < np.median(gaps) <= 1.0 and gaps.max() < 1.5
+    assert np.all(np.abs(xi) < 1) and set(element) == set(range(45))
+
+
+def test_smooth_contour_without_corners_spreads_nodes_evenly():
+    angle = np.linspace(0, 2 * np.pi, 200, endpoint=False)
+    ellipse = np.column_stack([60 * np.cos(angle), 35 * np.sin(angle)])
+    mesh = build_mesh(ellipse, 40)
+    assert not mesh.corner.any()
+    spacing = np.diff(np.append(mesh.node_arclength, mesh.perimeter))
+    assert np.allclose(spacing, mesh.perimeter / 40, rtol=1e-9)
+
+
+@pytest.mark.parametrize("contour, nodes, message", [
+    ([[0, 0], [10, 0]], 8, "at least 3 vertices"),
+    ([[0, 0], [10, 0], [10, 0], [0, 10]], 8, "repeated vertices / zero-length edges at 1-2"),
+    ([[0, 0], [10, 10], [10, 0], [0, 10]], 8, "intersects itself: edge 0-1 crosses edge 2-3"),
+    ([[0, 0], [10, 0], [10, 10], [0, 10]], 9, "even integer"),
+    ([[0, 0], [10, 0], [10, 10], [0, 10]], 6, "4 corners"),
+    ([[0, 0], [10, 0], [20, 0]], 8, "encloses no area"),
+])
+def test_bad_geometry_is_a_clear_error(contour, nodes, message):
+    with pytest.raises(GeometryError, match=message.replace("(", r"\(")):
+        build_mesh(np.asarray(contour, float), nodes)

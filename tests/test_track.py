@@ -1,0 +1,162 @@
+"""The tracking engine: gradients, pose and deformation recovery, robustness (paper Sect. 2, 4, 6.1)."""
+
+import numpy as np
+import pytest
+
+from render_helpers import GRIPPER, GRIPPER_FIDUCIALS, render_scene
+from bemtrack_cli.core import bem
+from bemtrack_cli.core.edges import NearestEdge, NearestEdgeGrid, detect_edges
+from bemtrack_cli.core.error import ErrorMeasure
+from bemtrack_cli.core.geometry import apply_pose
+from bemtrack_cli.core.mesh import build_mesh
+from bemtrack_cli.core.model import build_model
+from bemtrack_cli.core.optimize import Pose, TemplateProblem
+from bemtrack_cli.core.track import TrackSettings, make_problem, track_frames, track_one
+from bemtrack_cli.pipeline import keep_modes
+
+TRUE_POSE = Pose(324.3, 236.8, np.radians(2.0), 1.01)
+
+
+@pytest.fixture(scope="module")
+def model():
+    full = build_model(build_mesh(GRIPPER, 90), bem.Material(2e11, 0.3), fiducials=GRIPPER_FIDUCIALS)
+    return keep_modes(full, 40)
+
+
+def _settings(**changes):
+    base = dict(edge_low=40, edge_high=120, regularization=0.5 * 799, max_angle_deg=45.0)
+    base.update(changes)
+    return TrackSettings(**base)
+
+
+def _frame(pose=TRUE_POSE, noise=0.0, extra=()):
+    return render_scene([(apply_pose(GRIPPER, pose.x, pose.y, pose.theta, pose.scale), 60.0), *extra],
+                        noise=noise)
+
+
+def _fiducial_error(result, pose=TRUE_POSE):
+    truth = apply_pose(GRIPPER_FIDUCIALS, pose.x, pose.y, pose.theta, pose.scale)
+    return np.linalg.norm(result.fiducials_xy - truth, axis=1)
+
+
+# --- gradients ---------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("measure", ["lse", "cauchy"])
+@pytest.mark.parametrize("distance", ["point", "line"])
+def test_analytic_gradient_matches_finite_differences(model, measure, distance):
+    edges = detect_edges(_frame(), 40, 120)
+    field = NearestEdge(edges.points, edges.normals)
+    problem = TemplateProblem(model.template_points, model.template_map, model.mode_energy,
+                              ErrorMeasure(measure), regularization=50.0, distance=distance,
+                              gate_distance=1e9)
+    rng = np.random.default_rng(3)
+    z = problem.pack(Pose(322.0, 238.5, 0.02, 1.003), rng.normal(0, 0.3, model.n_modes))
+    _, grad = problem.cost_and_gradient(z, field)
+    h = 1e-6
+    blocks = {"theta": [0], "scale": [1], "X": [2, 3], "modes": list(range(4, 4 + 6))}
+    for name, indices in blocks.items():
+        for i in indices:
+            step = np.zeros_like(z)
+            step[i] = h
+            numeric = (problem.cost(z + step, field) - problem.cost(z - step, field)) / (2 * h)
+            assert numeric == pytest.approx(grad[i], rel=1e-5, abs=1e-6 * (1 + abs(grad[i]))), name
+
+
+def test_gauss_newton_residual_jacobian_matches_finite_differences(model):
+    edges = detect_edges(_frame(), 40, 120)
+    field = NearestEdge(edges.points, edges.normals)
+    problem = TemplateProblem(model.template_points, model.template_map, model.mode_energy,
+                              ErrorMeasure("cauchy"), distance="line", gate_distance=1e9)
+    z = problem.pack(Pose(323.0, 237.5, 0.03, 1.0), np.zeros(model.n_modes))
+    r0, frame, _ = problem.residuals(z, field)
+    J = problem.residual_jacobian(z, frame)
+    h = 1e-6
+    for i in (0, 1, 2, 3, 4, 9):
+        step = np.zeros_like(z)
+        step[i] = h
+        plus, _, _ = problem.residuals(z + step, field)
+        minus, _, _ = problem.residuals(z - step, field)
+        assert np.allclose((plus - minus) / (2 * h), J[:, :, i], atol=1e-5)
+
+
+# --- recovery ----------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("noise, limit", [(0.0, 0.05), (3.0, 0.2)])
+def test_pose_only_frame_recovered(model, noise, limit):
+    settings = _settings()
+    result = track_one(_frame(noise=noise), 0, model, make_problem(model, settings), settings,
+                       Pose(320.0, 240.0, 0.0, 1.0), np.zeros(model.n_modes))
+    assert result.converged and not result.lost
+    assert _fiducial_error(result).max() <= limit
+    assert abs(np.degrees(result.pose.theta) - 2.0) < 0.05
+    assert abs(result.pose.scale - 1.01) < 1e-3
+
+
+def test_kdtree_and_grid_nearest_edges_agree_on_the_fit(model):
+    image = _frame(noise=3.0)
+    results = {}
+    for nearest in ("kdtree", "grid"):
+        settings = _settings(nearest=nearest)
+        results[nearest] = track_one(image, 0, model, make_problem(model, settings), settings,
+                                     Pose(320.0, 240.0, 0.0, 1.0), np.zeros(model.n_modes))
+    diff = np.abs(results["kdtree"].fiducials_xy - results["grid"].fiducials_xy).max()
+    assert diff < 0.05
+
+
+def test_grid_returns_a_near_nearest_edge_point():
+    rng = np.random.default_rng(0)
+    points = rng.uniform(20, 180, (400, 2))
+    exact = NearestEdge(points)
+    grid = NearestEdgeGrid(points, None, np.array([0.0, 0.0]), np.array([200.0, 200.0]))
+    queries = rng.uniform(10, 190, (500, 2))
+    d_exact, _, _ = exact.query(queries)
+    d_grid, nearest, _ = grid.query(queries)
+    assert np.allclose(d_grid, np.linalg.norm(queries - nearest, axis=1))   # exact distance to it
+    assert np.all(d_grid >= d_exact - 1e-12)
+    assert np.all(d_grid <= d_exact + 1.5)   # within about a pixel of the true nearest
+
+
+# --- robustness: occlusion and empty frames ---------------------------------------------------
+
+def _occluded_sequence(n=3):
+    tube = np.array([[40.0, 150.0], [262.0, 150.0], [262.0, 320.0], [40.0, 320.0]])
+    poses = [Pose(320.0 + 1.5 * k, 240.0 - 1.0 * k, np.radians(0.5 * k), 1.0) for k in range(n)]
+    return poses, [(k, _frame(pose, noise=3.0, extra=[(tube, 130.0)])) for k, pose in enumerate(poses)]
+
+
+def test_least_squares_fails_and_cauchy_holds_under_occlusion(model):
+    """The paper's Fig. 12: a large occluder drags the LSE fit away; the Cauchy fit stays."""
+    poses, frames = _occluded_sequence()
+    errors = {}
+    paper = dict(distance="point", max_angle_deg=None)      # Eq. 2 distances, no gates
+    for name, changes in {"lse": dict(measure=ErrorMeasure("lse"), **paper),
+                          "cauchy": dict(measure=ErrorMeasure("cauchy"), **paper),
+                          "default": {}}.items():
+        settings = _settings(**changes)
+        results = list(track_frames(frames, model, settings, Pose(320.0, 240.0, 0.0, 1.0)))
+        errors[name] = np.mean([_fiducial_error(r, p).mean() for r, p in zip(results, poses)])
+    assert errors["cauchy"] < 1.0
+    assert errors["lse"] > 5.0 * errors["cauchy"] and errors["lse"] > 5.0
+    assert errors["default"] < errors["cauchy"] and errors["default"] < 0.5, errors
+
+
+def test_frame_without_edges_is_lost_not_an_exception(model):
+    settings = _settings()
+    blank = np.full((480, 640), 128.0)
+    result = track_one(blank, 4, model, make_problem(model, settings), settings,
+                       Pose(320.0, 240.0, 0.0, 1.0), np.zeros(model.n_modes))
+    assert result.lost and not result.converged
+    assert "no edges" in result.message
+    assert result.fiducials_xy.shape == (6, 2)
+
+
+def test_tracker_that_loses_the_object_says_so(model):
+    """The object is gone; only a small unrelated disk is left: too few template points end on an
+    edge, and the frame is flagged lost rather than reported as a fit."""
+    settings = _settings()
+    angle = np.linspace(0, 2 * np.pi, 64, endpoint=False)
+    disk = np.column_stack([100 + 20 * np.cos(angle), 80 + 20 * np.sin(angle)])
+    image = render_scene([(disk, 60.0)], noise=3.0)
+    result = track_one(image, 0, model, make_problem(model, settings), settings,
+                       Pose(320.0, 240.0, 0.0, 1.0), np.zeros(model.n_modes))
+    assert result.lost and "lost" in result.message, (result.quality, result.message)
