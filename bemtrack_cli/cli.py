@@ -95,11 +95,9 @@ def precompute(config_path, overrides, output):
     model = pipeline.build_model_from_config(config)
     seconds = time.perf_counter() - started
     pipeline.save_model(model, config, Path(output))
-    sv = model.singular_values
     click.echo(f"{model.mesh.n_elements} elements, {model.n_modes} deformation modes, "
                f"{len(model.template_points)} template points, {len(model.fiducials)} fiducials; "
-               f"rigid singular values {sv[-1] / sv[0]:.1e}..{sv[-3] / sv[0]:.1e}, next {sv[-4] / sv[0]:.2g} "
-               f"(x sigma_max); {seconds:.2f} s -> {output}")
+               f"|F' rigid| / |F'| = {model.rigid_residual:.1e}; {seconds:.2f} s -> {output}")
 
 
 # --- track -----------------------------------------------------------------------------------------

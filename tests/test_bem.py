@@ -265,3 +265,13 @@ def test_deformation_modes_are_orthonormal_energy_ordered_and_exact():
     # each mode's traction is equilibrated and produces exactly that mode's displacement
     assert np.abs(model.P.T @ T).max() <= 1e-9 * np.abs(T).max()
     assert np.allclose(model.A @ T, D, atol=1e-9)
+
+
+def test_lu_neumann_solve_equals_the_papers_svd_solve():
+    mesh = build_mesh(RECT, 40)
+    F, G = bem.assemble(mesh, STRESS)
+    A_svd, _ = bem.neumann_operator(F, G)
+    A_lu = bem.neumann_operator_lu(F, G, mesh.nodes)
+    assert np.abs(A_lu - A_svd).max() <= 1e-10 * np.abs(A_svd).max()
+    model = build_model(mesh, STRESS, solver="lu")
+    assert model.rigid_residual < 1e-12

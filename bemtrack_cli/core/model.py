@@ -31,7 +31,8 @@ class Model:
     A: np.ndarray                 # (4N, 6N) u = A t
     P: np.ndarray                 # (6N, 3) equilibrium constraints (6N, 2) for 'force'
     Z: np.ndarray                 # (6N, 6N − k) basis of equilibrated tractions
-    singular_values: np.ndarray   # of F′, descending
+    singular_values: np.ndarray   # of F′, descending (solver 'svd'; empty for 'lu')
+    rigid_residual: float         # ‖F′ Q_r‖ / ‖F′‖: how exactly rigid motions are in F′'s null space
     modes: np.ndarray             # (4N, m) orthonormal nodal displacement modes D
     mode_tractions: np.ndarray    # (6N, m) traction of each unit mode (units of E)
     mode_energy: np.ndarray       # (m,) λ_i, dimensionless stiffness of each mode
@@ -85,10 +86,21 @@ def classify_fiducials(mesh: Mesh, fiducials: np.ndarray, tol: float = 1e-6):
 
 
 def build_model(mesh: Mesh, material: bem.Material, *, equilibrium: str = "full", spacing: float = 1.0,
-                match=None, fiducials: np.ndarray | None = None, n_modes: int | None = None) -> Model:
-    """Assemble, solve and reduce everything the tracker needs (the paper's off-line part)."""
+                match=None, fiducials: np.ndarray | None = None, n_modes: int | None = None,
+                solver: str = "lu") -> Model:
+    """Assemble, solve and reduce everything the tracker needs (the paper's off-line part).
+
+    solver 'svd' is the paper's Neumann solve (Eq. 25); 'lu' gives the same A (to ~1e-14) from
+    two LU factorisations using the known rigid null space, several times faster.
+    """
     F, G = bem.assemble(mesh, material)
-    A, sv = bem.neumann_operator(F, G)
+    if solver == "svd":
+        A, sv = bem.neumann_operator(F, G)
+    elif solver == "lu":
+        A, sv = bem.neumann_operator_lu(F, G, mesh.nodes), np.zeros(0)
+    else:
+        raise ValueError(f"solver must be 'lu' or 'svd', got {solver!r}")
+    rigid_residual = float(np.linalg.norm(F @ bem.rigid_modes(mesh.nodes)) / np.linalg.norm(F))
     P = bem.equilibrium_matrix(mesh, equilibrium)
     Z = bem.equilibrium_basis(P)
     mass = bem.traction_displacement_mass(mesh)
@@ -121,7 +133,7 @@ def build_model(mesh: Mesh, material: bem.Material, *, equilibrium: str = "full"
         fid_map = fid_map.reshape(2 * len(fiducials), -1)
 
     return Model(mesh=mesh, material=material, equilibrium=equilibrium, A=A, P=P, Z=Z,
-                 singular_values=sv, modes=D, mode_tractions=T, mode_energy=energy,
+                 singular_values=sv, rigid_residual=rigid_residual, modes=D, mode_tractions=T, mode_energy=energy,
                  template_points=points, template_element=element, template_xi=xi,
                  template_map=template_map, fiducials=fiducials, fiducial_map=fid_map,
                  fiducial_on_boundary=on_boundary)
@@ -151,6 +163,7 @@ def model_to_arrays(model: Model) -> dict[str, np.ndarray]:
     arrays = {name: getattr(model.mesh, name) for name in _MESH_FIELDS}
     arrays.update({name: getattr(model, name) for name in _MODEL_FIELDS})
     arrays["perimeter"] = np.array(model.mesh.perimeter)
+    arrays["rigid_residual"] = np.array(model.rigid_residual)
     arrays["flipped"] = np.array(model.mesh.flipped)
     arrays["material"] = np.array([model.material.E, model.material.nu])
     arrays["plane"] = np.array(model.material.plane)
@@ -164,4 +177,5 @@ def model_from_arrays(arrays) -> Model:
     E, nu = (float(v) for v in arrays["material"])
     material = bem.Material(E, nu, str(arrays["plane"]))
     return Model(mesh=mesh, material=material, equilibrium=str(arrays["equilibrium"]),
+                 rigid_residual=float(arrays["rigid_residual"]),
                  **{name: np.asarray(arrays[name]) for name in _MODEL_FIELDS})
