@@ -55,6 +55,8 @@ class TemplateProblem:
         n_points = len(self.ref)
         self.B = np.asarray(template_map, dtype=np.float64).reshape(n_points, 2, -1)
         self.B_flat = self.B.reshape(2 * n_points, -1)
+        self.Bx = np.ascontiguousarray(self.B[:, 0, :])     # (M, m) x-displacement per mode
+        self.By = np.ascontiguousarray(self.B[:, 1, :])
         self.energy = np.asarray(mode_energy, dtype=np.float64)
         self.measure = measure
         self.alpha = float(regularization)
@@ -92,19 +94,33 @@ class TemplateProblem:
 
     def jacobian(self, z: np.ndarray, n_params: int | None = None) -> np.ndarray:
         """∂r'/∂z, shape (M, 2, n) (n = all parameters, or only the first n_params)."""
+        n = 4 + self.n_modes if n_params is None else n_params
+        return np.stack([self.directional_jacobian(z, np.array([1.0, 0.0]), n),
+                         self.directional_jacobian(z, np.array([0.0, 1.0]), n)], axis=1)
+
+    def directional_jacobian(self, z: np.ndarray, direction: np.ndarray, n_params: int | None = None
+                             ) -> np.ndarray:
+        """dᵀ ∂r'/∂z for unit directions d (M, 2) or (2,): the Jacobian of a projected residual.
+
+        Projecting before multiplying keeps the mode block at two (M, m) scaled sums instead of an
+        (M, 2, m) rotation: d·(S R B c) = S (Rᵀd)·(B c).
+        """
         pose, coeffs = self.unpack(z)
         q = self.deformed_reference(coeffs)
-        R = rotation(pose.theta)
-        dR = np.array([[-np.sin(pose.theta), -np.cos(pose.theta)],
-                       [np.cos(pose.theta), -np.sin(pose.theta)]])
+        c, s = np.cos(pose.theta), np.sin(pose.theta)
+        d = np.broadcast_to(direction, q.shape)
         n = 4 + self.n_modes if n_params is None else n_params
-        J = np.empty((len(q), 2, n))
-        J[:, :, 0] = pose.scale * q @ dR.T / self.radius
-        J[:, :, 1] = q @ R.T / self.radius
-        J[:, :, 2] = [1.0, 0.0]
-        J[:, :, 3] = [0.0, 1.0]
+        J = np.empty((len(q), n))
+        rq = np.column_stack([c * q[:, 0] - s * q[:, 1], s * q[:, 0] + c * q[:, 1]])   # R q
+        J[:, 0] = pose.scale * (d[:, 0] * -rq[:, 1] + d[:, 1] * rq[:, 0]) / self.radius  # dR q = ⊥(R q)
+        J[:, 1] = (d[:, 0] * rq[:, 0] + d[:, 1] * rq[:, 1]) / self.radius
+        J[:, 2] = d[:, 0]
+        J[:, 3] = d[:, 1]
         if n > 4:
-            J[:, :, 4:] = pose.scale * np.einsum("ij,mjk->mik", R, self.B)
+            k = n - 4
+            local_x = c * d[:, 0] + s * d[:, 1]          # Rᵀ d
+            local_y = -s * d[:, 0] + c * d[:, 1]
+            J[:, 4:] = pose.scale * (local_x[:, None] * self.Bx[:, :k] + local_y[:, None] * self.By[:, :k])
         return J
 
     # --- objective ---
@@ -158,16 +174,14 @@ class TemplateProblem:
 
     def residual_jacobian(self, z: np.ndarray, frame, n_params: int | None = None) -> np.ndarray:
         """∂r/∂z (M, 2, n) for the residuals of ``residuals`` (edge association held fixed)."""
-        J = self.jacobian(z, n_params)
         if frame is None:
-            return J
+            return self.jacobian(z, n_params)
         normals, tangents, sliding, matched = frame
         if normals is None:                      # point distance with the orientation gate
-            return J * matched[:, None, None]
-        Jr = np.empty_like(J)
-        Jr[:, 0] = np.einsum("mi,mik->mk", normals, J) * matched[:, None]
-        Jr[:, 1] = np.einsum("mi,mik->mk", tangents, J) * (sliding & matched)[:, None]
-        return Jr
+            return self.jacobian(z, n_params) * matched[:, None, None]
+        along_normal = self.directional_jacobian(z, normals, n_params) * matched[:, None]
+        along_tangent = self.directional_jacobian(z, tangents, n_params) * (sliding & matched)[:, None]
+        return np.stack([along_normal, along_tangent], axis=1)
 
     def _objective(self, sq: np.ndarray, c: np.ndarray) -> float:
         return float(np.sum(self.measure.rho(sq)) + self.alpha * np.dot(self.energy * c, c))
@@ -210,7 +224,10 @@ def fit_gauss_newton(problem: TemplateProblem, edges: NearestEdge, z0: np.ndarra
         for n_active, budget in stages:
             if budget <= 0:
                 continue
-            stage_tol = tol if scale == final.scale else max(tol, 0.01 * scale)
+            # the pose-only stage only has to bring the template close; the full stage finishes
+            stage_tol = max(tol, 0.05) if n_active == 4 else tol
+            if scale != final.scale:
+                stage_tol = max(stage_tol, 0.01 * scale)
             z, converged = _lm_stage(problem, edges, z, n_active, budget, stage_tol, stats)
             stats["converged"] = converged
     problem.measure = final
@@ -218,7 +235,12 @@ def fit_gauss_newton(problem: TemplateProblem, edges: NearestEdge, z0: np.ndarra
     return z, stats
 
 
-def _lm_stage(problem, edges, z, n_active, budget, tol, stats):
+def _lm_stage(problem, edges, z, n_active, budget, tol, stats, max_retries: int = 6):
+    """Levenberg–Marquardt on the first n_active parameters; True when converged.
+
+    Converged means the proposed step moves no template point by more than ``tol`` px (checked
+    before spending an edge query on it), or no damped step lowers the cost any more.
+    """
     alpha_diag = np.zeros(n_active)
     alpha_diag[4:] = problem.alpha * problem.energy[:max(0, n_active - 4)]
     f = problem.cost(z, edges)
@@ -232,9 +254,8 @@ def _lm_stage(problem, edges, z, n_active, budget, tol, stats):
         Jw = J * np.repeat(w, 2)[:, None]
         H = Jw.T @ J + np.diag(alpha_diag)
         g = Jw.T @ r.ravel() + alpha_diag * z[:n_active]
-        point_jacobian = problem.jacobian(z, n_active).reshape(-1, n_active)
-        improved = False
-        for _ in range(12):
+        moved = problem.transform(z)
+        for _ in range(max_retries):
             A = H + damping * (np.diag(np.diag(H)) + 1e-9 * np.eye(n_active))
             try:
                 step = -np.linalg.solve(A, g)
@@ -243,18 +264,18 @@ def _lm_stage(problem, edges, z, n_active, budget, tol, stats):
                 continue
             z_new = z.copy()
             z_new[:n_active] += step
+            move = float(np.max(np.abs(problem.transform(z_new) - moved)))
+            if move < tol:
+                return z, True          # the next step is below tolerance: done
             f_new = problem.cost(z_new, edges)
             stats["evaluations"] += 1
             if f_new <= f:
-                improved = True
-                move = float(np.max(np.abs(point_jacobian @ step)))
                 z, f = z_new, f_new
                 damping = max(damping / 3.0, 1e-7)
                 break
             damping *= 4.0
-        if not improved or move < tol:
-            # No descent step left (a local minimum within tolerance) or steps below tol px.
-            return z, True
+        else:
+            return z, True              # no damped step lowers the cost: a local minimum
     return z, False
 
 

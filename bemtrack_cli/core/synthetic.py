@@ -57,6 +57,8 @@ SEQUENCE_FRAMES = 8
 TRAINING_FRAMES = 4
 OCCLUDED_FRACTION_RANGE = (0.32, 0.38)  # slides within the required 30–40 %
 MAX_ROTATION_DEG, MAX_SHIFT_PX, MAX_SCALE_CHANGE = 4.0, 15.0, 0.02
+TOUCHING_GREY_RANGE = (120.0, 160.0)  # clutter next to or under the body: its outline stays 60 | bright
+DARK_GREY_RANGE = (10.0, 30.0)  # dark clutter, only away from the body
 
 
 # --------------------------------------------------------------------------------------- bodies
@@ -366,19 +368,93 @@ def _slow_velocity(rng: np.random.Generator) -> np.ndarray:
     return rng.uniform(-0.6, 0.6, 2)
 
 
-def _clutter(rng: np.random.Generator, contour_xy: np.ndarray, shape: tuple[int, int]) -> list[_Clutter]:
-    """Background objects and thin lines whose greys overlap the object's (Fig. 18 of the paper).
+def _clutter(rng: np.random.Generator, contour_xy: np.ndarray, shape: tuple[int, int],
+             corners: Sequence[int], focus: int) -> list[_Clutter]:
+    """Background clutter whose edges sit next to the body's boundary (cf. Fig. 18 of the paper).
 
-    - two lit patches (grey 120–160), each holding a blob of exactly the object's grey, so that
-      the blob's edge has the object's inner side but a different outer side;
-    - blobs of greys in 40–220, two of them touching the body (behind it, centred just outside
-      the boundary), the others free;
-    - thin lines of greys in 40–220, two crossing the body (in front of it), one elsewhere.
+    Everything is drawn behind the body, so its outline stays visible (object grey 60 against the
+    background or against a clutter grey of 120–160, never darker):
+
+    - wires (grey 120–160, 1.5–3 px) lying almost parallel to the long edges, running from
+      1–5 px under the body out to 3–8 px beyond it, so the body's motion keeps covering and
+      uncovering them right at its boundary; and wires parallel to a long edge 4–8 px outside;
+    - bars and blobs (grey 120–160) touching the body from outside, their ends under it;
+    - a shade patch (grey 120–160) whose edge passes under the body near ``focus`` (the loaded
+      finger) at a shallow angle;
+    - away from the body: lit patches (grey 120–160) holding blobs of exactly the object's grey
+      (same inner side as the body, different outer side), blobs of grey 10–30 or 40–220, a line.
+
+    ``corners`` are the indices of the body's polygon vertices in ``contour_xy`` (CCW, ~1 px
+    apart); runs between consecutive corners are its straight (if deformed) edges.
     """
     rows, cols = shape
+    n = len(contour_xy)
     items: list[_Clutter] = []
-    centroid = contour_xy.mean(axis=0)
     normals = _outward_normals(contour_xy)
+    still = np.zeros(2)
+
+    def touching_grey() -> float:
+        return float(rng.uniform(*TOUCHING_GREY_RANGE))
+
+    def run_points(i: int) -> np.ndarray:
+        a, b = corners[i], corners[(i + 1) % len(corners)]
+        return np.arange(a, b if b > a else b + n) % n
+
+    runs = [run_points(i) for i in range(len(corners))]
+    long_runs = [r for r in runs if len(r) >= 120]
+    run_weights = np.array([len(r) for r in long_runs], float)
+    run_weights /= run_weights.sum()
+
+    def chord(run: np.ndarray, length: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Two contour points ``length`` px apart on ``run`` (10 px from its corners), outward normal."""
+        length = min(length, len(run) - 20)
+        first = int(rng.integers(10, len(run) - 10 - int(length) + 1))
+        p, q = contour_xy[run[first]], contour_xy[run[first + int(length)]]
+        along = (q - p) / np.linalg.norm(q - p)
+        return p, q, np.array([along[1], -along[0]])
+
+    for k in range(4):  # wires crossing under the boundary at a shallow angle
+        run = long_runs[rng.choice(len(long_runs), p=run_weights)]
+        p, q, out = chord(run, rng.uniform(110.0, 220.0))
+        under, beyond = -rng.uniform(1.0, 5.0), rng.uniform(3.0, 8.0)
+        o0, o1 = (under, beyond) if k % 2 == 0 else (beyond, under)
+        items.append(_Clutter("under_wire", _bar(p + o0 * out, q + o1 * out, rng.uniform(1.5, 3.0)),
+                              touching_grey(), still, False))
+    for _ in range(2):  # wires parallel to a long edge, a few px outside
+        run = long_runs[rng.choice(len(long_runs), p=run_weights)]
+        p, q, out = chord(run, rng.uniform(80.0, 160.0))
+        o0, o1 = rng.uniform(4.0, 8.0, 2)
+        items.append(_Clutter("parallel_wire", _bar(p + o0 * out, q + o1 * out, rng.uniform(1.5, 3.0)),
+                              touching_grey(), still, False))
+
+    interior = np.concatenate([r[15:-15] for r in runs if len(r) > 40])
+    for index in rng.choice(interior, size=3, replace=False):  # bars touching from outside
+        angle = np.deg2rad(rng.uniform(-60.0, 60.0))
+        c, s = np.cos(angle), np.sin(angle)
+        direction = np.array([c * normals[index, 0] - s * normals[index, 1],
+                              s * normals[index, 0] + c * normals[index, 1]])
+        start = contour_xy[index] - rng.uniform(2.0, 5.0) * normals[index]
+        items.append(_Clutter("touching_bar", _bar(start, start + rng.uniform(30.0, 90.0) * direction,
+                                                    rng.uniform(4.0, 12.0)), touching_grey(), still, False))
+    for index in rng.choice(interior, size=2, replace=False):  # blobs touching from outside
+        radius = rng.uniform(10.0, 22.0)
+        center = contour_xy[index] + normals[index] * 0.8 * radius  # overlaps the edge a little
+        items.append(_Clutter("touching_blob", _ellipse(center, (radius, radius * rng.uniform(0.6, 1.0)),
+                                                         rng.uniform(0, 180)), touching_grey(), still, False))
+
+    # A shade patch whose edge passes near the focus point at 5–25° to the boundary there.
+    tangent = np.array([-normals[focus, 1], normals[focus, 0]])
+    angle = np.deg2rad(rng.choice([-1.0, 1.0]) * rng.uniform(5.0, 25.0))
+    c, s = np.cos(angle), np.sin(angle)
+    along = np.array([c * tangent[0] - s * tangent[1], s * tangent[0] + c * tangent[1]])
+    away = np.array([along[1], -along[0]])
+    if np.dot(away, normals[focus]) < 0:
+        away = -away
+    through = contour_xy[focus] + rng.uniform(-4.0, 6.0) * normals[focus]
+    half, depth = rng.uniform(60.0, 120.0), rng.uniform(80.0, 140.0)
+    patch = np.array([through - half * along, through + half * along,
+                      through + half * along + depth * away, through - half * along + depth * away])
+    items.append(_Clutter("shade_patch", patch, touching_grey(), still, False))
 
     def free_spot(pad: float) -> np.ndarray:
         # Somewhere in the frame but away from the body's bounding box, so it does not hide it.
@@ -397,30 +473,15 @@ def _clutter(rng: np.random.Generator, contour_xy: np.ndarray, shape: tuple[int,
         items.append(_Clutter("lit_patch", patch, rng.uniform(120.0, 160.0), velocity, False))
         blob = _ellipse(center, rng.uniform(14.0, 24.0, 2), rng.uniform(0, 180))
         items.append(_Clutter("object_grey_blob_on_patch", blob, OBJECT_GREY, velocity, False))
-
-    touch_index = rng.choice(contour_xy.shape[0], size=2, replace=False)
-    for index in touch_index:
-        radius = rng.uniform(10.0, 22.0)
-        center = contour_xy[index] + normals[index] * 0.8 * radius  # overlaps the edge a little
-        items.append(_Clutter("touching_blob", _ellipse(center, (radius, radius * rng.uniform(0.6, 1.0)),
-                                                         rng.uniform(0, 180)),
-                              rng.uniform(40.0, 220.0), _slow_velocity(rng) * 0.3, False))
     for _ in range(3):
         center = free_spot(30.0)
+        grey = rng.uniform(*DARK_GREY_RANGE) if rng.random() < 0.5 else rng.uniform(40.0, 220.0)
         items.append(_Clutter("blob", _ellipse(center, rng.uniform(8.0, 28.0, 2), rng.uniform(0, 180)),
-                              rng.uniform(40.0, 220.0), _slow_velocity(rng), False))
-
-    for _ in range(2):
-        through = centroid + rng.uniform(-0.3, 0.3, 2) * np.ptp(contour_xy, axis=0)
-        angle = np.deg2rad(rng.uniform(30.0, 150.0))  # steep enough to cross the body's width
-        half = rng.uniform(60.0, 120.0) * np.array([np.cos(angle), np.sin(angle)])
-        items.append(_Clutter("crossing_line", _bar(through - half, through + half, rng.uniform(1.5, 3.0)),
-                              rng.choice([rng.uniform(40.0, 90.0), rng.uniform(150.0, 220.0)]),
-                              _slow_velocity(rng) * 0.5, True))
+                              grey, _slow_velocity(rng), False))
     start = free_spot(20.0)
     end = np.clip(start + rng.uniform(-150.0, 150.0, 2), 0, [cols - 1, rows - 1])
     if np.linalg.norm(end - start) > 10.0:
-        items.append(_Clutter("line", _bar(start, end, rng.uniform(1.5, 3.0)), rng.uniform(40.0, 220.0),
+        items.append(_Clutter("line", _bar(start, end, rng.uniform(1.5, 3.0)), rng.uniform(*DARK_GREY_RANGE),
                               _slow_velocity(rng), False))
     return items
 
@@ -503,14 +564,18 @@ def _plan_sequence(body_name: str, set_name: str, seed: int, mesh_size: float | 
     clutter_log: list[list[dict]] = []
     frames: list[_FramePlan] = []
     targets = np.linspace(*OCCLUDED_FRACTION_RANGE, n_frames)
+    # Clutter placement: the polygon's corners in the dense contour, and the loaded edge's middle.
+    corners = [int(np.argmin(np.linalg.norm(model.reference_contour - v, axis=1))) for v in body.contour]
+    loaded_mid = np.mean([0.5 * (a + b) for a, b in (body.edge(i) for i in body.loaded_edges)], axis=0)
+    focus = int(np.argmin(np.linalg.norm(model.reference_contour - loaded_mid, axis=1)))
     for k, (pose, load) in enumerate(zip(poses, loads)):
         contour = apply_pose(model.reference_contour + model.displacement(model.reference_contour, load), pose)
         fiducials = apply_pose(body.fiducials + model.displacement(body.fiducials, load), pose)
         if set_name == "spurious" and k == 0:
-            clutter = _clutter(plan_rng, contour, IMAGE_SHAPE)
+            clutter = _clutter(plan_rng, contour, IMAGE_SHAPE, corners, focus)
             clutter_log.append([c.describe() for c in clutter])
         elif set_name == "training":
-            clutter = _clutter(plan_rng, contour, IMAGE_SHAPE)  # new clutter every training frame
+            clutter = _clutter(plan_rng, contour, IMAGE_SHAPE, corners, focus)  # new clutter every frame
             clutter_log.append([c.describe() for c in clutter])
         frame_index = 0 if set_name == "training" else k  # training clutter does not drift
         behind = [(c.at(frame_index), c.grey) for c in clutter if not c.in_front]
