@@ -41,7 +41,7 @@ __all__ = ["PHASES_PER_SLICE", "ED_PHASE", "ES_PHASE", "EXPERT_OFFSET", "PIXEL_S
            "ExpertContours", "find_expert_contours", "image_number", "slice_phase",
            "read_expert_contour", "truth_rows", "write_truth_csv", "write_points_csv",
            "band_means", "expert_offset_fit", "run_contours", "run_areas", "score_es",
-           "hold_still", "train_classifier_on_slices", "slice_overrides", "plot_areas"]
+           "hold_still", "signed_distances", "offset_contour", "ed_calibration", "train_classifier_on_slices", "slice_overrides", "plot_areas"]
 
 PHASES_PER_SLICE = 20
 ED_PHASE = 18
@@ -200,9 +200,14 @@ def run_areas(run_dir: str | Path) -> dict[int, float]:
 
 def score_es(run_dir: str | Path, es_truth: np.ndarray, ed_truth: np.ndarray, *,
              es_phase: int = ES_PHASE, ed_phase: int = ED_PHASE,
-             pixel_size: float = PIXEL_SIZE_MM) -> dict:
-    """ES scores of a run (mm, Dice) and the ES/ED area ratio, ours vs the experts'."""
+             pixel_size: float = PIXEL_SIZE_MM, calibrate: bool = False) -> dict:
+    """ES scores of a run (mm, Dice) and the ES/ED area ratio, ours vs the experts'.
+
+    ``calibrate``: first move every tracked contour outward by :func:`ed_calibration`."""
     contours = run_contours(run_dir)
+    if calibrate:
+        shift = -ed_calibration(run_dir, ed_truth, ed_phase)
+        contours = {f: offset_contour(c, shift) for f, c in contours.items()}
     for phase in (es_phase, ed_phase):
         if phase not in contours:
             raise InputError(f"{run_dir}: no tracked contour for phase {phase}")
@@ -218,6 +223,25 @@ def score_es(run_dir: str | Path, es_truth: np.ndarray, ed_truth: np.ndarray, *,
             "ratio_ours": ours, "ratio_experts": experts, "frames": len(contours), "lost": n_lost}
 
 
+def signed_distances(points: np.ndarray, polygon: np.ndarray) -> np.ndarray:
+    """Distance of each point to ``polygon``, negative inside it."""
+    d = distance_to_polygon(points, polygon)
+    return np.where(clf.points_in_polygon(points, polygon), -d, d)
+
+
+def offset_contour(contour: np.ndarray, distance: float) -> np.ndarray:
+    """The contour moved ``distance`` px along its outward normals (negative = inward)."""
+    return contour + distance * _outward_normals(contour)
+
+
+def ed_calibration(run_dir: str | Path, ed_truth: np.ndarray, ed_phase: int = ED_PHASE) -> float:
+    """Expert-convention offset measured on the *start* frame: the median signed distance (px)
+    from the tracked ED contour to the expert ED contour it started from (the tracker sits on
+    the steepest intensity drop, the experts draw about 1-1.5 px further out). Uses only the
+    input contour, never the ES truth."""
+    return float(np.median(signed_distances(run_contours(run_dir)[ed_phase], ed_truth)))
+
+
 def hold_still(ed_truth: np.ndarray, es_truth: np.ndarray, pixel_size: float = PIXEL_SIZE_MM) -> dict:
     """The floor a tracker must beat: the ED contour scored unchanged against ES."""
     m = contour_metrics(ed_truth, es_truth, pixel_size)
@@ -226,16 +250,19 @@ def hold_still(ed_truth: np.ndarray, es_truth: np.ndarray, pixel_size: float = P
 
 # --- template and classifier ------------------------------------------------------------------
 
-def slice_overrides(template_csv: str | Path, contour: np.ndarray) -> list[str]:
-    """``--set`` overrides that start the template from ``contour`` (already in image
-    coordinates, so init stays the identity) with one fiducial at its centroid (the LV centre).
+def slice_overrides(contour_file: str | Path, offset: Sequence[float] = EXPERT_OFFSET) -> list[str]:
+    """``--set`` overrides that start the template from an expert contour file as it is.
 
-    The fiducial also works around pipeline.keep_modes failing on a model without fiducials.
+    The file's points are the reference contour; the init pose is the pure translation
+    ``offset`` (the file-to-image convention, :data:`EXPERT_OFFSET`), so on the first frame the
+    template lies exactly on the expert contour in image coordinates. One fiducial sits at the
+    contour's centroid (the LV centre; it also works around pipeline.keep_modes failing on a
+    model without fiducials).
     """
-    cx, cy = contour.mean(axis=0)
-    return [f"template.contour_file={Path(template_csv).resolve()}",
+    cx, cy = io.read_points_file(contour_file).mean(axis=0)
+    return [f"template.contour_file={Path(contour_file).resolve()}",
             f"fiducials=[[{cx:.3f}, {cy:.3f}]]",
-            "init.x=0", "init.y=0", "init.rotation_deg=0", "init.scale=1"]
+            f"init.x={offset[0]:g}", f"init.y={offset[1]:g}", "init.rotation_deg=0", "init.scale=1"]
 
 
 def train_classifier_on_slices(config, dicom: str | Path, items: Iterable[tuple[int, int, np.ndarray]],

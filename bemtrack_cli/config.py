@@ -92,6 +92,7 @@ class EdgesConfig:
     sigma: float = 1.0
     subpixel: bool = True
     nearest: str = "grid"          # 'grid' (distance-transform labels) | 'kdtree' (exact)
+    corner_clearance: float = 2.0  # px: template points this close to a corner are not fitted
 
 
 @dataclass(frozen=True)
@@ -694,7 +695,7 @@ def _parse_init(root: _Section) -> InitConfig:
 
 
 def _parse_edges(root: _Section) -> EdgesConfig:
-    section = root.sub("edges", ("low", "high", "sigma", "subpixel", "nearest"))
+    section = root.sub("edges", ("low", "high", "sigma", "subpixel", "nearest", "corner_clearance"))
     low = section.number("low", 50.0, check=_at_least(0))
     high = section.number("high", 150.0)
     if isinstance(low, float) and isinstance(high, float) and not high > low:
@@ -706,6 +707,7 @@ def _parse_edges(root: _Section) -> EdgesConfig:
         sigma=section.number("sigma", 1.0, check=_at_least(0)),
         subpixel=section.boolean("subpixel", True),
         nearest=section.choice("nearest", "grid", ("grid", "kdtree")),
+        corner_clearance=section.number("corner_clearance", 2.0, check=_at_least(0)),
     )
 
 

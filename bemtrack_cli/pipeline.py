@@ -122,6 +122,7 @@ def settings_from_config(config: Config, n_template_points: int) -> TrackSetting
     return TrackSettings(
         edge_low=config.edges.low, edge_high=config.edges.high, edge_sigma=config.edges.sigma,
         subpixel=config.edges.subpixel, nearest=config.edges.nearest,
+        corner_clearance=config.edges.corner_clearance,
         measure=ErrorMeasure(config.error.measure, config.error.scale),
         distance=config.error.distance, max_angle_deg=config.error.max_angle_deg,
         method=config.optimizer.method, max_iter=config.optimizer.max_iter, tol=config.optimizer.tol,

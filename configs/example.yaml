@@ -56,6 +56,9 @@ edges:
   # Nearest-edge search: grid (one distance-transform label map per frame, then O(1) lookups;
   # fastest) | kdtree (exact Euclidean nearest edge point). Default grid.
   nearest: grid
+  # Template points closer than this to a contour corner are not fitted, px (>= 0; 0 = fit all):
+  # blur rounds an imaged corner off, and those edge points would bias scale and shape. Default 3.
+  corner_clearance: 2.0
 
 error:
   # Error measure between template points and their nearest edges: lse (least squares) |

@@ -50,7 +50,8 @@ class TemplateProblem:
     def __init__(self, ref_points: np.ndarray, template_map: np.ndarray, mode_energy: np.ndarray,
                  measure: ErrorMeasure, regularization: float = 0.0, distance: str = "line",
                  slide_tolerance: float = 1.0, ref_normals: np.ndarray | None = None,
-                 max_angle_deg: float | None = None, gate_distance: float = 3.0):
+                 max_angle_deg: float | None = None, gate_distance: float = 3.0,
+                 point_weights: np.ndarray | None = None):
         self.ref = np.asarray(ref_points, dtype=np.float64)
         n_points = len(self.ref)
         self.B = np.asarray(template_map, dtype=np.float64).reshape(n_points, 2, -1)
@@ -74,6 +75,8 @@ class TemplateProblem:
         self.gate_sq = float(gate_distance) ** 2
         self.radius = float(np.sqrt(np.mean(np.sum((self.ref - self.ref.mean(0)) ** 2, axis=1))))
         self.n_modes = self.B.shape[2]
+        # per-point weights (e.g. 0 next to corners, where blur rounds the imaged edge off)
+        self.point_weights = np.ones(n_points) if point_weights is None else np.asarray(point_weights, float)
 
     # --- parameter packing ---
     def pack(self, pose: Pose, coeffs: np.ndarray) -> np.ndarray:
@@ -184,7 +187,7 @@ class TemplateProblem:
         return np.stack([along_normal, along_tangent], axis=1)
 
     def _objective(self, sq: np.ndarray, c: np.ndarray) -> float:
-        return float(np.sum(self.measure.rho(sq)) + self.alpha * np.dot(self.energy * c, c))
+        return float(np.dot(self.point_weights, self.measure.rho(sq)) + self.alpha * np.dot(self.energy * c, c))
 
     def cost(self, z: np.ndarray, edges: NearestEdge) -> float:
         _, _, sq = self.residuals(z, edges)
@@ -192,7 +195,7 @@ class TemplateProblem:
 
     def cost_and_gradient(self, z: np.ndarray, edges: NearestEdge):
         r, frame, sq = self.residuals(z, edges)
-        w = self.measure.weight(sq)
+        w = self.measure.weight(sq) * self.point_weights
         Jr = self.residual_jacobian(z, frame)
         grad = 2.0 * np.einsum("mik,mi->k", Jr, r * w[:, None])
         grad[4:] += 2.0 * self.alpha * self.energy * z[4:]
@@ -249,7 +252,7 @@ def _lm_stage(problem, edges, z, n_active, budget, tol, stats, max_retries: int 
     for _ in range(budget):
         stats["iterations"] += 1
         r, frame, sq = problem.residuals(z, edges)
-        w = problem.measure.weight(sq)
+        w = problem.measure.weight(sq) * problem.point_weights
         J = problem.residual_jacobian(z, frame, n_active).reshape(-1, n_active)
         Jw = J * np.repeat(w, 2)[:, None]
         H = Jw.T @ J + np.diag(alpha_diag)

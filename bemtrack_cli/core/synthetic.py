@@ -57,8 +57,10 @@ SEQUENCE_FRAMES = 8
 TRAINING_FRAMES = 4
 OCCLUDED_FRACTION_RANGE = (0.32, 0.38)  # slides within the required 30–40 %
 MAX_ROTATION_DEG, MAX_SHIFT_PX, MAX_SCALE_CHANGE = 4.0, 15.0, 0.02
-TOUCHING_GREY_RANGE = (120.0, 160.0)  # clutter next to or under the body: its outline stays 60 | bright
+TOUCHING_GREY_RANGE = (95.0, 120.0)  # clutter next to or under the body: its outline stays 60 | bright
 DARK_GREY_RANGE = (10.0, 30.0)  # dark clutter, only away from the body
+N_FIBRES = 80
+FIBRE_OFFSET = (-6.0, 14.0)
 
 
 # --------------------------------------------------------------------------------------- bodies
@@ -425,6 +427,15 @@ def _clutter(rng: np.random.Generator, contour_xy: np.ndarray, shape: tuple[int,
         p, q, out = chord(run, rng.uniform(80.0, 160.0))
         o0, o1 = rng.uniform(4.0, 8.0, 2)
         items.append(_Clutter("parallel_wire", _bar(p + o0 * out, q + o1 * out, rng.uniform(1.5, 3.0)),
+                              touching_grey(), still, False))
+
+    for _ in range(N_FIBRES):  # short fibres (debris) lying around the boundary, some under it
+        index = int(rng.integers(n))
+        tangent = np.array([-normals[index, 1], normals[index, 0]])
+        center = contour_xy[index] + rng.uniform(*FIBRE_OFFSET) * normals[index] + rng.uniform(-5, 5) * tangent
+        angle = rng.uniform(0.0, np.pi)
+        half = 0.5 * rng.uniform(8.0, 35.0) * np.array([np.cos(angle), np.sin(angle)])
+        items.append(_Clutter("fibre", _bar(center - half, center + half, rng.uniform(2.0, 3.0)),
                               touching_grey(), still, False))
 
     interior = np.concatenate([r[15:-15] for r in runs if len(r) > 40])

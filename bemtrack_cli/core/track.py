@@ -37,6 +37,7 @@ class TrackSettings:
     finite_difference: bool = False
     anneal: int = 1              # Cauchy scale stages (2^(k−1)·σ … σ); 1 = the paper's fixed scale
     max_angle_deg: float | None = None  # orientation gate between template and edge normals
+    corner_clearance: float = 0.0  # px: template points this close to a corner are not fitted
     quality_radius: float = 2.0
     min_quality: float = 0.5
     roi_margin: float = 60.0     # px around the previous template where edges are used
@@ -76,10 +77,24 @@ def template_normals(model: Model) -> np.ndarray:
     return normals
 
 
+def corner_weights(model: Model, clearance: float) -> np.ndarray:
+    """0 for template points within ``clearance`` px of a corner node, 1 elsewhere.
+
+    Blur rounds an imaged corner off by about its width, so edge points there sit inside the true
+    corner; left in, they bias the fitted scale by a few hundredths of a pixel.
+    """
+    corners = model.mesh.nodes[model.mesh.corner]
+    if clearance <= 0 or not len(corners):
+        return np.ones(len(model.template_points))
+    dist = np.min(np.linalg.norm(model.template_points[:, None] - corners[None], axis=2), axis=1)
+    return (dist > clearance).astype(float)
+
+
 def make_problem(model: Model, settings: TrackSettings) -> TemplateProblem:
     return TemplateProblem(model.template_points, model.template_map, model.mode_energy,
                            settings.measure, settings.regularization, settings.distance,
-                           ref_normals=template_normals(model), max_angle_deg=settings.max_angle_deg)
+                           ref_normals=template_normals(model), max_angle_deg=settings.max_angle_deg,
+                           point_weights=corner_weights(model, settings.corner_clearance))
 
 
 def _image_points(pose: Pose, ref_points: np.ndarray) -> np.ndarray:

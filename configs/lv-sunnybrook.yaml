@@ -1,0 +1,75 @@
+# Left-ventricle endocardium in short-axis cine MRI (Sunnybrook SC-HF-I-1), see docs/cardiac.md.
+#
+# As written this tracks slice 5 (images 101-120) from the expert ED endocardial contour on
+# image 119 (phase 18):
+#   bemtrack track ../shared/data/sunnybrook/SC-HF-I-1/dicom --config configs/lv-sunnybrook.yaml \
+#       --slice 5 --frames 18,19,0-7 -o runs/lv-s5
+# For another slice K, point template.contour_file at image 20*K+19 and move the fiducial to
+# that contour's centroid (scripts/sunnybrook_eval.py does this with --set).
+# Every value below was measured on slices 3-7 (ES mean contour distance); see docs/cardiac.md.
+
+template:
+  # The expert ED contour, as drawn (x = column, y = row, origin at the CORNER of pixel (0,0)).
+  contour_file: ../../shared/data/sunnybrook/SC-HF-I-1/contours/IM-0001-0119-icontour-manual.txt
+  # Expert contours are pixel staircases (45/90 degree turns every half pixel): no corners.
+  corner_angle_deg: 179
+  spacing: 1.0
+
+mesh:
+  nodes: 40              # 20 quadratic elements; 20 and 80 measured within 0.05 mm of this
+
+material:
+  E: 1.0e4               # does not change the fitted shape (only the reported tractions)
+  nu: 0.45               # nu 0.49 + plane strain measured the same (+0.03 mm)
+  plane: stress
+  pixel_size: 1.367188   # mm/px (DICOM PixelSpacing): evaluate reports mm
+
+init:
+  # The expert file's coordinates are image coordinates + 0.5 px (measured: the intensity edge
+  # is displaced by (-0.53, -0.37) px from the contour, median over the 18 expert contours),
+  # so the first-frame pose is the pure translation (-0.5, -0.5): the template starts exactly
+  # on the expert ED contour in image (pixel-centre) coordinates.
+  x: -0.5
+  y: -0.5
+  rotation_deg: 0.0
+  scale: 1.0
+
+edges:
+  # int16 images, blood pool ~250-340, myocardium ~90-140: Sobel magnitudes at the expert
+  # contour are ~30-400 (median ~130-250, sigma 1). Thresholds of 8-bit habits (100/300 and
+  # even the 50/150 default) drop the weak trabeculated edges.
+  low: 30
+  high: 100
+  sigma: 0.7
+  subpixel: true
+  nearest: grid
+
+error:
+  measure: cauchy
+  scale: 1.0             # 0.5 and 2 measured worse
+  distance: line         # point measured worse (+0.3 mm)
+  gate: 3.0              # NOTE: not wired into the tracker yet (see docs/cardiac.md); no effect
+  max_angle_deg: 45      # 30 and 60 worse, off much worse
+
+classifier:
+  kind: none             # the leave-one-out NN classifier measured mixed (see docs/cardiac.md)
+  samples: 10
+  hidden: 20
+
+optimizer:
+  method: gn
+  max_iter: 50
+  tol: 1.0e-3
+  regularization: 0.5    # 0.1-10 all within 0.05 mm
+  modes: 40
+
+track:
+  quality_radius: 2.0
+  min_quality: 0.5
+  on_bad_frame: error
+
+overlay:
+  show_edges: true
+
+# The LV centre (centroid of the ED contour of slice 5), in the file's coordinates.
+fiducials: [[127.424, 135.269]]
