@@ -57,7 +57,7 @@ edges:
   # fastest) | kdtree (exact Euclidean nearest edge point). Default grid.
   nearest: grid
   # Template points closer than this to a contour corner are not fitted, px (>= 0; 0 = fit all):
-  # blur rounds an imaged corner off, and those edge points would bias scale and shape. Default 3.
+  # blur rounds an imaged corner off, and those edge points would bias scale and shape. Default 2.
   corner_clearance: 2.0
 
 error:
