@@ -92,7 +92,7 @@ class EdgesConfig:
     sigma: float = 1.0
     subpixel: bool = True
     nearest: str = "grid"          # 'grid' (distance-transform labels) | 'kdtree' (exact)
-    corner_clearance: float = 2.0  # px: template points this close to a corner are not fitted
+    corner_clearance: float = 1.0  # px: template points this close to a corner are not fitted
 
 
 @dataclass(frozen=True)
@@ -707,7 +707,7 @@ def _parse_edges(root: _Section) -> EdgesConfig:
         sigma=section.number("sigma", 1.0, check=_at_least(0)),
         subpixel=section.boolean("subpixel", True),
         nearest=section.choice("nearest", "grid", ("grid", "kdtree")),
-        corner_clearance=section.number("corner_clearance", 2.0, check=_at_least(0)),
+        corner_clearance=section.number("corner_clearance", 1.0, check=_at_least(0)),
     )
 
 

@@ -57,8 +57,8 @@ edges:
   # fastest) | kdtree (exact Euclidean nearest edge point). Default grid.
   nearest: grid
   # Template points closer than this to a contour corner are not fitted, px (>= 0; 0 = fit all):
-  # blur rounds an imaged corner off, and those edge points would bias scale and shape. Default 2.
-  corner_clearance: 2.0
+  # blur rounds an imaged corner off, and those edge points would bias scale and shape. Default 1.
+  corner_clearance: 1.0
 
 error:
   # Error measure between template points and their nearest edges: lse (least squares) |

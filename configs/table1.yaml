@@ -15,11 +15,18 @@ training:                           # for the nn classifier (CE-C+NNC)
   frames: null                              # all frames
 
 variants:                           # rows, in order; `set` holds config overrides (dotted keys)
-  - {name: LSE-C,     label: LSE-C,     set: {error.measure: lse,    classifier.kind: none}}
+  # The paper's least squares: Eq. 2 point distances, no gates.
+  - {name: LSE-C,     label: LSE-C,     set: {error.measure: lse, error.distance: point,
+                                              error.max_angle_deg: null, classifier.kind: none}}
+  # bemtrack's Cauchy rows use its default distance model (edge tangent line, tangential and
+  # orientation gates); the last row is the paper's Cauchy measure on Eq. 2 distances.
   - {name: CE-C,      label: CE-C,      set: {error.measure: cauchy, classifier.kind: none}}
   - {name: CE-C+IntC, label: CE-C+IntC, set: {error.measure: cauchy, classifier.kind: intensity}}
   - {name: CE-C+NNC,  label: CE-C+NNC,  set: {error.measure: cauchy, classifier.kind: nn},
      needs_classifier: true}
+  - {name: CE-C-Eq2,  label: "CE-C, Eq. 2 distances (paper)",
+     set: {error.measure: cauchy, error.distance: point, error.max_angle_deg: null,
+           classifier.kind: none}}
 
 paper:                              # the paper's Table 1, px, one value per set in set order
   LSE-C:     [1.011, 164.690, 32.965]

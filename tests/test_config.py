@@ -63,7 +63,7 @@ def test_minimal_config_fills_in_every_default():
     assert (config.init.x, config.init.y, config.init.rotation_deg, config.init.scale) == (
         0.0, 0.0, 0.0, 1.0)
     assert (config.edges.low, config.edges.high, config.edges.sigma, config.edges.subpixel,
-            config.edges.nearest, config.edges.corner_clearance) == (50.0, 150.0, 1.0, True, "grid", 2.0)
+            config.edges.nearest, config.edges.corner_clearance) == (50.0, 150.0, 1.0, True, "grid", 1.0)
     assert (config.error.measure, config.error.scale, config.error.distance, config.error.gate,
             config.error.max_angle_deg) == ("cauchy", 1.0, "line", 3.0, 45.0)
     assert config.classifier.kind == "none" and config.classifier.samples == 5

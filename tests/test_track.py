@@ -25,7 +25,7 @@ def model():
 
 def _settings(**changes):
     base = dict(edge_low=40, edge_high=120, regularization=0.5 * 799, max_angle_deg=45.0,
-                corner_clearance=2.0)
+                corner_clearance=1.0)
     base.update(changes)
     return TrackSettings(**base)
 
