@@ -171,13 +171,17 @@ def track(seq, config_path, overrides, run_dir, model_path, classifier_path, fra
 @click.option("-o", "--output", default="clf.npz", show_default=True, type=click.Path(dir_okay=False))
 @click.option("--frames", metavar="SPEC", help="Training frames (default: all with a solution).")
 @click.option("--seed", default=0, show_default=True, type=int, help="Seed of the training split and weights.")
+@click.option("--slice", "slice_index", type=int, help="DICOM: slice index of --images.")
+@click.option("--slice-location", type=float, metavar="MM", help="DICOM: nearest slice location.")
 @user_errors
-def train_classifier(config_path, overrides, images, solutions, output, frames, seed):
+def train_classifier(config_path, overrides, images, solutions, output, frames, seed, slice_index,
+                     slice_location):
     """Train the neural-network edge classifier (paper Eq. 38) from tracked solutions: edge samples
     pointing into the object are positives, all others negatives."""
     config = _config(config_path, overrides)
     report = pipeline.run_train_classifier(config, Path(images), Path(solutions), Path(output),
-                                           frames=frames, seed=seed)
+                                           frames=frames, seed=seed, slice_index=slice_index,
+                                           slice_location=slice_location)
     click.echo(f"{report['frames']} frames: {report['positives']} positive and {report['negatives']} "
                f"negative samples; held-out accuracy {report['accuracy']:.3f}, precision "
                f"{report['precision']:.3f}, recall {report['recall']:.3f} -> {output}")

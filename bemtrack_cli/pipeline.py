@@ -90,7 +90,8 @@ def keep_modes(model: Model, n_modes: int | None) -> Model:
         model, modes=model.modes[:, :n_modes], mode_tractions=model.mode_tractions[:, :n_modes],
         mode_energy=model.mode_energy[:n_modes],
         template_map=model.template_map.reshape(2 * n_points, -1)[:, :n_modes],
-        fiducial_map=model.fiducial_map.reshape(2 * n_fid, -1)[:, :n_modes])
+        fiducial_map=model.fiducial_map.reshape(2 * n_fid, -1)[:, :n_modes] if n_fid
+        else np.zeros((0, n_modes)))
 
 
 def model_for_tracking(config: Config, model_path: Path | None) -> Model:
@@ -125,6 +126,7 @@ def settings_from_config(config: Config, n_template_points: int) -> TrackSetting
         corner_clearance=config.edges.corner_clearance,
         measure=ErrorMeasure(config.error.measure, config.error.scale),
         distance=config.error.distance, max_angle_deg=config.error.max_angle_deg,
+        gate=config.error.gate,
         method=config.optimizer.method, max_iter=config.optimizer.max_iter, tol=config.optimizer.tol,
         # per template point in the config, so the weight does not depend on the point density
         regularization=config.optimizer.regularization * n_template_points,
@@ -401,9 +403,10 @@ def _polygons_from_nodes(path: Path) -> dict[int, np.ndarray]:
 
 
 def run_train_classifier(config: Config, images: Path, solutions: Path, out_path: Path, *,
-                         frames: str | None = None, seed: int = 0) -> dict:
+                         frames: str | None = None, seed: int = 0, slice_index: int | None = None,
+                         slice_location: float | None = None) -> dict:
     """`bemtrack train-classifier`: training pairs from tracked solutions, an MLP, clf.npz."""
-    source = io.open_sequence(images)
+    source = io.open_sequence(images, slice_index=slice_index, slice_location=slice_location)
     positions = io.parse_frame_spec(frames, source.labels)
     polygons = boundary_polygons(solutions)
     missing = [source.labels[p] for p in positions if source.labels[p] not in polygons]

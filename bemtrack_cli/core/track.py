@@ -37,6 +37,7 @@ class TrackSettings:
     finite_difference: bool = False
     anneal: int = 1              # Cauchy scale stages (2^(k−1)·σ … σ); 1 = the paper's fixed scale
     max_angle_deg: float | None = None  # orientation gate between template and edge normals
+    gate: float = 3.0            # px along the edge beyond which a point is unmatched
     corner_clearance: float = 0.0  # px: template points this close to a corner are not fitted
     quality_radius: float = 2.0
     min_quality: float = 0.5
@@ -94,6 +95,7 @@ def make_problem(model: Model, settings: TrackSettings) -> TemplateProblem:
     return TemplateProblem(model.template_points, model.template_map, model.mode_energy,
                            settings.measure, settings.regularization, settings.distance,
                            ref_normals=template_normals(model), max_angle_deg=settings.max_angle_deg,
+                           gate_distance=settings.gate,
                            point_weights=corner_weights(model, settings.corner_clearance))
 
 
