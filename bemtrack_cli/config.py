@@ -93,6 +93,7 @@ class EdgesConfig:
     subpixel: bool = True
     nearest: str = "grid"          # 'grid' (distance-transform labels) | 'kdtree' (exact)
     corner_clearance: float = 1.0  # px: template points this close to a corner are not fitted
+    offset: float | str = 0.0      # px the boundary lies outside the detected edge, or 'auto'
 
 
 @dataclass(frozen=True)
@@ -695,7 +696,8 @@ def _parse_init(root: _Section) -> InitConfig:
 
 
 def _parse_edges(root: _Section) -> EdgesConfig:
-    section = root.sub("edges", ("low", "high", "sigma", "subpixel", "nearest", "corner_clearance"))
+    section = root.sub("edges", ("low", "high", "sigma", "subpixel", "nearest", "corner_clearance",
+                                 "offset"))
     low = section.number("low", 50.0, check=_at_least(0))
     high = section.number("high", 150.0)
     if isinstance(low, float) and isinstance(high, float) and not high > low:
@@ -708,7 +710,19 @@ def _parse_edges(root: _Section) -> EdgesConfig:
         subpixel=section.boolean("subpixel", True),
         nearest=section.choice("nearest", "grid", ("grid", "kdtree")),
         corner_clearance=section.number("corner_clearance", 1.0, check=_at_least(0)),
+        offset=_parse_offset(section),
     )
+
+
+def _parse_offset(section: _Section) -> Any:
+    raw = section.raw.get("offset", 0.0)
+    if raw == "auto":
+        return "auto"
+    if isinstance(raw, str):
+        section.problem("offset", f"must be a number of px or 'auto', got {_show(raw)}"
+                        + _did_you_mean(raw, ("auto",)))
+        return _INVALID
+    return section.number("offset", 0.0)
 
 
 def _parse_error(root: _Section) -> ErrorConfig:

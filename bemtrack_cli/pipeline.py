@@ -29,7 +29,7 @@ from .core.mesh import Mesh, boundary_from_nodes, build_mesh, node_normals
 from .core.model import (MODEL_FORMAT_VERSION, Model, build_model, model_from_arrays,
                          model_to_arrays)
 from .core.optimize import Pose
-from .core.track import FrameResult, TrackSettings, track_one, make_problem
+from .core.track import FrameResult, TrackSettings, calibrate_edge_offset, make_problem, track_one
 from .errors import ArtifactError, BemtrackError, InputError
 
 log = logging.getLogger(__name__)
@@ -124,6 +124,7 @@ def settings_from_config(config: Config, n_template_points: int) -> TrackSetting
         edge_low=config.edges.low, edge_high=config.edges.high, edge_sigma=config.edges.sigma,
         subpixel=config.edges.subpixel, nearest=config.edges.nearest,
         corner_clearance=config.edges.corner_clearance,
+        edge_offset=0.0 if config.edges.offset == "auto" else config.edges.offset,
         measure=ErrorMeasure(config.error.measure, config.error.scale),
         distance=config.error.distance, max_angle_deg=config.error.max_angle_deg,
         gate=config.error.gate,
@@ -324,6 +325,9 @@ def run_track(seq: Path, config: Config, run_dir: Path, *, model_path: Path | No
         run_info["frames"] = previous.get("frames", [])
     io.write_json(run_dir / "run.json", run_info)
 
+    if config.edges.offset == "auto":
+        settings = _calibrated(settings, source, positions, model, edge_filter, run_info, state)
+        io.write_json(run_dir / "run.json", run_info)
     problem = make_problem(model, settings)
     writer = RunWriter(run_dir, model, config, append=append)
     summary = RunSummary(run_dir)
@@ -354,7 +358,8 @@ def run_track(seq: Path, config: Config, run_dir: Path, *, model_path: Path | No
             done.add(label)
             run_info["frames"].append(_frame_record(result, name))
             io.write_json(run_dir / "state.json", {"done": sorted(done), "pose": list(dataclasses.astuple(pose)),
-                                                    "coeffs": coeffs.tolist()})
+                                                    "coeffs": coeffs.tolist(),
+                                                    "edge_offset": settings.edge_offset})
             if progress:
                 progress(count, len(todo), result)
     finally:
@@ -369,6 +374,23 @@ def run_track(seq: Path, config: Config, run_dir: Path, *, model_path: Path | No
         frames_png = sorted((run_dir / "overlays").glob("*.png"))
         io.write_video(video, (cv2.imread(str(p)) for p in frames_png))
     return summary
+
+
+def _calibrated(settings, source, positions, model, edge_filter, run_info, state):
+    """edges.offset: auto — measure the offset on the first frame against the init template."""
+    if state is not None and "edge_offset" in state:
+        offset = float(state["edge_offset"])
+    else:
+        first = source.read(positions[0])
+        offset = calibrate_edge_offset(first, model, settings, _pose_from_info(run_info), edge_filter)
+    log.info("edge offset calibrated on frame %s: %.3f px", source.labels[positions[0]], offset)
+    run_info["edge_offset_px"] = offset
+    return dataclasses.replace(settings, edge_offset=offset)
+
+
+def _pose_from_info(run_info) -> Pose:
+    init = run_info["config"]["init"]
+    return Pose(init["x"], init["y"], np.radians(init["rotation_deg"]), init["scale"])
 
 
 def _frame_record(result: FrameResult, name: str) -> dict:

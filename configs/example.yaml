@@ -59,6 +59,10 @@ edges:
   # Template points closer than this to a contour corner are not fitted, px (>= 0; 0 = fit all):
   # blur rounds an imaged corner off, and those edge points would bias scale and shape. Default 1.
   corner_clearance: 1.0
+  # Where the tracked boundary lies relative to the detected edge, px outward (a number), or auto:
+  # measured on the first frame as the offset between the fitted edge and the init template (for
+  # a template drawn on that frame, e.g. expert contours drawn outside the bright edge). Default 0.
+  offset: 0
 
 error:
   # Error measure between template points and their nearest edges: lse (least squares) |

@@ -8,6 +8,7 @@ reported as lost (a result, not an exception).
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 from typing import Callable, Iterable, Iterator
@@ -38,6 +39,7 @@ class TrackSettings:
     anneal: int = 1              # Cauchy scale stages (2^(k−1)·σ … σ); 1 = the paper's fixed scale
     max_angle_deg: float | None = None  # orientation gate between template and edge normals
     gate: float = 3.0            # px along the edge beyond which a point is unmatched
+    edge_offset: float = 0.0     # px the tracked boundary lies outside the detected edge
     corner_clearance: float = 0.0  # px: template points this close to a corner are not fitted
     quality_radius: float = 2.0
     min_quality: float = 0.5
@@ -92,9 +94,13 @@ def corner_weights(model: Model, clearance: float) -> np.ndarray:
 
 
 def make_problem(model: Model, settings: TrackSettings) -> TemplateProblem:
-    return TemplateProblem(model.template_points, model.template_map, model.mode_energy,
+    normals = template_normals(model)
+    # With an edge offset d the points matched to edges are the template moved d px inwards; the
+    # reported contour stays the template itself (e.g. experts' endocardium outside the bright edge).
+    matched_points = model.template_points - settings.edge_offset * normals
+    return TemplateProblem(matched_points, model.template_map, model.mode_energy,
                            settings.measure, settings.regularization, settings.distance,
-                           ref_normals=template_normals(model), max_angle_deg=settings.max_angle_deg,
+                           ref_normals=normals, max_angle_deg=settings.max_angle_deg,
                            gate_distance=settings.gate,
                            point_weights=corner_weights(model, settings.corner_clearance))
 
@@ -121,6 +127,23 @@ def _edge_field(edges: EdgeMap, usable: np.ndarray, template: np.ndarray, settin
     lo = np.minimum(template.min(axis=0), edges.points[usable].min(axis=0)) - settings.roi_margin
     hi = np.maximum(template.max(axis=0), edges.points[usable].max(axis=0)) + settings.roi_margin
     return NearestEdgeGrid(edges.points[usable], edges.normals[usable], lo, hi)
+
+
+def calibrate_edge_offset(image: np.ndarray, model: Model, settings: TrackSettings, init: Pose,
+                          edge_filter: EdgeFilter | None = None) -> float:
+    """Signed normal distance (px, outward positive) from the fitted edges to the init template.
+
+    For a template drawn on the first frame (e.g. an expert contour) this is how far outside the
+    image edge the drawn boundary lies; tracking with that offset keeps the drawing convention.
+    """
+    zero = dataclasses.replace(settings, edge_offset=0.0)
+    result = track_one(image, 0, model, make_problem(model, zero), zero, init,
+                       np.zeros(model.n_modes), edge_filter)
+    if result.lost:
+        return 0.0
+    drawn = _image_points(init, model.template_points)
+    normals = template_normals(model) @ rotation(init.theta).T
+    return float(np.median(np.einsum("ij,ij->i", drawn - result.template_xy, normals)) / init.scale)
 
 
 def _roi_edges(edges: EdgeMap, around: np.ndarray, margin: float) -> np.ndarray:
