@@ -216,3 +216,16 @@ def test_nn_without_classifier_is_a_clear_error(tmp_path):
     result = run("track", CONTROL, "--config", GRIPPER_CFG, "--set", "classifier.kind=nn",
                  "-o", tmp_path / "r", expect=1)
     assert "--classifier" in result.output and "train-classifier" in result.output
+
+
+def test_track_without_fiducials(tmp_path):
+    run("track", CONTROL, "--config", GRIPPER_CFG, "--set", "fiducials=[]", "-o", tmp_path / "r",
+        "--frames", "0-1", "-q")
+    assert rows(tmp_path / "r" / "fiducials.csv") == []
+    assert len(rows(tmp_path / "r" / "poses.csv")) == 2
+
+
+def test_bad_offset_value_is_a_config_error(tmp_path):
+    result = run("track", CONTROL, "--config", GRIPPER_CFG, "--set", "edges.offset=autto",
+                 "-o", tmp_path / "r", expect=1)
+    assert "edges.offset: must be a number of px or 'auto', got 'autto' (did you mean 'auto'?)" in result.output

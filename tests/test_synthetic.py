@@ -236,13 +236,28 @@ def test_occluder_covers_30_to_40_percent_of_the_boundary():
         assert abs(np.median(frame.image[tube_mask]) - synthetic.OCCLUDER_GREY) < GREY_TOL
 
 
-def test_spurious_set_has_clutter_touching_and_crossing_the_body():
+def test_spurious_clutter_lies_behind_the_body_next_to_its_boundary():
     parameters = synthetic.sequence_parameters("gripper", "spurious", seed=0, mesh_size=COARSE_H)
-    kinds = [item["kind"] for item in parameters["clutter"]]
-    assert kinds.count("crossing_line") >= 2 and kinds.count("touching_blob") >= 2
-    assert "object_grey_blob_on_patch" in kinds
-    greys = [item["grey"] for item in parameters["clutter"]]
-    assert min(greys) < 80 and max(greys) > 140
+    clutter = parameters["clutter"]
+    kinds = [item["kind"] for item in clutter]
+    assert kinds.count("fibre") >= 40 and kinds.count("touching_bar") >= 2 and kinds.count("touching_blob") >= 2
+    assert {"under_wire", "parallel_wire", "shade_patch", "object_grey_blob_on_patch"} <= set(kinds)
+    assert not any(item["in_front"] for item in clutter)  # the outline stays visible
+    frames = synthetic.make_sequence("gripper", "spurious", seed=0, mesh_size=COARSE_H)
+    contour = frames[0].contour_xy
+    near = []
+    for item in clutter:
+        polygon = np.asarray(item["polygon_frame0"])
+        distance = distance_to_polygon(polygon, contour).min()
+        if distance < 15.0:  # next to or under the jaw: darker than the background, brighter than the jaw
+            near.append(item)
+            assert synthetic.OBJECT_GREY + 30 <= item["grey"] < synthetic.BACKGROUND_GREY - 60
+    assert len(near) >= 50
+    # the jaw's outline keeps its contrast: just inside it reads the jaw's grey in every frame
+    kernel = np.ones((2 * MARGIN_PX + 1, 2 * MARGIN_PX + 1), np.uint8)
+    for frame in frames:
+        inside = cv2.erode(polygon_mask(frame.contour_xy, frame.image.shape), kernel).astype(bool)
+        assert abs(frame.image[inside].mean() - synthetic.OBJECT_GREY) < GREY_TOL
 
 
 def test_training_set_has_four_frames_with_truth():

@@ -1,5 +1,7 @@
 """The tracking engine: gradients, pose and deformation recovery, robustness (paper Sect. 2, 4, 6.1)."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -161,3 +163,35 @@ def test_tracker_that_loses_the_object_says_so(model):
     result = track_one(image, 0, model, make_problem(model, settings), settings,
                        Pose(320.0, 240.0, 0.0, 1.0), np.zeros(model.n_modes))
     assert result.lost and "lost" in result.message, (result.quality, result.message)
+
+
+def test_tangential_gate_is_what_keeps_occluded_points_from_dragging(model):
+    poses, frames = _occluded_sequence()
+    errors = {}
+    for gate in (3.0, 1e6):
+        settings = _settings(gate=gate)
+        results = list(track_frames(frames, model, settings, Pose(320.0, 240.0, 0.0, 1.0)))
+        errors[gate] = np.mean([_fiducial_error(r, p).mean() for r, p in zip(results, poses)])
+    assert errors[3.0] < 0.7 * errors[1e6], errors
+
+
+def test_edge_offset_tracks_a_boundary_drawn_outside_the_edge():
+    """A template drawn 1.5 px outside the imaged edge (like expert endocardial contours): with
+    edges.offset the fit keeps the drawing; 'auto' measures the offset on the first frame."""
+    from bemtrack_cli.core.track import calibrate_edge_offset
+    box = np.array([[-100.0, -30.0], [100.0, -30.0], [100.0, 30.0], [-100.0, 30.0]])
+    drawn = box * np.array([101.5 / 100.0, 31.5 / 30.0])        # every side 1.5 px further out
+    image = render_scene([(box + [320.0, 240.0], 60.0)], noise=2.0)
+    box_model = keep_modes(build_model(build_mesh(drawn, 40), bem.Material(1e4, 0.3)), 20)
+    start = Pose(320.0, 240.0, 0.0, 1.0)
+    settings = _settings(regularization=0.5 * len(box_model.template_points))
+    offset = calibrate_edge_offset(image, box_model, settings, start)
+    assert offset == pytest.approx(1.5, abs=0.1)
+    half_width = {}
+    for used in (0.0, offset):
+        tuned = dataclasses.replace(settings, edge_offset=used)
+        result = track_one(image, 0, box_model, make_problem(box_model, tuned), tuned, start,
+                           np.zeros(box_model.n_modes))
+        half_width[used] = 0.5 * np.ptp(result.template_xy[:, 1])
+    assert half_width[offset] == pytest.approx(31.5, abs=0.15)     # the drawing is kept
+    assert half_width[0.0] < 31.0                                   # without: pulled onto the edge

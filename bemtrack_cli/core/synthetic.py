@@ -5,9 +5,10 @@ load with ``core.fem`` (P2 triangles); frame k then shows the body deformed by `
 field and moved by a similarity pose ``r′ = X + S·R(θ)·(r + u)``, rendered anti-aliased (polygons
 filled at 4× supersampling, area-downsampled), blurred and noised. The sets follow Table 1 of
 Greminger & Nelson (2008): ``control``, ``occlusion`` (a tube of another grey sliding over the base,
-covering 30–40 % of the boundary), ``spurious`` (background objects and lines, some with the
-object's grey on differently lit patches, some touching or crossing the body) and ``training``
-(4 frames with other poses, loads and clutter, for the edge classifier).
+covering 30–40 % of the boundary), ``spurious`` (background clutter behind the body whose edges lie
+next to its boundary: fibres, wires, touching bars and blobs, a shade patch; plus object-grey blobs
+on differently lit patches away from it) and ``training`` (4 frames with other poses, loads and
+clutter, for the edge classifier).
 
 Everything is deterministic for a seed: the scene plan and the pixel noise draw from two streams
 spawned from ``SeedSequence([seed, body, set])``. Coordinates: (x, y) = (col, row).
@@ -62,9 +63,6 @@ DARK_GREY_RANGE = (10.0, 30.0)  # dark clutter, only away from the body
 N_FIBRES = 80
 FIBRE_OFFSET = (-6.0, 14.0)
 FIBRE_SPREAD_DEG = 30.0
-N_UNDER_BARS = 8
-UNDER_BAR_RIM = (-1.5, 0.0)  # px, outer side of an under-bar vs the boundary on the first frame
-UNDER_BAR_RIM_TRAINING = (-1.5, 8.0)  # training frames show them partly or wholly uncovered
 
 
 # --------------------------------------------------------------------------------------- bodies
@@ -375,8 +373,7 @@ def _slow_velocity(rng: np.random.Generator) -> np.ndarray:
 
 
 def _clutter(rng: np.random.Generator, contour_xy: np.ndarray, shape: tuple[int, int],
-             corners: Sequence[int], focus: int, later: Sequence[np.ndarray] | None = None
-             ) -> list[_Clutter]:
+             corners: Sequence[int], focus: int) -> list[_Clutter]:
     """Background clutter whose edges sit next to the body's boundary (cf. Fig. 18 of the paper).
 
     Everything is drawn behind the body, so its outline stays visible (object grey 60 against the
@@ -427,31 +424,6 @@ def _clutter(rng: np.random.Generator, contour_xy: np.ndarray, shape: tuple[int,
         o0, o1 = (under, beyond) if k % 2 == 0 else (beyond, under)
         items.append(_Clutter("under_wire", _bar(p + o0 * out, q + o1 * out, rng.uniform(1.5, 3.0)),
                               touching_grey(), still, False))
-    # Bars lying along a long edge just under it. In a sequence they go where the body later
-    # retreats (so its motion uncovers them); on training frames they are partly or wholly uncovered.
-    candidates = []
-    for _ in range(N_UNDER_BARS * (1 if later is None else 6)):
-        run = long_runs[rng.choice(len(long_runs), p=run_weights)]
-        length = min(rng.uniform(80.0, 200.0), len(run) - 20)
-        first = int(rng.integers(10, len(run) - 10 - int(length) + 1))
-        span = run[first:first + int(length) + 1]
-        retreat = 0.0 if later is None else float(np.max(
-            [-np.mean(np.einsum("ij,ij->i", c[span] - contour_xy[span], normals[span])) for c in later]))
-        candidates.append((retreat, span))
-    chosen: list[np.ndarray] = []
-    for retreat, span in sorted(candidates, key=lambda c: -c[0]):
-        if len(chosen) == N_UNDER_BARS:
-            break
-        if any(np.intersect1d(span, other).size for other in chosen):
-            continue
-        chosen.append(span)
-        p, q = contour_xy[span[0]], contour_xy[span[-1]]
-        along = (q - p) / np.linalg.norm(q - p)
-        out = np.array([along[1], -along[0]])
-        width = rng.uniform(4.0, 10.0)
-        rim = rng.uniform(*(UNDER_BAR_RIM if later is not None else UNDER_BAR_RIM_TRAINING))
-        o0, o1 = rim - 0.5 * width + rng.uniform(-0.5, 0.5, 2)
-        items.append(_Clutter("under_bar", _bar(p + o0 * out, q + o1 * out, width), touching_grey(), still, False))
     for _ in range(2):  # wires parallel to a long edge, a few px outside
         run = long_runs[rng.choice(len(long_runs), p=run_weights)]
         p, q, out = chord(run, rng.uniform(80.0, 160.0))
@@ -613,9 +585,7 @@ def _plan_sequence(body_name: str, set_name: str, seed: int, mesh_size: float | 
         contour = apply_pose(model.reference_contour + model.displacement(model.reference_contour, load), pose)
         fiducials = apply_pose(body.fiducials + model.displacement(body.fiducials, load), pose)
         if set_name == "spurious" and k == 0:
-            later = [apply_pose(model.reference_contour + model.displacement(model.reference_contour, q), p)
-                     for p, q in zip(poses, loads)]
-            clutter = _clutter(plan_rng, contour, IMAGE_SHAPE, corners, focus, later)
+            clutter = _clutter(plan_rng, contour, IMAGE_SHAPE, corners, focus)
             clutter_log.append([c.describe() for c in clutter])
         elif set_name == "training":
             clutter = _clutter(plan_rng, contour, IMAGE_SHAPE, corners, focus)  # new clutter every frame

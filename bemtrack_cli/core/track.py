@@ -136,7 +136,9 @@ def calibrate_edge_offset(image: np.ndarray, model: Model, settings: TrackSettin
     For a template drawn on the first frame (e.g. an expert contour) this is how far outside the
     image edge the drawn boundary lies; tracking with that offset keeps the drawing convention.
     """
-    zero = dataclasses.replace(settings, edge_offset=0.0)
+    # A nearly free fit, so that the template reaches the edges wherever they are; the strain-energy
+    # penalty would otherwise hold it part of the way and understate the offset.
+    zero = dataclasses.replace(settings, edge_offset=0.0, regularization=1e-3 * settings.regularization)
     result = track_one(image, 0, model, make_problem(model, zero), zero, init,
                        np.zeros(model.n_modes), edge_filter)
     if result.lost:
