@@ -306,6 +306,9 @@ def run_track(seq: Path, config: Config, run_dir: Path, *, model_path: Path | No
     pose, coeffs = init_pose(config), np.zeros(model.n_modes)
     done: set[int] = set()
     state = _read_state(run_dir) if resume else None
+    if resume and state is None and (run_dir / "poses.csv").exists():
+        raise BemtrackError(f"{run_dir}: nothing to resume (no state.json from an interrupted "
+                            "run); use --force to start again")
     if resume and state is not None:
         done = set(state.get("done", []))
         pose = Pose(*state["pose"])
@@ -344,8 +347,8 @@ def run_track(seq: Path, config: Config, run_dir: Path, *, model_path: Path | No
                 log.warning("skipping frame %s: %s", label, exc)
                 summary.skipped += 1
                 run_info["frames"].append({"frame": label, "file": name, "skipped": str(exc)})
-                writer.poses.write_row([label, name] + [""] * 7 + [False, True, 0.0, 0, 0,
-                                                                     f"skipped: {exc}"])
+                writer.poses.write_row([label, name, "", "", "", "", "", 0, False, "", True, 0.0,
+                                        0, 0, f"skipped: {exc}"])
                 continue
             result = track_one(image, label, model, problem, settings, pose, coeffs, edge_filter)
             writer.write(result, name, image if overlays else None)

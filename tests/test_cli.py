@@ -188,6 +188,7 @@ def test_unreadable_frame_can_be_skipped_and_is_recorded(sequence_with_bad_frame
     poses = rows(tmp_path / "r" / "poses.csv")
     assert [p["frame"] for p in poses] == ["0", "1", "2"]
     assert poses[1]["message"].startswith("skipped") and poses[1]["lost"] == "true"
+    assert poses[1]["converged"] == "false" and poses[1]["x"] == ""
 
 
 def test_frame_with_no_edges_is_reported_lost(tmp_path):
@@ -229,3 +230,13 @@ def test_bad_offset_value_is_a_config_error(tmp_path):
     result = run("track", CONTROL, "--config", GRIPPER_CFG, "--set", "edges.offset=autto",
                  "-o", tmp_path / "r", expect=1)
     assert "edges.offset: must be a number of px or 'auto', got 'autto' (did you mean 'auto'?)" in result.output
+
+
+def test_resume_without_state_is_refused_and_keeps_the_files(control_run, tmp_path):
+    out = tmp_path / "foreign"
+    shutil.copytree(control_run, out)
+    (out / "state.json").unlink()
+    before = (out / "poses.csv").read_text()
+    result = run("track", CONTROL, "--config", GRIPPER_CFG, "-o", out, "--resume", expect=1)
+    assert "nothing to resume" in result.output
+    assert (out / "poses.csv").read_text() == before
