@@ -9,10 +9,17 @@ against the expert ES contour. This module does the bookkeeping around ``bemtrac
   image ``N`` = slice ``(N-1)//20``, phase ``(N-1)%20``);
 * converting them to image coordinates (:data:`EXPERT_OFFSET`) and to truth ``contour.csv``
   rows (``frame`` = phase label, as ``bemtrack track`` labels DICOM frames);
-* training the NN edge classifier on expert contours of *other* slices (``bemtrack
-  train-classifier`` opens a whole sequence and has no ``--slice``; this builds the same
-  artifact from (slice, phase) frames of a multi-slice series);
-* per-slice scores, the hold-still floor and the enclosed area over the cycle.
+* training the NN edge classifier on expert contours of several slices at once (``bemtrack
+  train-classifier --slice K`` trains on one slice; this builds the same artifact from
+  (slice, phase) frames of a multi-slice series), optionally on the contours moved onto the
+  image edge by the measured ``edges.offset`` (:func:`measure_edge_offset`);
+* per-slice scores, forward/backward fusion, the hold-still floor and the enclosed area over the
+  cycle (``area.png``).
+
+Also a small command line for the walkthrough in docs/cardiac.md::
+
+    python -m bemtrack_cli.cardiac truth  CONTOURS --slice 5 -o truth.csv [--phases 18,7]
+    python -m bemtrack_cli.cardiac area   RUN_DIR CONTOURS --slice 5 [-o RUN_DIR/area.png]
 
 Coordinate convention of the expert files (measured, see :func:`expert_offset_fit`): the
 points are ``x y`` with x = column, y = row, but their origin is the *corner* of pixel (0, 0):
@@ -41,7 +48,8 @@ __all__ = ["PHASES_PER_SLICE", "ED_PHASE", "ES_PHASE", "EXPERT_OFFSET", "PIXEL_S
            "ExpertContours", "find_expert_contours", "image_number", "slice_phase",
            "read_expert_contour", "truth_rows", "write_truth_csv", "write_points_csv",
            "band_means", "expert_offset_fit", "run_contours", "run_areas", "score_es",
-           "hold_still", "signed_distances", "offset_contour", "ed_calibration", "train_classifier_on_slices", "slice_overrides", "plot_areas"]
+           "hold_still", "signed_distances", "offset_contour", "fuse_contours", "measure_edge_offset",
+           "train_classifier_on_slices", "slice_overrides", "plot_areas", "main"]
 
 PHASES_PER_SLICE = 20
 ED_PHASE = 18
@@ -200,14 +208,12 @@ def run_areas(run_dir: str | Path) -> dict[int, float]:
 
 def score_es(run_dir: str | Path, es_truth: np.ndarray, ed_truth: np.ndarray, *,
              es_phase: int = ES_PHASE, ed_phase: int = ED_PHASE,
-             pixel_size: float = PIXEL_SIZE_MM, calibrate: bool = False) -> dict:
-    """ES scores of a run (mm, Dice) and the ES/ED area ratio, ours vs the experts'.
+             pixel_size: float = PIXEL_SIZE_MM, contours: Mapping[int, np.ndarray] | None = None) -> dict:
+    """ES scores of a run (mm, Dice), the ES/ED area ratio (ours vs the experts') and lost frames.
 
-    ``calibrate``: first move every tracked contour outward by :func:`ed_calibration`."""
-    contours = run_contours(run_dir)
-    if calibrate:
-        shift = -ed_calibration(run_dir, ed_truth, ed_phase)
-        contours = {f: offset_contour(c, shift) for f, c in contours.items()}
+    ``contours``: score these ({phase: contour}, e.g. :func:`fuse_contours`) instead of the
+    run's own; lost frames are still counted from RUN_DIR/poses.csv."""
+    contours = run_contours(run_dir) if contours is None else contours
     for phase in (es_phase, ed_phase):
         if phase not in contours:
             raise InputError(f"{run_dir}: no tracked contour for phase {phase}")
@@ -223,6 +229,15 @@ def score_es(run_dir: str | Path, es_truth: np.ndarray, ed_truth: np.ndarray, *,
             "ratio_ours": ours, "ratio_experts": experts, "frames": len(contours), "lost": n_lost}
 
 
+def fuse_contours(*runs: Mapping[int, np.ndarray]) -> dict[int, np.ndarray]:
+    """Average the tracked contours of several runs frame by frame (phases they all have).
+
+    Runs of one config share the template, so point i is the same material point in each:
+    averaging forward and backward tracks at ES halves the drift they do not have in common."""
+    common = [p for p in runs[0] if all(p in r and len(r[p]) == len(runs[0][p]) for r in runs)]
+    return {p: np.mean([r[p] for r in runs], axis=0) for p in common}
+
+
 def signed_distances(points: np.ndarray, polygon: np.ndarray) -> np.ndarray:
     """Distance of each point to ``polygon``, negative inside it."""
     d = distance_to_polygon(points, polygon)
@@ -232,14 +247,6 @@ def signed_distances(points: np.ndarray, polygon: np.ndarray) -> np.ndarray:
 def offset_contour(contour: np.ndarray, distance: float) -> np.ndarray:
     """The contour moved ``distance`` px along its outward normals (negative = inward)."""
     return contour + distance * _outward_normals(contour)
-
-
-def ed_calibration(run_dir: str | Path, ed_truth: np.ndarray, ed_phase: int = ED_PHASE) -> float:
-    """Expert-convention offset measured on the *start* frame: the median signed distance (px)
-    from the tracked ED contour to the expert ED contour it started from (the tracker sits on
-    the steepest intensity drop, the experts draw about 1-1.5 px further out). Uses only the
-    input contour, never the ES truth."""
-    return float(np.median(signed_distances(run_contours(run_dir)[ed_phase], ed_truth)))
 
 
 def hold_still(ed_truth: np.ndarray, es_truth: np.ndarray, pixel_size: float = PIXEL_SIZE_MM) -> dict:
@@ -256,13 +263,25 @@ def slice_overrides(contour_file: str | Path, offset: Sequence[float] = EXPERT_O
     The file's points are the reference contour; the init pose is the pure translation
     ``offset`` (the file-to-image convention, :data:`EXPERT_OFFSET`), so on the first frame the
     template lies exactly on the expert contour in image coordinates. One fiducial sits at the
-    contour's centroid (the LV centre; it also works around pipeline.keep_modes failing on a
-    model without fiducials).
+    contour's centroid (the LV centre, followed in fiducials.csv).
     """
     cx, cy = io.read_points_file(contour_file).mean(axis=0)
     return [f"template.contour_file={Path(contour_file).resolve()}",
             f"fiducials=[[{cx:.3f}, {cy:.3f}]]",
             f"init.x={offset[0]:g}", f"init.y={offset[1]:g}", "init.rotation_deg=0", "init.scale=1"]
+
+
+def measure_edge_offset(config, dicom: str | Path, slice_index: int, phase: int = ED_PHASE) -> float:
+    """What ``edges.offset: auto`` measures on the first frame (px, outward positive): the median
+    signed distance from the edge fit to the init template. ``config`` starts the template on the
+    contour drawn on (slice_index, phase) (see :func:`slice_overrides`)."""
+    from .core.track import calibrate_edge_offset
+    from .pipeline import init_pose, model_for_tracking, settings_from_config
+    model = model_for_tracking(config, None)
+    settings = settings_from_config(config, len(model.template_points))
+    source = io.open_sequence(dicom, slice_index=slice_index)
+    return calibrate_edge_offset(source.read(source.labels.index(phase)), model, settings,
+                                 init_pose(config))
 
 
 def train_classifier_on_slices(config, dicom: str | Path, items: Iterable[tuple[int, int, np.ndarray]],
@@ -309,21 +328,28 @@ def train_classifier_on_slices(config, dicom: str | Path, items: Iterable[tuple[
 
 def plot_areas(path: str | Path, curves: Mapping[str, Mapping[int, float]],
                experts: Mapping[str, Mapping[int, float]], *, pixel_size: float = PIXEL_SIZE_MM,
-               title: str = "") -> Path:
+               title: str = "", es_phase: int = ES_PHASE, ed_phase: int = ED_PHASE) -> Path:
     """``area.png``: enclosed area (mm²) against tracking step, one line per curve, with the
-    experts' ED and ES areas marked. ``curves``: name -> {phase: area px²} in tracking order;
-    ``experts``: name -> {phase: area px²} (same names; missing names are skipped)."""
+    experts' ED and ES areas as stars and the ES/ED area ratio (ours vs the experts') in the
+    legend. ``curves``: name -> {phase: area px²} in tracking order; ``experts``: name ->
+    {phase: area px²} (same names; missing names are skipped)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     mm2 = pixel_size ** 2
-    fig, ax = plt.subplots(figsize=(7, 4))
+    fig, ax = plt.subplots(figsize=(7.5, 4.2))
     for k, (name, areas) in enumerate(curves.items()):
         phases = list(areas)
         colour = f"C{k % 10}"
+        label = name
+        theirs = experts.get(name, {})
+        if es_phase in areas and ed_phase in areas:
+            label += f": ES/ED {areas[es_phase] / areas[ed_phase]:.2f}"
+            if es_phase in theirs and ed_phase in theirs:
+                label += f" (experts {theirs[es_phase] / theirs[ed_phase]:.2f})"
         ax.plot(range(len(phases)), [areas[p] * mm2 for p in phases], "-o", ms=3, color=colour,
-                label=name)
-        for phase, area in experts.get(name, {}).items():
+                label=label)
+        for phase, area in theirs.items():
             if phase in phases:
                 ax.plot(phases.index(phase), area * mm2, "*", ms=12, color=colour, mec="k")
         ax.set_xticks(range(len(phases)), [str(p) for p in phases])
@@ -338,3 +364,56 @@ def plot_areas(path: str | Path, curves: Mapping[str, Mapping[int, float]],
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return path
+
+
+# --- command line (docs/cardiac.md walkthrough) -----------------------------------------------
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m bemtrack_cli.cardiac truth|area ...`` (see the module docstring)."""
+    import argparse
+    import sys
+    parser = argparse.ArgumentParser(prog="python -m bemtrack_cli.cardiac",
+                                     description="Sunnybrook helpers for docs/cardiac.md")
+    sub = parser.add_subparsers(dest="command", required=True)
+    truth = sub.add_parser("truth", help="expert endocardial contours of a slice -> contour.csv "
+                                         "(frame = phase, image coordinates)")
+    truth.add_argument("contours", type=Path, help="the folder of IM-*-icontour-manual.txt files")
+    truth.add_argument("--slice", type=int, required=True)
+    truth.add_argument("--phases", default=f"{ED_PHASE},{ES_PHASE}", help="default: 18,7")
+    truth.add_argument("--inward", type=float, default=0.0, metavar="PX",
+                       help="move the contours PX px inwards (e.g. the run's edge_offset_px, to "
+                            "train the classifier on the image edge the tracker uses)")
+    truth.add_argument("-o", "--output", type=Path, required=True)
+    area = sub.add_parser("area", help="RUN_DIR/area.png: tracked area over the cycle, experts' "
+                                       "ED/ES areas, ES/ED ratios")
+    area.add_argument("run_dir", type=Path)
+    area.add_argument("contours", type=Path)
+    area.add_argument("--slice", type=int, required=True)
+    area.add_argument("-o", "--output", type=Path)
+    args = parser.parse_args(argv)
+    try:
+        experts = find_expert_contours(args.contours)
+        if args.command == "truth":
+            phases = [int(p) for p in args.phases.split(",")]
+            contours = {p: offset_contour(read_expert_contour(experts.endo_path(args.slice, p)),
+                                          -args.inward) for p in phases}
+            print(write_truth_csv(args.output, contours))
+            return 0
+        areas = run_areas(args.run_dir)
+        theirs = {p: abs(polygon_area(read_expert_contour(experts.endo_path(args.slice, p))))
+                  for p in (ED_PHASE, ES_PHASE)}
+        name = f"slice {args.slice}"
+        out = plot_areas(args.output or args.run_dir / "area.png", {name: areas}, {name: theirs},
+                         title=f"{args.run_dir.name}: LV cavity area (stars: experts)")
+        if ED_PHASE in areas and ES_PHASE in areas:
+            print(f"ES/ED area ratio: ours {areas[ES_PHASE] / areas[ED_PHASE]:.3f}, experts "
+                  f"{theirs[ES_PHASE] / theirs[ED_PHASE]:.3f}")
+        print(out)
+        return 0
+    except InputError as exc:
+        print(f"Error: {exc}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,12 +1,15 @@
 # Left-ventricle endocardium in short-axis cine MRI (Sunnybrook SC-HF-I-1), see docs/cardiac.md.
 #
 # As written this tracks slice 5 (images 101-120) from the expert ED endocardial contour on
-# image 119 (phase 18):
+# image 119 (phase 18) backward through the cycle to ES (phase 7; backward measured better than
+# forward 18,19,0-7 on slices 3-7, see docs/cardiac.md):
 #   bemtrack track ../shared/data/sunnybrook/SC-HF-I-1/dicom --config configs/lv-sunnybrook.yaml \
-#       --slice 5 --frames 18,19,0-7 -o runs/lv-s5
+#       --slice 5 --frames 18-7 -o runs/lv-s5
 # For another slice K, point template.contour_file at image 20*K+19 and move the fiducial to
 # that contour's centroid (scripts/sunnybrook_eval.py does this with --set).
 # Every value below was measured on slices 3-7 (ES mean contour distance); see docs/cardiac.md.
+# Re-measured with edges.offset: auto: none of the alternatives noted below beat these values by
+# more than the run-to-run scatter between neighbouring settings (~0.1-0.2 mm).
 
 template:
   # The expert ED contour, as drawn (x = column, y = row, origin at the CORNER of pixel (0,0)).
@@ -16,7 +19,7 @@ template:
   spacing: 1.0
 
 mesh:
-  nodes: 40              # 20 quadratic elements; 20 and 80 measured within 0.05 mm of this
+  nodes: 40              # 20 quadratic elements; 20 and 80 measured no better
 
 material:
   E: 1.0e4               # does not change the fitted shape (only the reported tractions)
@@ -43,16 +46,21 @@ edges:
   sigma: 0.7
   subpixel: true
   nearest: grid
+  # The experts draw the endocardium 0.3-2 px outside the steepest bright-to-dark drop (around
+  # trabeculae and papillary muscles). auto measures that on the first frame (the ED frame the
+  # contour was drawn on) as the median signed distance between the fitted edge and the template,
+  # records it in run.json (edge_offset_px) and tracks the boundary that far outside the edges.
+  offset: auto
 
 error:
   measure: cauchy
   scale: 1.0             # 0.5 and 2 measured worse
   distance: line         # point measured worse (+0.3 mm)
-  gate: 3.0              # NOTE: not wired into the tracker yet (see docs/cardiac.md); no effect
-  max_angle_deg: 45      # 30 and 60 worse, off much worse
+  gate: 3.0              # 1.5 and 6 within the scatter
+  max_angle_deg: 45      # 30 and 60 not better on 3-7 (30 helps slice 9 forward only)
 
 classifier:
-  kind: none             # the leave-one-out NN classifier measured mixed (see docs/cardiac.md)
+  kind: none             # NN (20 samples, 20 hidden, even/odd slices) measured mixed, see docs
   samples: 10
   hidden: 20
 
@@ -60,7 +68,7 @@ optimizer:
   method: gn
   max_iter: 50
   tol: 1.0e-3
-  regularization: 0.5    # 0.1-10 all within 0.05 mm
+  regularization: 0.5    # 0.1-20 within the scatter; stiffer does not rescue apical slice 9
   modes: 40
 
 track:

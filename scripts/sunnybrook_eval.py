@@ -2,28 +2,40 @@
 
     python scripts/sunnybrook_eval.py [--data ../shared/data/sunnybrook/SC-HF-I-1]
         [--config configs/lv-sunnybrook.yaml] [-o runs/sunnybrook] [--slices 2-10]
-        [--classifier none|loo|even-odd] [--set KEY=VALUE ...]
+        [--classifier none|loo|even-odd] [--clf-positives expert|edge]
+        [--point-offsets] [--jobs 2] [--set KEY=VALUE ...]
 
 Per slice K (images 20K+1 .. 20K+20) this does what these commands do:
 
-    bemtrack track DICOM --config C --slice K --frames 18,19,0-7 -o OUT/sK-fwd \\
+    bemtrack track DICOM --config C --slice K --frames 18-7 -o OUT/sK-bwd \\
         --set template.contour_file=.../IM-0001-<20K+19>-icontour-manual.txt \\
-        --set "fiducials=[[cx, cy]]" --no-overlays -q
-    bemtrack track ... --frames 18-7 -o OUT/sK-bwd        (backward through the cycle)
-    bemtrack evaluate OUT/sK-fwd --truth OUT/sK-truth.csv (expert ED+ES contours, frame = phase)
+        --set "fiducials=[[cx, cy]]" --no-overlays -q          (backward through the cycle)
+    bemtrack track ... --frames 18,19,0-7 -o OUT/sK-fwd        (forward)
+    bemtrack evaluate OUT/sK-bwd --truth OUT/sK-truth.csv      (expert ED+ES contours, frame = phase)
 
-and then scores ES (mean contour distance and Hausdorff in mm, Dice), the ES/ED area ratio
-(ours vs the experts') and the hold-still floor (expert ED contour scored against ES). "cal"
-columns move every tracked contour outward by the offset measured on the start frame between
-the tracked ED contour and the expert ED contour it started from (no ES information).
+With the config's ``edges.offset: auto`` each run measures on its first frame (ED, 18) how far
+outside the image edge the expert drew the contour (run.json ``edge_offset_px``) and keeps it.
+Scores at ES: mean symmetric contour distance and Hausdorff (mm), Dice, the ES/ED area ratio
+(ours / the experts'), and the hold-still floor (expert ED contour scored against ES). Three
+results per slice: backward, forward, and "fused" = the average of the two runs' ES contours
+(same template, so point i is the same material point in both).
+
+``--point-offsets`` prototypes a proposed core change (not in bemtrack yet): instead of one
+median offset, every template point keeps its own offset measured on the first frame (smoothed
+along the contour), so the ED fit stays on the expert contour where the expert drew around
+trabeculae. ``--clf-positives edge`` trains the NN on the expert contours moved inwards by the
+measured offset (onto the image edge the tracker uses) instead of the contours as drawn.
+
 Writes OUT/table.md, OUT/table.csv and OUT/area.png.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -33,7 +45,9 @@ from bemtrack_cli.config import load_config
 from bemtrack_cli.core.evaluate import polygon_area
 
 REPO = Path(__file__).resolve().parents[1]
-FORWARD, BACKWARD = "18,19,0-7", "18-7"
+DIRECTIONS = {"bwd": "18-7", "fwd": "18,19,0-7"}
+RESULTS = ("bwd", "fwd", "fused")
+NAMES = {"bwd": "backward 18,17..7", "fwd": "forward 18,19,0..7", "fused": "fused (mean of both)"}
 
 
 def parse_args(argv):
@@ -45,6 +59,12 @@ def parse_args(argv):
     p.add_argument("--classifier", choices=["none", "loo", "even-odd"], default="none",
                    help="none; loo = NN trained on the ED+ES contours of all other slices; "
                         "even-odd = trained on the other parity's slices")
+    p.add_argument("--clf-positives", choices=["expert", "edge"], default="edge",
+                   help="train on the expert contours as drawn, or moved inwards by the measured "
+                        "edges.offset onto the image edge (default)")
+    p.add_argument("--point-offsets", action="store_true",
+                   help="prototype: per-point first-frame edge offsets (proposed core change)")
+    p.add_argument("--jobs", type=int, default=2, help="parallel runs (default 2)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     return p.parse_args(argv)
 
@@ -65,6 +85,67 @@ def training_slices(mode, test, available):
     return [s for s in available if s % 2 != test % 2]
 
 
+# --- prototype of per-point edge offsets (monkeypatch; proposed as a core diff) ----------------
+
+POINT_OFFSET_WINDOW = 9        # px of contour (template spacing 1 px) in the moving average
+POINT_OFFSET_CLIP = (-1.0, 4.0)  # px: a point whose free fit ran off to another edge
+
+
+def enable_point_offsets():
+    """Make ``edges.offset: auto`` measure one offset per template point (this process only)."""
+    from bemtrack_cli.core import track as T
+    from bemtrack_cli.core.geometry import rotation
+    if getattr(pipeline, "_point_offsets_enabled", False):
+        return
+    pipeline._point_offsets_enabled = True
+    state = {"d": None}
+    base_make_problem = T.make_problem
+
+    def make_problem(model, settings):
+        d = state["d"]
+        if d is None or len(d) != len(model.template_points):
+            return base_make_problem(model, settings)
+        normals = T.template_normals(model)
+        return T.TemplateProblem(model.template_points - d[:, None] * normals, model.template_map,
+                                 model.mode_energy, settings.measure, settings.regularization,
+                                 settings.distance, ref_normals=normals,
+                                 max_angle_deg=settings.max_angle_deg, gate_distance=settings.gate,
+                                 point_weights=T.corner_weights(model, settings.corner_clearance))
+
+    def calibrated(settings, source, positions, model, edge_filter, run_info, run_state):
+        state["d"] = None
+        init = pipeline._pose_from_info(run_info)
+        free = dataclasses.replace(settings, edge_offset=0.0, regularization=1e-3 * settings.regularization)
+        result = T.track_one(source.read(positions[0]), 0, model, base_make_problem(model, free), free,
+                             init, np.zeros(model.n_modes), edge_filter)
+        drawn = T._image_points(init, model.template_points)
+        normals = T.template_normals(model) @ rotation(init.theta).T
+        d = np.clip(np.einsum("ij,ij->i", drawn - result.template_xy, normals) / init.scale,
+                    *POINT_OFFSET_CLIP)
+        w = POINT_OFFSET_WINDOW
+        d = np.convolve(np.concatenate([d[-w:], d, d[:w]]), np.ones(w) / w, mode="same")[w:-w]
+        state["d"] = d
+        run_info["edge_offset_px"] = float(np.median(d))
+        run_info["edge_offset_points_px"] = {"min": float(d.min()), "max": float(d.max()), "window": w}
+        return dataclasses.replace(settings, edge_offset=float(np.median(d)))
+
+    pipeline._calibrated = calibrated
+    pipeline.make_problem = make_problem
+    T.make_problem = make_problem
+
+
+# --- one run (in a worker process) --------------------------------------------------------------
+
+def _track(job):
+    dicom, config_path, overrides, run_dir, frames, s, clf_path, point_offsets = job
+    if point_offsets:
+        enable_point_offsets()
+    config = load_config(config_path, overrides)
+    summary = pipeline.run_track(dicom, config, run_dir, frames=frames, force=True, slice_index=s,
+                                 overlays=False, overrides=overrides, classifier_path=clf_path)
+    return time.perf_counter(), summary.frame_seconds
+
+
 def main(argv=None) -> int:
     args = parse_args(argv)
     experts = cardiac.find_expert_contours(args.data / "contours")
@@ -76,91 +157,113 @@ def main(argv=None) -> int:
     overrides = list(args.overrides)
     if args.classifier != "none":
         overrides += ["classifier.kind=nn"]
-    rows, curves, expert_areas, timings = [], {}, {}, {}
-    classifiers: dict[tuple, Path] = {}
     started = time.perf_counter()
-    for s in slices:
-        ed_file = experts.endo_path(s, cardiac.ED_PHASE)
-        ed = cardiac.read_expert_contour(ed_file)
-        es = cardiac.read_expert_contour(experts.endo_path(s, cardiac.ES_PHASE))
-        truth = cardiac.write_truth_csv(out / f"s{s}-truth.csv", {cardiac.ED_PHASE: ed, cardiac.ES_PHASE: es})
-        slice_ov = overrides + cardiac.slice_overrides(ed_file)
-        config = load_config(args.config, slice_ov)
-        clf_path = None
-        if args.classifier != "none":
+    slice_ov = {s: overrides + cardiac.slice_overrides(experts.endo_path(s, cardiac.ED_PHASE))
+                for s in available}
+
+    # classifiers (trained in this process, before the runs)
+    classifiers: dict[tuple, Path] = {}
+    clf_for: dict[int, Path | None] = {s: None for s in slices}
+    train_s = []
+    if args.classifier != "none":
+        offsets = {}
+        for s in slices:
             train = tuple(training_slices(args.classifier, s, available))
             if train not in classifiers:
                 t0 = time.perf_counter()
-                items = [(t, p, cardiac.read_expert_contour(experts.endo_path(t, p)))
-                         for t in train for p in (cardiac.ED_PHASE, cardiac.ES_PHASE)]
-                path = out / f"clf-{'-'.join(map(str, train))}.npz"
-                report = cardiac.train_classifier_on_slices(config, dicom, items, path)
-                timings.setdefault("train_s", []).append(time.perf_counter() - t0)
-                print(f"classifier for slice {s}: trained on slices {list(train)}, "
-                      f"{report['positives']} pos / {report['negatives']} neg, precision "
-                      f"{report['precision']:.2f} recall {report['recall']:.2f}", file=sys.stderr)
+                items = []
+                for t in train:
+                    cfg_t = load_config(args.config, slice_ov[t])
+                    if args.clf_positives == "edge" and t not in offsets:
+                        offsets[t] = cardiac.measure_edge_offset(cfg_t, dicom, t)
+                    for p in (cardiac.ED_PHASE, cardiac.ES_PHASE):
+                        c = cardiac.read_expert_contour(experts.endo_path(t, p))
+                        items.append((t, p, cardiac.offset_contour(c, -offsets.get(t, 0.0))))
+                path = out / f"clf-{args.clf_positives}-{'-'.join(map(str, train))}.npz"
+                report = cardiac.train_classifier_on_slices(load_config(args.config, slice_ov[s]),
+                                                            dicom, items, path)
+                train_s.append(time.perf_counter() - t0)
+                print(f"classifier for slice {s}: trained on slices {list(train)} ({args.clf_positives} "
+                      f"positives), {report['positives']} pos / {report['negatives']} neg, held-out "
+                      f"precision {report['precision']:.2f} recall {report['recall']:.2f}", file=sys.stderr)
                 classifiers[train] = path
-            clf_path = classifiers[train]
+            clf_for[s] = classifiers[train]
+
+    jobs = {(s, d): (dicom, args.config, slice_ov[s], out / f"s{s}-{d}", frames, s, clf_for[s],
+                     args.point_offsets)
+            for s in slices for d, frames in DIRECTIONS.items()}
+    t_runs = time.perf_counter()
+    with ProcessPoolExecutor(max_workers=max(1, args.jobs)) as pool:
+        done = dict(zip(jobs, pool.map(_track, jobs.values())))
+    runs_wall = time.perf_counter() - t_runs
+    frame_ms = [t * 1e3 for _, ft in done.values() for t in ft]
+
+    rows, curves, expert_areas = [], {}, {}
+    for s in slices:
+        ed = cardiac.read_expert_contour(experts.endo_path(s, cardiac.ED_PHASE))
+        es = cardiac.read_expert_contour(experts.endo_path(s, cardiac.ES_PHASE))
+        cardiac.write_truth_csv(out / f"s{s}-truth.csv", {cardiac.ED_PHASE: ed, cardiac.ES_PHASE: es})
         hold = cardiac.hold_still(ed, es)
+        contours = {d: cardiac.run_contours(out / f"s{s}-{d}") for d in DIRECTIONS}
+        offset = io.read_json(out / f"s{s}-bwd" / "run.json").get("edge_offset_px")
+        scores = {d: cardiac.score_es(out / f"s{s}-{d}", es, ed) for d in DIRECTIONS}
+        fused = cardiac.score_es(out / f"s{s}-bwd", es, ed,
+                                 contours=cardiac.fuse_contours(contours["bwd"], contours["fwd"]))
+        fused["lost"] = scores["bwd"]["lost"] + scores["fwd"]["lost"]
+        scores["fused"] = fused
         row = {"slice": s, "images": f"{cardiac.image_number(s, 0)}-{cardiac.image_number(s, 19)}",
-               "hold_mm": hold["mean_mm"], "hold_dice": hold["dice"]}
-        for name, frames in (("fwd", FORWARD), ("bwd", BACKWARD)):
-            run_dir = out / f"s{s}-{name}"
-            t0 = time.perf_counter()
-            summary = pipeline.run_track(dicom, config, run_dir, frames=frames, force=True,
-                                         slice_index=s, overlays=False, overrides=slice_ov,
-                                         classifier_path=clf_path)
-            timings.setdefault("track_s", []).append(time.perf_counter() - t0)
-            timings.setdefault("frame_ms", []).extend(np.asarray(summary.frame_seconds) * 1e3)
-            raw = cardiac.score_es(run_dir, es, ed)
-            cal = cardiac.score_es(run_dir, es, ed, calibrate=True)
-            row.update({f"{name}_mm": raw["es_mean_mm"], f"{name}_hd": raw["es_hausdorff_mm"],
-                        f"{name}_dice": raw["es_dice"], f"{name}_ratio": raw["ratio_ours"],
-                        f"{name}_cal_mm": cal["es_mean_mm"], f"{name}_cal_hd": cal["es_hausdorff_mm"],
-                        f"{name}_cal_dice": cal["es_dice"], f"{name}_cal_ratio": cal["ratio_ours"],
-                        f"{name}_lost": raw["lost"], f"{name}_frames": raw["frames"]})
-            row["ratio_experts"] = raw["ratio_experts"]
-            if name == "fwd":
-                curves[f"slice {s}"] = cardiac.run_areas(run_dir)
-                expert_areas[f"slice {s}"] = {cardiac.ED_PHASE: abs(polygon_area(ed)),
-                                              cardiac.ES_PHASE: abs(polygon_area(es))}
+               "edge_offset_px": offset if offset is not None else float("nan"),
+               "hold_mm": hold["mean_mm"], "hold_dice": hold["dice"],
+               "ratio_experts": scores["bwd"]["ratio_experts"]}
+        for d, sc in scores.items():
+            row.update({f"{d}_mm": sc["es_mean_mm"], f"{d}_hd": sc["es_hausdorff_mm"],
+                        f"{d}_dice": sc["es_dice"], f"{d}_ratio": sc["ratio_ours"],
+                        f"{d}_ed_mm": sc["ed_mean_mm"], f"{d}_lost": sc["lost"]})
         rows.append(row)
+        curves[f"slice {s}"] = cardiac.run_areas(out / f"s{s}-bwd")
+        expert_areas[f"slice {s}"] = {cardiac.ED_PHASE: abs(polygon_area(ed)),
+                                      cardiac.ES_PHASE: abs(polygon_area(es))}
     total = time.perf_counter() - started
-    table = format_table(rows, args)
+    timing = (f"{len(slices)} slices x 2 directions in {total:.1f} s ({runs_wall:.1f} s of tracking "
+              f"on {args.jobs} processes); median {np.median(frame_ms):.1f} ms/frame"
+              + (f"; classifier training {np.median(train_s):.1f} s each" if train_s else ""))
+    table = format_table(rows, args) + "\n\n" + timing
     print(table)
-    print(f"\n{len(slices)} slices x 2 directions in {total:.1f} s; median "
-          f"{np.median(timings['frame_ms']):.1f} ms/frame, {np.median(timings['track_s']):.2f} s per run"
-          + (f"; classifier training {np.median(timings['train_s']):.1f} s each" if "train_s" in timings else ""))
     (out / "table.md").write_text(table + "\n")
     with io.CsvWriter(out / "table.csv", list(rows[0])) as writer:
         writer.write_rows([[r[k] for k in rows[0]] for r in rows])
     cardiac.plot_areas(out / "area.png", curves, expert_areas,
-                       title="SC-HF-I-1 LV cavity area, forward 18,19,0..7 (stars: experts)")
+                       title="SC-HF-I-1 LV cavity area, backward 18,17..7 (stars: experts)")
     print(f"-> {out / 'table.md'}, {out / 'table.csv'}, {out / 'area.png'}")
     return 0
 
 
 def format_table(rows, args) -> str:
-    head = ("| slice | images | fwd ES mean mm | fwd HD mm | fwd Dice | bwd ES mean mm | bwd HD mm | "
-            "bwd Dice | fwd cal mean mm | fwd cal HD mm | fwd cal Dice | area ratio fwd / cal / experts | "
+    head = ("| slice | images | direction | ES mean mm | HD mm | Dice | area ratio ours / experts | "
             "hold-still mm | lost |")
-    lines = [f"classifier: {args.classifier}; overrides: {args.overrides or 'none'}", "", head,
-             "|" + "---|" * head.count("|")[:-1] if False else "|" + "---|" * (head.count("|") - 1)]
-    for r in rows:
-        lines.append(
-            f"| {r['slice']} | {r['images']} | {r['fwd_mm']:.2f} | {r['fwd_hd']:.2f} | {r['fwd_dice']:.3f} | "
-            f"{r['bwd_mm']:.2f} | {r['bwd_hd']:.2f} | {r['bwd_dice']:.3f} | {r['fwd_cal_mm']:.2f} | "
-            f"{r['fwd_cal_hd']:.2f} | {r['fwd_cal_dice']:.3f} | {r['fwd_ratio']:.3f} / "
-            f"{r['fwd_cal_ratio']:.3f} / {r['ratio_experts']:.3f} | {r['hold_mm']:.2f} | "
-            f"{r['fwd_lost'] + r['bwd_lost']} |")
-    mid = [r for r in rows if 3 <= r["slice"] <= 7]
-    for label, group in (("mean 3-7", mid), ("mean all", rows)):
-        if group:
-            m = {k: np.mean([r[k] for r in group]) for k in group[0] if isinstance(group[0][k], float)}
-            lines.append(f"| {label} | | {m['fwd_mm']:.2f} | {m['fwd_hd']:.2f} | {m['fwd_dice']:.3f} | "
-                         f"{m['bwd_mm']:.2f} | {m['bwd_hd']:.2f} | {m['bwd_dice']:.3f} | "
-                         f"{m['fwd_cal_mm']:.2f} | {m['fwd_cal_hd']:.2f} | {m['fwd_cal_dice']:.3f} | | "
-                         f"{m['hold_mm']:.2f} | |")
+    options = [f"classifier: {args.classifier}"
+               + (f" ({args.clf_positives} positives)" if args.classifier != "none" else ""),
+               f"overrides: {args.overrides or 'none'}"]
+    if args.point_offsets:
+        options.append("PROTOTYPE per-point edge offsets")
+    lines = ["; ".join(options), ""]
+    lines += [head, "|" + "---|" * (head.count("|") - 1)]
+    for d in RESULTS:
+        for r in rows:
+            flag = "" if r[f"{d}_mm"] < r["hold_mm"] else " (not better than hold-still)"
+            lines.append(f"| {r['slice']} | {r['images']} | {d} | {r[f'{d}_mm']:.2f} | {r[f'{d}_hd']:.2f} | "
+                         f"{r[f'{d}_dice']:.3f} | {r[f'{d}_ratio']:.3f} / {r['ratio_experts']:.3f} | "
+                         f"{r['hold_mm']:.2f}{flag} | {r[f'{d}_lost']} |")
+        for label, group in (("mean 3-7", [r for r in rows if 3 <= r["slice"] <= 7]), ("mean all", rows)):
+            if group:
+                def m(k):
+                    return np.mean([r[k] for r in group])
+                lines.append(f"| **{label}** | | {d} | **{m(f'{d}_mm'):.2f}** | {m(f'{d}_hd'):.2f} | "
+                             f"**{m(f'{d}_dice'):.3f}** | | {m('hold_mm'):.2f} | |")
+    lines += ["", "first-frame edge offset (run.json edge_offset_px, backward run), px: "
+              + ", ".join(f"slice {r['slice']}: {r['edge_offset_px']:.2f}" for r in rows),
+              "ED fit (frame 18) vs the expert ED contour, mean mm (bwd): "
+              + ", ".join(f"{r['slice']}: {r['bwd_ed_mm']:.2f}" for r in rows)]
     return "\n".join(lines)
 
 

@@ -14,6 +14,7 @@ from click.testing import CliRunner
 
 from bemtrack_cli import cardiac, io
 from bemtrack_cli.cli import main
+from bemtrack_cli.core.evaluate import contour_metrics
 
 REPO = Path(__file__).resolve().parents[1]
 DATA = (REPO / ".." / "shared" / "data" / "sunnybrook" / "SC-HF-I-1").resolve()
@@ -123,6 +124,36 @@ def test_short_track_of_slice_5_runs_through_the_cli(tmp_path, pydicom):
     scored = run_cli("evaluate", out, "--truth", truth, "--frames", "18", "--json")
     assert scored.exit_code == 0, scored.output
     assert '"dice"' in scored.output
+
+
+def test_auto_edge_offset_is_recorded_and_keeps_the_ed_fit_on_the_expert_contour(tmp_path, pydicom,
+                                                                                   experts):
+    """The config's edges.offset: auto measures the experts' drawing offset on frame 18 (run.json
+    edge_offset_px, ~1 px outside the edge on slice 5) and the ED fit stays on their contour."""
+    out = tmp_path / "run"
+    result = run_cli("track", DICOM, "--config", CONFIG, "-o", out, "--slice", 5,
+                     "--frames", "18,17", "--no-overlays", "-q")
+    assert result.exit_code == 0, result.output
+    info = io.read_json(out / "run.json")
+    assert info["config"]["edges"]["offset"] == "auto"
+    assert 0.3 < info["edge_offset_px"] < 2.0, info["edge_offset_px"]
+    ed = cardiac.read_expert_contour(experts.endo_path(5, cardiac.ED_PHASE))
+    tracked = cardiac.run_contours(out)
+    assert list(tracked) == [18, 17]
+    mean_px = contour_metrics(tracked[18], ed)["mean_distance"]
+    assert mean_px < 1.0, mean_px
+    # the area plot and the truth file of the walkthrough (python -m bemtrack_cli.cardiac)
+    assert cardiac.main(["truth", str(CONTOURS), "--slice", "5", "-o", str(tmp_path / "t.csv")]) == 0
+    assert cardiac.main(["area", str(out), str(CONTOURS), "--slice", "5"]) == 0
+    assert (out / "area.png").stat().st_size > 0
+
+
+def test_fused_contours_average_point_by_point():
+    a = {7: np.array([[0.0, 0.0], [2.0, 0.0], [2.0, 2.0]]), 18: np.zeros((3, 2))}
+    b = {7: np.array([[2.0, 0.0], [4.0, 0.0], [4.0, 2.0]]), 19: np.zeros((3, 2))}
+    fused = cardiac.fuse_contours(a, b)
+    assert list(fused) == [7]
+    assert np.allclose(fused[7], [[1, 0], [3, 0], [3, 2]])
 
 
 # --- bad input -> one Error: line, exit 1 --------------------------------------------------------

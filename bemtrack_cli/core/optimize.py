@@ -101,8 +101,8 @@ class TemplateProblem:
         return np.stack([self.directional_jacobian(z, np.array([1.0, 0.0]), n),
                          self.directional_jacobian(z, np.array([0.0, 1.0]), n)], axis=1)
 
-    def directional_jacobian(self, z: np.ndarray, direction: np.ndarray, n_params: int | None = None
-                             ) -> np.ndarray:
+    def directional_jacobian(self, z: np.ndarray, direction: np.ndarray, n_params: int | None = None,
+                             rows: np.ndarray | None = None) -> np.ndarray:
         """dᵀ ∂r'/∂z for unit directions d (M, 2) or (2,): the Jacobian of a projected residual.
 
         Projecting before multiplying keeps the mode block at two (M, m) scaled sums instead of an
@@ -110,6 +110,9 @@ class TemplateProblem:
         """
         pose, coeffs = self.unpack(z)
         q = self.deformed_reference(coeffs)
+        Bx, By = self.Bx, self.By
+        if rows is not None:                     # only these template points (e.g. sliding ones)
+            q, Bx, By = q[rows], Bx[rows], By[rows]
         c, s = np.cos(pose.theta), np.sin(pose.theta)
         d = np.broadcast_to(direction, q.shape)
         n = 4 + self.n_modes if n_params is None else n_params
@@ -123,7 +126,7 @@ class TemplateProblem:
             k = n - 4
             local_x = c * d[:, 0] + s * d[:, 1]          # Rᵀ d
             local_y = -s * d[:, 0] + c * d[:, 1]
-            J[:, 4:] = pose.scale * (local_x[:, None] * self.Bx[:, :k] + local_y[:, None] * self.By[:, :k])
+            J[:, 4:] = pose.scale * (local_x[:, None] * Bx[:, :k] + local_y[:, None] * By[:, :k])
         return J
 
     # --- objective ---
@@ -251,12 +254,9 @@ def _lm_stage(problem, edges, z, n_active, budget, tol, stats, max_retries: int 
     damping = 1e-4
     for _ in range(budget):
         stats["iterations"] += 1
-        r, frame, sq = problem.residuals(z, edges)
-        w = problem.measure.weight(sq) * problem.point_weights
-        J = problem.residual_jacobian(z, frame, n_active).reshape(-1, n_active)
-        Jw = J * np.repeat(w, 2)[:, None]
-        H = Jw.T @ J + np.diag(alpha_diag)
-        g = Jw.T @ r.ravel() + alpha_diag * z[:n_active]
+        H, g = _normal_equations(problem, edges, z, n_active)
+        H += np.diag(alpha_diag)
+        g += alpha_diag * z[:n_active]
         moved = problem.transform(z)
         for _ in range(max_retries):
             A = H + damping * (np.diag(np.diag(H)) + 1e-9 * np.eye(n_active))
@@ -280,6 +280,31 @@ def _lm_stage(problem, edges, z, n_active, budget, tol, stats, max_retries: int 
         else:
             return z, True              # no damped step lowers the cost: a local minimum
     return z, False
+
+
+def _normal_equations(problem: TemplateProblem, edges: NearestEdge, z: np.ndarray, n_active: int):
+    """JᵀWJ and JᵀWr of the IRLS-weighted residuals (data term only)."""
+    r, frame, sq = problem.residuals(z, edges)
+    w = problem.measure.weight(sq) * problem.point_weights
+    if frame is None or frame[0] is None:
+        J = problem.residual_jacobian(z, frame, n_active).reshape(-1, n_active)
+        Jw = J * np.repeat(w, 2)[:, None]
+        return Jw.T @ J, Jw.T @ r.ravel()
+    normals, tangents, sliding, matched = frame
+    # Normal rows for every matched point; tangent rows only where a point slides past its edge
+    # point (few of them), so their Jacobian is computed for those rows alone.
+    Jn = problem.directional_jacobian(z, normals, n_active)
+    wn = w * matched
+    Jnw = Jn * wn[:, None]
+    H = Jnw.T @ Jn
+    g = Jnw.T @ r[:, 0]
+    rows = np.flatnonzero(sliding & matched)
+    if rows.size:
+        Jt = problem.directional_jacobian(z, tangents[rows], n_active, rows=rows)
+        Jtw = Jt * w[rows, None]
+        H += Jtw.T @ Jt
+        g += Jtw.T @ r[rows, 1]
+    return H, g
 
 
 def fit_bfgs(problem: TemplateProblem, edges: NearestEdge, z0: np.ndarray, *, max_iter: int = 500,
