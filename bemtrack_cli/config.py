@@ -93,7 +93,7 @@ class EdgesConfig:
     subpixel: bool = True
     nearest: str = "grid"          # 'grid' (distance-transform labels) | 'kdtree' (exact)
     corner_clearance: float = 1.0  # px: template points this close to a corner are not fitted
-    offset: float | str = 0.0      # px the boundary lies outside the detected edge, or 'auto'
+    offset: float | str = 0.0      # px the boundary lies outside the detected edge, 'auto', 'auto-points'
 
 
 @dataclass(frozen=True)
@@ -716,11 +716,11 @@ def _parse_edges(root: _Section) -> EdgesConfig:
 
 def _parse_offset(section: _Section) -> Any:
     raw = section.raw.get("offset", 0.0)
-    if raw == "auto":
-        return "auto"
+    if raw in ("auto", "auto-points"):
+        return raw
     if isinstance(raw, str):
-        section.problem("offset", f"must be a number of px or 'auto', got {_show(raw)}"
-                        + _did_you_mean(raw, ("auto",)))
+        section.problem("offset", f"must be a number of px, 'auto' or 'auto-points', got {_show(raw)}"
+                        + _did_you_mean(raw, ("auto", "auto-points")))
         return _INVALID
     return section.number("offset", 0.0)
 

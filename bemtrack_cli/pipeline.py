@@ -124,7 +124,7 @@ def settings_from_config(config: Config, n_template_points: int) -> TrackSetting
         edge_low=config.edges.low, edge_high=config.edges.high, edge_sigma=config.edges.sigma,
         subpixel=config.edges.subpixel, nearest=config.edges.nearest,
         corner_clearance=config.edges.corner_clearance,
-        edge_offset=0.0 if config.edges.offset == "auto" else config.edges.offset,
+        edge_offset=0.0 if isinstance(config.edges.offset, str) else config.edges.offset,
         measure=ErrorMeasure(config.error.measure, config.error.scale),
         distance=config.error.distance, max_angle_deg=config.error.max_angle_deg,
         gate=config.error.gate,
@@ -328,8 +328,9 @@ def run_track(seq: Path, config: Config, run_dir: Path, *, model_path: Path | No
         run_info["frames"] = previous.get("frames", [])
     io.write_json(run_dir / "run.json", run_info)
 
-    if config.edges.offset == "auto":
-        settings = _calibrated(settings, source, positions, model, edge_filter, run_info, state)
+    if isinstance(config.edges.offset, str):
+        settings = _calibrated(settings, source, positions, model, edge_filter, run_info, state,
+                               per_point=config.edges.offset == "auto-points")
         io.write_json(run_dir / "run.json", run_info)
     problem = make_problem(model, settings)
     writer = RunWriter(run_dir, model, config, append=append)
@@ -362,7 +363,9 @@ def run_track(seq: Path, config: Config, run_dir: Path, *, model_path: Path | No
             run_info["frames"].append(_frame_record(result, name))
             io.write_json(run_dir / "state.json", {"done": sorted(done), "pose": list(dataclasses.astuple(pose)),
                                                     "coeffs": coeffs.tolist(),
-                                                    "edge_offset": settings.edge_offset})
+                                                    "edge_offset": (list(settings.edge_offset)
+                                                                    if isinstance(settings.edge_offset, tuple)
+                                                                    else settings.edge_offset)})
             if progress:
                 progress(count, len(todo), result)
     finally:
@@ -379,15 +382,21 @@ def run_track(seq: Path, config: Config, run_dir: Path, *, model_path: Path | No
     return summary
 
 
-def _calibrated(settings, source, positions, model, edge_filter, run_info, state):
-    """edges.offset: auto — measure the offset on the first frame against the init template."""
+def _calibrated(settings, source, positions, model, edge_filter, run_info, state, per_point=False):
+    """edges.offset: auto / auto-points — measured on the first frame against the init template."""
     if state is not None and "edge_offset" in state:
-        offset = float(state["edge_offset"])
+        saved = state["edge_offset"]
+        offset = tuple(saved) if isinstance(saved, list) else float(saved)
     else:
         first = source.read(positions[0])
-        offset = calibrate_edge_offset(first, model, settings, _pose_from_info(run_info), edge_filter)
-    log.info("edge offset calibrated on frame %s: %.3f px", source.labels[positions[0]], offset)
-    run_info["edge_offset_px"] = offset
+        offset = calibrate_edge_offset(first, model, settings, _pose_from_info(run_info), edge_filter,
+                                       per_point=per_point)
+    values = np.atleast_1d(np.asarray(offset, dtype=np.float64))
+    log.info("edge offset calibrated on frame %s: median %.3f px", source.labels[positions[0]],
+             float(np.median(values)))
+    run_info["edge_offset_px"] = float(np.median(values))
+    if per_point:
+        run_info["edge_offset_points_px"] = {"min": float(values.min()), "max": float(values.max())}
     return dataclasses.replace(settings, edge_offset=offset)
 
 

@@ -60,8 +60,10 @@ edges:
   # blur rounds an imaged corner off, and those edge points would bias scale and shape. Default 1.
   corner_clearance: 1.0
   # Where the tracked boundary lies relative to the detected edge, px outward (a number), or auto:
-  # measured on the first frame as the offset between the fitted edge and the init template (for
-  # a template drawn on that frame, e.g. expert contours drawn outside the bright edge). Default 0.
+  # measured on the first frame as the median offset between the fitted edge and the init template
+  # (for a template drawn on that frame, e.g. expert contours drawn outside the bright edge), or
+  # auto-points: one offset per template point (clipped to -1..4 px, smoothed over 9 points), for
+  # drawings on the edge in one place and outside it in another. Default 0.
   offset: 0
 
 error:

@@ -47,10 +47,12 @@ edges:
   subpixel: true
   nearest: grid
   # The experts draw the endocardium 0.3-2 px outside the steepest bright-to-dark drop (around
-  # trabeculae and papillary muscles). auto measures that on the first frame (the ED frame the
-  # contour was drawn on) as the median signed distance between the fitted edge and the template,
-  # records it in run.json (edge_offset_px) and tracks the boundary that far outside the edges.
-  offset: auto
+  # trabeculae and papillary muscles), by different amounts around the wall. auto-points measures
+  # it on the first frame (the ED frame the contour was drawn on) for every template point (signed
+  # distance between the fitted edge and the template, clipped to -1..4 px, smoothed over 9 px),
+  # records the median in run.json (edge_offset_px) and tracks the boundary that far outside the
+  # edges. One median offset (auto) measured 1.41 mm / Dice 0.939 on slices 3-7 backward.
+  offset: auto-points
 
 error:
   measure: cauchy

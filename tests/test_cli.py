@@ -229,7 +229,7 @@ def test_track_without_fiducials(tmp_path):
 def test_bad_offset_value_is_a_config_error(tmp_path):
     result = run("track", CONTROL, "--config", GRIPPER_CFG, "--set", "edges.offset=autto",
                  "-o", tmp_path / "r", expect=1)
-    assert "edges.offset: must be a number of px or 'auto', got 'autto' (did you mean 'auto'?)" in result.output
+    assert "edges.offset: must be a number of px, 'auto' or 'auto-points', got 'autto' (did you mean 'auto'?)" in result.output
 
 
 def test_resume_without_state_is_refused_and_keeps_the_files(control_run, tmp_path):

@@ -39,7 +39,7 @@ class TrackSettings:
     anneal: int = 1              # Cauchy scale stages (2^(k−1)·σ … σ); 1 = the paper's fixed scale
     max_angle_deg: float | None = None  # orientation gate between template and edge normals
     gate: float = 3.0            # px along the edge beyond which a point is unmatched
-    edge_offset: float = 0.0     # px the tracked boundary lies outside the detected edge
+    edge_offset: float | tuple = 0.0  # px the boundary lies outside the detected edge (or per point)
     corner_clearance: float = 0.0  # px: template points this close to a corner are not fitted
     quality_radius: float = 2.0
     min_quality: float = 0.5
@@ -97,7 +97,9 @@ def make_problem(model: Model, settings: TrackSettings) -> TemplateProblem:
     normals = template_normals(model)
     # With an edge offset d the points matched to edges are the template moved d px inwards; the
     # reported contour stays the template itself (e.g. experts' endocardium outside the bright edge).
-    matched_points = model.template_points - settings.edge_offset * normals
+    offset = np.broadcast_to(np.asarray(settings.edge_offset, dtype=np.float64),
+                             (len(model.template_points),))
+    matched_points = model.template_points - offset[:, None] * normals
     return TemplateProblem(matched_points, model.template_map, model.mode_energy,
                            settings.measure, settings.regularization, settings.distance,
                            ref_normals=normals, max_angle_deg=settings.max_angle_deg,
@@ -130,11 +132,15 @@ def _edge_field(edges: EdgeMap, usable: np.ndarray, template: np.ndarray, settin
 
 
 def calibrate_edge_offset(image: np.ndarray, model: Model, settings: TrackSettings, init: Pose,
-                          edge_filter: EdgeFilter | None = None) -> float:
+                          edge_filter: EdgeFilter | None = None, per_point: bool = False,
+                          window: int = 9, clip: tuple[float, float] = (-1.0, 4.0)):
     """Signed normal distance (px, outward positive) from the fitted edges to the init template.
 
     For a template drawn on the first frame (e.g. an expert contour) this is how far outside the
     image edge the drawn boundary lies; tracking with that offset keeps the drawing convention.
+    Returns the median (float), or with ``per_point`` one offset per template point, clipped to
+    ``clip`` px and smoothed over ``window`` points along the contour (a tuple), for drawings
+    that sit on the edge in one place and outside it in another.
     """
     # A nearly free fit, so that the template reaches the edges wherever they are; the strain-energy
     # penalty would otherwise hold it part of the way and understate the offset.
@@ -145,7 +151,13 @@ def calibrate_edge_offset(image: np.ndarray, model: Model, settings: TrackSettin
         return 0.0
     drawn = _image_points(init, model.template_points)
     normals = template_normals(model) @ rotation(init.theta).T
-    return float(np.median(np.einsum("ij,ij->i", drawn - result.template_xy, normals)) / init.scale)
+    offsets = np.einsum("ij,ij->i", drawn - result.template_xy, normals) / init.scale
+    if not per_point:
+        return float(np.median(offsets))
+    offsets = np.clip(offsets, *clip)
+    padded = np.concatenate([offsets[-window:], offsets, offsets[:window]])   # closed contour
+    smooth = np.convolve(padded, np.ones(window) / window, mode="same")[window:-window]
+    return tuple(float(v) for v in smooth)
 
 
 def _roi_edges(edges: EdgeMap, around: np.ndarray, margin: float) -> np.ndarray:
