@@ -128,15 +128,17 @@ def test_short_track_of_slice_5_runs_through_the_cli(tmp_path, pydicom):
 
 def test_auto_edge_offset_is_recorded_and_keeps_the_ed_fit_on_the_expert_contour(tmp_path, pydicom,
                                                                                    experts):
-    """The config's edges.offset: auto measures the experts' drawing offset on frame 18 (run.json
+    """The config's edges.offset: auto-points measures the experts' drawing offset on frame 18 (run.json
     edge_offset_px, ~1 px outside the edge on slice 5) and the ED fit stays on their contour."""
     out = tmp_path / "run"
     result = run_cli("track", DICOM, "--config", CONFIG, "-o", out, "--slice", 5,
                      "--frames", "18,17", "--no-overlays", "-q")
     assert result.exit_code == 0, result.output
     info = io.read_json(out / "run.json")
-    assert info["config"]["edges"]["offset"] == "auto"
+    assert info["config"]["edges"]["offset"] == "auto-points"
     assert 0.3 < info["edge_offset_px"] < 2.0, info["edge_offset_px"]
+    spread = info["edge_offset_points_px"]
+    assert -1.0 <= spread["min"] < spread["max"] <= 4.0
     ed = cardiac.read_expert_contour(experts.endo_path(5, cardiac.ED_PHASE))
     tracked = cardiac.run_contours(out)
     assert list(tracked) == [18, 17]
