@@ -27,6 +27,9 @@ variants:                           # rows, in order; `set` holds config overrid
   - {name: CE-C-Eq2,  label: "CE-C, Eq. 2 distances (paper)",
      set: {error.measure: cauchy, error.distance: point, error.max_angle_deg: null,
            classifier.kind: none}}
+  - {name: CE-C+NNC-Eq2, label: "CE-C+NNC, Eq. 2 distances (paper)",
+     set: {error.measure: cauchy, error.distance: point, error.max_angle_deg: null,
+           classifier.kind: nn}, needs_classifier: true}
 
 paper:                              # the paper's Table 1, px, one value per set in set order
   LSE-C:     [1.011, 164.690, 32.965]

@@ -399,7 +399,7 @@ def test_shipped_table1_suite_is_well_formed():
     path = REPO / "configs" / "table1.yaml"
     if (REPO / "sample_data" / "gripper" / "control").is_dir():
         suite = load_suite(path)
-        assert suite.variant_names == ["LSE-C", "CE-C", "CE-C+IntC", "CE-C+NNC", "CE-C-Eq2"]
+        assert suite.variant_names == ["LSE-C", "CE-C", "CE-C+IntC", "CE-C+NNC", "CE-C-Eq2", "CE-C+NNC-Eq2"]
         assert suite.paper["LSE-C"]["occlusion"] == pytest.approx(164.690)
         return
     # Without the generated sample data only missing-path problems may remain.

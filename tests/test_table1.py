@@ -44,5 +44,8 @@ def test_cauchy_rows_stay_below_one_pixel(table, variant):
 
 
 def test_nn_classifier_keeps_cauchy_on_the_object_among_spurious_edges(table):
+    """The paper's Fig. 18: with Eq. 2 distances Cauchy alone is pulled off by the clutter and the
+    NN classifier keeps it on the object; bemtrack's default distance holds either way."""
     assert table["CE-C+NNC", "spurious"] <= 1.0
-    assert table["CE-C+NNC", "spurious"] <= table["CE-C-Eq2", "spurious"]
+    assert table["CE-C-Eq2", "spurious"] >= 3.0
+    assert table["CE-C+NNC-Eq2", "spurious"] <= 0.2 * table["CE-C-Eq2", "spurious"]
