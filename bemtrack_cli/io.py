@@ -1029,6 +1029,14 @@ def _fixed_or_none(points: np.ndarray, scale: float) -> list[np.ndarray | None]:
     return [f if ok else None for f, ok in zip(fixed, finite)]
 
 
+def read_colour(path: str | Path) -> np.ndarray:
+    """A BGR uint8 image as written by write_png (e.g. overlays, for write_video)."""
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if image is None:
+        raise InputError(f"{path}: cannot read image")
+    return image
+
+
 def write_png(path: str | Path, image: np.ndarray) -> None:
     """Write a uint8/uint16 grey or BGR image as PNG (other dtypes are display-normalised)."""
     path = Path(path)

@@ -303,20 +303,12 @@ def run_track(seq: Path, config: Config, run_dir: Path, *, model_path: Path | No
     policy = on_bad_frame or config.track.on_bad_frame
     prepare_run_dir(run_dir, force=force, resume=resume)
 
+    state = _resume_state(run_dir, model) if resume else None
     pose, coeffs = init_pose(config), np.zeros(model.n_modes)
     done: set[int] = set()
-    state = _read_state(run_dir) if resume else None
-    if resume and state is None and (run_dir / "poses.csv").exists():
-        raise BemtrackError(f"{run_dir}: nothing to resume (no state.json from an interrupted "
-                            "run); use --force to start again")
-    if resume and state is not None:
-        done = set(state.get("done", []))
-        pose = Pose(*state["pose"])
-        coeffs = np.asarray(state["coeffs"], dtype=np.float64)
-        if len(coeffs) != model.n_modes:
-            raise BemtrackError(f"{run_dir}: cannot resume: it was tracked with {len(coeffs)} modes, "
-                                f"the config now keeps {model.n_modes}; use --force to start again")
-    append = resume and state is not None
+    if state is not None:
+        done, pose, coeffs = set(state["done"]), Pose(*state["pose"]), np.asarray(state["coeffs"], float)
+    append = state is not None
     run_info = {"status": "running", "sequence": str(seq), "source": source.describe(),
                 "config": config.to_dict(), "config_file": config.source, "overrides": list(overrides),
                 "model": str(model_path) if model_path else None,
@@ -361,11 +353,7 @@ def run_track(seq: Path, config: Config, run_dir: Path, *, model_path: Path | No
                 pose, coeffs = result.pose, result.coeffs
             done.add(label)
             run_info["frames"].append(_frame_record(result, name))
-            io.write_json(run_dir / "state.json", {"done": sorted(done), "pose": list(dataclasses.astuple(pose)),
-                                                    "coeffs": coeffs.tolist(),
-                                                    "edge_offset": (list(settings.edge_offset)
-                                                                    if isinstance(settings.edge_offset, tuple)
-                                                                    else settings.edge_offset)})
+            _write_state(run_dir, done, pose, coeffs, settings.edge_offset)
             if progress:
                 progress(count, len(todo), result)
     finally:
@@ -377,9 +365,29 @@ def run_track(seq: Path, config: Config, run_dir: Path, *, model_path: Path | No
                                "median_ms_per_frame": summary.median_ms}
         io.write_json(run_dir / "run.json", run_info)
     if video is not None and overlays:
-        frames_png = sorted((run_dir / "overlays").glob("*.png"))
-        io.write_video(video, (cv2.imread(str(p)) for p in frames_png))
+        io.write_video(video, (io.read_colour(p) for p in sorted((run_dir / "overlays").glob("*.png"))))
     return summary
+
+
+def _resume_state(run_dir: Path, model: Model) -> dict | None:
+    """What an interrupted run left (state.json), checked against the model; None for a new run."""
+    state = _read_state(run_dir)
+    if state is None:
+        if (run_dir / "poses.csv").exists():
+            raise BemtrackError(f"{run_dir}: nothing to resume (no state.json from an interrupted "
+                                "run); use --force to start again")
+        return None
+    if len(state["coeffs"]) != model.n_modes:
+        raise BemtrackError(f"{run_dir}: cannot resume: it was tracked with {len(state['coeffs'])} "
+                            f"modes, the config now keeps {model.n_modes}; use --force to start again")
+    return state
+
+
+def _write_state(run_dir: Path, done: set, pose: Pose, coeffs: np.ndarray, edge_offset) -> None:
+    """The last good solution after every frame, so --resume continues exactly where it stopped."""
+    offset = list(edge_offset) if isinstance(edge_offset, tuple) else edge_offset
+    io.write_json(run_dir / "state.json", {"done": sorted(done), "pose": list(dataclasses.astuple(pose)),
+                                           "coeffs": coeffs.tolist(), "edge_offset": offset})
 
 
 def _calibrated(settings, source, positions, model, edge_filter, run_info, state, per_point=False):

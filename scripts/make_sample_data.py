@@ -16,10 +16,10 @@ import sys
 from pathlib import Path
 
 try:
-    import bemtrack_cli
+    import bemtrack_cli  # noqa: F401  (only checks that the package imports)
 except ImportError:  # run from a checkout without installing
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    import bemtrack_cli
+    import bemtrack_cli  # noqa: F401  (only checks that the package imports)
 from bemtrack_cli.core import synthetic
 from bemtrack_cli.synth_cmd import REGENERATE, write_synthetic_set
 

@@ -240,3 +240,9 @@ def test_resume_without_state_is_refused_and_keeps_the_files(control_run, tmp_pa
     result = run("track", CONTROL, "--config", GRIPPER_CFG, "-o", out, "--resume", expect=1)
     assert "nothing to resume" in result.output
     assert (out / "poses.csv").read_text() == before
+
+
+def test_video_of_the_overlays(tmp_path):
+    run("track", CONTROL, "--config", GRIPPER_CFG, "-o", tmp_path / "r", "--frames", "0-2",
+        "--video", tmp_path / "overlay.gif", "-q")
+    assert (tmp_path / "overlay.gif").stat().st_size > 10_000
