@@ -33,6 +33,7 @@ import numpy as np
 
 from ..errors import ArtifactError, BemtrackError
 from .edge_samples import gradient_normals, sample_along_normals
+from .geometry import distance_to_polygon, points_in_polygon
 
 __all__ = [
     "CLASSIFIER_KINDS", "LAYOUTS", "MlpWeights",
@@ -47,9 +48,6 @@ LAYOUTS = ("side", "pair")
 
 # Standard deviations below this are treated as 1 so a constant input column cannot divide by 0.
 _MIN_SCALE = 1e-6
-# Rows of points handled at once in the point-vs-polygon computations (bounds temporary memory
-# to about _CHUNK × segments × 8 bytes per array).
-_CHUNK = 4096
 
 
 # --------------------------------------------------------------------------------------------
@@ -267,44 +265,6 @@ def classify_edges(kind: str, image: np.ndarray, pixels_xy: np.ndarray, normals:
 # --------------------------------------------------------------------------------------------
 # Geometry helpers for labelling (vectorised, chunked over points)
 # --------------------------------------------------------------------------------------------
-
-def _closed_segments(polygon_xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    polygon_xy = np.asarray(polygon_xy, dtype=np.float64)
-    if polygon_xy.ndim != 2 or polygon_xy.shape[1] != 2 or len(polygon_xy) < 3:
-        raise ValueError(f"boundary must be an (m >= 3, 2) polygon of (x, y), got {polygon_xy.shape}")
-    return polygon_xy, np.roll(polygon_xy, -1, axis=0)
-
-
-def distance_to_polygon(points_xy: np.ndarray, polygon_xy: np.ndarray) -> np.ndarray:
-    """Euclidean distance ``(n,)`` from each point to the closed polyline ``polygon_xy``."""
-    points_xy = np.asarray(points_xy, dtype=np.float64)
-    start, end = _closed_segments(polygon_xy)
-    edge = end - start                                             # (m, 2)
-    length_sq = np.maximum(np.einsum("ij,ij->i", edge, edge), 1e-300)
-    out = np.empty(len(points_xy))
-    for lo in range(0, len(points_xy), _CHUNK):
-        rel = points_xy[lo:lo + _CHUNK, None, :] - start[None]      # (c, m, 2)
-        t = np.clip(np.einsum("cmj,mj->cm", rel, edge) / length_sq, 0.0, 1.0)
-        gap = rel - t[..., None] * edge
-        out[lo:lo + _CHUNK] = np.sqrt(np.min(np.einsum("cmj,cmj->cm", gap, gap), axis=1))
-    return out
-
-
-def points_in_polygon(points_xy: np.ndarray, polygon_xy: np.ndarray) -> np.ndarray:
-    """Bool ``(n,)``: point strictly inside the closed polygon (even–odd crossing rule)."""
-    points_xy = np.asarray(points_xy, dtype=np.float64)
-    start, end = _closed_segments(polygon_xy)
-    inside = np.zeros(len(points_xy), dtype=bool)
-    x0, y0, x1, y1 = start[:, 0], start[:, 1], end[:, 0], end[:, 1]
-    dy = np.where(y1 == y0, 1e-300, y1 - y0)
-    for lo in range(0, len(points_xy), _CHUNK):
-        px = points_xy[lo:lo + _CHUNK, :1]
-        py = points_xy[lo:lo + _CHUNK, 1:]
-        straddles = (y0 > py) != (y1 > py)                          # (c, m)
-        x_cross = x0 + (py - y0) * (x1 - x0) / dy
-        inside[lo:lo + _CHUNK] = np.count_nonzero(straddles & (px < x_cross), axis=1) % 2 == 1
-    return inside
-
 
 # --------------------------------------------------------------------------------------------
 # Training

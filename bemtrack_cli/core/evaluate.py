@@ -25,6 +25,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from . import geometry
+
 __all__ = ["DEFAULT_SPACING", "fiducial_errors", "contour_metrics", "polygon_area",
            "boundary_samples", "distance_to_polygon", "overlap_areas"]
 
@@ -169,17 +171,7 @@ def boundary_samples(polygon, spacing: float = DEFAULT_SPACING
 
 def distance_to_polygon(points, polygon) -> np.ndarray:
     """Exact distance from each point to the closed polyline (boundary, not region)."""
-    points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
-    starts, vectors = _edges(_as_polygon("polygon", polygon))
-    length2 = np.einsum("ij,ij->i", vectors, vectors)
-    out = np.empty(len(points))
-    rows = max(1, _CHUNK_ELEMENTS // len(starts))
-    for lo in range(0, len(points), rows):
-        rel = points[lo:lo + rows, None, :] - starts[None]               # (P, n, 2)
-        t = np.clip(np.einsum("pnk,nk->pn", rel, vectors) / length2, 0.0, 1.0)
-        off = rel - t[..., None] * vectors
-        out[lo:lo + rows] = np.sqrt(np.einsum("pnk,pnk->pn", off, off).min(axis=1))
-    return out
+    return geometry.distance_to_polygon(points, _as_polygon("polygon", polygon))
 
 
 def _directed(from_polygon: np.ndarray, to_polygon: np.ndarray, spacing: float

@@ -20,6 +20,8 @@ from typing import Callable, Sequence, Union
 import numpy as np
 from scipy.spatial import Delaunay, cKDTree
 
+from .geometry import points_in_polygon
+
 __all__ = [
     "mesh_polygon",
     "boundary_loop",
@@ -42,17 +44,6 @@ _CONFORMING_PASSES = 12  # boundary-segment splits tried before giving up on a p
 def _polygon_area(polygon: np.ndarray) -> float:
     x, y = polygon[:, 0], polygon[:, 1]
     return 0.5 * float(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
-
-
-def points_in_polygon(points: np.ndarray, polygon: np.ndarray) -> np.ndarray:
-    """Boolean (n,): is each point inside the polygon (even-odd ray casting, vectorised)."""
-    a = polygon[None, :, :]
-    b = np.roll(polygon, -1, axis=0)[None, :, :]
-    px, py = points[:, None, 0], points[:, None, 1]
-    straddles = (a[..., 1] > py) != (b[..., 1] > py)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        x_cross = a[..., 0] + (py - a[..., 1]) * (b[..., 0] - a[..., 0]) / (b[..., 1] - a[..., 1])
-    return np.count_nonzero(straddles & (px < x_cross), axis=1) % 2 == 1
 
 
 def _distance_to_segments(points: np.ndarray, starts: np.ndarray, ends: np.ndarray) -> np.ndarray:

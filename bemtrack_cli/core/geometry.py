@@ -54,15 +54,21 @@ def self_intersections(polygon: np.ndarray) -> list[tuple[int, int]]:
 
 
 def points_in_polygon(points: np.ndarray, polygon: np.ndarray) -> np.ndarray:
-    """Boolean mask of points strictly inside a closed polygon (even-odd rule, vectorised)."""
-    px = points[:, 0][:, None]
-    py = points[:, 1][:, None]
+    """Boolean mask of points strictly inside a closed polygon (even-odd rule, vectorised in chunks)."""
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    polygon = np.asarray(polygon, dtype=np.float64)
     x0, y0 = polygon[:, 0][None, :], polygon[:, 1][None, :]
     x1, y1 = np.roll(polygon[:, 0], -1)[None, :], np.roll(polygon[:, 1], -1)[None, :]
-    straddles = (y0 > py) != (y1 > py)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        x_cross = x0 + (py - y0) * (x1 - x0) / (y1 - y0)
-    return np.count_nonzero(straddles & (px < x_cross), axis=1) % 2 == 1
+    inside = np.zeros(len(points), dtype=bool)
+    chunk = max(1, 2_000_000 // max(len(polygon), 1))
+    for s in range(0, len(points), chunk):
+        px = points[s:s + chunk, 0][:, None]
+        py = points[s:s + chunk, 1][:, None]
+        straddles = (y0 > py) != (y1 > py)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            x_cross = x0 + (py - y0) * (x1 - x0) / (y1 - y0)
+        inside[s:s + chunk] = np.count_nonzero(straddles & (px < x_cross), axis=1) % 2 == 1
+    return inside
 
 
 def distance_to_polyline(points: np.ndarray, polyline: np.ndarray, closed: bool = True) -> np.ndarray:
@@ -79,6 +85,14 @@ def distance_to_polyline(points: np.ndarray, polyline: np.ndarray, closed: bool 
         nearest = a[None] + t[..., None] * seg[None]
         out[s:s + chunk] = np.sqrt(np.min(np.sum((p - nearest) ** 2, axis=-1), axis=1))
     return out
+
+
+def distance_to_polygon(points: np.ndarray, polygon: np.ndarray) -> np.ndarray:
+    """Euclidean distance of each point to the boundary of a closed polygon."""
+    polygon = np.asarray(polygon, dtype=np.float64)
+    if polygon.ndim != 2 or polygon.shape[1] != 2 or len(polygon) < 3:
+        raise ValueError(f"polygon must be an (m >= 3, 2) array of (x, y), got shape {polygon.shape}")
+    return distance_to_polyline(np.asarray(points, dtype=np.float64).reshape(-1, 2), polygon, closed=True)
 
 
 def rotation(theta: float) -> np.ndarray:

@@ -192,7 +192,9 @@ def track_one(image: np.ndarray, label: int, model: Model, problem: TemplateProb
     if edge_filter is not None and len(edges):
         keep = np.asarray(edge_filter(image, edges), dtype=bool)
     t_classify = time.perf_counter()
-    template, _, _, _ = frame_geometry(model, pose, coeffs)
+    n_points = len(model.template_points)
+    template = _image_points(pose, model.template_points
+                             + (model.template_map @ coeffs).reshape(n_points, 2))
     usable = keep & _roi_edges(edges, template, settings.roi_margin)
     kept, rejected = edges.points[keep], edges.points[~keep]
 
