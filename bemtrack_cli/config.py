@@ -103,6 +103,8 @@ class ErrorConfig:
     distance: str = "line"         # 'line' (edge tangent, beyond the paper) | 'point' (Eq. 2)
     gate: float = 3.0              # px along the edge beyond which a point counts as unmatched
     max_angle_deg: float | None = 45.0   # orientation gate; None = off (the paper)
+    flow_weight: float = 0.0       # optical-flow motion targets, weight per point; 0 = off (the paper)
+    flow_window: int = 5           # px, Farneback averaging window of that flow
 
 
 @dataclass(frozen=True)
@@ -726,7 +728,8 @@ def _parse_offset(section: _Section) -> Any:
 
 
 def _parse_error(root: _Section) -> ErrorConfig:
-    section = root.sub("error", ("measure", "scale", "distance", "gate", "max_angle_deg"))
+    section = root.sub("error", ("measure", "scale", "distance", "gate", "max_angle_deg",
+                                 "flow_weight", "flow_window"))
     return ErrorConfig(
         measure=section.choice("measure", "cauchy", ("lse", "cauchy")),
         scale=section.number("scale", 1.0, check=_greater(0)),
@@ -734,6 +737,8 @@ def _parse_error(root: _Section) -> ErrorConfig:
         gate=section.number("gate", 3.0, check=_greater(0)),
         max_angle_deg=section.number("max_angle_deg", 45.0, check=_closed_interval(0, 90),
                                      nullable=True),
+        flow_weight=section.number("flow_weight", 0.0, check=_at_least(0)),
+        flow_window=section.integer("flow_window", 5, check=_at_least(3)),
     )
 
 

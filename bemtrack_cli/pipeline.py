@@ -128,6 +128,7 @@ def settings_from_config(config: Config, n_template_points: int) -> TrackSetting
         measure=ErrorMeasure(config.error.measure, config.error.scale),
         distance=config.error.distance, max_angle_deg=config.error.max_angle_deg,
         gate=config.error.gate,
+        flow_weight=config.error.flow_weight, flow_window=config.error.flow_window,
         method=config.optimizer.method, max_iter=config.optimizer.max_iter, tol=config.optimizer.tol,
         # per template point in the config, so the weight does not depend on the point density
         regularization=config.optimizer.regularization * n_template_points,
@@ -328,6 +329,7 @@ def run_track(seq: Path, config: Config, run_dir: Path, *, model_path: Path | No
     writer = RunWriter(run_dir, model, config, append=append)
     summary = RunSummary(run_dir)
     todo = [p for p in positions if source.labels[p] not in done]
+    previous_image = _resumed_previous_image(source, positions, todo, settings)
     started = time.perf_counter()
     try:
         for count, position in enumerate(todo, start=1):
@@ -342,8 +344,12 @@ def run_track(seq: Path, config: Config, run_dir: Path, *, model_path: Path | No
                 run_info["frames"].append({"frame": label, "file": name, "skipped": str(exc)})
                 writer.poses.write_row([label, name, "", "", "", "", "", 0, False, "", True, 0.0,
                                         0, 0, f"skipped: {exc}"])
+                previous_image = None
                 continue
-            result = track_one(image, label, model, problem, settings, pose, coeffs, edge_filter)
+            result = track_one(image, label, model, problem, settings, pose, coeffs, edge_filter,
+                               previous_image)
+            # the flow of the next frame is measured from the frame the kept solution belongs to
+            previous_image = None if result.lost else image
             writer.write(result, name, image if overlays else None)
             summary.frames += 1
             summary.lost += int(result.lost)
@@ -367,6 +373,18 @@ def run_track(seq: Path, config: Config, run_dir: Path, *, model_path: Path | No
     if video is not None and overlays:
         io.write_video(video, (io.read_colour(p) for p in sorted((run_dir / "overlays").glob("*.png"))))
     return summary
+
+
+def _resumed_previous_image(source, positions, todo, settings: TrackSettings):
+    """The frame before the first one still to track, when flow needs it on --resume (so that a
+    resumed run tracks exactly as an uninterrupted one); None otherwise."""
+    if settings.flow_weight <= 0 or not todo or todo[0] == positions[0]:
+        return None
+    before = positions[positions.index(todo[0]) - 1]
+    try:
+        return source.read(before)
+    except InputError:
+        return None
 
 
 def _resume_state(run_dir: Path, model: Model) -> dict | None:

@@ -83,6 +83,15 @@ error:
   # Orientation gate, degrees in [0, 90]: a point whose nearest edge runs across it (normals more
   # than this apart) is left unmatched; null = off (the paper). Default 45.
   max_angle_deg: 45
+  # Optical-flow motion targets (beyond the paper): each frame, the dense Farneback flow from the
+  # previous frame moves the previous solution's points, and the fit pulls every point towards
+  # where the flow took it with this weight (>= 0, dimensionless, per point; the edge term of a
+  # point weighs about 0.5 for small distances). Helps where edges do not say which boundary
+  # point is which (a turning round body) or where the edge and the boundary drift apart; 0 = off
+  # (the paper). Default 0.
+  flow_weight: 0.0
+  # Averaging window of that flow, px (integer >= 3). Default 5.
+  flow_window: 5
 
 classifier:
   # Edge classifier rejecting spurious edges: none | intensity | nn (neural network). Default none.

@@ -232,6 +232,26 @@ def test_bad_offset_value_is_a_config_error(tmp_path):
     assert "edges.offset: must be a number of px, 'auto' or 'auto-points', got 'autto' (did you mean 'auto'?)" in result.output
 
 
+def test_resume_with_flow_targets_tracks_as_the_uninterrupted_run(tmp_path):
+    """With error.flow_weight the first resumed frame still gets its flow from the frame before."""
+    flow = ["--set", "error.flow_weight=1"]
+    straight_dir, out = tmp_path / "straight", tmp_path / "interrupted"
+    run("track", CONTROL, "--config", GRIPPER_CFG, *flow, "-o", straight_dir, "--frames", "0-4", "-q")
+    config = load_config(GRIPPER_CFG, ["error.flow_weight=1"])
+
+    def stop_after_two(done, total, result):
+        if done == 2:
+            raise KeyboardInterrupt
+    with pytest.raises(KeyboardInterrupt):
+        pipeline.run_track(CONTROL, config, out, frames="0-4", progress=stop_after_two)
+    run("track", CONTROL, "--config", GRIPPER_CFG, *flow, "-o", out, "--frames", "0-4", "--resume", "-q")
+    resumed = np.array([[r["x"], r["y"]] for r in rows(out / "fiducials.csv")], float)
+    straight = np.array([[r["x"], r["y"]] for r in rows(straight_dir / "fiducials.csv")], float)
+    assert np.allclose(resumed, straight, atol=1e-9)
+    timings = json.loads((out / "run.json").read_text())["frames"][-1]["timings_ms"]
+    assert timings["flow"] > 0
+
+
 def test_resume_without_state_is_refused_and_keeps_the_files(control_run, tmp_path):
     out = tmp_path / "foreign"
     shutil.copytree(control_run, out)

@@ -5,7 +5,8 @@ template map (model.template_map). Internally the parameters are scaled so that 
 each moves template points by about one pixel: z = [θ·ρ, S·ρ, X_x, X_y, c…] with ρ the template's
 RMS radius. That makes damping, tolerances and BFGS steps meaningful in pixels.
 
-Two solvers minimise the same objective E = Σ ρ(d_i²) + α Σ λ_j c_j²:
+Two solvers minimise the same objective E = Σ ρ(d_i²) + α Σ λ_j c_j² (+ β Σ |r'_i − y_i|² with
+motion targets y_i, see ``TemplateProblem.targets``):
 - ``gn``: Levenberg–Marquardt on iteratively reweighted residuals (Cauchy weights ρ'(d²)), nearest
   edges re-found at every iteration;
 - ``bfgs``: the paper's BFGS (scipy), with analytic gradients or, for the paper-faithful
@@ -77,6 +78,10 @@ class TemplateProblem:
         self.n_modes = self.B.shape[2]
         # per-point weights (e.g. 0 next to corners, where blur rounds the imaged edge off)
         self.point_weights = np.ones(n_points) if point_weights is None else np.asarray(point_weights, float)
+        # Optional motion targets (M, 2), e.g. the previous solution moved by optical flow: a
+        # quadratic pull of weight β per point, set per frame by ``fit`` (None = edges only).
+        self.targets: np.ndarray | None = None
+        self.target_weight = 0.0
 
     # --- parameter packing ---
     def pack(self, pose: Pose, coeffs: np.ndarray) -> np.ndarray:
@@ -189,12 +194,25 @@ class TemplateProblem:
         along_tangent = self.directional_jacobian(z, tangents, n_params) * (sliding & matched)[:, None]
         return np.stack([along_normal, along_tangent], axis=1)
 
-    def _objective(self, sq: np.ndarray, c: np.ndarray) -> float:
-        return float(np.dot(self.point_weights, self.measure.rho(sq)) + self.alpha * np.dot(self.energy * c, c))
+    def _objective(self, sq: np.ndarray, z: np.ndarray) -> float:
+        c = z[4:]
+        value = float(np.dot(self.point_weights, self.measure.rho(sq)) + self.alpha * np.dot(self.energy * c, c))
+        if self.targets is not None:
+            miss = self.transform(z) - self.targets
+            value += self.target_weight * float(np.einsum("ij,ij->", miss, miss))
+        return value
+
+    def target_terms(self, z: np.ndarray, n_params: int) -> tuple[np.ndarray, np.ndarray]:
+        """β JᵀJ and β Jᵀ(r' − y) of the motion-target term (zeros without targets)."""
+        if self.targets is None or self.target_weight == 0.0:
+            return np.zeros((n_params, n_params)), np.zeros(n_params)
+        J = self.jacobian(z, n_params).reshape(-1, n_params)
+        miss = (self.transform(z) - self.targets).ravel()
+        return self.target_weight * (J.T @ J), self.target_weight * (J.T @ miss)
 
     def cost(self, z: np.ndarray, edges: NearestEdge) -> float:
         _, _, sq = self.residuals(z, edges)
-        return self._objective(sq, z[4:])
+        return self._objective(sq, z)
 
     def cost_and_gradient(self, z: np.ndarray, edges: NearestEdge):
         r, frame, sq = self.residuals(z, edges)
@@ -202,7 +220,8 @@ class TemplateProblem:
         Jr = self.residual_jacobian(z, frame)
         grad = 2.0 * np.einsum("mik,mi->k", Jr, r * w[:, None])
         grad[4:] += 2.0 * self.alpha * self.energy * z[4:]
-        return self._objective(sq, z[4:]), grad
+        grad += 2.0 * self.target_terms(z, len(z))[1]
+        return self._objective(sq, z), grad
 
 
 def annealing_scales(measure: ErrorMeasure, steps: int) -> list[float]:
@@ -257,6 +276,9 @@ def _lm_stage(problem, edges, z, n_active, budget, tol, stats, max_retries: int 
         H, g = _normal_equations(problem, edges, z, n_active)
         H += np.diag(alpha_diag)
         g += alpha_diag * z[:n_active]
+        H_target, g_target = problem.target_terms(z, n_active)
+        H += H_target
+        g += g_target
         moved = problem.transform(z)
         for _ in range(max_retries):
             A = H + damping * (np.diag(np.diag(H)) + 1e-9 * np.eye(n_active))
@@ -325,17 +347,25 @@ def fit_bfgs(problem: TemplateProblem, edges: NearestEdge, z0: np.ndarray, *, ma
 
 def fit(problem: TemplateProblem, edges: NearestEdge, pose: Pose, coeffs: np.ndarray, *,
         method: str = "gn", max_iter: int = 50, tol: float = 1e-3,
-        finite_difference: bool = False, anneal: int = 1) -> FitResult:
+        finite_difference: bool = False, anneal: int = 1,
+        targets: np.ndarray | None = None, target_weight: float = 0.0) -> FitResult:
+    """Fit from (pose, coeffs); ``targets`` (M, 2) image px with weight β add the motion term."""
     z0 = problem.pack(pose, coeffs)
-    if method == "gn":
-        z, stats = fit_gauss_newton(problem, edges, z0, max_iter=max_iter, tol=tol, anneal=anneal)
-    elif method == "bfgs":
-        z, stats = fit_bfgs(problem, edges, z0, max_iter=max(10 * max_iter, 200), tol=tol,
-                            finite_difference=finite_difference)
-    else:
-        raise ValueError(f"optimizer.method must be 'gn' or 'bfgs', got {method!r}")
-    _, _, sq = problem.residuals(z, edges)
+    problem.targets = None if targets is None or target_weight <= 0 else np.asarray(targets, float)
+    problem.target_weight = float(target_weight) if problem.targets is not None else 0.0
+    try:
+        if method == "gn":
+            z, stats = fit_gauss_newton(problem, edges, z0, max_iter=max_iter, tol=tol, anneal=anneal)
+        elif method == "bfgs":
+            z, stats = fit_bfgs(problem, edges, z0, max_iter=max(10 * max_iter, 200), tol=tol,
+                                finite_difference=finite_difference)
+        else:
+            raise ValueError(f"optimizer.method must be 'gn' or 'bfgs', got {method!r}")
+        _, _, sq = problem.residuals(z, edges)
+        cost = problem.cost(z, edges)
+    finally:
+        problem.targets, problem.target_weight = None, 0.0
     new_pose, new_coeffs = problem.unpack(z)
-    return FitResult(pose=new_pose, coeffs=np.array(new_coeffs), cost=problem.cost(z, edges),
+    return FitResult(pose=new_pose, coeffs=np.array(new_coeffs), cost=cost,
                      iterations=stats["iterations"], evaluations=stats["evaluations"],
                      converged=stats["converged"], message=stats["message"], distances=np.sqrt(sq))

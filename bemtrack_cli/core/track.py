@@ -17,6 +17,7 @@ import numpy as np
 
 from .edges import EdgeMap, NearestEdge, NearestEdgeGrid, detect_edges
 from .error import ErrorMeasure
+from .flow import flow_at
 from .geometry import rotation
 from .mesh import element_geometry
 from .model import Model
@@ -45,6 +46,8 @@ class TrackSettings:
     min_quality: float = 0.5
     roi_margin: float = 60.0     # px around the previous template where edges are used
     nearest: str = "grid"        # 'grid' (distance-transform labels) or 'kdtree' (exact)
+    flow_weight: float = 0.0     # β of the optical-flow motion targets per point; 0 = edges only
+    flow_window: int = 5         # px, Farnebäck averaging window
 
 
 # classifier hook: (image, edges) -> boolean keep mask
@@ -173,17 +176,22 @@ def track_frames(frames: Iterable[tuple[int, np.ndarray]], model: Model, setting
     problem = make_problem(model, settings)
     pose = init
     coeffs = np.zeros(model.n_modes) if start_coeffs is None else np.asarray(start_coeffs, float)
+    previous = None
     for label, image in frames:
-        result = track_one(image, label, model, problem, settings, pose, coeffs, edge_filter)
+        result = track_one(image, label, model, problem, settings, pose, coeffs, edge_filter, previous)
         if not result.lost:
             pose, coeffs = result.pose, result.coeffs
+        # flow is measured from the frame the current solution belongs to
+        previous = None if result.lost else image
         yield result
 
 
 def track_one(image: np.ndarray, label: int, model: Model, problem: TemplateProblem,
               settings: TrackSettings, pose: Pose, coeffs: np.ndarray,
-              edge_filter: EdgeFilter | None = None) -> FrameResult:
-    """Fit one frame starting from (pose, coeffs)."""
+              edge_filter: EdgeFilter | None = None,
+              previous_image: np.ndarray | None = None) -> FrameResult:
+    """Fit one frame starting from (pose, coeffs), the solution on ``previous_image`` if given
+    (with ``settings.flow_weight`` > 0 the optical flow from it adds motion targets)."""
     t0 = time.perf_counter()
     edges = detect_edges(image, settings.edge_low, settings.edge_high, settings.edge_sigma,
                          settings.subpixel)
@@ -203,9 +211,12 @@ def track_one(image: np.ndarray, label: int, model: Model, problem: TemplateProb
                             "lost: no edges near the template" if len(edges) else "lost: no edges in frame",
                             {"edges": t_edges - t0, "classify": t_classify - t_edges, "fit": 0.0})
     field_ = _edge_field(edges, usable, template, settings)
+    targets = motion_targets(problem, pose, coeffs, previous_image, image, settings)
+    t_flow = time.perf_counter()
     result: FitResult = fit(problem, field_, pose, coeffs, method=settings.method,
                             max_iter=settings.max_iter, tol=settings.tol,
-                            finite_difference=settings.finite_difference, anneal=settings.anneal)
+                            finite_difference=settings.finite_difference, anneal=settings.anneal,
+                            targets=targets, target_weight=settings.flow_weight)
     t_fit = time.perf_counter()
     quality = float(np.mean(result.distances <= settings.quality_radius))
     lost = quality < settings.min_quality
@@ -218,7 +229,19 @@ def track_one(image: np.ndarray, label: int, model: Model, problem: TemplateProb
                        fiducials_xy=fiducials, tractions=tractions, n_edges=len(edges),
                        n_rejected=int((~keep).sum()), kept_edges=kept, rejected_edges=rejected,
                        timings={"edges": t_edges - t0, "classify": t_classify - t_edges,
-                                "fit": t_fit - t_classify, "total": t_fit - t0})
+                                "flow": t_flow - t_classify, "fit": t_fit - t_flow,
+                                "total": t_fit - t0})
+
+
+def motion_targets(problem: TemplateProblem, pose: Pose, coeffs: np.ndarray,
+                   previous_image: np.ndarray | None, image: np.ndarray,
+                   settings: TrackSettings) -> np.ndarray | None:
+    """Where the optical flow from the previous frame moves the matched template points (M, 2),
+    or None (flow off, or no previous frame to measure it from)."""
+    if settings.flow_weight <= 0 or previous_image is None:
+        return None
+    start = problem.transform(problem.pack(pose, coeffs))
+    return start + flow_at(previous_image, image, start, settings.flow_window)
 
 
 def _lost_result(label, model, pose, coeffs, n_edges, n_rejected, kept, rejected, message, timings):
