@@ -3,7 +3,7 @@
     python scripts/sunnybrook_eval.py [--data ../shared/data/sunnybrook/SC-HF-I-1]
         [--config configs/lv-sunnybrook.yaml] [-o runs/sunnybrook] [--slices 2-10]
         [--classifier none|loo|even-odd] [--clf-positives expert|edge]
-        [--point-offsets] [--jobs 2] [--set KEY=VALUE ...]
+        [--jobs 2] [--set KEY=VALUE ...]
 
 Per slice K (images 20K+1 .. 20K+20) this does what these commands do:
 
@@ -13,17 +13,15 @@ Per slice K (images 20K+1 .. 20K+20) this does what these commands do:
     bemtrack track ... --frames 18,19,0-7 -o OUT/sK-fwd        (forward)
     bemtrack evaluate OUT/sK-bwd --truth OUT/sK-truth.csv      (expert ED+ES contours, frame = phase)
 
-With the config's ``edges.offset: auto`` each run measures on its first frame (ED, 18) how far
-outside the image edge the expert drew the contour (run.json ``edge_offset_px``) and keeps it.
+With the config's ``edges.offset: auto-points`` each run measures on its first frame (ED, 18)
+how far outside the image edge the expert drew the contour, per template point (run.json
+``edge_offset_px`` holds the median), and keeps it.
 Scores at ES: mean symmetric contour distance and Hausdorff (mm), Dice, the ES/ED area ratio
 (ours / the experts'), and the hold-still floor (expert ED contour scored against ES). Three
 results per slice: backward, forward, and "fused" = the average of the two runs' ES contours
 (same template, so point i is the same material point in both).
 
-``--point-offsets`` prototypes a proposed core change (not in bemtrack yet): instead of one
-median offset, every template point keeps its own offset measured on the first frame (smoothed
-along the contour), so the ED fit stays on the expert contour where the expert drew around
-trabeculae. ``--clf-positives edge`` trains the NN on the expert contours moved inwards by the
+``--clf-positives edge`` trains the NN on the expert contours moved inwards by the
 measured offset (onto the image edge the tracker uses) instead of the contours as drawn.
 
 Writes OUT/table.md, OUT/table.csv and OUT/area.png.
@@ -32,7 +30,6 @@ Writes OUT/table.md, OUT/table.csv and OUT/area.png.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -62,8 +59,6 @@ def parse_args(argv):
     p.add_argument("--clf-positives", choices=["expert", "edge"], default="edge",
                    help="train on the expert contours as drawn, or moved inwards by the measured "
                         "edges.offset onto the image edge (default)")
-    p.add_argument("--point-offsets", action="store_true",
-                   help="prototype: per-point first-frame edge offsets (proposed core change)")
     p.add_argument("--jobs", type=int, default=2, help="parallel runs (default 2)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     return p.parse_args(argv)
@@ -85,61 +80,10 @@ def training_slices(mode, test, available):
     return [s for s in available if s % 2 != test % 2]
 
 
-# --- prototype of per-point edge offsets (monkeypatch; proposed as a core diff) ----------------
-
-POINT_OFFSET_WINDOW = 9        # px of contour (template spacing 1 px) in the moving average
-POINT_OFFSET_CLIP = (-1.0, 4.0)  # px: a point whose free fit ran off to another edge
-
-
-def enable_point_offsets():
-    """Make ``edges.offset: auto`` measure one offset per template point (this process only)."""
-    from bemtrack_cli.core import track as T
-    from bemtrack_cli.core.geometry import rotation
-    if getattr(pipeline, "_point_offsets_enabled", False):
-        return
-    pipeline._point_offsets_enabled = True
-    state = {"d": None}
-    base_make_problem = T.make_problem
-
-    def make_problem(model, settings):
-        d = state["d"]
-        if d is None or len(d) != len(model.template_points):
-            return base_make_problem(model, settings)
-        normals = T.template_normals(model)
-        return T.TemplateProblem(model.template_points - d[:, None] * normals, model.template_map,
-                                 model.mode_energy, settings.measure, settings.regularization,
-                                 settings.distance, ref_normals=normals,
-                                 max_angle_deg=settings.max_angle_deg, gate_distance=settings.gate,
-                                 point_weights=T.corner_weights(model, settings.corner_clearance))
-
-    def calibrated(settings, source, positions, model, edge_filter, run_info, run_state):
-        state["d"] = None
-        init = pipeline._pose_from_info(run_info)
-        free = dataclasses.replace(settings, edge_offset=0.0, regularization=1e-3 * settings.regularization)
-        result = T.track_one(source.read(positions[0]), 0, model, base_make_problem(model, free), free,
-                             init, np.zeros(model.n_modes), edge_filter)
-        drawn = T._image_points(init, model.template_points)
-        normals = T.template_normals(model) @ rotation(init.theta).T
-        d = np.clip(np.einsum("ij,ij->i", drawn - result.template_xy, normals) / init.scale,
-                    *POINT_OFFSET_CLIP)
-        w = POINT_OFFSET_WINDOW
-        d = np.convolve(np.concatenate([d[-w:], d, d[:w]]), np.ones(w) / w, mode="same")[w:-w]
-        state["d"] = d
-        run_info["edge_offset_px"] = float(np.median(d))
-        run_info["edge_offset_points_px"] = {"min": float(d.min()), "max": float(d.max()), "window": w}
-        return dataclasses.replace(settings, edge_offset=float(np.median(d)))
-
-    pipeline._calibrated = calibrated
-    pipeline.make_problem = make_problem
-    T.make_problem = make_problem
-
-
 # --- one run (in a worker process) --------------------------------------------------------------
 
 def _track(job):
-    dicom, config_path, overrides, run_dir, frames, s, clf_path, point_offsets = job
-    if point_offsets:
-        enable_point_offsets()
+    dicom, config_path, overrides, run_dir, frames, s, clf_path = job
     config = load_config(config_path, overrides)
     summary = pipeline.run_track(dicom, config, run_dir, frames=frames, force=True, slice_index=s,
                                  overlays=False, overrides=overrides, classifier_path=clf_path)
@@ -189,8 +133,7 @@ def main(argv=None) -> int:
                 classifiers[train] = path
             clf_for[s] = classifiers[train]
 
-    jobs = {(s, d): (dicom, args.config, slice_ov[s], out / f"s{s}-{d}", frames, s, clf_for[s],
-                     args.point_offsets)
+    jobs = {(s, d): (dicom, args.config, slice_ov[s], out / f"s{s}-{d}", frames, s, clf_for[s])
             for s in slices for d, frames in DIRECTIONS.items()}
     t_runs = time.perf_counter()
     with ProcessPoolExecutor(max_workers=max(1, args.jobs)) as pool:
@@ -244,8 +187,6 @@ def format_table(rows, args) -> str:
     options = [f"classifier: {args.classifier}"
                + (f" ({args.clf_positives} positives)" if args.classifier != "none" else ""),
                f"overrides: {args.overrides or 'none'}"]
-    if args.point_offsets:
-        options.append("PROTOTYPE per-point edge offsets")
     lines = ["; ".join(options), ""]
     lines += [head, "|" + "---|" * (head.count("|") - 1)]
     for d in RESULTS:
@@ -256,7 +197,7 @@ def format_table(rows, args) -> str:
                          f"{r['hold_mm']:.2f}{flag} | {r[f'{d}_lost']} |")
         for label, group in (("mean 3-7", [r for r in rows if 3 <= r["slice"] <= 7]), ("mean all", rows)):
             if group:
-                def m(k):
+                def m(k, group=group):
                     return np.mean([r[k] for r in group])
                 lines.append(f"| **{label}** | | {d} | **{m(f'{d}_mm'):.2f}** | {m(f'{d}_hd'):.2f} | "
                              f"**{m(f'{d}_dice'):.3f}** | | {m('hold_mm'):.2f} | |")
