@@ -5,8 +5,9 @@ where the imaged edge and the boundary a person means differ from frame to frame
 endocardium, partial volume at an apical slice) edge tracking follows the edge. The intensity
 pattern around the boundary moves with the tissue: Farnebäck's polynomial-expansion flow from the
 previous frame to this one, sampled at the previous solution's template points, gives each point
-a target that the fit pulls it towards (weight ``error.flow_weight``), with the edges and the
-elastic model still in charge. Pure: arrays in, arrays out.
+a target that the fit pulls it towards (weight ``error.flow_weight``) in the directions the image
+actually measures (``flow_confidence``), with the edges and the elastic model still in charge.
+Pure: arrays in, arrays out.
 """
 
 from __future__ import annotations
@@ -15,6 +16,12 @@ import cv2
 import numpy as np
 
 CROP_MARGIN = 24      # px of image kept around the points (flow support, pyramid levels)
+# Confidence damping of the structure tensor: relative to its largest eigenvalue at the same point
+# (weight λ/(λ + λmax): 1/2 in the best-measured direction, ~λ/λmax ≈ 0 along a featureless edge,
+# whose tangential Farnebäck flow is measured off by ~4 px on the bundled gripper), and over all
+# points (a point with < 1 % of the strongest contrast on the contour is flat: weight ~0).
+ANISOTROPY = 1.0
+CONTRAST = 0.01
 
 
 def _common_uint8(previous: np.ndarray, current: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -33,22 +40,57 @@ def _grey(image: np.ndarray) -> np.ndarray:
     return image.mean(axis=2) if image.ndim == 3 else image
 
 
+def _crop_box(shape, points: np.ndarray):
+    height, width = shape
+    x0, y0 = np.maximum(np.floor(points.min(axis=0)).astype(int) - CROP_MARGIN, 0)
+    x1, y1 = np.minimum(np.ceil(points.max(axis=0)).astype(int) + CROP_MARGIN + 1, [width, height])
+    return x0, y0, x1, y1
+
+
+def _sample(field: np.ndarray, local: np.ndarray) -> np.ndarray:
+    """Bilinear samples of a (H, W) field at local (x, y) points."""
+    local = np.asarray(local, dtype=np.float32)
+    return cv2.remap(np.ascontiguousarray(field, dtype=np.float32), np.ascontiguousarray(local[:, 0]),
+                     np.ascontiguousarray(local[:, 1]), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).ravel().astype(np.float64)
+
+
 def flow_at(previous: np.ndarray, current: np.ndarray, points: np.ndarray, window: int = 5,
-            levels: int = 3) -> np.ndarray:
+            levels: int = 3) -> tuple[np.ndarray, np.ndarray]:
     """Displacement (M, 2) px of each point (x, y, pixel-centre coordinates) from ``previous`` to
-    ``current``: Farnebäck flow on a crop around the points, bilinear at the points."""
+    ``current`` (Farnebäck flow on a crop around the points, bilinear at the points), and how far
+    each direction of it can be trusted (M, 2, 2), see ``flow_confidence``."""
     previous, current = _grey(previous), _grey(current)
     if previous.shape != current.shape:
         raise ValueError(f"frames differ in size: {previous.shape} vs {current.shape}")
     points = np.asarray(points, dtype=np.float64)
-    height, width = previous.shape
-    x0, y0 = np.maximum(np.floor(points.min(axis=0)).astype(int) - CROP_MARGIN, 0)
-    x1, y1 = np.minimum(np.ceil(points.max(axis=0)).astype(int) + CROP_MARGIN + 1, [width, height])
+    x0, y0, x1, y1 = _crop_box(previous.shape, points)
     if x1 - x0 < 8 or y1 - y0 < 8:                  # points outside the frame: no motion known
-        return np.zeros_like(points)
+        return np.zeros_like(points), np.zeros((len(points), 2, 2))
     a, b = _common_uint8(previous[y0:y1, x0:x1], current[y0:y1, x0:x1])
     flow = cv2.calcOpticalFlowFarneback(a, b, None, 0.5, levels, int(window), 5, 5, 1.1, 0)
     local = (points - [x0, y0]).astype(np.float32)
-    fx = cv2.remap(flow[..., 0], local[:, 0], local[:, 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    fy = cv2.remap(flow[..., 1], local[:, 0], local[:, 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    return np.column_stack([fx.ravel(), fy.ravel()]).astype(np.float64)
+    moved = np.column_stack([_sample(flow[..., 0], local), _sample(flow[..., 1], local)])
+    return moved, flow_confidence(a, local, window)
+
+
+def flow_confidence(image: np.ndarray, points: np.ndarray, window: int = 5) -> np.ndarray:
+    """Per-point 2×2 weights S (S + c I)⁻¹ from the structure tensor S of ``image`` averaged over
+    the flow window, c = max(ANISOTROPY·λmax(S), CONTRAST·max over the points of λmax).
+
+    Flow is only measured across intensity change (the aperture problem): on a straight edge of an
+    untextured object only the component along the edge normal is real, and Farnebäck fills the
+    tangential one in by smoothing. These weights keep ~1/2 in the directions the image measures
+    (both in texture, the normal on an edge) and ~0 in the others, so the targets never drag a
+    point along a featureless boundary."""
+    image = np.asarray(image, dtype=np.float32)
+    gx = cv2.Sobel(image, cv2.CV_32F, 1, 0, ksize=3) / 8.0
+    gy = cv2.Sobel(image, cv2.CV_32F, 0, 1, ksize=3) / 8.0
+    sigma = max(window / 3.0, 0.5)
+    smooth = [cv2.GaussianBlur(g, (0, 0), sigma) for g in (gx * gx, gx * gy, gy * gy)]
+    sxx, sxy, syy = (_sample(f, points) for f in smooth)
+    tensor = np.stack([np.stack([sxx, sxy], -1), np.stack([sxy, syy], -1)], -2)     # (M, 2, 2)
+    local_largest = np.linalg.eigvalsh(tensor)[:, 1] if len(points) else np.zeros(0)
+    if not len(points) or local_largest.max() <= 0:
+        return np.zeros_like(tensor)
+    damping = np.maximum(ANISOTROPY * local_largest, CONTRAST * local_largest.max())
+    return tensor @ np.linalg.inv(tensor + damping[:, None, None] * np.eye(2))

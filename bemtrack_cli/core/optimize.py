@@ -78,9 +78,11 @@ class TemplateProblem:
         self.n_modes = self.B.shape[2]
         # per-point weights (e.g. 0 next to corners, where blur rounds the imaged edge off)
         self.point_weights = np.ones(n_points) if point_weights is None else np.asarray(point_weights, float)
-        # Optional motion targets (M, 2), e.g. the previous solution moved by optical flow: a
-        # quadratic pull of weight β per point, set per frame by ``fit`` (None = edges only).
+        # Optional motion targets y (M, 2), e.g. the previous solution moved by optical flow: a
+        # quadratic pull β (r' − y)ᵀ W (r' − y) per point, W (M, 2, 2) saying which directions of
+        # y are measured (None = all). Set per frame by ``fit`` (None = edges only).
         self.targets: np.ndarray | None = None
+        self.target_metric: np.ndarray | None = None
         self.target_weight = 0.0
 
     # --- parameter packing ---
@@ -199,16 +201,25 @@ class TemplateProblem:
         value = float(np.dot(self.point_weights, self.measure.rho(sq)) + self.alpha * np.dot(self.energy * c, c))
         if self.targets is not None:
             miss = self.transform(z) - self.targets
-            value += self.target_weight * float(np.einsum("ij,ij->", miss, miss))
+            value += self.target_weight * float(np.einsum("ij,ij->", miss, self._metric(miss)))
         return value
+
+    def _metric(self, vectors: np.ndarray) -> np.ndarray:
+        """W v per point (v: (M, 2) or (M, 2, n)); identity without a target metric."""
+        if self.target_metric is None:
+            return vectors
+        spec = "mij,mj->mi" if vectors.ndim == 2 else "mij,mjk->mik"
+        return np.einsum(spec, self.target_metric, vectors)
 
     def target_terms(self, z: np.ndarray, n_params: int) -> tuple[np.ndarray, np.ndarray]:
         """β JᵀJ and β Jᵀ(r' − y) of the motion-target term (zeros without targets)."""
         if self.targets is None or self.target_weight == 0.0:
             return np.zeros((n_params, n_params)), np.zeros(n_params)
-        J = self.jacobian(z, n_params).reshape(-1, n_params)
-        miss = (self.transform(z) - self.targets).ravel()
-        return self.target_weight * (J.T @ J), self.target_weight * (J.T @ miss)
+        J = self.jacobian(z, n_params)                       # (M, 2, n)
+        miss = self.transform(z) - self.targets
+        H = np.einsum("mik,mil->kl", J, self._metric(J))
+        g = np.einsum("mik,mi->k", J, self._metric(miss))
+        return self.target_weight * H, self.target_weight * g
 
     def cost(self, z: np.ndarray, edges: NearestEdge) -> float:
         _, _, sq = self.residuals(z, edges)
@@ -348,11 +359,15 @@ def fit_bfgs(problem: TemplateProblem, edges: NearestEdge, z0: np.ndarray, *, ma
 def fit(problem: TemplateProblem, edges: NearestEdge, pose: Pose, coeffs: np.ndarray, *,
         method: str = "gn", max_iter: int = 50, tol: float = 1e-3,
         finite_difference: bool = False, anneal: int = 1,
-        targets: np.ndarray | None = None, target_weight: float = 0.0) -> FitResult:
-    """Fit from (pose, coeffs); ``targets`` (M, 2) image px with weight β add the motion term."""
+        targets: np.ndarray | None = None, target_weight: float = 0.0,
+        target_metric: np.ndarray | None = None) -> FitResult:
+    """Fit from (pose, coeffs); ``targets`` (M, 2) image px with weight β (and per-point 2×2
+    ``target_metric``) add the motion term."""
     z0 = problem.pack(pose, coeffs)
     problem.targets = None if targets is None or target_weight <= 0 else np.asarray(targets, float)
     problem.target_weight = float(target_weight) if problem.targets is not None else 0.0
+    problem.target_metric = None if problem.targets is None or target_metric is None \
+        else np.asarray(target_metric, float)
     try:
         if method == "gn":
             z, stats = fit_gauss_newton(problem, edges, z0, max_iter=max_iter, tol=tol, anneal=anneal)
@@ -364,7 +379,7 @@ def fit(problem: TemplateProblem, edges: NearestEdge, pose: Pose, coeffs: np.nda
         _, _, sq = problem.residuals(z, edges)
         cost = problem.cost(z, edges)
     finally:
-        problem.targets, problem.target_weight = None, 0.0
+        problem.targets, problem.target_metric, problem.target_weight = None, None, 0.0
     new_pose, new_coeffs = problem.unpack(z)
     return FitResult(pose=new_pose, coeffs=np.array(new_coeffs), cost=cost,
                      iterations=stats["iterations"], evaluations=stats["evaluations"],

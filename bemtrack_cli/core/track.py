@@ -211,12 +211,13 @@ def track_one(image: np.ndarray, label: int, model: Model, problem: TemplateProb
                             "lost: no edges near the template" if len(edges) else "lost: no edges in frame",
                             {"edges": t_edges - t0, "classify": t_classify - t_edges, "fit": 0.0})
     field_ = _edge_field(edges, usable, template, settings)
-    targets = motion_targets(problem, pose, coeffs, previous_image, image, settings)
+    targets, metric = motion_targets(problem, pose, coeffs, previous_image, image, settings)
     t_flow = time.perf_counter()
     result: FitResult = fit(problem, field_, pose, coeffs, method=settings.method,
                             max_iter=settings.max_iter, tol=settings.tol,
                             finite_difference=settings.finite_difference, anneal=settings.anneal,
-                            targets=targets, target_weight=settings.flow_weight)
+                            targets=targets, target_weight=settings.flow_weight,
+                            target_metric=metric)
     t_fit = time.perf_counter()
     quality = float(np.mean(result.distances <= settings.quality_radius))
     lost = quality < settings.min_quality
@@ -235,13 +236,15 @@ def track_one(image: np.ndarray, label: int, model: Model, problem: TemplateProb
 
 def motion_targets(problem: TemplateProblem, pose: Pose, coeffs: np.ndarray,
                    previous_image: np.ndarray | None, image: np.ndarray,
-                   settings: TrackSettings) -> np.ndarray | None:
-    """Where the optical flow from the previous frame moves the matched template points (M, 2),
-    or None (flow off, or no previous frame to measure it from)."""
+                   settings: TrackSettings):
+    """Where the optical flow from the previous frame moves the matched template points (M, 2)
+    and the per-point 2×2 confidence of that motion, or (None, None) (flow off, or no previous
+    frame to measure it from)."""
     if settings.flow_weight <= 0 or previous_image is None:
-        return None
+        return None, None
     start = problem.transform(problem.pack(pose, coeffs))
-    return start + flow_at(previous_image, image, start, settings.flow_window)
+    moved, confidence = flow_at(previous_image, image, start, settings.flow_window)
+    return start + moved, confidence
 
 
 def _lost_result(label, model, pose, coeffs, n_edges, n_rejected, kept, rejected, message, timings):
