@@ -60,6 +60,12 @@ error:
   distance: line         # point measured worse (+0.3 mm)
   gate: 3.0              # 1.5 and 6 within the scatter
   max_angle_deg: 45      # 30 and 60 not better on 3-7 (30 helps slice 9 forward only)
+  # Optical-flow motion targets (beyond the paper) measured as a trade, not a gain (docs/cardiac.md
+  # section 5): flow_weight 50 -> slices 3-7 1.23 mm (Hausdorff 3.32 instead of 3.47), apical
+  # slice 9 1.02 instead of 1.63 mm (hold-still 1.24), but slice 10 1.95 instead of 0.95 and the
+  # ES/ED area ratio (the ejection-fraction analogue) further from the experts' (mean |error|
+  # 0.058 instead of 0.037). Off.
+  flow_weight: 0
 
 classifier:
   kind: none             # NN (20 samples, 20 hidden, even/odd slices) measured mixed, see docs

@@ -210,9 +210,10 @@ def track_one(image: np.ndarray, label: int, model: Model, problem: TemplateProb
         return _lost_result(label, model, pose, coeffs, len(edges), int((~keep).sum()), kept, rejected,
                             "lost: no edges near the template" if len(edges) else "lost: no edges in frame",
                             {"edges": t_edges - t0, "classify": t_classify - t_edges, "fit": 0.0})
-    field_ = _edge_field(edges, usable, template, settings)
-    targets, metric = motion_targets(problem, pose, coeffs, previous_image, image, settings)
     t_flow = time.perf_counter()
+    targets, metric = motion_targets(problem, pose, coeffs, previous_image, image, settings)
+    flow_seconds = time.perf_counter() - t_flow
+    field_ = _edge_field(edges, usable, template, settings)
     result: FitResult = fit(problem, field_, pose, coeffs, method=settings.method,
                             max_iter=settings.max_iter, tol=settings.tol,
                             finite_difference=settings.finite_difference, anneal=settings.anneal,
@@ -230,7 +231,7 @@ def track_one(image: np.ndarray, label: int, model: Model, problem: TemplateProb
                        fiducials_xy=fiducials, tractions=tractions, n_edges=len(edges),
                        n_rejected=int((~keep).sum()), kept_edges=kept, rejected_edges=rejected,
                        timings={"edges": t_edges - t0, "classify": t_classify - t_edges,
-                                "flow": t_flow - t_classify, "fit": t_fit - t_flow,
+                                "flow": flow_seconds, "fit": t_fit - t_classify - flow_seconds,
                                 "total": t_fit - t0})
 
 
