@@ -266,3 +266,13 @@ def test_video_of_the_overlays(tmp_path):
     run("track", CONTROL, "--config", GRIPPER_CFG, "-o", tmp_path / "r", "--frames", "0-2",
         "--video", tmp_path / "overlay.gif", "-q")
     assert (tmp_path / "overlay.gif").stat().st_size > 10_000
+
+
+def test_cell_config_tracks_a_synthetic_cell_pushed_by_a_pipette(tmp_path):
+    """configs/cell.yaml on `bemtrack synth cell control`: the outline is followed to a fraction
+    of a pixel while the pipette indents it (measured 0.207 px mean contour distance)."""
+    run("synth", "cell", "control", "-o", tmp_path / "cell")
+    run("track", tmp_path / "cell", "--config", REPO / "configs" / "cell.yaml", "-o", tmp_path / "run", "-q")
+    result = run("evaluate", tmp_path / "run", "--truth", tmp_path / "cell" / "contour.csv", "--json")
+    scores = json.loads(result.output)
+    assert scores["summary"]["contour_mean_px"] < 0.3 and scores["summary"]["dice_mean"] > 0.99

@@ -276,6 +276,18 @@ def test_cell_control_set_builds():
     assert 4.0 < np.min(np.linalg.norm(last.contour_xy - reference, axis=1)) < 12.0
 
 
+@pytest.mark.parametrize("set_name", ["spurious", "training"])
+def test_cell_clutter_sets_build(set_name):
+    """A round body has no corners: its whole outline is one run for the clutter (this crashed)."""
+    frames = synthetic.make_sequence("cell", set_name, seed=0, mesh_size=8.0)
+    assert len(frames) == (4 if set_name == "training" else 8)
+    control = synthetic.make_sequence("cell", "control", seed=0, mesh_size=8.0)
+    # clutter of other greys around the cell: many more pixels differ from the control frame's
+    # than the noise alone would make (noise sigma 3 grey levels)
+    differs = np.abs(frames[0].image.astype(float) - control[0].image.astype(float)) > 20
+    assert differs.mean() > 0.01
+
+
 def test_unknown_names_list_the_allowed_values():
     with pytest.raises(ValueError, match="control, occlusion, spurious, training"):
         synthetic.make_sequence("gripper", "blurry")

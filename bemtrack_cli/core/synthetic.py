@@ -24,6 +24,7 @@ import cv2
 import numpy as np
 
 from . import fem
+from .geometry import turning_angles_deg
 
 __all__ = [
     "BODY_NAMES",
@@ -63,6 +64,7 @@ DARK_GREY_RANGE = (10.0, 30.0)  # dark clutter, only away from the body
 N_FIBRES = 80
 FIBRE_OFFSET = (-6.0, 14.0)
 FIBRE_SPREAD_DEG = 30.0
+CLUTTER_CORNER_DEG = 30.0  # polygon vertices turning more than this split the outline into runs
 
 
 # --------------------------------------------------------------------------------------- bodies
@@ -577,8 +579,12 @@ def _plan_sequence(body_name: str, set_name: str, seed: int, mesh_size: float | 
     clutter_log: list[list[dict]] = []
     frames: list[_FramePlan] = []
     targets = np.linspace(*OCCLUDED_FRACTION_RANGE, n_frames)
-    # Clutter placement: the polygon's corners in the dense contour, and the loaded edge's middle.
-    corners = [int(np.argmin(np.linalg.norm(model.reference_contour - v, axis=1))) for v in body.contour]
+    # Clutter placement: the polygon's corners in the dense contour (a round body has none: its
+    # whole outline is one run), and the loaded edge's middle.
+    corner_vertices = body.contour[turning_angles_deg(body.contour) > CLUTTER_CORNER_DEG]
+    if not len(corner_vertices):
+        corner_vertices = body.contour[:1]
+    corners = [int(np.argmin(np.linalg.norm(model.reference_contour - v, axis=1))) for v in corner_vertices]
     loaded_mid = np.mean([0.5 * (a + b) for a, b in (body.edge(i) for i in body.loaded_edges)], axis=0)
     focus = int(np.argmin(np.linalg.norm(model.reference_contour - loaded_mid, axis=1)))
     for k, (pose, load) in enumerate(zip(poses, loads)):
