@@ -168,3 +168,16 @@ def test_flow_sees_the_turn_of_a_round_body_that_edges_cannot(disk_model, weight
     assert turned[2] - turned[0] == pytest.approx(2 * expected_deg, abs=1.0)
     radius = np.linalg.norm(results[2].template_xy - CENTRE, axis=1)
     assert np.abs(radius - RADIUS).max() < 0.5                  # and the outline still fits
+
+
+def test_no_flow_targets_across_frames_of_different_sizes(disk_model):
+    from bemtrack_cli.core.track import make_problem, motion_targets
+    settings = TrackSettings(flow_weight=1.0)
+    problem = make_problem(disk_model, settings)
+    start = Pose(CENTRE[0], CENTRE[1], 0.0, 1.0)
+    coeffs = np.zeros(disk_model.n_modes)
+    image = _textured_disk(0.0)
+    targets, confidence = motion_targets(problem, start, coeffs, image, _textured_disk(2.0), settings)
+    assert targets.shape == (len(disk_model.template_points), 2) and confidence.shape[1:] == (2, 2)
+    assert motion_targets(problem, start, coeffs, image[:-10], image, settings) == (None, None)
+    assert motion_targets(problem, start, coeffs, None, image, settings) == (None, None)

@@ -243,6 +243,8 @@ def motion_targets(problem: TemplateProblem, pose: Pose, coeffs: np.ndarray,
     frame to measure it from)."""
     if settings.flow_weight <= 0 or previous_image is None:
         return None, None
+    if np.shape(previous_image)[:2] != np.shape(image)[:2]:   # a resized frame: no flow across it
+        return None, None
     start = problem.transform(problem.pack(pose, coeffs))
     moved, confidence = flow_at(previous_image, image, start, settings.flow_window)
     return start + moved, confidence
