@@ -68,6 +68,7 @@ class TemplateProblem:
         self.slide_tolerance = float(slide_tolerance)
         self._last_key = None
         self._last_residuals = None
+        self._reference_key = self._transform_key = None
         # Orientation gate: a template point whose nearest edge runs across it (normals more than
         # max_angle apart) is not matched; it costs ρ(gate_distance²) instead of pulling.
         self.ref_normals = None if ref_normals is None else np.asarray(ref_normals, dtype=np.float64)
@@ -95,12 +96,22 @@ class TemplateProblem:
 
     # --- geometry ---
     def deformed_reference(self, coeffs: np.ndarray) -> np.ndarray:
-        return self.ref + (self.B_flat @ coeffs).reshape(-1, 2)
+        # LM evaluates the same coefficients several times per iteration (normal equations, step
+        # size check, trial cost): the last result is kept. Callers must not modify it.
+        key = coeffs.tobytes()
+        if self._reference_key != key:
+            self._reference = self.ref + (self.B_flat @ coeffs).reshape(-1, 2)
+            self._reference_key = key
+        return self._reference
 
     def transform(self, z: np.ndarray) -> np.ndarray:
-        pose, coeffs = self.unpack(z)
-        q = self.deformed_reference(coeffs)
-        return np.array([pose.x, pose.y]) + pose.scale * q @ rotation(pose.theta).T
+        key = z.tobytes()
+        if self._transform_key != key:
+            pose, coeffs = self.unpack(z)
+            q = self.deformed_reference(coeffs)
+            self._transformed = np.array([pose.x, pose.y]) + pose.scale * q @ rotation(pose.theta).T
+            self._transform_key = key
+        return self._transformed
 
     def jacobian(self, z: np.ndarray, n_params: int | None = None) -> np.ndarray:
         """∂r'/∂z, shape (M, 2, n) (n = all parameters, or only the first n_params)."""
