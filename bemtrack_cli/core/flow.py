@@ -50,8 +50,10 @@ def _crop_box(shape, points: np.ndarray):
 def _sample(field: np.ndarray, local: np.ndarray) -> np.ndarray:
     """Bilinear samples of a (H, W) field at local (x, y) points."""
     local = np.asarray(local, dtype=np.float32)
-    return cv2.remap(np.ascontiguousarray(field, dtype=np.float32), np.ascontiguousarray(local[:, 0]),
-                     np.ascontiguousarray(local[:, 1]), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).ravel().astype(np.float64)
+    samples = cv2.remap(np.ascontiguousarray(field, dtype=np.float32),
+                        np.ascontiguousarray(local[:, 0]), np.ascontiguousarray(local[:, 1]),
+                        cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return samples.ravel().astype(np.float64)
 
 
 def flow_at(previous: np.ndarray, current: np.ndarray, points: np.ndarray, window: int = 5,
