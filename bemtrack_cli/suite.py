@@ -407,8 +407,18 @@ def format_table(result: EvalResult) -> str:
     lines.append("  ".join(cells))
     if "fiducial_mean_mm" in summary:
         lines.append(f"mean fiducial error {summary['fiducial_mean_px']:.3f} px = "
-                     f"{summary['fiducial_mean_mm']:.5g} mm")
+                     f"{_physical_length(summary['fiducial_mean_mm'])}")
+    if "contour_mean_mm" in summary:
+        lines.append(f"mean contour distance {summary['contour_mean_px']:.3f} px = "
+                     f"{_physical_length(summary['contour_mean_mm'])}")
     return "\n".join(lines)
+
+
+def _physical_length(mm: float) -> str:
+    """A length in the unit that reads best: micro-robotics errors are µm, MRI errors mm."""
+    if mm is None or not math.isfinite(mm):
+        return "- mm"
+    return f"{mm * 1e3:.3g} µm" if abs(mm) < 0.1 else f"{mm:.3g} mm"
 
 
 def _cell(value: Any, form: str, width: int = 10) -> str:

@@ -555,3 +555,10 @@ def test_run_suite_skips_the_png_without_matplotlib(project, monkeypatch, caplog
                            train_fn=FakeTools().train)
     assert not (project / "out" / "table.png").exists() and "table.png" not in result.files
     assert "table.png skipped" in caplog.text
+
+
+def test_physical_lengths_read_in_micrometres_or_millimetres():
+    from bemtrack_cli.suite import _physical_length
+    assert _physical_length(0.000104) == "0.104 µm"      # gripper: 0.052 px at 2 µm/px
+    assert _physical_length(1.3) == "1.3 mm"             # MRI
+    assert _physical_length(float("nan")) == "- mm"
