@@ -737,8 +737,8 @@ def _parse_error(root: _Section) -> ErrorConfig:
         gate=section.number("gate", 3.0, check=_greater(0)),
         max_angle_deg=section.number("max_angle_deg", 45.0, check=_closed_interval(0, 90),
                                      nullable=True),
-        flow_weight=section.number("flow_weight", 0.0, check=_at_least(0)),
-        flow_window=section.integer("flow_window", 5, check=_at_least(3)),
+        flow_weight=section.number("flow_weight", 0.0, check=_closed_interval(0, 1e6)),
+        flow_window=section.integer("flow_window", 5, check=_integer_range(3, 255)),
     )
 
 

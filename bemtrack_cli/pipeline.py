@@ -329,7 +329,9 @@ def run_track(seq: Path, config: Config, run_dir: Path, *, model_path: Path | No
     writer = RunWriter(run_dir, model, config, append=append)
     summary = RunSummary(run_dir)
     todo = [p for p in positions if source.labels[p] not in done]
-    previous_image = _resumed_previous_image(source, positions, todo, settings)
+    # the frame the kept solution belongs to: the next frame's optical flow starts from it
+    flow_from = state.get("flow_from") if state is not None else None
+    previous_image = _resumed_previous_image(source, flow_from, settings)
     started = time.perf_counter()
     try:
         for count, position in enumerate(todo, start=1):
@@ -344,12 +346,13 @@ def run_track(seq: Path, config: Config, run_dir: Path, *, model_path: Path | No
                 run_info["frames"].append({"frame": label, "file": name, "skipped": str(exc)})
                 writer.poses.write_row([label, name, "", "", "", "", "", 0, False, "", True, 0.0,
                                         0, 0, f"skipped: {exc}"])
-                previous_image = None
+                previous_image, flow_from = None, None
+                _write_state(run_dir, done, pose, coeffs, settings.edge_offset, flow_from)
                 continue
             result = track_one(image, label, model, problem, settings, pose, coeffs, edge_filter,
                                previous_image)
-            # the flow of the next frame is measured from the frame the kept solution belongs to
-            previous_image = None if result.lost else image
+            # after a lost frame the kept solution is an older frame's: no flow from either
+            previous_image, flow_from = (None, None) if result.lost else (image, label)
             writer.write(result, name, image if overlays else None)
             summary.frames += 1
             summary.lost += int(result.lost)
@@ -359,7 +362,7 @@ def run_track(seq: Path, config: Config, run_dir: Path, *, model_path: Path | No
                 pose, coeffs = result.pose, result.coeffs
             done.add(label)
             run_info["frames"].append(_frame_record(result, name))
-            _write_state(run_dir, done, pose, coeffs, settings.edge_offset)
+            _write_state(run_dir, done, pose, coeffs, settings.edge_offset, flow_from)
             if progress:
                 progress(count, len(todo), result)
     finally:
@@ -375,14 +378,13 @@ def run_track(seq: Path, config: Config, run_dir: Path, *, model_path: Path | No
     return summary
 
 
-def _resumed_previous_image(source, positions, todo, settings: TrackSettings):
-    """The frame before the first one still to track, when flow needs it on --resume (so that a
-    resumed run tracks exactly as an uninterrupted one); None otherwise."""
-    if settings.flow_weight <= 0 or not todo or todo[0] == positions[0]:
+def _resumed_previous_image(source, flow_from, settings: TrackSettings):
+    """On --resume, the image of the frame the saved solution belongs to (state.json flow_from),
+    when flow needs it, so that a resumed run tracks exactly as an uninterrupted one."""
+    if settings.flow_weight <= 0 or flow_from is None or flow_from not in source.labels:
         return None
-    before = positions[positions.index(todo[0]) - 1]
     try:
-        return source.read(before)
+        return source.read(source.labels.index(flow_from))
     except InputError:
         return None
 
@@ -401,10 +403,13 @@ def _resume_state(run_dir: Path, model: Model) -> dict | None:
     return state
 
 
-def _write_state(run_dir: Path, done: set, pose: Pose, coeffs: np.ndarray, edge_offset) -> None:
-    """The last good solution after every frame, so --resume continues exactly where it stopped."""
+def _write_state(run_dir: Path, done: set, pose: Pose, coeffs: np.ndarray, edge_offset,
+                 flow_from=None) -> None:
+    """The last good solution after every frame, so --resume continues exactly where it stopped
+    (flow_from: the frame label that solution belongs to, None after a lost or skipped frame)."""
     offset = list(edge_offset) if isinstance(edge_offset, tuple) else edge_offset
     io.write_json(run_dir / "state.json", {"done": sorted(done), "pose": list(dataclasses.astuple(pose)),
+                                           "flow_from": flow_from,
                                            "coeffs": coeffs.tolist(), "edge_offset": offset})
 
 

@@ -44,7 +44,6 @@ classifier:
   intensity: 60            # C: grey level of the cell
   threshold: 40
 
-# Interior marks (template frame, px): centre, 30 px left/right/up/down, 45 px right.
 optimizer:
   # Softer than the gripper's 0.5 (per template point): the indentation is a narrow dimple.
   # Measured on `bemtrack synth cell` sets (mean contour px control / occlusion / spurious):
@@ -52,4 +51,5 @@ optimizer:
   # 0.001 -> 0.09 / 7.1 (lost under the occluder) / 0.39.
   regularization: 0.02
 
+# Interior marks (template frame, px): centre, 30 px left/right/up/down, 45 px right.
 fiducials: [[0, 0], [30, 0], [-30, 0], [0, 30], [0, -30], [45, 0]]

@@ -88,9 +88,9 @@ error:
   # where the flow took it with this weight (>= 0, dimensionless, per point; the edge term of a
   # point weighs about 0.5 for small distances). Helps where edges do not say which boundary
   # point is which (a turning round body) or where the edge and the boundary drift apart; 0 = off
-  # (the paper). Default 0.
+  # (the paper). In [0, 1e6]. Default 0. poses.csv's cost then includes this term.
   flow_weight: 0.0
-  # Averaging window of that flow, px (integer >= 3). Default 5.
+  # Averaging window of that flow, px (integer 3..255). Default 5.
   flow_window: 5
 
 classifier:

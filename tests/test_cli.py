@@ -232,24 +232,31 @@ def test_bad_offset_value_is_a_config_error(tmp_path):
     assert "edges.offset: must be a number of px, 'auto' or 'auto-points', got 'autto' (did you mean 'auto'?)" in result.output
 
 
-def test_resume_with_flow_targets_tracks_as_the_uninterrupted_run(tmp_path):
-    """With error.flow_weight the first resumed frame still gets its flow from the frame before."""
-    flow = ["--set", "error.flow_weight=1"]
+@pytest.mark.parametrize("extra, stop_after", [([], 2), (["track.min_quality=0.998"], 6)],
+                         ids=["all-tracked", "after-a-lost-frame"])
+def test_resume_with_flow_targets_tracks_as_the_uninterrupted_run(tmp_path, extra, stop_after):
+    """With error.flow_weight the first resumed frame gets its flow from the frame the saved
+    solution belongs to, or none after a lost frame (min_quality 0.998 loses frames 0, 5 and 7)."""
+    overrides = ["error.flow_weight=1", *extra]
+    flow = [arg for o in overrides for arg in ("--set", o)]
     straight_dir, out = tmp_path / "straight", tmp_path / "interrupted"
-    run("track", CONTROL, "--config", GRIPPER_CFG, *flow, "-o", straight_dir, "--frames", "0-4", "-q")
-    config = load_config(GRIPPER_CFG, ["error.flow_weight=1"])
+    run("track", CONTROL, "--config", GRIPPER_CFG, *flow, "-o", straight_dir, "-q", "--no-overlays")
+    config = load_config(GRIPPER_CFG, overrides)
 
-    def stop_after_two(done, total, result):
-        if done == 2:
+    def stop(done, total, result):
+        if done == stop_after:
             raise KeyboardInterrupt
     with pytest.raises(KeyboardInterrupt):
-        pipeline.run_track(CONTROL, config, out, frames="0-4", progress=stop_after_two)
-    run("track", CONTROL, "--config", GRIPPER_CFG, *flow, "-o", out, "--frames", "0-4", "--resume", "-q")
+        pipeline.run_track(CONTROL, config, out, progress=stop, overlays=False)
+    run("track", CONTROL, "--config", GRIPPER_CFG, *flow, "-o", out, "--resume", "-q", "--no-overlays")
     resumed = np.array([[r["x"], r["y"]] for r in rows(out / "fiducials.csv")], float)
     straight = np.array([[r["x"], r["y"]] for r in rows(straight_dir / "fiducials.csv")], float)
     assert np.allclose(resumed, straight, atol=1e-9)
-    timings = json.loads((out / "run.json").read_text())["frames"][-1]["timings_ms"]
-    assert timings["flow"] > 0
+    lost = [r["lost"] == "true" for r in rows(out / "poses.csv")]
+    assert any(lost) == bool(extra)
+    # the Farneback flow (~26 ms a frame here) ran exactly on the frames after a kept solution
+    flow_ms = [f["timings_ms"]["flow"] for f in json.loads((out / "run.json").read_text())["frames"]]
+    assert [ms > 1.0 for ms in flow_ms] == [False] + [not was_lost for was_lost in lost[:-1]]
 
 
 def test_resume_without_state_is_refused_and_keeps_the_files(control_run, tmp_path):

@@ -13,7 +13,7 @@ from bemtrack_cli.core.error import ErrorMeasure
 from bemtrack_cli.core.flow import flow_at, flow_confidence
 from bemtrack_cli.core.mesh import build_mesh
 from bemtrack_cli.core.model import build_model
-from bemtrack_cli.core.optimize import Pose, TemplateProblem, _normal_equations
+from bemtrack_cli.core.optimize import Pose, TemplateProblem
 from bemtrack_cli.core.track import TrackSettings, track_frames
 from bemtrack_cli.pipeline import keep_modes
 
@@ -85,9 +85,14 @@ def test_flow_does_not_drag_an_untextured_body_along_its_edges():
     """The bundled gripper is uniformly grey: Farnebäck's tangential flow on its edges is off by
     ~4 px; weighted by the confidence, flow targets leave the track as accurate as without."""
     import imageio.v3 as iio
+
     from bemtrack_cli.config import load_config
     from bemtrack_cli.core.evaluate import fiducial_errors
-    from bemtrack_cli.pipeline import init_pose, model_for_tracking, settings_from_config
+    from bemtrack_cli.pipeline import (
+        init_pose,
+        model_for_tracking,
+        settings_from_config,
+    )
     root = Path(__file__).resolve().parents[1]
     config = load_config(root / "configs" / "gripper.yaml", ["error.flow_weight=0.5"])
     model = model_for_tracking(config, None)
@@ -126,14 +131,23 @@ def test_target_term_gradient_matches_finite_differences(disk_model):
 
 
 def test_target_term_enters_the_normal_equations(disk_model):
-    """LM's gradient with targets is half the objective's gradient, like the edge term's."""
+    """LM's target terms are half the target energy's gradient and its Gauss–Newton Hessian."""
     field = NearestEdge(*_disk_edges(0.0))
     problem, z = _problem_with_targets(disk_model, 0.7)
     H_target, g_target = problem.target_terms(z, len(z))
-    _, grad = problem.cost_and_gradient(z, field)
-    _, g_edges = _normal_equations(problem, field, z, len(z))
-    g_edges[4:] += problem.alpha * problem.energy * z[4:]
-    assert np.allclose(g_edges + g_target, 0.5 * grad, rtol=1e-9, atol=1e-9)
+
+    def target_energy(zz):                 # the cost with targets minus the cost without
+        with_targets = problem.cost(zz, field)
+        saved, problem.targets = problem.targets, None
+        without = problem.cost(zz, field)
+        problem.targets = saved
+        return with_targets - without
+    h = 1e-6
+    for i in (0, 1, 2, 3, 4, 10):
+        step = np.zeros_like(z)
+        step[i] = h
+        numeric = (target_energy(z + step) - target_energy(z - step)) / (2 * h)
+        assert numeric == pytest.approx(2 * g_target[i], rel=1e-5, abs=1e-6)
     J = problem.jacobian(z)
     expected = sum(J[m].T @ problem.target_metric[m] @ J[m] for m in range(len(J)))
     assert np.allclose(H_target, 0.7 * expected)

@@ -16,10 +16,11 @@ import cv2
 import numpy as np
 
 CROP_MARGIN = 24      # px of image kept around the points (flow support, pyramid levels)
-# Confidence damping of the structure tensor: relative to its largest eigenvalue at the same point
-# (weight λ/(λ + λmax): 1/2 in the best-measured direction, ~λ/λmax ≈ 0 along a featureless edge,
-# whose tangential Farnebäck flow is measured off by ~4 px on the bundled gripper), and over all
-# points (a point with < 1 % of the strongest contrast on the contour is flat: weight ~0).
+# Confidence damping c = max(ANISOTROPY·λmax(S), CONTRAST·λmax over the contour) of the structure
+# tensor S, giving weights λ/(λ + c) per direction: 1/2 in a point's best-measured direction and
+# ~λ/λmax ≈ 0 along a featureless edge (whose tangential Farnebäck flow is off by ~4 px on the
+# bundled gripper); a point whose strongest contrast λmax(S) is below 1 % of the contour's
+# strongest gets less than 1/2 (λmax(S) / (0.01 λmax) of it), falling to 0 in flat regions.
 ANISOTROPY = 1.0
 CONTRAST = 0.01
 
@@ -47,13 +48,20 @@ def _crop_box(shape, points: np.ndarray):
     return x0, y0, x1, y1
 
 
+REMAP_CHUNK = 32000    # cv2.remap takes maps shorter than 32767 points
+
+
 def _sample(field: np.ndarray, local: np.ndarray) -> np.ndarray:
     """Bilinear samples of a (H, W) field at local (x, y) points."""
     local = np.asarray(local, dtype=np.float32)
-    samples = cv2.remap(np.ascontiguousarray(field, dtype=np.float32),
-                        np.ascontiguousarray(local[:, 0]), np.ascontiguousarray(local[:, 1]),
-                        cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    return samples.ravel().astype(np.float64)
+    field = np.ascontiguousarray(field, dtype=np.float32)
+    out = np.empty(len(local))
+    for lo in range(0, len(local), REMAP_CHUNK):
+        part = local[lo:lo + REMAP_CHUNK]
+        out[lo:lo + len(part)] = cv2.remap(field, np.ascontiguousarray(part[:, 0]),
+                                           np.ascontiguousarray(part[:, 1]), cv2.INTER_LINEAR,
+                                           borderMode=cv2.BORDER_REPLICATE).ravel()
+    return out
 
 
 def flow_at(previous: np.ndarray, current: np.ndarray, points: np.ndarray, window: int = 5,

@@ -98,18 +98,20 @@ class TemplateProblem:
     def deformed_reference(self, coeffs: np.ndarray) -> np.ndarray:
         # LM evaluates the same coefficients several times per iteration (normal equations, step
         # size check, trial cost): the last result is kept. Callers must not modify it.
-        key = coeffs.tobytes()
+        key = (coeffs.dtype.str, coeffs.shape, coeffs.tobytes())
         if self._reference_key != key:
             self._reference = self.ref + (self.B_flat @ coeffs).reshape(-1, 2)
+            self._reference.setflags(write=False)
             self._reference_key = key
         return self._reference
 
     def transform(self, z: np.ndarray) -> np.ndarray:
-        key = z.tobytes()
+        key = (z.dtype.str, z.shape, z.tobytes())
         if self._transform_key != key:
             pose, coeffs = self.unpack(z)
             q = self.deformed_reference(coeffs)
             self._transformed = np.array([pose.x, pose.y]) + pose.scale * q @ rotation(pose.theta).T
+            self._transformed.setflags(write=False)
             self._transform_key = key
         return self._transformed
 

@@ -209,7 +209,8 @@ def track_one(image: np.ndarray, label: int, model: Model, problem: TemplateProb
     if not usable.any():
         return _lost_result(label, model, pose, coeffs, len(edges), int((~keep).sum()), kept, rejected,
                             "lost: no edges near the template" if len(edges) else "lost: no edges in frame",
-                            {"edges": t_edges - t0, "classify": t_classify - t_edges, "fit": 0.0})
+                            {"edges": t_edges - t0, "classify": t_classify - t_edges, "flow": 0.0,
+                             "fit": 0.0})
     t_flow = time.perf_counter()
     targets, metric = motion_targets(problem, pose, coeffs, previous_image, image, settings)
     flow_seconds = time.perf_counter() - t_flow
