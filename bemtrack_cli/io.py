@@ -784,6 +784,12 @@ def write_json(path: str | Path, obj: Any) -> None:
         fh.write(text.encode("utf-8"))
 
 
+def write_text(path: str | Path, text: str) -> None:
+    """Replace a text file atomically (UTF-8)."""
+    with _atomic_target(Path(path)) as fh:
+        fh.write(text.encode("utf-8"))
+
+
 def read_json(path: str | Path) -> Any:
     path = Path(path)
     try:

@@ -21,7 +21,7 @@ import numpy as np
 import scipy
 
 from . import __version__, io
-from .config import Config, config_digest, load_config
+from .config import SECTIONS, Config, config_digest, load_config
 from .core import bem, classifier as clf
 from .core.edges import EdgeMap, detect_edges
 from .core.error import ErrorMeasure
@@ -183,15 +183,17 @@ class RunSummary:
     frame_seconds: list = field(default_factory=list)
 
     @property
-    def median_ms(self) -> float:
-        return float(np.median(self.frame_seconds) * 1e3) if self.frame_seconds else float("nan")
+    def median_ms(self) -> float | None:
+        return float(np.median(self.frame_seconds) * 1e3) if self.frame_seconds else None
 
     def line(self) -> str:
+        if not self.frames and not self.skipped:
+            return f"nothing left to track -> {self.run_dir}"
         flags = [f"{self.lost} lost", f"{self.not_converged} not converged"]
         if self.skipped:
             flags.append(f"{self.skipped} skipped")
-        return (f"tracked {self.frames} frames ({', '.join(flags)}), median "
-                f"{self.median_ms:.1f} ms/frame -> {self.run_dir}")
+        median = "" if self.median_ms is None else f", median {self.median_ms:.1f} ms/frame"
+        return f"tracked {self.frames} frames ({', '.join(flags)}){median} -> {self.run_dir}"
 
 
 def prepare_run_dir(run_dir: Path, *, force: bool, resume: bool) -> None:
@@ -302,9 +304,9 @@ def run_track(seq: Path, config: Config, run_dir: Path, *, model_path: Path | No
     edge_filter = edge_filter_from_config(config, classifier_path)
     settings = settings_from_config(config, len(model.template_points))
     policy = on_bad_frame or config.track.on_bad_frame
+    identity = _run_identity(config, seq, source)
+    state = _resume_state(run_dir, model, identity) if resume else None
     prepare_run_dir(run_dir, force=force, resume=resume)
-
-    state = _resume_state(run_dir, model) if resume else None
     pose, coeffs = init_pose(config), np.zeros(model.n_modes)
     done: set[int] = set()
     if state is not None:
@@ -316,9 +318,13 @@ def run_track(seq: Path, config: Config, run_dir: Path, *, model_path: Path | No
                 "classifier": str(classifier_path) if classifier_path else config.classifier.model,
                 "versions": versions(), "n_modes": model.n_modes,
                 "n_template_points": len(model.template_points), "frames": []}
-    if append and (run_dir / "run.json").exists():
-        previous = io.read_json(run_dir / "run.json")
-        run_info["frames"] = previous.get("frames", [])
+    if append:
+        # rows of frames state.json does not record (a kill between the two writes, a torn last
+        # line) are dropped, so that every frame appears once
+        _trim_to_frames(run_dir, done)
+        if (run_dir / "run.json").exists():
+            previous = io.read_json(run_dir / "run.json")
+            run_info["frames"] = [f for f in previous.get("frames", []) if f.get("frame") in done]
     io.write_json(run_dir / "run.json", run_info)
 
     if isinstance(config.edges.offset, str):
@@ -347,7 +353,7 @@ def run_track(seq: Path, config: Config, run_dir: Path, *, model_path: Path | No
                 writer.poses.write_row([label, name, "", "", "", "", "", 0, False, "", True, 0.0,
                                         0, 0, f"skipped: {exc}"])
                 previous_image, flow_from = None, None
-                _write_state(run_dir, done, pose, coeffs, settings.edge_offset, flow_from)
+                _write_state(run_dir, done, pose, coeffs, settings.edge_offset, flow_from, identity)
                 continue
             result = track_one(image, label, model, problem, settings, pose, coeffs, edge_filter,
                                previous_image)
@@ -362,7 +368,7 @@ def run_track(seq: Path, config: Config, run_dir: Path, *, model_path: Path | No
                 pose, coeffs = result.pose, result.coeffs
             done.add(label)
             run_info["frames"].append(_frame_record(result, name))
-            _write_state(run_dir, done, pose, coeffs, settings.edge_offset, flow_from)
+            _write_state(run_dir, done, pose, coeffs, settings.edge_offset, flow_from, identity)
             if progress:
                 progress(count, len(todo), result)
     finally:
@@ -378,6 +384,42 @@ def run_track(seq: Path, config: Config, run_dir: Path, *, model_path: Path | No
     return summary
 
 
+def _run_identity(config: Config, seq: Path, source) -> dict:
+    """What a --resume must match: every config section that changes the track (not the overlay
+    style) and the sequence (resolved path, kind, frame count, slice)."""
+    sections = [name for name in SECTIONS if name != "overlay"]
+    described = source.describe()
+    sequence = {"path": str(Path(seq).resolve()), "kind": described["kind"],
+                "n_frames": described["n_frames"], "slice_index": described.get("slice_index")}
+    return {"config_digest": config_digest(config, sections), "sequence": sequence}
+
+
+def _trim_to_frames(run_dir: Path, done: set) -> None:
+    """Keep, in every per-frame CSV of RUN_DIR, the header and the complete rows of the frames in
+    ``done`` (atomically rewritten)."""
+    for name in ("poses.csv", "nodes.csv", "tractions.csv", "fiducials.csv", "contour.csv"):
+        path = run_dir / name
+        if not path.is_file():
+            continue
+        lines = path.read_text(encoding="utf-8").splitlines(keepends=True)
+        if not lines:
+            continue
+        width = lines[0].count(",")
+        kept = [lines[0]] + [line for line in lines[1:]
+                             if line.endswith("\n") and _frame_of(line) in done
+                             and line.count(",") >= width]
+        if len(kept) != len(lines):
+            io.write_text(path, "".join(kept))
+
+
+def _frame_of(line: str):
+    head = line.split(",", 1)[0]
+    try:
+        return int(head)
+    except ValueError:
+        return None
+
+
 def _resumed_previous_image(source, flow_from, settings: TrackSettings):
     """On --resume, the image of the frame the saved solution belongs to (state.json flow_from),
     when flow needs it, so that a resumed run tracks exactly as an uninterrupted one."""
@@ -389,14 +431,23 @@ def _resumed_previous_image(source, flow_from, settings: TrackSettings):
         return None
 
 
-def _resume_state(run_dir: Path, model: Model) -> dict | None:
-    """What an interrupted run left (state.json), checked against the model; None for a new run."""
+def _resume_state(run_dir: Path, model: Model, identity: dict) -> dict | None:
+    """What an interrupted run left (state.json), checked against the model, config and sequence;
+    None for a new (empty) run folder."""
     state = _read_state(run_dir)
     if state is None:
-        if (run_dir / "poses.csv").exists():
+        if run_dir.is_dir() and any(p.name != "overlays" for p in run_dir.iterdir()):
             raise BemtrackError(f"{run_dir}: nothing to resume (no state.json from an interrupted "
-                                "run); use --force to start again")
+                                "run); use --force to start again or choose another -o")
         return None
+    if not isinstance(state, dict) or not all(k in state for k in ("done", "pose", "coeffs")):
+        raise BemtrackError(f"{run_dir / 'state.json'}: not a bemtrack resume state (missing "
+                            "done, pose or coeffs); use --force to start again")
+    for key, what in (("config_digest", "config"), ("sequence", "sequence")):
+        if key in state and state[key] != identity[key]:
+            raise BemtrackError(f"{run_dir}: cannot resume: it was tracked with another {what} "
+                                f"({key} differs); use the same --config/--set and SEQ, or --force "
+                                "to start again")
     if len(state["coeffs"]) != model.n_modes:
         raise BemtrackError(f"{run_dir}: cannot resume: it was tracked with {len(state['coeffs'])} "
                             f"modes, the config now keeps {model.n_modes}; use --force to start again")
@@ -404,11 +455,13 @@ def _resume_state(run_dir: Path, model: Model) -> dict | None:
 
 
 def _write_state(run_dir: Path, done: set, pose: Pose, coeffs: np.ndarray, edge_offset,
-                 flow_from=None) -> None:
+                 flow_from=None, identity: dict | None = None) -> None:
     """The last good solution after every frame, so --resume continues exactly where it stopped
-    (flow_from: the frame label that solution belongs to, None after a lost or skipped frame)."""
+    (flow_from: the frame label that solution belongs to, None after a lost or skipped frame;
+    identity: the config digest and sequence, which a resume must match)."""
     offset = list(edge_offset) if isinstance(edge_offset, tuple) else edge_offset
-    io.write_json(run_dir / "state.json", {"done": sorted(done), "pose": list(dataclasses.astuple(pose)),
+    io.write_json(run_dir / "state.json", {**(identity or {}),
+                                           "done": sorted(done), "pose": list(dataclasses.astuple(pose)),
                                            "flow_from": flow_from,
                                            "coeffs": coeffs.tolist(), "edge_offset": offset})
 

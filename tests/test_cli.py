@@ -283,3 +283,73 @@ def test_cell_config_tracks_a_synthetic_cell_pushed_by_a_pipette(tmp_path):
     result = run("evaluate", tmp_path / "run", "--truth", tmp_path / "cell" / "contour.csv", "--json")
     scores = json.loads(result.output)
     assert scores["summary"]["contour_mean_px"] < 0.3 and scores["summary"]["dice_mean"] > 0.99
+
+
+# --- --resume guards ----------------------------------------------------------------------------
+
+def _interrupted(out, frames_done=3, overrides=()):
+    config = load_config(GRIPPER_CFG, list(overrides))
+
+    def stop(done, total, result):
+        if done == frames_done:
+            raise KeyboardInterrupt
+    with pytest.raises(KeyboardInterrupt):
+        pipeline.run_track(CONTROL, config, out, progress=stop, overlays=False)
+
+
+def test_resume_refuses_a_foreign_folder_and_leaves_it_alone(tmp_path):
+    (tmp_path / "notes.txt").write_text("my notes")
+    result = run("track", CONTROL, "--config", GRIPPER_CFG, "-o", tmp_path, "--resume", expect=1)
+    assert "nothing to resume" in result.output
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt"]
+
+
+@pytest.mark.parametrize("change, what", [(["--set", "mesh.nodes=60"], "config"),
+                                          (["--sequence"], "sequence")])
+def test_resume_refuses_another_config_or_sequence(tmp_path, change, what):
+    out = tmp_path / "run"
+    _interrupted(out)
+    before = (out / "poses.csv").read_text()
+    seq = REPO / "sample_data" / "gripper" / "occlusion" if change == ["--sequence"] else CONTROL
+    extra = [] if change == ["--sequence"] else change
+    result = run("track", seq, "--config", GRIPPER_CFG, *extra, "-o", out, "--resume", expect=1)
+    assert f"tracked with another {what}" in result.output
+    assert (out / "poses.csv").read_text() == before
+
+
+def test_resume_of_a_finished_run_changes_nothing(control_run, tmp_path):
+    out = tmp_path / "done"
+    shutil.copytree(control_run, out)
+    (out / "state.json").write_text((control_run / "state.json").read_text())
+    before = (out / "poses.csv").read_text()
+    result = run("track", CONTROL, "--config", GRIPPER_CFG, "-o", out, "--resume")
+    assert "nothing left to track" in result.output
+    assert (out / "poses.csv").read_text() == before
+    info = json.loads((out / "run.json").read_text())      # strict JSON: no NaN
+    assert info["status"] == "complete" and len(info["frames"]) == 8
+
+
+def test_resume_drops_rows_the_state_does_not_record(control_run, tmp_path):
+    """A kill between writing a frame's rows and its state, or in the middle of a line: the
+    resumed run has every frame once, as the uninterrupted run."""
+    out = tmp_path / "killed"
+    _interrupted(out, frames_done=3)
+    poses = (out / "poses.csv").read_text().splitlines(keepends=True)
+    with open(out / "poses.csv", "a") as fh:
+        fh.write(poses[-1].replace("2,", "3,", 1))        # frame 3's row, state says 0-2 done
+    with open(out / "nodes.csv", "a") as fh:
+        fh.write("3,0,12.5")                             # a torn last line
+    run("track", CONTROL, "--config", GRIPPER_CFG, "-o", out, "--resume", "-q")
+    assert [int(r["frame"]) for r in rows(out / "poses.csv")] == list(range(8))
+    for name in ("nodes.csv", "fiducials.csv", "contour.csv", "tractions.csv"):
+        ours = np.array([[float(r["x"]), float(r["y"])] for r in rows(out / name)])
+        straight = np.array([[float(r["x"]), float(r["y"])] for r in rows(control_run / name)])
+        assert ours.shape == straight.shape and np.allclose(ours, straight, atol=1e-9), name
+
+
+def test_resume_refuses_a_corrupt_state(tmp_path):
+    out = tmp_path / "run"
+    _interrupted(out)
+    (out / "state.json").write_text('{"done": [0, 1, 2]}')
+    result = run("track", CONTROL, "--config", GRIPPER_CFG, "-o", out, "--resume", expect=1)
+    assert "not a bemtrack resume state" in result.output
