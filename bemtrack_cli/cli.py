@@ -43,7 +43,26 @@ set_option = click.option("--set", "overrides", multiple=True, metavar="KEY=VALU
                           help="Override a config key, e.g. --set error.measure=lse (repeatable).")
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+class _Commands(click.Group):
+    """click's group, with bad usage (a missing argument, an unknown option, a path of the wrong
+    kind) exiting 1 like every other bad input, instead of click's 2."""
+
+    def make_context(self, *args, **kwargs):
+        try:
+            return super().make_context(*args, **kwargs)
+        except click.UsageError as exc:
+            exc.exit_code = 1
+            raise
+
+    def invoke(self, ctx):
+        try:
+            return super().invoke(ctx)
+        except click.UsageError as exc:
+            exc.exit_code = 1
+            raise
+
+
+@click.group(cls=_Commands, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="bemtrack")
 @click.option("-v", "--verbose", count=True, help="More log output on stderr (-v info, -vv debug).")
 def main(verbose: int) -> None:
@@ -66,9 +85,12 @@ def main(verbose: int) -> None:
 @user_errors
 def mesh(config_path, overrides, output):
     """Mesh the template contour: 2N nodes, N quadratic elements, corners on element ends."""
+    out = Path(output)
+    if out.suffix.lower() == ".png":
+        raise BemtrackError(f"{out}: -o names the mesh JSON (the PNG preview goes beside it); "
+                            f"use e.g. -o {out.with_suffix('.json')}")
     config = _config(config_path, overrides)
     mesh_ = pipeline.mesh_from_config(config)
-    out = Path(output)
     summary = pipeline.mesh_summary(mesh_)
     io.write_json(out, summary)
     preview = out.with_suffix(".png")
@@ -170,7 +192,8 @@ def track(seq, config_path, overrides, run_dir, model_path, classifier_path, fra
               help="A RUN_DIR from `bemtrack track` or a contour.csv (frame,point,x,y) of the object.")
 @click.option("-o", "--output", default="clf.npz", show_default=True, type=click.Path(dir_okay=False))
 @click.option("--frames", metavar="SPEC", help="Training frames (default: all with a solution).")
-@click.option("--seed", default=0, show_default=True, type=int, help="Seed of the training split and weights.")
+@click.option("--seed", default=0, show_default=True, type=click.IntRange(0, 2**32 - 1),
+              help="Seed of the training split and weights.")
 @click.option("--slice", "slice_index", type=int, help="DICOM: slice index of --images.")
 @click.option("--slice-location", type=float, metavar="MM", help="DICOM: nearest slice location.")
 @user_errors
@@ -235,12 +258,16 @@ def evaluate(run_dir, truth, frames, suite, output, force, check, as_json):
 @click.argument("body", type=click.Choice(["gripper", "cell"]))
 @click.argument("set_name", metavar="SET", type=click.Choice(["control", "occlusion", "spurious", "training"]))
 @click.option("-o", "--output", required=True, type=click.Path(file_okay=False), help="Folder for frames + truth.")
-@click.option("--seed", default=0, show_default=True, type=int)
+@click.option("--seed", default=0, show_default=True, type=click.IntRange(0, 2**32 - 1))
+@click.option("--force", is_flag=True, help="Overwrite a non-empty output folder.")
 @user_errors
-def synth(body, set_name, output, seed):
+def synth(body, set_name, output, seed, force):
     """Render a synthetic sequence with FEM ground truth (needs scikit-fem: pip install 'bemtrack[test]')."""
     from .synth_cmd import write_synthetic_set
-    n = write_synthetic_set(body, set_name, Path(output), seed=seed)
+    folder = Path(output)
+    if folder.is_dir() and any(folder.iterdir()) and not force:
+        raise BemtrackError(f"{folder}: not empty; pass --force to overwrite it or choose another -o")
+    n = write_synthetic_set(body, set_name, folder, seed=seed)
     click.echo(f"{n} frames with truth -> {output}")
 
 

@@ -525,6 +525,15 @@ def _open_interval(low: float, high: float) -> Check:
     return lambda v: None if low < v < high else f"must be in ({_show(low)}, {_show(high)})"
 
 
+def _young_modulus(value: float) -> str | None:
+    # the fitted shape does not depend on E, but 1e-308 or 1e308 Pa overflow the BEM matrices
+    return None if 1e-12 <= value <= 1e15 else "must be in [1e-12, 1e15] Pa"
+
+
+def _open_closed(low: float, high: float) -> Check:
+    return lambda v: None if low < v <= high else f"must be in ({_show(low)}, {_show(high)}]"
+
+
 def _closed_interval(low: float, high: float) -> Check:
     return lambda v: None if low <= v <= high else f"must be in [{_show(low)}, {_show(high)}]"
 
@@ -533,10 +542,13 @@ def _integer_range(low: int, high: int) -> Check:
     return lambda v: None if low <= v <= high else f"must be in {low}..{high}"
 
 
+MAX_MESH_NODES = 1024   # 512 elements: ~15 s of precompute here; far more runs out of memory
+
+
 def _even_nodes(value: int) -> str | None:
-    if value >= 6 and value % 2 == 0:
+    if 6 <= value <= MAX_MESH_NODES and value % 2 == 0:
         return None
-    return "must be an even integer >= 6 (2 nodes per quadratic element)"
+    return f"must be an even integer in 6..{MAX_MESH_NODES} (2 nodes per quadratic element)"
 
 
 def _number_pair(item: Any) -> tuple[float, float] | None:
@@ -598,7 +610,7 @@ def _parse_template(root: _Section, base_dir: Path) -> TemplateConfig:
         contour_file=contour_file,
         match=_parse_match(section, count),
         corner_angle_deg=section.number("corner_angle_deg", 30.0, check=_closed_interval(0, 180)),
-        spacing=section.number("spacing", 1.0, check=_greater(0)),
+        spacing=section.number("spacing", 1.0, check=_closed_interval(0.05, 100)),
     )
 
 
@@ -677,7 +689,7 @@ def _parse_material(root: _Section) -> MaterialConfig:
     section = root.sub("material", ("E", "nu", "plane", "thickness", "pixel_size",
                                     "equilibrium"))
     return MaterialConfig(
-        E=section.number("E", required="Young's modulus in Pa, > 0", check=_greater(0)),
+        E=section.number("E", required="Young's modulus in Pa, > 0", check=_young_modulus),
         nu=section.number("nu", required="Poisson's ratio, in (-1, 0.5)",
                           check=_open_interval(-1, 0.5)),
         plane=section.choice("plane", "stress", ("stress", "strain")),
@@ -690,10 +702,10 @@ def _parse_material(root: _Section) -> MaterialConfig:
 def _parse_init(root: _Section) -> InitConfig:
     section = root.sub("init", ("x", "y", "rotation_deg", "scale"))
     return InitConfig(
-        x=section.number("x", 0.0),
-        y=section.number("y", 0.0),
-        rotation_deg=section.number("rotation_deg", 0.0),
-        scale=section.number("scale", 1.0, check=_greater(0)),
+        x=section.number("x", 0.0, check=_closed_interval(-1e6, 1e6)),
+        y=section.number("y", 0.0, check=_closed_interval(-1e6, 1e6)),
+        rotation_deg=section.number("rotation_deg", 0.0, check=_closed_interval(-3600, 3600)),
+        scale=section.number("scale", 1.0, check=_open_closed(0, 100)),
     )
 
 
@@ -708,7 +720,7 @@ def _parse_edges(root: _Section) -> EdgesConfig:
     return EdgesConfig(
         low=low,
         high=high,
-        sigma=section.number("sigma", 1.0, check=_at_least(0)),
+        sigma=section.number("sigma", 1.0, check=_closed_interval(0, 20)),
         subpixel=section.boolean("subpixel", True),
         nearest=section.choice("nearest", "grid", ("grid", "kdtree")),
         corner_clearance=section.number("corner_clearance", 1.0, check=_at_least(0)),
@@ -732,9 +744,9 @@ def _parse_error(root: _Section) -> ErrorConfig:
                                  "flow_weight", "flow_window"))
     return ErrorConfig(
         measure=section.choice("measure", "cauchy", ("lse", "cauchy")),
-        scale=section.number("scale", 1.0, check=_greater(0)),
+        scale=section.number("scale", 1.0, check=_open_closed(0, 1000)),
         distance=section.choice("distance", "line", ("line", "point")),
-        gate=section.number("gate", 3.0, check=_greater(0)),
+        gate=section.number("gate", 3.0, check=_open_closed(0, 1000)),
         max_angle_deg=section.number("max_angle_deg", 45.0, check=_closed_interval(0, 90),
                                      nullable=True),
         flow_weight=section.number("flow_weight", 0.0, check=_closed_interval(0, 1e6)),
@@ -758,7 +770,7 @@ def _parse_classifier(root: _Section, base_dir: Path) -> ClassifierConfig:
         intensity=intensity,
         threshold=threshold,
         model=section.path("model", base_dir),
-        hidden=section.integer("hidden", 10, check=_at_least(1)),
+        hidden=section.integer("hidden", 10, check=_integer_range(1, 1000)),
     )
 
 

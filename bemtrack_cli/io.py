@@ -571,7 +571,7 @@ def _describe_labels(labels: Sequence[int]) -> str:
     return f"valid frames are {', '.join(map(str, ordered))}"
 
 
-def _expand_spec_part(part: str, spec: str) -> list[int]:
+def _expand_spec_part(part: str, spec: str) -> range:
     match = re.fullmatch(r"(\d+)(?:\s*-\s*(\d+))?", part)
     if match is None:
         raise BemtrackError(f"--frames: cannot read {part!r} in {spec!r} (write frames like "
@@ -579,7 +579,7 @@ def _expand_spec_part(part: str, spec: str) -> list[int]:
     first = int(match.group(1))
     last = int(match.group(2)) if match.group(2) is not None else first
     step = 1 if last >= first else -1  # '7-0' runs backwards
-    return list(range(first, last + step, step))
+    return range(first, last + step, step)   # lazy: '0-99999999999' fails at its first bad label
 
 
 def parse_frame_spec(spec: str | None, labels: Sequence[int]) -> list[int]:

@@ -338,15 +338,19 @@ def run_track(seq: Path, config: Config, run_dir: Path, *, model_path: Path | No
     # the frame the kept solution belongs to: the next frame's optical flow starts from it
     flow_from = state.get("flow_from") if state is not None else None
     previous_image = _resumed_previous_image(source, flow_from, settings)
+    frame_shape = None if previous_image is None else np.shape(previous_image)[:2]
     started = time.perf_counter()
     try:
         for count, position in enumerate(todo, start=1):
             label, name = source.labels[position], source.names[position]
             try:
                 image = source.read(position)
+                frame_shape = _same_size(frame_shape, image, name, label)
             except InputError as exc:
                 if policy != "skip":
                     raise
+                # the what-to-do part ("...; fix it, or pass --on-bad-frame skip") is moot here
+                exc = str(exc).rsplit("; ", 1)[0]
                 log.warning("skipping frame %s: %s", label, exc)
                 summary.skipped += 1
                 run_info["frames"].append({"frame": label, "file": name, "skipped": str(exc)})
@@ -382,6 +386,15 @@ def run_track(seq: Path, config: Config, run_dir: Path, *, model_path: Path | No
     if video is not None and overlays:
         io.write_video(video, (io.read_colour(p) for p in sorted((run_dir / "overlays").glob("*.png"))))
     return summary
+
+
+def _same_size(shape, image: np.ndarray, name: str, label) -> tuple:
+    """The sequence's frame size; a frame of another size is a bad frame (the pose is in pixels)."""
+    if shape is not None and np.shape(image)[:2] != tuple(shape):
+        rows, cols = np.shape(image)[:2]
+        raise InputError(f"{name}: frame {label} is {cols}x{rows} px, the sequence's frames are "
+                         f"{shape[1]}x{shape[0]}; resize it, remove it, or pass --on-bad-frame skip")
+    return tuple(np.shape(image)[:2]) if shape is None else tuple(shape)
 
 
 def _run_identity(config: Config, seq: Path, source) -> dict:
@@ -506,8 +519,13 @@ def boundary_polygons(solutions: Path) -> dict[int, np.ndarray]:
             return _polygons_from_nodes(nodes_csv)
         solutions = solutions / "contour.csv"
     table = io.read_csv_columns(solutions, ["frame", "x", "y"])
-    frames = table["frame"].astype(int)
-    xy = np.column_stack([table["x"], table["y"]]).astype(float)
+    try:
+        frames = table["frame"].astype(float).astype(int)
+        xy = np.column_stack([table["x"], table["y"]]).astype(float)
+    except ValueError:
+        raise InputError(f"{solutions}: frame, x and y must be numbers in every row") from None
+    if not np.isfinite(xy).all():
+        raise InputError(f"{solutions}: x and y must be finite numbers in every row")
     return {int(f): xy[frames == f] for f in np.unique(frames)}
 
 
@@ -535,7 +553,11 @@ def run_train_classifier(config: Config, images: Path, solutions: Path, out_path
     n = config.classifier.samples
     X_parts, y_parts, counts = [], [], {"positives": 0, "negatives": 0, "frames": 0}
     for position in positions:
-        image = source.read(position)
+        try:
+            image = source.read(position)
+        except InputError as exc:           # training has no --on-bad-frame: drop that hint
+            raise InputError(str(exc).replace(", or pass --on-bad-frame skip", "")
+                             .replace(" or pass --on-bad-frame skip", "")) from None
         edges = detect_edges(image, config.edges.low, config.edges.high, config.edges.sigma, False)
         if not len(edges):
             raise InputError(f"{source.names[position]}: no edges in frame {source.labels[position]} "

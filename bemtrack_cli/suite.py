@@ -875,6 +875,9 @@ def run_suite(suite: Suite, out_dir: str | Path, *, track_fn: TrackFn, train_fn:
     suite.json in ``out_dir``, and errors.csv in each run folder.
     """
     out_dir = Path(out_dir)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise BemtrackError(f"{out_dir}: exists and is not a folder; give the suite's output "
+                            "folder with -o")
     jobs = [(variant, seq) for variant in suite.variants for seq in suite.sets]
     classifier: Path | None = None
     entries = []

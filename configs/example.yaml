@@ -18,15 +18,15 @@ template:
   match: null
   # A vertex whose turning angle exceeds this (degrees, 0..180) is a corner. Default 30.
   corner_angle_deg: 30
-  # Distance between template points along the matched contour, px (> 0). Default 1.
+  # Distance between template points along the matched contour, px (0.05..100). Default 1.
   spacing: 1.0
 
 mesh:
-  # Number of boundary nodes, 2 per quadratic boundary element (even, >= 6). REQUIRED.
+  # Number of boundary nodes, 2 per quadratic boundary element (even, 6..1024). REQUIRED.
   nodes: 40
 
 material:
-  # Young's modulus, Pa (> 0). REQUIRED. Tractions are reported in the same units as E.
+  # Young's modulus, Pa (1e-12..1e15). REQUIRED. Tractions are reported in the same units as E.
   E: 1.0e6
   # Poisson's ratio, strictly inside (-1, 0.5). REQUIRED.
   nu: 0.45
@@ -42,16 +42,16 @@ material:
 
 init:
   # Pose of the template on the first tracked frame.
-  x: 0.0              # translation X, px. Default 0.
-  y: 0.0              # translation Y, px. Default 0.
-  rotation_deg: 0.0   # rotation theta, degrees. Default 0.
-  scale: 1.0          # scale S (> 0). Default 1.
+  x: 0.0              # translation X, px (|x| <= 1e6). Default 0.
+  y: 0.0              # translation Y, px (|y| <= 1e6). Default 0.
+  rotation_deg: 0.0   # rotation theta, degrees (|theta| <= 3600). Default 0.
+  scale: 1.0          # scale S (0 < S <= 100). Default 1.
 
 edges:
   # Canny edge detector.
   low: 50             # lower hysteresis threshold on gradient magnitude (>= 0). Default 50.
   high: 150           # upper hysteresis threshold (> low). Default 150.
-  sigma: 1.0          # Gaussian pre-blur, px (>= 0; 0 = none). Default 1.
+  sigma: 1.0          # Gaussian pre-blur, px (0..20; 0 = none). Default 1.
   subpixel: true      # refine edge positions to sub-pixel accuracy. Default true.
   # Nearest-edge search: grid (one distance-transform label map per frame, then O(1) lookups;
   # fastest) | kdtree (exact Euclidean nearest edge point). Default grid.
@@ -70,14 +70,15 @@ error:
   # Error measure between template points and their nearest edges: lse (least squares) |
   # cauchy (robust to occlusion and spurious edges). Default cauchy.
   measure: cauchy
-  # Residual scale of the Cauchy measure rho(r) = log(1 + (r/scale)^2 / 2), px (> 0). Default 1.
+  # Residual scale of the Cauchy measure rho(r) = log(1 + (r/scale)^2 / 2), px (0 < scale <= 1000).
+  # Default 1.
   scale: 1.0
   # Distance from a template point to its nearest edge: line (to the edge's tangent line at the
   # nearest edge point; converges in a few iterations) | point (to the edge pixel, the paper's
   # Eq. 2). Default line.
   distance: line
   # With distance: line, a point whose nearest edge point lies more than this far along the edge
-  # (px, > 0) is beyond the end of that edge (occluded or missing) and is left unmatched at a
+  # (px, 0 < gate <= 1000) is beyond the end of that edge (occluded or missing) and is left unmatched at a
   # constant cost instead of dragging the template along the edge. Default 3.
   gate: 3.0
   # Orientation gate, degrees in [0, 90]: a point whose nearest edge runs across it (normals more
@@ -107,7 +108,7 @@ classifier:
   # NN classifier: path of the trained classifier (clf.npz), written by `bemtrack
   # train-classifier`. Default null.
   model: null
-  # NN classifier: number of hidden units (integer >= 1). Default 10.
+  # NN classifier: number of hidden units (integer 1..1000). Default 10.
   hidden: 10
 
 optimizer:

@@ -353,3 +353,56 @@ def test_resume_refuses_a_corrupt_state(tmp_path):
     (out / "state.json").write_text('{"done": [0, 1, 2]}')
     result = run("track", CONTROL, "--config", GRIPPER_CFG, "-o", out, "--resume", expect=1)
     assert "not a bemtrack resume state" in result.output
+
+
+# --- more bad input -----------------------------------------------------------------------------
+
+def test_synth_refuses_a_non_empty_folder_without_force(control_run, tmp_path):
+    out = tmp_path / "run"
+    shutil.copytree(control_run, out)
+    before = (out / "poses.csv").read_text()
+    result = run("synth", "cell", "control", "-o", out, expect=1)
+    assert "not empty; pass --force" in result.output
+    assert (out / "poses.csv").read_text() == before
+
+
+@pytest.mark.parametrize("args", [["track"], ["track", CONTROL, "--config", REPO / "configs"],
+                                  ["synth", "jaw", "control", "-o", "x"], ["nosuch"],
+                                  ["synth", "cell", "control", "-o", "x", "--seed", "-1"]],
+                         ids=["missing-seq", "config-is-a-folder", "bad-body", "bad-command", "seed"])
+def test_bad_usage_exits_1_like_every_bad_input(args, tmp_path):
+    result = CliRunner().invoke(main, [str(a) for a in args])
+    assert result.exit_code == 1 and "Error" in result.output and "Traceback" not in result.output
+
+
+def test_mesh_output_must_not_be_the_png_preview(tmp_path):
+    result = run("mesh", "--config", GRIPPER_CFG, "-o", tmp_path / "mesh.png", expect=1)
+    assert "names the mesh JSON" in result.output and not (tmp_path / "mesh.png").exists()
+
+
+def test_a_frame_of_another_size_is_a_bad_frame(tmp_path):
+    import cv2
+    seq = tmp_path / "seq"
+    shutil.copytree(CONTROL, seq)
+    small = cv2.resize(cv2.imread(str(seq / "002.png")), (320, 240))
+    cv2.imwrite(str(seq / "002.png"), small)
+    result = run("track", seq, "--config", GRIPPER_CFG, "-o", tmp_path / "r", "-q", expect=1)
+    assert "frame 2 is 320x240 px, the sequence's frames are 640x480" in result.output
+    run("track", seq, "--config", GRIPPER_CFG, "-o", tmp_path / "s", "-q", "--on-bad-frame", "skip")
+    skipped = [r for r in rows(tmp_path / "s" / "poses.csv") if r["message"].startswith("skipped")]
+    assert [r["frame"] for r in skipped] == ["2"]
+
+
+def test_train_classifier_names_a_non_numeric_solution_file(tmp_path):
+    bad = tmp_path / "contour.csv"
+    bad.write_text("frame,point,x,y\n0,0,foo,1\n")
+    result = run("train-classifier", "--config", GRIPPER_CFG, "--images", CONTROL, "--solutions", bad,
+                 "--frames", "0", "-o", tmp_path / "clf.npz", expect=1)
+    assert "must be numbers" in result.output
+
+
+def test_suite_output_must_be_a_folder(tmp_path):
+    afile = tmp_path / "afile"
+    afile.write_text("keep me")
+    result = run("evaluate", "--suite", REPO / "configs" / "table1.yaml", "-o", afile, expect=1)
+    assert "is not a folder" in result.output and afile.read_text() == "keep me"
