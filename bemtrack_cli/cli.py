@@ -7,6 +7,7 @@ traceback; usage errors exit 2 (click's convention).
 from __future__ import annotations
 
 import functools
+import math
 import json
 import logging
 import sys
@@ -36,6 +37,21 @@ def user_errors(func):
 def _config(path: str, overrides: tuple[str, ...]):
     return load_config(path, overrides)
 
+
+class _Finite(click.ParamType):
+    name = "number"
+
+    def convert(self, value, param, ctx):
+        try:
+            number = float(value)
+        except (TypeError, ValueError):
+            self.fail(f"{value!r} is not a number", param, ctx)
+        if not math.isfinite(number):
+            self.fail(f"{value!r} is not a finite number", param, ctx)
+        return number
+
+
+FINITE = _Finite()
 
 config_option = click.option("--config", "-c", "config_path", required=True,
                              type=click.Path(dir_okay=False), help="YAML config (see configs/example.yaml).")
@@ -156,7 +172,7 @@ class _Progress:
               help="Trained classifier (clf.npz) for classifier.kind: nn.")
 @click.option("--frames", metavar="SPEC", help="Frames to track, in order: 0-7, 18,19,0-7, 7-0.")
 @click.option("--slice", "slice_index", type=int, help="DICOM: slice index (see the listing).")
-@click.option("--slice-location", type=float, metavar="MM", help="DICOM: nearest slice location.")
+@click.option("--slice-location", type=FINITE, metavar="MM", help="DICOM: nearest slice location.")
 @click.option("--on-bad-frame", type=click.Choice(["error", "skip"]),
               help="Unreadable frame: stop (default, or track.on_bad_frame) or skip and record it.")
 @click.option("--force", is_flag=True, help="Overwrite a non-empty run folder.")
@@ -195,7 +211,7 @@ def track(seq, config_path, overrides, run_dir, model_path, classifier_path, fra
 @click.option("--seed", default=0, show_default=True, type=click.IntRange(0, 2**32 - 1),
               help="Seed of the training split and weights.")
 @click.option("--slice", "slice_index", type=int, help="DICOM: slice index of --images.")
-@click.option("--slice-location", type=float, metavar="MM", help="DICOM: nearest slice location.")
+@click.option("--slice-location", type=FINITE, metavar="MM", help="DICOM: nearest slice location.")
 @user_errors
 def train_classifier(config_path, overrides, images, solutions, output, frames, seed, slice_index,
                      slice_location):

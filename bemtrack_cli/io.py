@@ -857,9 +857,19 @@ def load_artifact(path: str | Path, kind: str, *, digest: str | None = None, rer
 
 def _read_npz(path: Path, rerun: str) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     def foreign(reason: str) -> ArtifactError:
+        if path.suffix.lower() != ".npz":        # e.g. an image given by mistake: do not advise
+            return ArtifactError(f"{path}: not a bemtrack artifact ({reason}); artifacts are "
+                                 ".npz files written by bemtrack precompute / train-classifier")
         return ArtifactError(f"{path}: not a bemtrack artifact ({reason}); re-create it "
                              f"with `{rerun}`")
 
+    try:
+        with open(path, "rb") as fh:
+            magic = fh.read(6)
+    except OSError as exc:
+        raise foreign(f"unreadable: {exc.strerror or exc}") from None
+    if not magic.startswith(b"PK") and not magic.startswith(b"\x93NUMPY"):
+        raise foreign("holds pickled data" if magic[:1] == b"\x80" else "not an .npz archive")
     try:
         loaded = np.load(path, allow_pickle=False)
     except ValueError as exc:  # a plain pickle file is refused here, before any unpickling

@@ -76,9 +76,33 @@ def load_model(path: Path, config: Config) -> Model:
     arrays, _ = io.load_artifact(path, "model", digest=model_digest(config), rerun=rerun,
                                  format_version=MODEL_FORMAT_VERSION)
     try:
-        return model_from_arrays(arrays)
+        model = model_from_arrays(arrays)
     except (KeyError, ValueError, TypeError) as exc:
         raise ArtifactError(f"{path}: incomplete model ({exc}); re-run `{rerun}`") from None
+    problem = _model_inconsistency(model)
+    if problem:
+        raise ArtifactError(f"{path}: inconsistent model ({problem}); re-run `{rerun}`")
+    return model
+
+
+def _model_inconsistency(model: Model) -> str | None:
+    """What does not fit together in a loaded model (shapes, finiteness), or None."""
+    m = model.n_modes
+    expected = {"modes": (2 * len(model.mesh.nodes), m),
+                "mode_tractions": (6 * model.mesh.n_elements, m), "mode_energy": (m,),
+                "template_map": (2 * len(model.template_points), m),
+                "fiducial_map": (2 * len(model.fiducials), m)}
+    for name, shape in expected.items():
+        array = np.asarray(getattr(model, name))
+        if name == "fiducial_map" and not len(model.fiducials):
+            continue
+        if array.shape != shape:
+            return f"{name} has shape {array.shape}, expected {shape}"
+        if not np.isfinite(array).all():
+            return f"{name} holds NaN or infinite values"
+    if len(model.template_element) != len(model.template_points):
+        return "template_element does not match template_points"
+    return None
 
 
 def keep_modes(model: Model, n_modes: int | None) -> Model:

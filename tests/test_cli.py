@@ -406,3 +406,29 @@ def test_suite_output_must_be_a_folder(tmp_path):
     afile.write_text("keep me")
     result = run("evaluate", "--suite", REPO / "configs" / "table1.yaml", "-o", afile, expect=1)
     assert "is not a folder" in result.output and afile.read_text() == "keep me"
+
+
+def test_an_inconsistent_model_file_is_refused(tmp_path):
+    run("precompute", "--config", GRIPPER_CFG, "-o", tmp_path / "model.npz")
+    arrays = dict(np.load(tmp_path / "model.npz", allow_pickle=False))
+    full = arrays["template_map"]
+    np.savez(tmp_path / "cut.npz", **{**arrays, "template_map": full[:-4]})
+    np.savez(tmp_path / "nan.npz", **{**arrays, "template_map": np.full_like(full, np.nan)})
+    result = run("track", CONTROL, "--config", GRIPPER_CFG, "--model", tmp_path / "cut.npz",
+                 "-o", tmp_path / "r", expect=1)
+    assert "inconsistent model (template_map has shape" in result.output
+    result = run("track", CONTROL, "--config", GRIPPER_CFG, "--model", tmp_path / "nan.npz",
+                 "-o", tmp_path / "r", expect=1)
+    assert "template_map holds NaN" in result.output
+
+
+def test_a_model_that_is_not_an_npz_gets_no_advice_to_overwrite_it(tmp_path):
+    result = run("track", CONTROL, "--config", GRIPPER_CFG, "--model", CONTROL / "000.png",
+                 "-o", tmp_path / "r", expect=1)
+    assert "not an .npz archive" in result.output and "-o " not in result.output
+
+
+def test_slice_location_must_be_finite(tmp_path):
+    result = run("track", CONTROL, "--config", GRIPPER_CFG, "--slice-location", "nan",
+                 "-o", tmp_path / "r", expect=1)
+    assert "not a finite number" in result.output
