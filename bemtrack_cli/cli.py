@@ -7,9 +7,9 @@ traceback; usage errors exit 2 (click's convention).
 from __future__ import annotations
 
 import functools
-import math
 import json
 import logging
+import math
 import sys
 import time
 from pathlib import Path
