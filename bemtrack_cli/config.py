@@ -191,7 +191,24 @@ def load_config(path: str | os.PathLike, overrides: Sequence[str] = ()) -> Confi
     if isinstance(data, Mapping):
         data = _apply_overrides(data, parsed_overrides)
     base_dir = Path(os.path.abspath(path)).parent
-    return parse_config(data, source=source, base_dir=base_dir)
+    try:
+        return parse_config(data, source=source, base_dir=base_dir)
+    except ConfigError as exc:
+        raise _credit_overrides(exc, parsed_overrides) from None
+
+
+def _credit_overrides(error: ConfigError, parsed_overrides) -> ConfigError:
+    """Mark the problems whose key came from --set, so nobody searches the file for them."""
+    overridden = {".".join(parts) for _, parts, _ in parsed_overrides}
+    if not overridden:
+        return error
+
+    def credited(problem: str) -> str:
+        key = problem.split(":", 1)[0]
+        from_set = any(key == k or key.startswith(k + ".") or key.startswith(k + "[")
+                       for k in overridden)
+        return f"{problem} (from --set)" if from_set else problem
+    return ConfigError(error.source, [credited(p) for p in error.problems])
 
 
 def parse_config(data: Mapping, source: str = "<config>",

@@ -28,10 +28,17 @@ from typing import Any
 
 import numpy as np
 
-from .config import _Section, _did_you_mean, _read_yaml, _resolve, _show, load_config
+from .config import _did_you_mean, _read_yaml, _resolve, _Section, _show, load_config
 from .core.evaluate import contour_metrics, fiducial_errors
 from .errors import BemtrackError, ConfigError, InputError
-from .io import CsvWriter, parse_frame_spec, read_csv_columns, read_json, write_json, write_png
+from .io import (
+    CsvWriter,
+    parse_frame_spec,
+    read_csv_columns,
+    read_json,
+    write_json,
+    write_png,
+)
 
 log = logging.getLogger(__name__)
 
@@ -222,12 +229,16 @@ def _frame_list(frames: Sequence[int], prefix: bool = True) -> str:
     return word + shown
 
 
-def _points_by_frame(path: Path, key: str) -> dict[int, tuple[np.ndarray, np.ndarray]]:
-    """frame -> (keys sorted, (n, 2) points) from a frame,<key>,x,y CSV."""
+def _points_by_frame(path: Path, key: str, truth: bool = False) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    """frame -> (keys sorted, (n, 2) points) from a frame,<key>,x,y CSV (truth: all finite)."""
     table = read_csv_columns(path, ["frame", key, "x", "y"])
     frame = _numeric(table, "frame", path, np.int64)
     keys = _numeric(table, key, path, np.int64)
     xy = np.column_stack([_numeric(table, "x", path), _numeric(table, "y", path)])
+    if truth and not np.isfinite(xy).all():
+        i = int(np.argmax(~np.isfinite(xy).all(axis=1)))
+        raise InputError(f"{path}: frame {frame[i]} {key} {keys[i]} has a non-finite x or y; "
+                         "truth must be numbers")
     order = np.lexsort((keys, frame))
     frame, keys, xy = frame[order], keys[order], xy[order]
     repeated = (np.diff(frame) == 0) & (np.diff(keys) == 0)
@@ -276,7 +287,7 @@ def _score_fiducials(run_dir: Path, truth_path: Path, selected: Sequence[int],
     if not run_path.is_file():
         raise InputError(f"{run_path}: not found (the run has no fiducials to compare with "
                          f"{truth_path})")
-    predicted, truth = _points_by_frame(run_path, "id"), _points_by_frame(truth_path, "id")
+    predicted, truth = _points_by_frame(run_path, "id"), _points_by_frame(truth_path, "id", truth=True)
     _require_frames(selected, truth,
                     lambda m: f"{_frame_list(m)} of {run_dir} have no truth in {truth_path}")
     _require_frames(selected, predicted,
@@ -333,7 +344,8 @@ def _score_contours(run_dir: Path, truth_path: Path, selected: Sequence[int],
     if not run_path.is_file():
         raise InputError(f"{run_path}: not found (the run has no contour to compare with "
                          f"{truth_path})")
-    predicted, truth = _points_by_frame(run_path, "point"), _points_by_frame(truth_path, "point")
+    predicted, truth = (_points_by_frame(run_path, "point"),
+                        _points_by_frame(truth_path, "point", truth=True))
     _require_frames(selected, truth,
                     lambda m: f"{_frame_list(m)} of {run_dir} have no truth in {truth_path}")
     _require_frames(selected, predicted,

@@ -337,9 +337,18 @@ def test_overrides_replace_create_and_null(tmp_path):
 
 def test_override_values_are_validated_like_the_file(tmp_path):
     path = write(tmp_path / "c.yaml", yaml.safe_dump(MINIMAL))
-    error = pytest.raises(ConfigError, load_config, path, ["material.nu=0.5"]).value
+    error = pytest.raises(ConfigError, load_config, path, ["material.nu=0.5", "mesh.nodes=3"]).value
     assert error.source == str(path)
-    assert error.problems == ["material.nu: must be in (-1, 0.5), got 0.5"]
+    assert error.problems == [
+        "mesh.nodes: must be an even integer in 6..1024 (2 nodes per quadratic element), got 3 (from --set)",
+        "material.nu: must be in (-1, 0.5), got 0.5 (from --set)"]
+    # a problem of the file itself is not credited to --set
+    error = pytest.raises(ConfigError, load_config, path, ["material.nu=0.5", "mesh.nodes=40"]).value
+    assert error.problems == ["material.nu: must be in (-1, 0.5), got 0.5 (from --set)"]
+    bad_file = write(tmp_path / "bad.yaml", yaml.safe_dump({**MINIMAL, "mesh": {"nodes": 7}}))
+    error = pytest.raises(ConfigError, load_config, bad_file, ["material.nu=0.3"]).value
+    assert error.problems == [
+        "mesh.nodes: must be an even integer in 6..1024 (2 nodes per quadratic element), got 7"]
 
 
 @pytest.mark.parametrize("override, message", [

@@ -12,11 +12,24 @@ import numpy as np
 import pytest
 import yaml
 
-from bemtrack_cli.core.evaluate import (boundary_samples, contour_metrics, distance_to_polygon,
-                                        fiducial_errors, overlap_areas, polygon_area)
+from bemtrack_cli.core.evaluate import (
+    boundary_samples,
+    contour_metrics,
+    distance_to_polygon,
+    fiducial_errors,
+    overlap_areas,
+    polygon_area,
+)
 from bemtrack_cli.errors import BemtrackError, ConfigError, InputError
-from bemtrack_cli.suite import (check_thresholds, evaluate_run, format_suite_table,
-                                format_table, load_suite, run_suite, write_errors)
+from bemtrack_cli.suite import (
+    check_thresholds,
+    evaluate_run,
+    format_suite_table,
+    format_table,
+    load_suite,
+    run_suite,
+    write_errors,
+)
 
 REPO = Path(__file__).resolve().parent.parent
 RTOL = 1e-3   # the brief's tolerance for metrics vs closed forms
@@ -562,3 +575,20 @@ def test_physical_lengths_read_in_micrometres_or_millimetres():
     assert _physical_length(0.000104) == "0.104 µm"      # gripper: 0.052 px at 2 µm/px
     assert _physical_length(1.3) == "1.3 mm"             # MRI
     assert _physical_length(float("nan")) == "- mm"
+
+
+def test_a_non_finite_truth_value_is_an_error_not_a_dropped_point(tmp_path):
+    from click.testing import CliRunner
+
+    from bemtrack_cli.cli import main
+    repo = Path(__file__).resolve().parents[1]
+    control = repo / "sample_data" / "gripper" / "control"
+    run_dir = tmp_path / "run"
+    CliRunner().invoke(main, ["track", str(control), "--config", str(repo / "configs" / "gripper.yaml"),
+                              "-o", str(run_dir), "-q", "--frames", "0-1"])
+    lines = (control / "fiducials.csv").read_text().splitlines()
+    lines[4] = "0,3,nan,240.0"
+    truth = tmp_path / "fiducials.csv"
+    truth.write_text("\n".join(lines) + "\n")
+    result = CliRunner().invoke(main, ["evaluate", str(run_dir), "--truth", str(truth)])
+    assert result.exit_code == 1 and "frame 0 id 3 has a non-finite x or y" in result.output
