@@ -362,7 +362,9 @@ def run_track(seq: Path, config: Config, run_dir: Path, *, model_path: Path | No
     # the frame the kept solution belongs to: the next frame's optical flow starts from it
     flow_from = state.get("flow_from") if state is not None else None
     previous_image = _resumed_previous_image(source, flow_from, settings)
-    frame_shape = None if previous_image is None else np.shape(previous_image)[:2]
+    # every frame must have the size of the first (kept across --resume in state.json)
+    frame_shape = tuple(state["frame_shape"]) if state is not None and state.get("frame_shape") \
+        else None
     started = time.perf_counter()
     try:
         for count, position in enumerate(todo, start=1):
@@ -381,7 +383,8 @@ def run_track(seq: Path, config: Config, run_dir: Path, *, model_path: Path | No
                 writer.poses.write_row([label, name, "", "", "", "", "", 0, False, "", True, 0.0,
                                         0, 0, f"skipped: {exc}"])
                 previous_image, flow_from = None, None
-                _write_state(run_dir, done, pose, coeffs, settings.edge_offset, flow_from, identity)
+                _write_state(run_dir, done, pose, coeffs, settings.edge_offset, flow_from,
+                             {**identity, "frame_shape": frame_shape})
                 continue
             result = track_one(image, label, model, problem, settings, pose, coeffs, edge_filter,
                                previous_image)
@@ -396,7 +399,8 @@ def run_track(seq: Path, config: Config, run_dir: Path, *, model_path: Path | No
                 pose, coeffs = result.pose, result.coeffs
             done.add(label)
             run_info["frames"].append(_frame_record(result, name))
-            _write_state(run_dir, done, pose, coeffs, settings.edge_offset, flow_from, identity)
+            _write_state(run_dir, done, pose, coeffs, settings.edge_offset, flow_from,
+                         {**identity, "frame_shape": frame_shape})
             if progress:
                 progress(count, len(todo), result)
     finally:

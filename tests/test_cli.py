@@ -432,3 +432,20 @@ def test_slice_location_must_be_finite(tmp_path):
     result = run("track", CONTROL, "--config", GRIPPER_CFG, "--slice-location", "nan",
                  "-o", tmp_path / "r", expect=1)
     assert "not a finite number" in result.output
+
+
+def test_resume_keeps_checking_the_frame_size(tmp_path):
+    import cv2
+    seq = tmp_path / "seq"
+    shutil.copytree(CONTROL, seq)
+    out = tmp_path / "run"
+    config = load_config(GRIPPER_CFG)
+
+    def stop(done, total, result):
+        if done == 3:
+            raise KeyboardInterrupt
+    with pytest.raises(KeyboardInterrupt):
+        pipeline.run_track(seq, config, out, progress=stop, overlays=False)
+    cv2.imwrite(str(seq / "005.png"), cv2.resize(cv2.imread(str(seq / "005.png")), (320, 240)))
+    result = run("track", seq, "--config", GRIPPER_CFG, "-o", out, "--resume", "-q", expect=1)
+    assert "frame 5 is 320x240 px, the sequence's frames are 640x480" in result.output
