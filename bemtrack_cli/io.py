@@ -404,6 +404,10 @@ def _read_dicom_header(pydicom, file: Path) -> _DicomHeader:
     except Exception as exc:  # noqa: BLE001 - pydicom raises many types for bad files
         raise InputError(f"{file}: not a readable DICOM file ({exc}); remove it from the "
                          f"folder") from None
+    if not any(tag in ds for tag in _DICOM_HEADER_TAGS):
+        # pydicom reads any file named .dcm when forced; one without a single image tag is not one
+        raise InputError(f"{file}: not a DICOM image (none of the series, slice or instance "
+                         f"tags); remove it from the folder")
     spacing = ds.get("PixelSpacing")
     instance = ds.get("InstanceNumber")
     series_number = ds.get("SeriesNumber")

@@ -185,6 +185,13 @@ def test_folder_mixing_series_is_refused(tmp_path, pydicom):
     _assert_user_error(result, "2 DICOM series")
 
 
+def test_a_text_file_named_dcm_is_named_not_counted_as_a_series(tmp_path):
+    folder = _copy(["101.dcm", "102.dcm", "103.dcm"], tmp_path / "stray")
+    (folder / "readme.dcm").write_text("notes about this scan")
+    result = run_cli("track", folder, "--config", CONFIG, "-o", tmp_path / "run", "-q")
+    _assert_user_error(result, "readme.dcm", "not a DICOM image")
+
+
 def test_dicom_without_pixel_data_is_named(tmp_path, pydicom):
     folder = _copy(["101.dcm", "102.dcm", "103.dcm"], tmp_path / "nopixels")
     ds = pydicom.dcmread(folder / "102.dcm")
