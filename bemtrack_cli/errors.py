@@ -27,5 +27,16 @@ class InputError(BemtrackError):
     """An unreadable, missing or unsuitable input file or frame."""
 
 
+class BadFrameError(InputError):
+    """One frame of a sequence cannot be used. ``reason`` says why, ``fix`` what to do about the
+    file; the message adds that `track` can skip it (commands without that option use
+    ``reason``/``fix`` alone, a skipped frame is recorded with ``reason``)."""
+
+    def __init__(self, reason: str, fix: str = "fix or remove it"):
+        self.reason = reason
+        self.fix = fix
+        super().__init__(f"{reason}; {fix}, or pass --on-bad-frame skip")
+
+
 class ArtifactError(BemtrackError):
     """A stale, foreign or corrupt artifact (model.npz, clf.npz, mesh.json)."""

@@ -27,7 +27,7 @@ import cv2
 import numpy as np
 
 from . import __version__
-from .errors import ArtifactError, BemtrackError, InputError
+from .errors import ArtifactError, BadFrameError, BemtrackError, InputError
 
 log = logging.getLogger(__name__)
 
@@ -47,7 +47,6 @@ DICOM_SUFFIXES = (".dcm",)
 # cv2's BGR2GRAY weights (ITU-R BT.601), applied in float so 16-bit colour is not rounded.
 _GREY_WEIGHTS_BGR = np.array([0.114, 0.587, 0.299])
 
-_BAD_FRAME_HINT = "fix or remove it, or pass --on-bad-frame skip"
 
 
 # ----------------------------------------------------------------------------- images
@@ -170,8 +169,8 @@ class FrameSource:
         return info
 
 
-def _bad_frame(file: Path | str, i: int, detail: str = "not an image or corrupt") -> InputError:
-    return InputError(f"{file}: cannot read frame {i} ({detail}); {_BAD_FRAME_HINT}")
+def _bad_frame(file: Path | str, i: int, detail: str = "not an image or corrupt") -> BadFrameError:
+    return BadFrameError(f"{file}: cannot read frame {i} ({detail})")
 
 
 def open_sequence(path: str | Path, *, slice_index: int | None = None,
@@ -527,8 +526,8 @@ def _read_dicom_pixels(pydicom, file: Path, i: int) -> np.ndarray:
     except Exception as exc:  # noqa: BLE001
         raise _bad_frame(file, i, f"unreadable DICOM: {exc}") from None
     if "PixelData" not in ds:
-        raise InputError(f"{file}: DICOM file has no pixel data (frame {i}); remove it from "
-                         f"the folder, or pass --on-bad-frame skip")
+        raise BadFrameError(f"{file}: DICOM file has no pixel data (frame {i})",
+                            "remove it from the folder")
     try:
         pixels = np.asarray(ds.pixel_array)
     except Exception as exc:  # noqa: BLE001 - e.g. a compressed syntax without its decoder

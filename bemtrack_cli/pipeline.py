@@ -30,14 +30,14 @@ from .core.model import (MODEL_FORMAT_VERSION, Model, build_model, model_from_ar
                          model_to_arrays)
 from .core.optimize import Pose
 from .core.track import FrameResult, TrackSettings, calibrate_edge_offset, make_problem, track_one
-from .errors import ArtifactError, BemtrackError, InputError
+from .errors import ArtifactError, BadFrameError, BemtrackError, InputError
 
 log = logging.getLogger(__name__)
 
 MODEL_SECTIONS = ("template", "mesh", "material", "fiducials")
 CLASSIFIER_FORMAT_VERSION = 1
-RUN_FILES = ("poses.csv", "nodes.csv", "tractions.csv", "fiducials.csv", "contour.csv",
-             "run.json", "state.json", "overlays")
+FRAME_CSVS = ("poses.csv", "nodes.csv", "tractions.csv", "fiducials.csv", "contour.csv")
+RUN_FILES = (*FRAME_CSVS, "run.json", "state.json", "overlays")
 
 POSE_COLUMNS = ["frame", "file", "x", "y", "rotation_deg", "scale", "cost", "iterations",
                 "converged", "seconds", "lost", "quality", "n_edges", "n_rejected", "message"]
@@ -365,6 +365,11 @@ def run_track(seq: Path, config: Config, run_dir: Path, *, model_path: Path | No
     # every frame must have the size of the first (kept across --resume in state.json)
     frame_shape = tuple(state["frame_shape"]) if state is not None and state.get("frame_shape") \
         else None
+
+    def save_state():
+        _write_state(run_dir, done, pose, coeffs, settings.edge_offset, flow_from,
+                     {**identity, "frame_shape": frame_shape})
+
     started = time.perf_counter()
     try:
         for count, position in enumerate(todo, start=1):
@@ -375,16 +380,14 @@ def run_track(seq: Path, config: Config, run_dir: Path, *, model_path: Path | No
             except InputError as exc:
                 if policy != "skip":
                     raise
-                # the what-to-do part ("...; fix it, or pass --on-bad-frame skip") is moot here
-                exc = str(exc).rsplit("; ", 1)[0]
+                exc = exc.reason if isinstance(exc, BadFrameError) else str(exc)
                 log.warning("skipping frame %s: %s", label, exc)
                 summary.skipped += 1
                 run_info["frames"].append({"frame": label, "file": name, "skipped": str(exc)})
                 writer.poses.write_row([label, name, "", "", "", "", "", 0, False, "", True, 0.0,
                                         0, 0, f"skipped: {exc}"])
                 previous_image, flow_from = None, None
-                _write_state(run_dir, done, pose, coeffs, settings.edge_offset, flow_from,
-                             {**identity, "frame_shape": frame_shape})
+                save_state()
                 continue
             result = track_one(image, label, model, problem, settings, pose, coeffs, edge_filter,
                                previous_image)
@@ -399,8 +402,7 @@ def run_track(seq: Path, config: Config, run_dir: Path, *, model_path: Path | No
                 pose, coeffs = result.pose, result.coeffs
             done.add(label)
             run_info["frames"].append(_frame_record(result, name))
-            _write_state(run_dir, done, pose, coeffs, settings.edge_offset, flow_from,
-                         {**identity, "frame_shape": frame_shape})
+            save_state()
             if progress:
                 progress(count, len(todo), result)
     finally:
@@ -420,8 +422,8 @@ def _same_size(shape, image: np.ndarray, name: str, label) -> tuple:
     """The sequence's frame size; a frame of another size is a bad frame (the pose is in pixels)."""
     if shape is not None and np.shape(image)[:2] != tuple(shape):
         rows, cols = np.shape(image)[:2]
-        raise InputError(f"{name}: frame {label} is {cols}x{rows} px, the sequence's frames are "
-                         f"{shape[1]}x{shape[0]}; resize it, remove it, or pass --on-bad-frame skip")
+        raise BadFrameError(f"{name}: frame {label} is {cols}x{rows} px, the sequence's frames are "
+                            f"{shape[1]}x{shape[0]}", "resize it or remove it")
     return tuple(np.shape(image)[:2]) if shape is None else tuple(shape)
 
 
@@ -438,7 +440,7 @@ def _run_identity(config: Config, seq: Path, source) -> dict:
 def _trim_to_frames(run_dir: Path, done: set) -> None:
     """Keep, in every per-frame CSV of RUN_DIR, the header and the complete rows of the frames in
     ``done`` (atomically rewritten)."""
-    for name in ("poses.csv", "nodes.csv", "tractions.csv", "fiducials.csv", "contour.csv"):
+    for name in FRAME_CSVS:
         path = run_dir / name
         if not path.is_file():
             continue
@@ -583,9 +585,8 @@ def run_train_classifier(config: Config, images: Path, solutions: Path, out_path
     for position in positions:
         try:
             image = source.read(position)
-        except InputError as exc:           # training has no --on-bad-frame: drop that hint
-            raise InputError(str(exc).replace(", or pass --on-bad-frame skip", "")
-                             .replace(" or pass --on-bad-frame skip", "")) from None
+        except BadFrameError as exc:        # training has no --on-bad-frame to offer
+            raise InputError(f"{exc.reason}; {exc.fix}") from None
         edges = detect_edges(image, config.edges.low, config.edges.high, config.edges.sigma, False)
         if not len(edges):
             raise InputError(f"{source.names[position]}: no edges in frame {source.labels[position]} "

@@ -426,11 +426,6 @@ def format_table(result: EvalResult) -> str:
     return "\n".join(lines)
 
 
-def _px(value: float) -> str:
-    """Two decimals, or two significant digits below 0.01 px (a 0.001 px limit stays 0.001)."""
-    return f"{value:.2f}" if abs(value) >= 0.01 or value == 0 else f"{value:.2g}"
-
-
 def _physical_length(mm: float) -> str:
     """A length in the unit that reads best: micro-robotics errors are µm, MRI errors mm."""
     if mm is None or not math.isfinite(mm):
@@ -1098,10 +1093,10 @@ def check_thresholds(result: SuiteResult, suite: Suite | None = None) -> list[st
         for set_name, limit in limits.items():
             ours = result.ours(variant, set_name)
             if result.entry(variant, set_name) is None:
-                failures.append(f"{variant} on {set_name}: not run (limit {_px(limit)} px)")
+                failures.append(f"{variant} on {set_name}: not run (limit {_fmt_px(limit)} px)")
             elif not math.isfinite(ours):
                 failures.append(f"{variant} on {set_name}: no score (no finite fiducial error) "
-                                f"> {_px(limit)} px")
+                                f"> {_fmt_px(limit)} px")
             elif ours > limit:
-                failures.append(f"{variant} on {set_name}: {_px(ours)} px > {_px(limit)} px")
+                failures.append(f"{variant} on {set_name}: {_fmt_px(ours)} px > {_fmt_px(limit)} px")
     return failures

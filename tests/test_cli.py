@@ -145,15 +145,20 @@ def test_model_from_precompute_gives_the_same_track(control_run, tmp_path):
     assert np.allclose(np.array(ours, float), np.array(reference, float), atol=1e-9)
 
 
-def test_interrupted_run_keeps_finished_frames_and_resumes(control_run, tmp_path):
-    out = tmp_path / "interrupted"
-    config = load_config(GRIPPER_CFG)
+def _interrupted(out, frames_done=3, overrides=(), seq=CONTROL):
+    """A run of SEQ into OUT stopped (KeyboardInterrupt) after ``frames_done`` frames."""
+    config = load_config(GRIPPER_CFG, list(overrides))
 
-    def stop_after_three(done, total, result):
-        if done == 3:
+    def stop(done, total, result):
+        if done == frames_done:
             raise KeyboardInterrupt
     with pytest.raises(KeyboardInterrupt):
-        pipeline.run_track(CONTROL, config, out, progress=stop_after_three)
+        pipeline.run_track(seq, config, out, progress=stop, overlays=False)
+
+
+def test_interrupted_run_keeps_finished_frames_and_resumes(control_run, tmp_path):
+    out = tmp_path / "interrupted"
+    _interrupted(out, frames_done=3)
     assert len(rows(out / "poses.csv")) == 3
     assert json.loads((out / "run.json").read_text())["status"] == "interrupted"
     run("track", CONTROL, "--config", GRIPPER_CFG, "-o", out, "--resume", "-q")
@@ -241,13 +246,7 @@ def test_resume_with_flow_targets_tracks_as_the_uninterrupted_run(tmp_path, extr
     flow = [arg for o in overrides for arg in ("--set", o)]
     straight_dir, out = tmp_path / "straight", tmp_path / "interrupted"
     run("track", CONTROL, "--config", GRIPPER_CFG, *flow, "-o", straight_dir, "-q", "--no-overlays")
-    config = load_config(GRIPPER_CFG, overrides)
-
-    def stop(done, total, result):
-        if done == stop_after:
-            raise KeyboardInterrupt
-    with pytest.raises(KeyboardInterrupt):
-        pipeline.run_track(CONTROL, config, out, progress=stop, overlays=False)
+    _interrupted(out, frames_done=stop_after, overrides=overrides)
     run("track", CONTROL, "--config", GRIPPER_CFG, *flow, "-o", out, "--resume", "-q", "--no-overlays")
     resumed = np.array([[r["x"], r["y"]] for r in rows(out / "fiducials.csv")], float)
     straight = np.array([[r["x"], r["y"]] for r in rows(straight_dir / "fiducials.csv")], float)
@@ -286,16 +285,6 @@ def test_cell_config_tracks_a_synthetic_cell_pushed_by_a_pipette(tmp_path):
 
 
 # --- --resume guards ----------------------------------------------------------------------------
-
-def _interrupted(out, frames_done=3, overrides=()):
-    config = load_config(GRIPPER_CFG, list(overrides))
-
-    def stop(done, total, result):
-        if done == frames_done:
-            raise KeyboardInterrupt
-    with pytest.raises(KeyboardInterrupt):
-        pipeline.run_track(CONTROL, config, out, progress=stop, overlays=False)
-
 
 def test_resume_refuses_a_foreign_folder_and_leaves_it_alone(tmp_path):
     (tmp_path / "notes.txt").write_text("my notes")
@@ -439,13 +428,17 @@ def test_resume_keeps_checking_the_frame_size(tmp_path):
     seq = tmp_path / "seq"
     shutil.copytree(CONTROL, seq)
     out = tmp_path / "run"
-    config = load_config(GRIPPER_CFG)
-
-    def stop(done, total, result):
-        if done == 3:
-            raise KeyboardInterrupt
-    with pytest.raises(KeyboardInterrupt):
-        pipeline.run_track(seq, config, out, progress=stop, overlays=False)
+    _interrupted(out, frames_done=3, seq=seq)
     cv2.imwrite(str(seq / "005.png"), cv2.resize(cv2.imread(str(seq / "005.png")), (320, 240)))
     result = run("track", seq, "--config", GRIPPER_CFG, "-o", out, "--resume", "-q", expect=1)
     assert "frame 5 is 320x240 px, the sequence's frames are 640x480" in result.output
+
+
+def test_train_classifier_names_a_bad_frame_without_offering_skip(tmp_path):
+    seq = tmp_path / "seq"
+    shutil.copytree(REPO / "sample_data" / "gripper" / "training", seq)
+    (seq / "001.png").write_bytes(b"not a png")
+    result = run("train-classifier", "--config", GRIPPER_CFG, "--images", seq, "--solutions",
+                 seq / "contour.csv", "-o", tmp_path / "clf.npz", expect=1)
+    assert "001.png: cannot read frame 1" in result.output and "fix or remove it" in result.output
+    assert "--on-bad-frame" not in result.output

@@ -542,8 +542,8 @@ def test_check_thresholds(project):
     data["thresholds"] = {"CE-C": {"control": 1.0, "spurious": 1.0},
                           "LSE-C": {"occlusion": 35.5}}
     strict = load_suite(write_suite(project, data))
-    assert check_thresholds(result, strict) == ["CE-C on spurious: 3.00 px > 1.00 px",
-                                                "LSE-C on occlusion: 40.00 px > 35.50 px"]
+    assert check_thresholds(result, strict) == ["CE-C on spurious: 3.000 px > 1.000 px",
+                                                "LSE-C on occlusion: 40.000 px > 35.500 px"]
 
 
 def test_run_suite_needs_training_for_a_hand_built_suite(project):

@@ -83,7 +83,7 @@ def test_confidence_keeps_only_the_normal_on_a_featureless_edge():
 
 def test_flow_does_not_drag_an_untextured_body_along_its_edges():
     """The bundled gripper is uniformly grey: Farnebäck's tangential flow on its edges is off by
-    ~4 px; weighted by the confidence, flow targets leave the track as accurate as without."""
+    ~4 px; weighted by the confidence, flow targets leave the track nearly as accurate as without."""
     import imageio.v3 as iio
 
     from bemtrack_cli.config import load_config
@@ -102,7 +102,7 @@ def test_flow_does_not_drag_an_untextured_body_along_its_edges():
     results = list(track_frames(frames, model, settings, init_pose(config)))
     truth = np.loadtxt(folder / "fiducials.csv", delimiter=",", skiprows=1, usecols=(2, 3)).reshape(-1, 6, 2)
     errors = np.concatenate([fiducial_errors(r.fiducials_xy, truth[r.label]) for r in results])
-    assert errors.mean() < 0.1          # measured 0.057 px over 8 frames (0.052 without flow)
+    assert errors.mean() < 0.1          # measured 0.036 px on these 4 frames (0.026 without flow)
 
 
 def _problem_with_targets(model, weight):

@@ -36,11 +36,6 @@ def _common_uint8(previous: np.ndarray, current: np.ndarray) -> tuple[np.ndarray
     return to_uint8(previous), to_uint8(current)
 
 
-def _grey(image: np.ndarray) -> np.ndarray:
-    image = np.asarray(image)
-    return image.mean(axis=2) if image.ndim == 3 else image
-
-
 def _crop_box(shape, points: np.ndarray):
     height, width = shape
     x0, y0 = np.maximum(np.floor(points.min(axis=0)).astype(int) - CROP_MARGIN, 0)
@@ -67,9 +62,10 @@ def _sample(field: np.ndarray, local: np.ndarray) -> np.ndarray:
 def flow_at(previous: np.ndarray, current: np.ndarray, points: np.ndarray, window: int = 5,
             levels: int = 3) -> tuple[np.ndarray, np.ndarray]:
     """Displacement (M, 2) px of each point (x, y, pixel-centre coordinates) from ``previous`` to
-    ``current`` (Farnebäck flow on a crop around the points, bilinear at the points), and how far
-    each direction of it can be trusted (M, 2, 2), see ``flow_confidence``."""
-    previous, current = _grey(previous), _grey(current)
+    ``current`` (2-D grey frames, like every frame the tracker sees; Farnebäck flow on a crop
+    around the points, bilinear at the points), and how far each direction of it can be trusted
+    (M, 2, 2), see ``flow_confidence``."""
+    previous, current = np.asarray(previous), np.asarray(current)
     if previous.shape != current.shape:
         raise ValueError(f"frames differ in size: {previous.shape} vs {current.shape}")
     points = np.asarray(points, dtype=np.float64)

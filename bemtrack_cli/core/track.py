@@ -114,10 +114,15 @@ def _image_points(pose: Pose, ref_points: np.ndarray) -> np.ndarray:
     return np.array([pose.x, pose.y]) + pose.scale * ref_points @ rotation(pose.theta).T
 
 
+def template_xy(model: Model, pose: Pose, coeffs: np.ndarray) -> np.ndarray:
+    """The deformed template points in image coordinates (M, 2)."""
+    n_pts = len(model.template_points)
+    return _image_points(pose, model.template_points + (model.template_map @ coeffs).reshape(n_pts, 2))
+
+
 def frame_geometry(model: Model, pose: Pose, coeffs: np.ndarray):
     """Deformed template, nodes and fiducials in image coordinates; tractions in image axes."""
-    n_pts = len(model.template_points)
-    template = _image_points(pose, model.template_points + (model.template_map @ coeffs).reshape(n_pts, 2))
+    template = template_xy(model, pose, coeffs)
     nodes = _image_points(pose, model.mesh.nodes + (model.modes @ coeffs).reshape(-1, 2))
     fiducials = _image_points(pose, model.fiducials + (model.fiducial_map @ coeffs).reshape(-1, 2)) \
         if len(model.fiducials) else np.zeros((0, 2))
@@ -200,9 +205,7 @@ def track_one(image: np.ndarray, label: int, model: Model, problem: TemplateProb
     if edge_filter is not None and len(edges):
         keep = np.asarray(edge_filter(image, edges), dtype=bool)
     t_classify = time.perf_counter()
-    n_points = len(model.template_points)
-    template = _image_points(pose, model.template_points
-                             + (model.template_map @ coeffs).reshape(n_points, 2))
+    template = template_xy(model, pose, coeffs)
     usable = keep & _roi_edges(edges, template, settings.roi_margin)
     kept, rejected = edges.points[keep], edges.points[~keep]
 
