@@ -36,7 +36,7 @@ from typing import Iterable, Mapping, Sequence
 
 import numpy as np
 
-from . import io
+from . import files, readers
 from .core import classifier as clf
 from .core.edges import detect_edges
 from .core.evaluate import contour_metrics, distance_to_polygon, polygon_area
@@ -114,7 +114,7 @@ def find_expert_contours(folder: str | Path, phases: int = PHASES_PER_SLICE) -> 
 
 def read_expert_contour(path: str | Path, offset: Sequence[float] = EXPERT_OFFSET) -> np.ndarray:
     """An expert contour in image coordinates: ``(n, 2)`` (x, y), file points + ``offset``."""
-    return io.read_points_file(path) + np.asarray(offset, dtype=np.float64)
+    return files.read_points_file(path) + np.asarray(offset, dtype=np.float64)
 
 
 def truth_rows(contours: Mapping[int, np.ndarray]) -> list[list]:
@@ -129,7 +129,7 @@ def write_truth_csv(path: str | Path, contours: Mapping[int, np.ndarray]) -> Pat
     """Write a truth ``contour.csv`` for ``bemtrack evaluate --truth``."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    with io.CsvWriter(path, ["frame", "point", "x", "y"]) as writer:
+    with files.CsvWriter(path, ["frame", "point", "x", "y"]) as writer:
         writer.write_rows(truth_rows(contours))
     return path
 
@@ -138,7 +138,7 @@ def write_points_csv(path: str | Path, points: np.ndarray) -> Path:
     """Write an ``x,y`` CSV (for ``template.contour_file``)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    with io.CsvWriter(path, ["x", "y"]) as writer:
+    with files.CsvWriter(path, ["x", "y"]) as writer:
         writer.write_rows([[float(x), float(y)] for x, y in points])
     return path
 
@@ -177,6 +177,7 @@ def expert_offset_fit(image: np.ndarray, contour: np.ndarray, reach: float = 3.0
     at the contour + (tx, ty), so a coordinate-convention error shows up as a translation.
     """
     import cv2
+
     from .core.edges import _bilinear
     smooth = cv2.GaussianBlur(image.astype(np.float32), (0, 0), sigma) if sigma > 0 else image
     normals = _outward_normals(contour)
@@ -193,7 +194,7 @@ def expert_offset_fit(image: np.ndarray, contour: np.ndarray, reach: float = 3.0
 
 def run_contours(run_dir: str | Path) -> dict[int, np.ndarray]:
     """The tracked contour (deformed template points) of every frame in RUN_DIR/contour.csv."""
-    table = io.read_csv_columns(Path(run_dir) / "contour.csv", ["frame", "point", "x", "y"])
+    table = files.read_csv_columns(Path(run_dir) / "contour.csv", ["frame", "point", "x", "y"])
     frames = table["frame"].astype(int)
     order = np.lexsort((table["point"].astype(int), frames))
     xy = np.column_stack([table["x"], table["y"]]).astype(np.float64)[order]
@@ -221,7 +222,7 @@ def score_es(run_dir: str | Path, es_truth: np.ndarray, ed_truth: np.ndarray, *,
     m_ed = contour_metrics(contours[ed_phase], ed_truth, pixel_size)
     ours = abs(polygon_area(contours[es_phase])) / abs(polygon_area(contours[ed_phase]))
     experts = abs(polygon_area(es_truth)) / abs(polygon_area(ed_truth))
-    poses = io.read_csv_columns(Path(run_dir) / "poses.csv", ["frame"])
+    poses = files.read_csv_columns(Path(run_dir) / "poses.csv", ["frame"])
     lost = poses.get("lost")
     n_lost = int(np.isin(np.char.lower(lost.astype(str)), ("true", "1")).sum()) if lost is not None else 0
     return {"es_mean_mm": m["mean_distance_mm"], "es_hausdorff_mm": m["hausdorff_mm"],
@@ -265,7 +266,7 @@ def slice_overrides(contour_file: str | Path, offset: Sequence[float] = EXPERT_O
     template lies exactly on the expert contour in image coordinates. One fiducial sits at the
     contour's centroid (the LV centre, followed in fiducials.csv).
     """
-    cx, cy = io.read_points_file(contour_file).mean(axis=0)
+    cx, cy = files.read_points_file(contour_file).mean(axis=0)
     return [f"template.contour_file={Path(contour_file).resolve()}",
             f"fiducials=[[{cx:.3f}, {cy:.3f}]]",
             f"init.x={offset[0]:g}", f"init.y={offset[1]:g}", "init.rotation_deg=0", "init.scale=1"]
@@ -279,7 +280,7 @@ def measure_edge_offset(config, dicom: str | Path, slice_index: int, phase: int 
     from .pipeline import init_pose, model_for_tracking, settings_from_config
     model = model_for_tracking(config, None)
     settings = settings_from_config(config, len(model.template_points))
-    source = io.open_sequence(dicom, slice_index=slice_index)
+    source = readers.open_sequence(dicom, slice_index=slice_index)
     return calibrate_edge_offset(source.read(source.labels.index(phase)), model, settings,
                                  init_pose(config))
 
@@ -294,13 +295,13 @@ def train_classifier_on_slices(config, dicom: str | Path, items: Iterable[tuple[
     from .config import config_digest
     from .pipeline import CLASSIFIER_FORMAT_VERSION, versions
     n = config.classifier.samples
-    sources: dict[int, io.FrameSource] = {}
+    sources: dict[int, readers.FrameSource] = {}
     X_parts, y_parts = [], []
     counts = {"positives": 0, "negatives": 0, "frames": 0}
     used = []
     for slice_index, phase, polygon in items:
         if slice_index not in sources:
-            sources[slice_index] = io.open_sequence(dicom, slice_index=slice_index)
+            sources[slice_index] = readers.open_sequence(dicom, slice_index=slice_index)
         source = sources[slice_index]
         image = source.read(source.labels.index(phase))
         edges = detect_edges(image, config.edges.low, config.edges.high, config.edges.sigma, False)
@@ -319,7 +320,7 @@ def train_classifier_on_slices(config, dicom: str | Path, items: Iterable[tuple[
             "samples": n, "hidden": config.classifier.hidden, "seed": seed, "report": report,
             "images": str(dicom), "solutions": f"expert contours, (slice, phase) {used}",
             "versions": versions()}
-    io.save_artifact(Path(out_path), clf.weights_to_arrays(weights), meta,
+    files.save_artifact(Path(out_path), clf.weights_to_arrays(weights), meta,
                      format_version=CLASSIFIER_FORMAT_VERSION)
     return {**report, **counts}
 

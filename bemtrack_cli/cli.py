@@ -16,7 +16,7 @@ from pathlib import Path
 
 import click
 
-from . import __version__, io, pipeline
+from . import __version__, files, pipeline, scoring
 from .config import load_config
 from .errors import BemtrackError
 
@@ -108,9 +108,9 @@ def mesh(config_path, overrides, output):
     config = _config(config_path, overrides)
     mesh_ = pipeline.mesh_from_config(config)
     summary = pipeline.mesh_summary(mesh_)
-    io.write_json(out, summary)
+    files.write_json(out, summary)
     preview = out.with_suffix(".png")
-    io.write_png(preview, pipeline.mesh_preview_image(mesh_))
+    files.write_png(preview, pipeline.mesh_preview_image(mesh_))
     flipped = " (contour was clockwise: reversed)" if mesh_.flipped else ""
     click.echo(f"{summary['n_elements']} elements, {summary['n_nodes']} nodes, "
                f"{summary['n_corners']} corners, perimeter {summary['perimeter_px']:.1f} px{flipped} "
@@ -263,9 +263,9 @@ def evaluate(run_dir, truth, frames, suite, output, force, check, as_json):
         return
     if not run_dir or not truth:
         raise click.UsageError("give RUN_DIR and --truth FILE (or --suite FILE)")
-    result = suite_mod.evaluate_run(run_dir, truth, frames=frames)
-    suite_mod.write_errors(result, Path(output) if output else Path(run_dir) / "errors.csv")
-    click.echo(result.to_json() if as_json else suite_mod.format_table(result))
+    result = scoring.evaluate_run(run_dir, truth, frames=frames)
+    scoring.write_errors(result, Path(output) if output else Path(run_dir) / "errors.csv")
+    click.echo(result.to_json() if as_json else scoring.format_table(result))
 
 
 # --- synth -------------------------------------------------------------------------------------------

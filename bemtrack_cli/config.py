@@ -13,22 +13,36 @@ this module's: here a contour is only "a list of at least three finite (x, y) pa
 from __future__ import annotations
 
 import copy
-import difflib
 import hashlib
 import json
-import math
-import numbers
 import os
-import re
 from dataclasses import dataclass, fields, is_dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterable, Mapping, Sequence
+from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 import yaml
 
 from .errors import ConfigError, InputError
-from .io import read_points_file
+from .files import read_points_file
+from .validate import (
+    INVALID,
+    MISSING,
+    Loader,
+    Section,
+    at_least,
+    closed_interval,
+    did_you_mean,
+    greater,
+    integer_pair,
+    integer_range,
+    number_pair,
+    open_closed,
+    open_interval,
+    read_yaml,
+    show,
+    type_name,
+)
 
 __all__ = [
     "SECTIONS", "Config", "TemplateConfig", "MeshConfig", "MaterialConfig", "InitConfig",
@@ -184,7 +198,7 @@ def load_config(path: str | os.PathLike, overrides: Sequence[str] = ()) -> Confi
     """
     source = str(path)
     parsed_overrides = _parse_overrides(overrides)
-    data = _read_yaml(Path(path), source)
+    data = read_yaml(Path(path), source)
     if data is None:
         raise ConfigError(source, ["file is empty (expected a mapping with the sections "
                                    + ", ".join(SECTIONS[:3]) + ", ...)"])
@@ -217,10 +231,10 @@ def parse_config(data: Mapping, source: str = "<config>",
     if not isinstance(data, Mapping):
         raise ConfigError(source, [
             f"top level must be a mapping of sections ({', '.join(SECTIONS[:3])}, ...), "
-            f"got {_type_name(data)}"])
+            f"got {type_name(data)}"])
     base_dir = Path(os.path.abspath(base_dir if base_dir is not None else Path.cwd()))
     problems: list[str] = []
-    root = _Section(problems, "", data, SECTIONS)
+    root = Section(problems, "", data, SECTIONS)
     template = _parse_template(root, base_dir)
     config = Config(
         template=template,
@@ -269,53 +283,10 @@ def _without_paths(section: str, value: Any) -> Any:
 # YAML reading and --set overrides
 # --------------------------------------------------------------------------------------------
 
-class _Loader(yaml.SafeLoader):
-    """SafeLoader that reads ``1e6`` as a float (YAML 1.2) and refuses duplicate keys.
-
-    PyYAML follows YAML 1.1, where ``1e6`` (no dot) is a *string*; users write it for E.
-    Duplicate keys would otherwise silently keep the last value.
-    """
-
-    def construct_mapping(self, node, deep=False):
-        seen = set()
-        for key_node, _ in node.value:
-            if not isinstance(key_node, yaml.ScalarNode) or key_node.tag.endswith(":merge"):
-                continue
-            key = self.construct_object(key_node, deep=True)
-            if key in seen:
-                raise yaml.constructor.ConstructorError(
-                    "while constructing a mapping", node.start_mark,
-                    f"found duplicate key {key!r}", key_node.start_mark)
-            seen.add(key)
-        return super().construct_mapping(node, deep=deep)
 
 
-_Loader.add_implicit_resolver(
-    "tag:yaml.org,2002:float",
-    re.compile(r"^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9_]+)[eE][-+]?[0-9]+$"),
-    list("-+0123456789."))
 
 
-def _read_yaml(path: Path, source: str) -> Any:
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ConfigError(source, ["config file not found"]) from None
-    except IsADirectoryError:
-        raise ConfigError(source, ["is a directory, not a config file"]) from None
-    except UnicodeDecodeError:
-        raise ConfigError(source, ["not a UTF-8 text file"]) from None
-    except OSError as exc:
-        raise ConfigError(source, [f"cannot read config file ({exc.strerror or exc})"]) from None
-    try:
-        return yaml.load(text, Loader=_Loader)
-    except yaml.MarkedYAMLError as exc:
-        mark = exc.problem_mark or exc.context_mark
-        where = f"{source}:{mark.line + 1}:{mark.column + 1}" if mark else source
-        problem = exc.problem or exc.context or "invalid YAML"
-        raise ConfigError(source, [f"{where}: YAML syntax error: {problem}"]) from None
-    except yaml.YAMLError as exc:
-        raise ConfigError(source, [f"{source}: YAML syntax error: {exc}"]) from None
 
 
 def _parse_overrides(overrides: Sequence[str]) -> list[tuple[str, list[str], Any]]:
@@ -328,7 +299,7 @@ def _parse_overrides(overrides: Sequence[str]) -> list[tuple[str, list[str], Any
             problems.append(f"{text!r}: expected dotted.key=value, e.g. material.E=1e6")
             continue
         try:
-            value = yaml.load(raw_value, Loader=_Loader)
+            value = yaml.load(raw_value, Loader=Loader)
         except yaml.YAMLError as exc:
             reason = getattr(exc, "problem", None) or exc
             problems.append(f"{text!r}: value is not valid YAML ({reason})")
@@ -364,182 +335,27 @@ def _apply_overrides(data: Mapping, overrides: list[tuple[str, list[str], Any]])
 # Validator helpers
 # --------------------------------------------------------------------------------------------
 
-_MISSING = object()   # key absent: use the default
-_INVALID = object()   # key present but wrong (a problem was recorded); never reaches a user
-
-Check = Callable[[float], "str | None"]   # returns "must be ..." or None when the value is fine
 
 
-class _Section:
-    """One mapping of the config; reads typed values and records ``dotted.key: message``."""
-
-    def __init__(self, problems: list[str], name: str, raw: Any, known: Sequence[str]):
-        self.problems = problems
-        self.name = name
-        # A section that is not a mapping is one problem, not one per required key in it.
-        self.broken = raw is not None and not isinstance(raw, Mapping)
-        self.raw = self._as_mapping(raw)
-        for key in self.raw:
-            if key not in known:
-                self.problem(key, "unknown key" + _did_you_mean(key, known))
-
-    def _as_mapping(self, raw: Any) -> dict:
-        if raw is None:                     # `init:` with nothing under it
-            return {}
-        if isinstance(raw, Mapping):
-            return dict(raw)
-        self.problems.append(f"{self.name}: expected a mapping of keys, got {_show(raw)}")
-        return {}
-
-    def sub(self, name: str, known: Sequence[str]) -> "_Section":
-        return _Section(self.problems, self.key_path(name), self.raw.get(name), known)
-
-    def key_path(self, key: Any) -> str:
-        return f"{self.name}.{key}" if self.name else str(key)
-
-    def problem(self, key: Any, message: str) -> None:
-        self.problems.append(f"{self.key_path(key)}: {message}")
-
-    def section_problem(self, message: str) -> None:
-        self.problems.append(f"{self.name}: {message}")
-
-    def present(self, key: str) -> Any:
-        """The raw value, or _MISSING; an explicit null counts as absent here."""
-        value = self.raw.get(key)
-        return _MISSING if value is None else value
-
-    def _lookup(self, key: str, required: str | None) -> Any:
-        if key in self.raw:
-            return self.raw[key]
-        if required and self.broken:
-            return _INVALID
-        if required:
-            self.problem(key, f"required ({required})")
-            return _INVALID
-        return _MISSING
-
-    def _checked(self, key: str, value: Any, raw: Any, check: Check | None) -> Any:
-        message = check(value) if check else None
-        if message:
-            self.problem(key, f"{message}, got {_show(raw)}")
-            return _INVALID
-        return value
-
-    def number(self, key: str, default: Any = _MISSING, *, required: str | None = None,
-               check: Check | None = None, nullable: bool = False) -> Any:
-        raw = self._lookup(key, required)
-        if raw is _MISSING or raw is _INVALID:
-            return default if raw is _MISSING else raw
-        if raw is None and nullable:
-            return None
-        value = _as_number(raw)
-        if value is None:
-            self.problem(key, f"expected a number, got {_show(raw)}")
-            return _INVALID
-        if not math.isfinite(value):
-            self.problem(key, f"expected a finite number, got {_show(raw)}")
-            return _INVALID
-        return self._checked(key, value, raw, check)
-
-    def integer(self, key: str, default: Any = _MISSING, *, required: str | None = None,
-                check: Check | None = None, nullable: bool = False) -> Any:
-        raw = self._lookup(key, required)
-        if raw is _MISSING or raw is _INVALID:
-            return default if raw is _MISSING else raw
-        if raw is None and nullable:
-            return None
-        value = _as_integer(raw)
-        if value is None:
-            self.problem(key, f"expected an integer, got {_show(raw)}")
-            return _INVALID
-        return self._checked(key, value, raw, check)
-
-    def choice(self, key: str, default: str, options: Sequence[str]) -> Any:
-        raw = self._lookup(key, None)
-        if raw is _MISSING:
-            return default
-        if isinstance(raw, str) and raw in options:
-            return raw
-        listed = ", ".join(repr(option) for option in options)
-        hint = _did_you_mean(raw, options) if isinstance(raw, str) else ""
-        self.problem(key, f"must be one of {listed}, got {_show(raw)}{hint}")
-        return _INVALID
-
-    def boolean(self, key: str, default: bool) -> Any:
-        raw = self._lookup(key, None)
-        if raw is _MISSING:
-            return default
-        if isinstance(raw, bool):
-            return raw
-        self.problem(key, f"expected true or false, got {_show(raw)}")
-        return _INVALID
-
-    def path(self, key: str, base_dir: Path) -> Any:
-        """An optional file path, resolved against ``base_dir`` (existence not checked)."""
-        raw = self._lookup(key, None)
-        if raw is _MISSING or raw is None:
-            return None
-        if not isinstance(raw, str) or not raw.strip():
-            self.problem(key, f"expected a file path, got {_show(raw)}")
-            return _INVALID
-        return _resolve(base_dir, raw)
 
 
-def _resolve(base_dir: Path, path: str) -> str:
-    expanded = Path(path).expanduser()
-    return os.path.abspath(expanded if expanded.is_absolute() else base_dir / expanded)
 
 
-def _as_number(raw: Any) -> float | None:
-    # bool is a subclass of int, but `E: true` is a mistake, not 1 Pa.
-    if isinstance(raw, bool) or not isinstance(raw, numbers.Real):
-        return None
-    return float(raw)
 
 
-def _as_integer(raw: Any) -> int | None:
-    if isinstance(raw, bool):
-        return None
-    if isinstance(raw, numbers.Integral):
-        return int(raw)
-    if isinstance(raw, float) and raw.is_integer():      # `nodes: 90.0` is still 90
-        return int(raw)
-    return None
 
 
-def _did_you_mean(word: Any, options: Sequence[str]) -> str:
-    matches = difflib.get_close_matches(str(word), list(options), n=1)
-    return f" (did you mean {matches[0]!r}?)" if matches else ""
 
 
-def _show(value: Any) -> str:
-    """A value as the user wrote it (YAML spelling for true/false/null, short)."""
-    if isinstance(value, bool):
-        text = "true" if value else "false"
-    elif value is None:
-        text = "null"
-    elif isinstance(value, float) and value.is_integer() and abs(value) < 1e15:
-        text = str(int(value))
-    else:
-        text = repr(value)
-    return text if len(text) <= 60 else text[:57] + "..."
 
 
-def _type_name(value: Any) -> str:
-    names = {list: "a list", str: "a string", int: "a number", float: "a number", bool: "a boolean"}
-    return names.get(type(value), type(value).__name__)
 
 
-def _greater(bound: float) -> Check:
-    return lambda v: None if v > bound else f"must be > {_show(bound)}"
 
 
-def _at_least(bound: float) -> Check:
-    return lambda v: None if v >= bound else f"must be >= {_show(bound)}"
 
 
-def _open_interval(low: float, high: float) -> Check:
-    return lambda v: None if low < v < high else f"must be in ({_show(low)}, {_show(high)})"
+
 
 
 def _young_modulus(value: float) -> str | None:
@@ -547,16 +363,10 @@ def _young_modulus(value: float) -> str | None:
     return None if 1e-12 <= value <= 1e15 else "must be in [1e-12, 1e15] Pa"
 
 
-def _open_closed(low: float, high: float) -> Check:
-    return lambda v: None if low < v <= high else f"must be in ({_show(low)}, {_show(high)}]"
 
 
-def _closed_interval(low: float, high: float) -> Check:
-    return lambda v: None if low <= v <= high else f"must be in [{_show(low)}, {_show(high)}]"
 
 
-def _integer_range(low: int, high: int) -> Check:
-    return lambda v: None if low <= v <= high else f"must be in {low}..{high}"
 
 
 MAX_MESH_NODES = 1024   # 512 elements: ~15 s of precompute here; far more runs out of memory
@@ -568,20 +378,8 @@ def _even_nodes(value: int) -> str | None:
     return f"must be an even integer in 6..{MAX_MESH_NODES} (2 nodes per quadratic element)"
 
 
-def _number_pair(item: Any) -> tuple[float, float] | None:
-    if not isinstance(item, (list, tuple)) or len(item) != 2:
-        return None
-    pair = tuple(_as_number(v) for v in item)
-    if any(v is None or not math.isfinite(v) for v in pair):
-        return None
-    return pair
 
 
-def _integer_pair(item: Any) -> tuple[int, int] | None:
-    if not isinstance(item, (list, tuple)) or len(item) != 2:
-        return None
-    pair = tuple(_as_integer(v) for v in item)
-    return None if any(v is None for v in pair) else pair
 
 
 def _read_only(array: np.ndarray) -> np.ndarray:
@@ -590,24 +388,24 @@ def _read_only(array: np.ndarray) -> np.ndarray:
     return array
 
 
-def _point_list(section: _Section, key: str, raw: Any) -> Any:
-    """A list of [x, y] numbers as a read-only (n, 2) float64 array, or _INVALID."""
+def _point_list(section: Section, key: str, raw: Any) -> Any:
+    """A list of [x, y] numbers as a read-only (n, 2) float64 array, or INVALID."""
     if not isinstance(raw, (list, tuple)):
-        section.problem(key, f"expected a list of [x, y] points, got {_show(raw)}")
-        return _INVALID
+        section.problem(key, f"expected a list of [x, y] points, got {show(raw)}")
+        return INVALID
     rows, bad = [], 0
     for index, item in enumerate(raw):
-        pair = _number_pair(item)
+        pair = number_pair(item)
         if pair is not None:
             rows.append(pair)
             continue
         bad += 1
         if bad <= _MAX_ITEM_PROBLEMS:
-            section.problem(f"{key}[{index}]", f"expected [x, y] numbers, got {_show(item)}")
+            section.problem(f"{key}[{index}]", f"expected [x, y] numbers, got {show(item)}")
     if bad > _MAX_ITEM_PROBLEMS:
         section.problem(key, f"{bad - _MAX_ITEM_PROBLEMS} more bad points not listed")
     if bad:
-        return _INVALID
+        return INVALID
     return _read_only(np.asarray(rows, dtype=np.float64).reshape(-1, 2))
 
 
@@ -618,7 +416,7 @@ def _point_list(section: _Section, key: str, raw: Any) -> Any:
 _TEMPLATE_KEYS = ("contour", "contour_file", "match", "corner_angle_deg", "spacing")
 
 
-def _parse_template(root: _Section, base_dir: Path) -> TemplateConfig:
+def _parse_template(root: Section, base_dir: Path) -> TemplateConfig:
     section = root.sub("template", _TEMPLATE_KEYS)
     contour, contour_file = _parse_contour(section, base_dir)
     count = len(contour) if isinstance(contour, np.ndarray) else None
@@ -626,64 +424,64 @@ def _parse_template(root: _Section, base_dir: Path) -> TemplateConfig:
         contour=contour,
         contour_file=contour_file,
         match=_parse_match(section, count),
-        corner_angle_deg=section.number("corner_angle_deg", 30.0, check=_closed_interval(0, 180)),
-        spacing=section.number("spacing", 1.0, check=_closed_interval(0.05, 100)),
+        corner_angle_deg=section.number("corner_angle_deg", 30.0, check=closed_interval(0, 180)),
+        spacing=section.number("spacing", 1.0, check=closed_interval(0.05, 100)),
     )
 
 
-def _parse_contour(section: _Section, base_dir: Path) -> tuple[Any, Any]:
+def _parse_contour(section: Section, base_dir: Path) -> tuple[Any, Any]:
     """The contour array (from the list or the file) and the resolved file path."""
     if section.broken:
-        return _INVALID, None
+        return INVALID, None
     inline, file_value = section.present("contour"), section.present("contour_file")
-    if inline is _MISSING and file_value is _MISSING:
+    if inline is MISSING and file_value is MISSING:
         section.section_problem("give template.contour or template.contour_file")
-        return _INVALID, None
-    if inline is not _MISSING and file_value is not _MISSING:
+        return INVALID, None
+    if inline is not MISSING and file_value is not MISSING:
         section.section_problem("give either contour or contour_file, not both")
-        return _INVALID, None
-    if inline is not _MISSING:
+        return INVALID, None
+    if inline is not MISSING:
         return _enough_points(section, "contour", _point_list(section, "contour", inline)), None
     contour_file = section.path("contour_file", base_dir)
-    if contour_file is _INVALID:
-        return _INVALID, _INVALID
+    if contour_file is INVALID:
+        return INVALID, INVALID
     try:
         points = _read_only(read_points_file(contour_file))
     except InputError as exc:
         section.problem("contour_file", str(exc))
-        return _INVALID, contour_file
+        return INVALID, contour_file
     if not np.isfinite(points).all():
         section.problem("contour_file", f"{contour_file}: contains non-finite coordinates")
-        return _INVALID, contour_file
+        return INVALID, contour_file
     return _enough_points(section, "contour_file", points), contour_file
 
 
-def _enough_points(section: _Section, key: str, contour: Any) -> Any:
+def _enough_points(section: Section, key: str, contour: Any) -> Any:
     if isinstance(contour, np.ndarray) and len(contour) < 3:
         section.problem(key, f"needs at least 3 points, got {len(contour)}")
-        return _INVALID
+        return INVALID
     return contour
 
 
-def _parse_match(section: _Section, count: int | None) -> Any:
+def _parse_match(section: Section, count: int | None) -> Any:
     """Inclusive (first, last) vertex ranges; first > last wraps past the last vertex."""
     raw = section.present("match")
-    if raw is _MISSING:
+    if raw is MISSING:
         return None
     if not isinstance(raw, (list, tuple)):
         section.problem("match", f"expected a list of [first, last] vertex-index ranges, "
-                                 f"got {_show(raw)}")
-        return _INVALID
+                                 f"got {show(raw)}")
+        return INVALID
     if not raw:
         section.problem("match", "needs at least one [first, last] range "
                                  "(leave it out to use the whole contour)")
-        return _INVALID
+        return INVALID
     ranges, valid = [], True
     for index, item in enumerate(raw):
-        pair = _integer_pair(item)
+        pair = integer_pair(item)
         if pair is None:
             section.problem(f"match[{index}]",
-                            f"expected [first, last] vertex indices, got {_show(item)}")
+                            f"expected [first, last] vertex indices, got {show(item)}")
             valid = False
             continue
         for vertex in pair:
@@ -692,135 +490,135 @@ def _parse_match(section: _Section, count: int | None) -> Any:
                                 f"index {vertex} out of range 0..{count - 1}")
                 valid = False
         ranges.append(pair)
-    return tuple(ranges) if valid else _INVALID
+    return tuple(ranges) if valid else INVALID
 
 
-def _parse_mesh(root: _Section) -> MeshConfig:
+def _parse_mesh(root: Section) -> MeshConfig:
     section = root.sub("mesh", ("nodes",))
     return MeshConfig(nodes=section.integer(
         "nodes", required="even number of boundary nodes, 2 per quadratic element",
         check=_even_nodes))
 
 
-def _parse_material(root: _Section) -> MaterialConfig:
+def _parse_material(root: Section) -> MaterialConfig:
     section = root.sub("material", ("E", "nu", "plane", "thickness", "pixel_size",
                                     "equilibrium"))
     return MaterialConfig(
         E=section.number("E", required="Young's modulus in Pa, > 0", check=_young_modulus),
         nu=section.number("nu", required="Poisson's ratio, in (-1, 0.5)",
-                          check=_open_interval(-1, 0.5)),
+                          check=open_interval(-1, 0.5)),
         plane=section.choice("plane", "stress", ("stress", "strain")),
-        thickness=section.number("thickness", None, check=_greater(0), nullable=True),
-        pixel_size=section.number("pixel_size", None, check=_greater(0), nullable=True),
+        thickness=section.number("thickness", None, check=greater(0), nullable=True),
+        pixel_size=section.number("pixel_size", None, check=greater(0), nullable=True),
         equilibrium=section.choice("equilibrium", "full", ("full", "force")),
     )
 
 
-def _parse_init(root: _Section) -> InitConfig:
+def _parse_init(root: Section) -> InitConfig:
     section = root.sub("init", ("x", "y", "rotation_deg", "scale"))
     return InitConfig(
-        x=section.number("x", 0.0, check=_closed_interval(-1e6, 1e6)),
-        y=section.number("y", 0.0, check=_closed_interval(-1e6, 1e6)),
-        rotation_deg=section.number("rotation_deg", 0.0, check=_closed_interval(-3600, 3600)),
-        scale=section.number("scale", 1.0, check=_open_closed(0, 100)),
+        x=section.number("x", 0.0, check=closed_interval(-1e6, 1e6)),
+        y=section.number("y", 0.0, check=closed_interval(-1e6, 1e6)),
+        rotation_deg=section.number("rotation_deg", 0.0, check=closed_interval(-3600, 3600)),
+        scale=section.number("scale", 1.0, check=open_closed(0, 100)),
     )
 
 
-def _parse_edges(root: _Section) -> EdgesConfig:
+def _parse_edges(root: Section) -> EdgesConfig:
     section = root.sub("edges", ("low", "high", "sigma", "subpixel", "nearest", "corner_clearance",
                                  "offset"))
-    low = section.number("low", 50.0, check=_at_least(0))
+    low = section.number("low", 50.0, check=at_least(0))
     high = section.number("high", 150.0)
     if isinstance(low, float) and isinstance(high, float) and not high > low:
-        section.problem("high", f"must be greater than edges.low ({_show(low)}), got {_show(high)}")
-        high = _INVALID
+        section.problem("high", f"must be greater than edges.low ({show(low)}), got {show(high)}")
+        high = INVALID
     return EdgesConfig(
         low=low,
         high=high,
-        sigma=section.number("sigma", 1.0, check=_closed_interval(0, 20)),
+        sigma=section.number("sigma", 1.0, check=closed_interval(0, 20)),
         subpixel=section.boolean("subpixel", True),
         nearest=section.choice("nearest", "grid", ("grid", "kdtree")),
-        corner_clearance=section.number("corner_clearance", 1.0, check=_at_least(0)),
+        corner_clearance=section.number("corner_clearance", 1.0, check=at_least(0)),
         offset=_parse_offset(section),
     )
 
 
-def _parse_offset(section: _Section) -> Any:
+def _parse_offset(section: Section) -> Any:
     raw = section.raw.get("offset", 0.0)
     if raw in ("auto", "auto-points"):
         return raw
     if isinstance(raw, str):
-        section.problem("offset", f"must be a number of px, 'auto' or 'auto-points', got {_show(raw)}"
-                        + _did_you_mean(raw, ("auto", "auto-points")))
-        return _INVALID
+        section.problem("offset", f"must be a number of px, 'auto' or 'auto-points', got {show(raw)}"
+                        + did_you_mean(raw, ("auto", "auto-points")))
+        return INVALID
     return section.number("offset", 0.0)
 
 
-def _parse_error(root: _Section) -> ErrorConfig:
+def _parse_error(root: Section) -> ErrorConfig:
     section = root.sub("error", ("measure", "scale", "distance", "gate", "max_angle_deg",
                                  "flow_weight", "flow_window"))
     return ErrorConfig(
         measure=section.choice("measure", "cauchy", ("lse", "cauchy")),
-        scale=section.number("scale", 1.0, check=_open_closed(0, 1000)),
+        scale=section.number("scale", 1.0, check=open_closed(0, 1000)),
         distance=section.choice("distance", "line", ("line", "point")),
-        gate=section.number("gate", 3.0, check=_open_closed(0, 1000)),
-        max_angle_deg=section.number("max_angle_deg", 45.0, check=_closed_interval(0, 90),
+        gate=section.number("gate", 3.0, check=open_closed(0, 1000)),
+        max_angle_deg=section.number("max_angle_deg", 45.0, check=closed_interval(0, 90),
                                      nullable=True),
-        flow_weight=section.number("flow_weight", 0.0, check=_closed_interval(0, 1e6)),
-        flow_window=section.integer("flow_window", 5, check=_integer_range(3, 255)),
+        flow_weight=section.number("flow_weight", 0.0, check=closed_interval(0, 1e6)),
+        flow_window=section.integer("flow_window", 5, check=integer_range(3, 255)),
     )
 
 
-def _parse_classifier(root: _Section, base_dir: Path) -> ClassifierConfig:
+def _parse_classifier(root: Section, base_dir: Path) -> ClassifierConfig:
     section = root.sub("classifier", ("kind", "samples", "intensity", "threshold", "model",
                                       "hidden"))
     kind = section.choice("kind", "none", ("none", "intensity", "nn"))
     intensity = section.number("intensity", None, nullable=True)
-    threshold = section.number("threshold", None, check=_greater(0), nullable=True)
+    threshold = section.number("threshold", None, check=greater(0), nullable=True)
     if kind == "intensity":
         for key, value in (("intensity", intensity), ("threshold", threshold)):
             if value is None:
                 section.problem(key, "required when classifier.kind is 'intensity'")
     return ClassifierConfig(
         kind=kind,
-        samples=section.integer("samples", 5, check=_integer_range(1, 50)),
+        samples=section.integer("samples", 5, check=integer_range(1, 50)),
         intensity=intensity,
         threshold=threshold,
         model=section.path("model", base_dir),
-        hidden=section.integer("hidden", 10, check=_integer_range(1, 1000)),
+        hidden=section.integer("hidden", 10, check=integer_range(1, 1000)),
     )
 
 
-def _parse_optimizer(root: _Section) -> OptimizerConfig:
+def _parse_optimizer(root: Section) -> OptimizerConfig:
     section = root.sub("optimizer", ("method", "max_iter", "tol", "regularization", "modes"))
     return OptimizerConfig(
         method=section.choice("method", "gn", ("gn", "bfgs")),
-        max_iter=section.integer("max_iter", 50, check=_at_least(1)),
-        tol=section.number("tol", 1e-3, check=_greater(0)),
-        regularization=section.number("regularization", 0.5, check=_at_least(0)),
-        modes=section.integer("modes", 40, check=_at_least(1), nullable=True),
+        max_iter=section.integer("max_iter", 50, check=at_least(1)),
+        tol=section.number("tol", 1e-3, check=greater(0)),
+        regularization=section.number("regularization", 0.5, check=at_least(0)),
+        modes=section.integer("modes", 40, check=at_least(1), nullable=True),
     )
 
 
-def _parse_track(root: _Section) -> TrackConfig:
+def _parse_track(root: Section) -> TrackConfig:
     section = root.sub("track", ("quality_radius", "min_quality", "on_bad_frame"))
     return TrackConfig(
-        quality_radius=section.number("quality_radius", 2.0, check=_greater(0)),
-        min_quality=section.number("min_quality", 0.5, check=_closed_interval(0, 1)),
+        quality_radius=section.number("quality_radius", 2.0, check=greater(0)),
+        min_quality=section.number("min_quality", 0.5, check=closed_interval(0, 1)),
         on_bad_frame=section.choice("on_bad_frame", "error", ("error", "skip")),
     )
 
 
-def _parse_overlay(root: _Section) -> OverlayConfig:
+def _parse_overlay(root: Section) -> OverlayConfig:
     section = root.sub("overlay", ("traction_scale", "show_edges"))
     return OverlayConfig(
-        traction_scale=section.number("traction_scale", None, check=_greater(0), nullable=True),
+        traction_scale=section.number("traction_scale", None, check=greater(0), nullable=True),
         show_edges=section.boolean("show_edges", True),
     )
 
 
-def _parse_fiducials(root: _Section) -> Any:
+def _parse_fiducials(root: Section) -> Any:
     raw = root.present("fiducials")
-    if raw is _MISSING:
+    if raw is MISSING:
         return _read_only(np.zeros((0, 2), dtype=np.float64))
     return _point_list(root, "fiducials", raw)

@@ -20,14 +20,14 @@ import cv2
 import numpy as np
 import scipy
 
-from . import __version__, io
+from . import __version__, draw, files, readers
 from .config import SECTIONS, Config, config_digest, load_config
-from .core import bem, classifier as clf
+from .core import bem
+from .core import classifier as clf
 from .core.edges import EdgeMap, detect_edges
 from .core.error import ErrorMeasure
 from .core.mesh import Mesh, boundary_from_nodes, build_mesh, node_normals
-from .core.model import (MODEL_FORMAT_VERSION, Model, build_model, model_from_arrays,
-                         model_to_arrays)
+from .core.model import MODEL_FORMAT_VERSION, Model, build_model, model_from_arrays, model_to_arrays
 from .core.optimize import Pose
 from .core.track import FrameResult, TrackSettings, calibrate_edge_offset, make_problem, track_one
 from .errors import ArtifactError, BadFrameError, BemtrackError, InputError
@@ -65,7 +65,7 @@ def build_model_from_config(config: Config) -> Model:
 
 
 def save_model(model: Model, config: Config, path: Path) -> None:
-    io.save_artifact(path, model_to_arrays(model),
+    files.save_artifact(path, model_to_arrays(model),
                      {"kind": "model", "digest": model_digest(config), "config": config.source,
                       "n_elements": model.mesh.n_elements, "n_modes": model.n_modes},
                      format_version=MODEL_FORMAT_VERSION)
@@ -73,7 +73,7 @@ def save_model(model: Model, config: Config, path: Path) -> None:
 
 def load_model(path: Path, config: Config) -> Model:
     rerun = f"bemtrack precompute --config {config.source} -o {path}"
-    arrays, _ = io.load_artifact(path, "model", digest=model_digest(config), rerun=rerun,
+    arrays, _ = files.load_artifact(path, "model", digest=model_digest(config), rerun=rerun,
                                  format_version=MODEL_FORMAT_VERSION)
     try:
         model = model_from_arrays(arrays)
@@ -137,7 +137,7 @@ def mesh_summary(mesh: Mesh) -> dict:
 def mesh_preview_image(mesh: Mesh) -> np.ndarray:
     normals = node_normals(mesh)
     extent = float(np.ptp(mesh.nodes, axis=0).max())
-    return io.mesh_preview(mesh.contour, mesh.nodes, element_ends=np.arange(len(mesh.nodes)) % 2 == 0,
+    return draw.mesh_preview(mesh.contour, mesh.nodes, element_ends=np.arange(len(mesh.nodes)) % 2 == 0,
                            normals_from=mesh.nodes, normals_vec=normals * 0.04 * extent)
 
 
@@ -165,7 +165,7 @@ def init_pose(config: Config) -> Pose:
 
 def load_classifier(path: Path, config: Config) -> clf.MlpWeights:
     rerun = f"bemtrack train-classifier --config {config.source} --images SEQ --solutions RUN_DIR -o {path}"
-    arrays, _ = io.load_artifact(path, "classifier", rerun=rerun, format_version=CLASSIFIER_FORMAT_VERSION)
+    arrays, _ = files.load_artifact(path, "classifier", rerun=rerun, format_version=CLASSIFIER_FORMAT_VERSION)
     try:
         weights = clf.weights_from_arrays(arrays)
     except ValueError as exc:
@@ -252,13 +252,13 @@ class RunWriter:
         self.model = model
         self.config = config
         force_cols = ["qx", "qy"] if config.material.thickness else []
-        self.poses = io.CsvWriter(run_dir / "poses.csv", POSE_COLUMNS, append=append)
-        self.nodes = io.CsvWriter(run_dir / "nodes.csv", ["frame", "node", "x", "y"], append=append)
-        self.tractions = io.CsvWriter(run_dir / "tractions.csv",
+        self.poses = files.CsvWriter(run_dir / "poses.csv", POSE_COLUMNS, append=append)
+        self.nodes = files.CsvWriter(run_dir / "nodes.csv", ["frame", "node", "x", "y"], append=append)
+        self.tractions = files.CsvWriter(run_dir / "tractions.csv",
                                       ["frame", "element", "local", "x", "y", "tx", "ty"] + force_cols,
                                       append=append)
-        self.fiducials = io.CsvWriter(run_dir / "fiducials.csv", ["frame", "id", "x", "y"], append=append)
-        self.contour = io.CsvWriter(run_dir / "contour.csv", ["frame", "point", "x", "y"], append=append)
+        self.fiducials = files.CsvWriter(run_dir / "fiducials.csv", ["frame", "id", "x", "y"], append=append)
+        self.contour = files.CsvWriter(run_dir / "contour.csv", ["frame", "point", "x", "y"], append=append)
         self.traction_scale = config.overlay.traction_scale
 
     def close(self) -> None:
@@ -287,7 +287,7 @@ class RunWriter:
                               result.timings.get("total", 0.0), result.lost, result.quality,
                               result.n_edges, result.n_rejected, result.message])
         if image is not None:
-            io.write_png(self.run_dir / "overlays" / f"{label:03d}.png", self.overlay(result, image))
+            files.write_png(self.run_dir / "overlays" / f"{label:03d}.png", self.overlay(result, image))
 
     def overlay(self, result: FrameResult, image: np.ndarray) -> np.ndarray:
         tractions = result.tractions.reshape(-1, 2)
@@ -302,7 +302,7 @@ class RunWriter:
         arrows = f"  arrows 10 px = {10.0 / scale:.3g} Pa" if scale > 0 else ""
         label = (f"frame {result.label}  fit {result.quality:.0%}  {result.iterations} it  "
                  f"{result.timings.get('total', 0) * 1e3:.0f} ms{arrows}")
-        return io.render_overlay(
+        return draw.render_overlay(
             image, contour_xy=boundary_from_nodes(result.nodes_xy), nodes_xy=result.nodes_xy,
             element_ends=np.arange(len(result.nodes_xy)) % 2 == 0, fiducials_xy=result.fiducials_xy,
             arrows_from=origins, arrows_vec=tractions * scale,
@@ -312,7 +312,7 @@ class RunWriter:
 
 def _read_state(run_dir: Path) -> dict | None:
     path = run_dir / "state.json"
-    return io.read_json(path) if path.exists() else None
+    return files.read_json(path) if path.exists() else None
 
 
 def run_track(seq: Path, config: Config, run_dir: Path, *, model_path: Path | None = None,
@@ -322,8 +322,8 @@ def run_track(seq: Path, config: Config, run_dir: Path, *, model_path: Path | No
               video: Path | None = None, overrides: Sequence[str] = (),
               progress: Callable[[int, int, FrameResult | None], None] | None = None) -> RunSummary:
     """`bemtrack track`: the whole job for one sequence."""
-    source = io.open_sequence(seq, slice_index=slice_index, slice_location=slice_location)
-    positions = io.parse_frame_spec(frames, source.labels)
+    source = readers.open_sequence(seq, slice_index=slice_index, slice_location=slice_location)
+    positions = readers.parse_frame_spec(frames, source.labels)
     model = model_for_tracking(config, model_path)
     edge_filter = edge_filter_from_config(config, classifier_path)
     settings = settings_from_config(config, len(model.template_points))
@@ -347,14 +347,14 @@ def run_track(seq: Path, config: Config, run_dir: Path, *, model_path: Path | No
         # line) are dropped, so that every frame appears once
         _trim_to_frames(run_dir, done)
         if (run_dir / "run.json").exists():
-            previous = io.read_json(run_dir / "run.json")
+            previous = files.read_json(run_dir / "run.json")
             run_info["frames"] = [f for f in previous.get("frames", []) if f.get("frame") in done]
-    io.write_json(run_dir / "run.json", run_info)
+    files.write_json(run_dir / "run.json", run_info)
 
     if isinstance(config.edges.offset, str):
         settings = _calibrated(settings, source, positions, model, edge_filter, run_info, state,
                                per_point=config.edges.offset == "auto-points")
-        io.write_json(run_dir / "run.json", run_info)
+        files.write_json(run_dir / "run.json", run_info)
     problem = make_problem(model, settings)
     writer = RunWriter(run_dir, model, config, append=append)
     summary = RunSummary(run_dir)
@@ -412,9 +412,9 @@ def run_track(seq: Path, config: Config, run_dir: Path, *, model_path: Path | No
         run_info["summary"] = {"frames": summary.frames, "lost": summary.lost,
                                "not_converged": summary.not_converged, "skipped": summary.skipped,
                                "median_ms_per_frame": summary.median_ms}
-        io.write_json(run_dir / "run.json", run_info)
+        files.write_json(run_dir / "run.json", run_info)
     if video is not None and overlays:
-        io.write_video(video, (io.read_colour(p) for p in sorted((run_dir / "overlays").glob("*.png"))))
+        files.write_video(video, (files.read_colour(p) for p in sorted((run_dir / "overlays").glob("*.png"))))
     return summary
 
 
@@ -452,7 +452,7 @@ def _trim_to_frames(run_dir: Path, done: set) -> None:
                              if line.endswith("\n") and _frame_of(line) in done
                              and line.count(",") >= width]
         if len(kept) != len(lines):
-            io.write_text(path, "".join(kept))
+            files.write_text(path, "".join(kept))
 
 
 def _frame_of(line: str):
@@ -503,7 +503,7 @@ def _write_state(run_dir: Path, done: set, pose: Pose, coeffs: np.ndarray, edge_
     (flow_from: the frame label that solution belongs to, None after a lost or skipped frame;
     identity: the config digest and sequence, which a resume must match)."""
     offset = list(edge_offset) if isinstance(edge_offset, tuple) else edge_offset
-    io.write_json(run_dir / "state.json", {**(identity or {}),
+    files.write_json(run_dir / "state.json", {**(identity or {}),
                                            "done": sorted(done), "pose": list(dataclasses.astuple(pose)),
                                            "flow_from": flow_from,
                                            "coeffs": coeffs.tolist(), "edge_offset": offset})
@@ -548,7 +548,7 @@ def boundary_polygons(solutions: Path) -> dict[int, np.ndarray]:
         if nodes_csv.exists():
             return _polygons_from_nodes(nodes_csv)
         solutions = solutions / "contour.csv"
-    table = io.read_csv_columns(solutions, ["frame", "x", "y"])
+    table = files.read_csv_columns(solutions, ["frame", "x", "y"])
     try:
         frames = table["frame"].astype(float).astype(int)
         xy = np.column_stack([table["x"], table["y"]]).astype(float)
@@ -561,7 +561,7 @@ def boundary_polygons(solutions: Path) -> dict[int, np.ndarray]:
 
 def _polygons_from_nodes(path: Path) -> dict[int, np.ndarray]:
     """Dense boundary of each frame's deformed mesh (quadratic elements through the nodes)."""
-    table = io.read_csv_columns(path, ["frame", "node", "x", "y"])
+    table = files.read_csv_columns(path, ["frame", "node", "x", "y"])
     frames = table["frame"].astype(int)
     return {int(f): boundary_from_nodes(np.column_stack([table["x"][frames == f],
                                                          table["y"][frames == f]]).astype(float))
@@ -572,8 +572,8 @@ def run_train_classifier(config: Config, images: Path, solutions: Path, out_path
                          frames: str | None = None, seed: int = 0, slice_index: int | None = None,
                          slice_location: float | None = None) -> dict:
     """`bemtrack train-classifier`: training pairs from tracked solutions, an MLP, clf.npz."""
-    source = io.open_sequence(images, slice_index=slice_index, slice_location=slice_location)
-    positions = io.parse_frame_spec(frames, source.labels)
+    source = readers.open_sequence(images, slice_index=slice_index, slice_location=slice_location)
+    positions = readers.parse_frame_spec(frames, source.labels)
     polygons = boundary_polygons(solutions)
     missing = [source.labels[p] for p in positions if source.labels[p] not in polygons]
     if missing:
@@ -606,7 +606,7 @@ def run_train_classifier(config: Config, images: Path, solutions: Path, out_path
     meta = {"kind": "classifier", "digest": config_digest(config, ("edges", "classifier")),
             "samples": n, "hidden": config.classifier.hidden, "seed": seed, "report": report,
             "images": str(images), "solutions": str(solutions), "versions": versions()}
-    io.save_artifact(out_path, clf.weights_to_arrays(weights), meta,
+    files.save_artifact(out_path, clf.weights_to_arrays(weights), meta,
                      format_version=CLASSIFIER_FORMAT_VERSION)
     return {**report, **counts}
 

@@ -1,17 +1,14 @@
-"""Evaluation: one tracking run against truth, and a suite of sets × variants (the paper's Table 1).
+"""A suite of image sets × tracker variants, run and tabulated like the paper's Table 1.
 
 Public names:
 
-* :func:`evaluate_run` → :class:`EvalResult`; :func:`write_errors` (errors.csv) and
-  :func:`format_table` (short text table); ``EvalResult.to_json()`` for ``--json``.
 * :func:`load_suite` → :class:`Suite` (validated like configs: every problem at once, as
   ``suite.dotted.key: message``, unknown keys with a did-you-mean).
 * :func:`run_suite` → :class:`SuiteResult` (writes ``table.md``, ``table.csv``, ``table.png``,
   ``suite.json`` and one run folder per variant × set); :func:`format_suite_table`;
   :func:`check_thresholds`.
 
-The metrics themselves are in :mod:`bemtrack_cli.core.evaluate`; this module reads run folders
-and truth files (through :mod:`bemtrack_cli.io`) and lays out the results.
+Each run is scored by :func:`bemtrack_cli.scoring.evaluate_run`.
 """
 
 from __future__ import annotations
@@ -21,29 +18,22 @@ import json
 import logging
 import math
 import shutil
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from .config import _did_you_mean, _read_yaml, _resolve, _Section, _show, load_config
-from .core.evaluate import contour_metrics, fiducial_errors, self_crossing
+from .config import load_config
 from .errors import BemtrackError, ConfigError, InputError
-from .io import (
-    CsvWriter,
-    parse_frame_spec,
-    read_csv_columns,
-    read_json,
-    write_json,
-    write_png,
-)
+from .files import CsvWriter, read_json, write_json, write_png
+from .scoring import EvalResult, evaluate_run, json_safe, write_errors
+from .validate import Section, did_you_mean, read_yaml, resolve, show
 
 log = logging.getLogger(__name__)
 
 __all__ = [
-    "EvalResult", "evaluate_run", "write_errors", "format_table",
     "Suite", "SuiteSet", "SuiteTraining", "SuiteVariant", "load_suite",
     "SuiteEntry", "SuiteResult", "run_suite", "format_suite_table", "check_thresholds",
     "TrackFn", "TrainFn", "ProgressFn",
@@ -56,418 +46,6 @@ RUN_RECORD_FILE = "suite_run.json"   # what a suite run was made from (decides r
 
 # Long frame lists in messages are cut after this many labels.
 _MAX_LISTED_FRAMES = 10
-
-
-# =============================================================================================
-# Single run against truth
-# =============================================================================================
-
-@dataclass
-class EvalResult:
-    """Per-frame metrics of one run (``rows``, in ``columns`` order) and their ``summary``.
-
-    Row keys: ``frame``, ``lost``; with fiducial truth ``fiducial_mean_px``,
-    ``fiducial_max_px`` (and ``_mm``); with contour truth ``contour_mean_px``,
-    ``hausdorff_px``, ``dice``, ``area_px2``, ``truth_area_px2`` (and ``_mm``/``_mm2``).
-    ``summary["fiducial_mean_px"]`` is the mean over every fiducial of every frame (the
-    paper's Table 1 entry).  Missing values are NaN (e.g. a lost frame with no contour).
-    """
-
-    run_dir: Path
-    truth_files: dict[str, Path]            # 'fiducials' / 'contour' -> file used
-    pixel_size: float | None                # mm per px, None when unknown
-    columns: list[str]
-    rows: list[dict[str, Any]]
-    summary: dict[str, Any]
-
-    @property
-    def frames(self) -> list[int]:
-        return [row["frame"] for row in self.rows]
-
-    def to_dict(self) -> dict[str, Any]:
-        return _json_safe({
-            "run_dir": str(self.run_dir),
-            "truth": {kind: str(path) for kind, path in self.truth_files.items()},
-            "pixel_size_mm": self.pixel_size,
-            "summary": self.summary,
-            "frames": self.rows,
-        })
-
-    def to_json(self) -> str:
-        """Strict JSON text (NaN written as null) for ``--json``."""
-        return json.dumps(self.to_dict(), indent=2, allow_nan=False)
-
-
-@dataclass(frozen=True)
-class _Truth:
-    fiducials: Path | None
-    contour: Path | None
-
-
-def evaluate_run(run_dir: str | Path, truth_path: str | Path, *,
-                 frames: str | Iterable[int] | None = None,
-                 pixel_size: float | None = None) -> EvalResult:
-    """Score a RUN_DIR against a truth ``fiducials.csv``, ``contour.csv`` or a folder of them.
-
-    ``frames``: frame labels (or a ``--frames`` spec such as ``'0-3,7'``); default every frame
-    in the run's poses.csv.  ``pixel_size`` (mm/px) adds mm columns; by default it is read from
-    the run's run.json (``config.material.pixel_size``) when recorded there.  Lost frames are
-    scored like the others and flagged in the ``lost`` column.  Raises InputError (one line)
-    for a missing truth file, run frames without truth, mismatched fiducial ids, missing
-    columns or a run with no rows.
-    """
-    run_dir = Path(run_dir)
-    truth = _find_truth(Path(truth_path))
-    run_frames, lost = _read_poses(run_dir)
-    selected = _select_frames(run_dir, run_frames, frames)
-    lost_of = dict(zip(run_frames.tolist(), lost.tolist()))
-    if pixel_size is None:
-        pixel_size = _recorded_pixel_size(run_dir)
-
-    columns = ["frame", "lost"]
-    rows = [{"frame": frame, "lost": bool(lost_of[frame])} for frame in selected]
-    summary: dict[str, Any] = {"frames": len(rows),
-                               "lost_frames": sum(row["lost"] for row in rows)}
-    truth_files: dict[str, Path] = {}
-    if truth.fiducials is not None:
-        truth_files["fiducials"] = truth.fiducials
-        all_errors = _score_fiducials(run_dir, truth.fiducials, selected, rows, pixel_size)
-        columns += _fiducial_columns(pixel_size)
-        summary.update(_fiducial_summary(all_errors, pixel_size))
-    if truth.contour is not None:
-        truth_files["contour"] = truth.contour
-        _score_contours(run_dir, truth.contour, selected, rows, pixel_size)
-        columns += _contour_columns(pixel_size)
-        summary.update(_contour_summary(rows, pixel_size))
-    return EvalResult(run_dir=run_dir, truth_files=truth_files, pixel_size=pixel_size,
-                      columns=columns, rows=rows, summary=summary)
-
-
-# ----------------------------------------------------------------------------- reading
-
-def _find_truth(path: Path) -> _Truth:
-    """Which truth files a path names: a folder (either or both files) or one CSV."""
-    if path.is_dir():
-        fiducials, contour = path / FIDUCIALS_FILE, path / CONTOUR_FILE
-        found = _Truth(fiducials if fiducials.is_file() else None,
-                       contour if contour.is_file() else None)
-        if found.fiducials is None and found.contour is None:
-            raise InputError(f"{path}: no truth here (expected {FIDUCIALS_FILE} and/or "
-                             f"{CONTOUR_FILE})")
-        return found
-    if not path.is_file():
-        raise InputError(f"{path}: truth file not found (give a {FIDUCIALS_FILE}, a "
-                         f"{CONTOUR_FILE} or a folder holding them)")
-    # The columns, not the name, say what the file holds: fiducials have ids, contours points.
-    header = read_csv_columns(path, ["frame", "x", "y"])
-    if "id" in header:
-        return _Truth(path, None)
-    if "point" in header:
-        return _Truth(None, path)
-    raise InputError(f"{path}: not a truth file (needs columns frame,id,x,y for fiducials or "
-                     f"frame,point,x,y for a contour)")
-
-
-def _numeric(table: Mapping[str, np.ndarray], column: str, path: Path,
-             dtype=np.float64) -> np.ndarray:
-    try:
-        return table[column].astype(dtype)
-    except ValueError:
-        raise InputError(f"{path}: column {column} holds non-numeric values") from None
-
-
-def _read_poses(run_dir: Path) -> tuple[np.ndarray, np.ndarray]:
-    """Frame labels and lost flags of a run, in poses.csv order."""
-    if not run_dir.is_dir():
-        raise InputError(f"{run_dir}: run folder not found")
-    path = run_dir / "poses.csv"
-    if not path.is_file():
-        raise InputError(f"{path}: not found (is {run_dir} a tracking run folder?)")
-    table = read_csv_columns(path, ["frame"])
-    frames = _numeric(table, "frame", path, np.int64)
-    if len(frames) == 0:
-        raise InputError(f"{path}: no rows (the run tracked no frames)")
-    if len(np.unique(frames)) != len(frames):
-        raise InputError(f"{path}: a frame appears more than once")
-    lost = table.get("lost")
-    if lost is None:
-        lost = np.zeros(len(frames), dtype=bool)
-    elif lost.dtype.kind in "iuf":
-        lost = np.nan_to_num(lost.astype(np.float64)) != 0
-    elif lost.dtype != bool:
-        lost = np.isin(np.char.lower(lost.astype(str)), ("true", "1", "yes"))
-    return frames, lost
-
-
-def _select_frames(run_dir: Path, run_frames: np.ndarray,
-                   frames: str | Iterable[int] | None) -> list[int]:
-    labels = run_frames.tolist()
-    if frames is None:
-        return labels
-    if isinstance(frames, str):
-        return [labels[pos] for pos in parse_frame_spec(frames, labels)]
-    wanted = [int(f) for f in frames]
-    known = set(labels)
-    missing = [f for f in wanted if f not in known]
-    if missing:
-        raise InputError(f"{_frame_list(missing)} not in {run_dir / 'poses.csv'} (the run has "
-                         f"{_frame_list(labels, prefix=False)})")
-    if not wanted:
-        raise InputError(f"{run_dir}: no frames selected")
-    return list(dict.fromkeys(wanted))
-
-
-def _frame_list(frames: Sequence[int], prefix: bool = True) -> str:
-    """'frames 8, 9' / 'frame 3' (long lists cut), or 'frames 0-7' for a contiguous run."""
-    frames = list(frames)
-    word = ("frame " if len(frames) == 1 else "frames ") if prefix else ""
-    if len(frames) > 2 and frames == list(range(frames[0], frames[0] + len(frames))):
-        return f"{word}{frames[0]}-{frames[-1]}"
-    shown = ", ".join(map(str, frames[:_MAX_LISTED_FRAMES]))
-    if len(frames) > _MAX_LISTED_FRAMES:
-        shown += f", ... ({len(frames)} in all)"
-    return word + shown
-
-
-def _points_by_frame(path: Path, key: str, truth: bool = False) -> dict[int, tuple[np.ndarray, np.ndarray]]:
-    """frame -> (keys sorted, (n, 2) points) from a frame,<key>,x,y CSV (truth: all finite)."""
-    table = read_csv_columns(path, ["frame", key, "x", "y"])
-    frame = _numeric(table, "frame", path, np.int64)
-    keys = _numeric(table, key, path, np.int64)
-    xy = np.column_stack([_numeric(table, "x", path), _numeric(table, "y", path)])
-    if truth and not np.isfinite(xy).all():
-        i = int(np.argmax(~np.isfinite(xy).all(axis=1)))
-        raise InputError(f"{path}: frame {frame[i]} {key} {keys[i]} has a non-finite x or y; "
-                         "truth must be numbers")
-    order = np.lexsort((keys, frame))
-    frame, keys, xy = frame[order], keys[order], xy[order]
-    repeated = (np.diff(frame) == 0) & (np.diff(keys) == 0)
-    if repeated.any():
-        i = int(np.argmax(repeated))
-        raise InputError(f"{path}: frame {frame[i]} lists {key} {keys[i]} twice")
-    labels, starts = np.unique(frame, return_index=True)
-    ends = np.append(starts[1:], len(frame))
-    return {int(f): (keys[a:b], xy[a:b]) for f, a, b in zip(labels, starts, ends)}
-
-
-def _require_frames(selected: Sequence[int], available: Mapping[int, Any], message) -> None:
-    missing = [f for f in selected if f not in available]
-    if missing:
-        raise InputError(message(missing))
-
-
-def _recorded_pixel_size(run_dir: Path) -> float | None:
-    """material.pixel_size from the run's run.json, when it records one."""
-    path = run_dir / "run.json"
-    if not path.is_file():
-        return None
-    try:
-        info = read_json(path)
-    except InputError:
-        return None
-    config = info.get("config") if isinstance(info, dict) else None
-    material = config.get("material") if isinstance(config, dict) else None
-    value = material.get("pixel_size") if isinstance(material, dict) else None
-    if isinstance(value, (int, float)) and not isinstance(value, bool) and value > 0:
-        return float(value)
-    return None
-
-
-# ----------------------------------------------------------------------------- fiducials
-
-def _fiducial_columns(pixel_size: float | None) -> list[str]:
-    columns = ["fiducial_mean_px", "fiducial_max_px"]
-    return columns + (["fiducial_mean_mm", "fiducial_max_mm"] if pixel_size else [])
-
-
-def _score_fiducials(run_dir: Path, truth_path: Path, selected: Sequence[int],
-                     rows: list[dict], pixel_size: float | None) -> np.ndarray:
-    """Fill the fiducial columns of ``rows``; returns every fiducial error (for the mean)."""
-    run_path = run_dir / FIDUCIALS_FILE
-    if not run_path.is_file():
-        raise InputError(f"{run_path}: not found (the run has no fiducials to compare with "
-                         f"{truth_path})")
-    predicted, truth = _points_by_frame(run_path, "id"), _points_by_frame(truth_path, "id", truth=True)
-    _require_frames(selected, truth,
-                    lambda m: f"{_frame_list(m)} of {run_dir} have no truth in {truth_path}")
-    _require_frames(selected, predicted,
-                    lambda m: f"{run_path}: no fiducials for {_frame_list(m)}")
-    collected = []
-    for row in rows:
-        frame = row["frame"]
-        run_ids, run_xy = predicted[frame]
-        truth_ids, truth_xy = truth[frame]
-        if not np.array_equal(run_ids, truth_ids):
-            raise InputError(f"frame {frame}: fiducial ids {_id_list(run_ids)} in {run_path} "
-                             f"differ from {_id_list(truth_ids)} in {truth_path}")
-        errors = fiducial_errors(run_xy, truth_xy)
-        collected.append(errors)
-        row["fiducial_mean_px"] = _nanmean(errors)
-        row["fiducial_max_px"] = _nanmax(errors)
-        if pixel_size:
-            row["fiducial_mean_mm"] = row["fiducial_mean_px"] * pixel_size
-            row["fiducial_max_mm"] = row["fiducial_max_px"] * pixel_size
-    return np.concatenate(collected) if collected else np.empty(0)
-
-
-def _id_list(ids: np.ndarray) -> str:
-    return _frame_list(ids.tolist(), prefix=False) or "(none)"
-
-
-def _fiducial_summary(errors: np.ndarray, pixel_size: float | None) -> dict[str, Any]:
-    summary = {"fiducial_mean_px": _nanmean(errors), "fiducial_max_px": _nanmax(errors),
-               "fiducials_scored": int(np.isfinite(errors).sum()),
-               "fiducials_unscored": int((~np.isfinite(errors)).sum())}
-    if pixel_size:
-        summary["fiducial_mean_mm"] = summary["fiducial_mean_px"] * pixel_size
-        summary["fiducial_max_mm"] = summary["fiducial_max_px"] * pixel_size
-    return summary
-
-
-# ----------------------------------------------------------------------------- contours
-
-_CONTOUR_KEYS = {  # row column -> contour_metrics key
-    "contour_mean_px": "mean_distance", "hausdorff_px": "hausdorff", "dice": "dice",
-    "area_px2": "area_pred", "truth_area_px2": "area_truth"}
-_CONTOUR_MM_KEYS = {
-    "contour_mean_mm": "mean_distance_mm", "hausdorff_mm": "hausdorff_mm",
-    "area_mm2": "area_pred_mm2", "truth_area_mm2": "area_truth_mm2"}
-
-
-def _contour_columns(pixel_size: float | None) -> list[str]:
-    return list(_CONTOUR_KEYS) + (list(_CONTOUR_MM_KEYS) if pixel_size else [])
-
-
-def _score_contours(run_dir: Path, truth_path: Path, selected: Sequence[int],
-                    rows: list[dict], pixel_size: float | None) -> None:
-    run_path = run_dir / CONTOUR_FILE
-    if not run_path.is_file():
-        raise InputError(f"{run_path}: not found (the run has no contour to compare with "
-                         f"{truth_path})")
-    predicted, truth = (_points_by_frame(run_path, "point"),
-                        _points_by_frame(truth_path, "point", truth=True))
-    _require_frames(selected, truth,
-                    lambda m: f"{_frame_list(m)} of {run_dir} have no truth in {truth_path}")
-    _require_frames(selected, predicted,
-                    lambda m: f"{run_path}: no contour for {_frame_list(m)}")
-    _require_simple_truth(truth_path, truth, selected)
-    keys = {**_CONTOUR_KEYS, **(_CONTOUR_MM_KEYS if pixel_size else {})}
-    for row in rows:
-        frame = row["frame"]
-        try:
-            metrics = contour_metrics(predicted[frame][1], truth[frame][1], pixel_size)
-        except ValueError as exc:
-            # A lost frame may carry NaN points: no score, but not an error for the whole run.
-            log.warning("frame %s: contour not scored (%s)", frame, exc)
-            metrics = {}
-        for column, key in keys.items():
-            row[column] = float(metrics.get(key, math.nan))
-
-
-def _require_simple_truth(truth_path: Path, truth: dict, selected: Sequence[int]) -> None:
-    for frame in selected:
-        point_ids, points = truth[frame]
-        try:
-            problem = self_crossing(points, labels=point_ids)
-        except ValueError as exc:
-            raise InputError(f"{truth_path}: frame {frame}: truth contour unusable ({exc})") from None
-        if problem:
-            raise InputError(f"{truth_path}: frame {frame}: truth contour intersects itself: "
-                             f"{problem}, by point id; fix the contour (points in order around a "
-                             "simple outline)")
-
-
-def _contour_summary(rows: list[dict], pixel_size: float | None) -> dict[str, Any]:
-    column = lambda name: np.array([row[name] for row in rows], dtype=np.float64)  # noqa: E731
-    summary = {"contour_mean_px": _nanmean(column("contour_mean_px")),
-               "hausdorff_max_px": _nanmax(column("hausdorff_px")),
-               "dice_mean": _nanmean(column("dice"))}
-    if pixel_size:
-        summary["contour_mean_mm"] = summary["contour_mean_px"] * pixel_size
-        summary["hausdorff_max_mm"] = summary["hausdorff_max_px"] * pixel_size
-    return summary
-
-
-def _nanmean(values: np.ndarray) -> float:
-    finite = values[np.isfinite(values)]
-    return float(finite.mean()) if finite.size else math.nan
-
-
-def _nanmax(values: np.ndarray) -> float:
-    finite = values[np.isfinite(values)]
-    return float(finite.max()) if finite.size else math.nan
-
-
-# ----------------------------------------------------------------------------- output
-
-def write_errors(result: EvalResult, out_path: str | Path) -> Path:
-    """Write the per-frame rows as errors.csv (``frame``, ``lost``, metric columns)."""
-    out_path = Path(out_path)
-    with CsvWriter(out_path, result.columns) as writer:
-        writer.write_rows(result.rows)
-    return out_path
-
-
-_TABLE_COLUMNS = [  # (row key, header, number format)
-    ("fiducial_mean_px", "fid px", "{:.3f}"), ("fiducial_max_px", "fid max", "{:.3f}"),
-    ("contour_mean_px", "contour px", "{:.3f}"), ("hausdorff_px", "hausdorff", "{:.3f}"),
-    ("dice", "dice", "{:.4f}")]
-_SUMMARY_OF = {"fiducial_mean_px": "fiducial_mean_px", "fiducial_max_px": "fiducial_max_px",
-               "contour_mean_px": "contour_mean_px", "hausdorff_px": "hausdorff_max_px",
-               "dice": "dice_mean"}
-
-
-def format_table(result: EvalResult) -> str:
-    """A short fixed-width table: one line per frame, then the summary line."""
-    shown = [c for c in _TABLE_COLUMNS if c[0] in result.columns]
-    header = ["frame".rjust(6), "lost".rjust(4)] + [name.rjust(10) for _, name, _ in shown]
-    lines = [f"run {result.run_dir} vs "
-             + ", ".join(str(p) for p in result.truth_files.values()), "  ".join(header)]
-    for row in result.rows:
-        cells = [str(row["frame"]).rjust(6), ("yes" if row["lost"] else "").rjust(4)]
-        cells += [_cell(row.get(key), form) for key, _, form in shown]
-        lines.append("  ".join(cells))
-    summary = result.summary
-    cells = ["all".rjust(6), str(summary["lost_frames"] or "").rjust(4)]
-    cells += [_cell(summary.get(_SUMMARY_OF[key]), form) for key, _, form in shown]
-    lines.append("  ".join(cells))
-    if "fiducial_mean_mm" in summary:
-        lines.append(f"mean fiducial error {summary['fiducial_mean_px']:.3f} px = "
-                     f"{_physical_length(summary['fiducial_mean_mm'])}")
-    if "contour_mean_mm" in summary:
-        lines.append(f"mean contour distance {summary['contour_mean_px']:.3f} px = "
-                     f"{_physical_length(summary['contour_mean_mm'])}")
-    return "\n".join(lines)
-
-
-def _physical_length(mm: float) -> str:
-    """A length in the unit that reads best: micro-robotics errors are µm, MRI errors mm."""
-    if mm is None or not math.isfinite(mm):
-        return "- mm"
-    return f"{mm * 1e3:.3g} µm" if abs(mm) < 0.1 else f"{mm:.3g} mm"
-
-
-def _cell(value: Any, form: str, width: int = 10) -> str:
-    if value is None or (isinstance(value, float) and math.isnan(value)):
-        return "-".rjust(width)
-    return form.format(value).rjust(width)
-
-
-def _json_safe(obj: Any) -> Any:
-    """Plain JSON data: NaN/inf → None, numpy scalars → Python, Paths → str."""
-    if isinstance(obj, Mapping):
-        return {str(k): _json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_json_safe(v) for v in obj]
-    if isinstance(obj, (bool, np.bool_)):
-        return bool(obj)
-    if isinstance(obj, (int, np.integer)):
-        return int(obj)
-    if isinstance(obj, (float, np.floating)):
-        return float(obj) if math.isfinite(obj) else None
-    if isinstance(obj, Path):
-        return str(obj)
-    return obj
 
 
 # =============================================================================================
@@ -544,13 +122,13 @@ def load_suite(path: str | Path) -> Suite:
     if not path.is_file():
         raise ConfigError(source, ["suite file not found" if not path.exists()
                                    else "is not a file"])
-    data = _read_yaml(path, source)
+    data = read_yaml(path, source)
     if not isinstance(data, Mapping):
         raise ConfigError(source, ["expected a mapping with keys " + ", ".join(_SUITE_KEYS)
-                                   + f", got {_show(data)}"])
+                                   + f", got {show(data)}"])
     base_dir = path.resolve().parent
     problems: list[str] = []
-    root = _Section(problems, "suite", data, _SUITE_KEYS)
+    root = Section(problems, "suite", data, _SUITE_KEYS)
     config = _existing_path(root, "config", base_dir, required="base tracker config, YAML",
                             kind="file")
     sets = _parse_sets(root, base_dir)
@@ -572,7 +150,7 @@ def load_suite(path: str | Path) -> Suite:
 
 # ----------------------------------------------------------------------------- helpers
 
-def _existing_path(section: _Section, key: str, base_dir: Path, *, required: str | None,
+def _existing_path(section: Section, key: str, base_dir: Path, *, required: str | None,
                    kind: str = "any") -> Path | None:
     """A path that must exist (``kind`` 'file', 'dir' or 'any'); None when absent/invalid."""
     raw = section.raw.get(key)
@@ -581,9 +159,9 @@ def _existing_path(section: _Section, key: str, base_dir: Path, *, required: str
             section.problem(key, f"required ({required})")
         return None
     if not isinstance(raw, str) or not raw.strip():
-        section.problem(key, f"expected a path, got {_show(raw)}")
+        section.problem(key, f"expected a path, got {show(raw)}")
         return None
-    resolved = Path(_resolve(base_dir, raw))
+    resolved = Path(resolve(base_dir, raw))
     if not resolved.exists():
         section.problem(key, f"{resolved}: not found")
         return None
@@ -596,17 +174,17 @@ def _existing_path(section: _Section, key: str, base_dir: Path, *, required: str
     return resolved
 
 
-def _name(section: _Section, taken: set[str], what: str) -> str | None:
+def _name(section: Section, taken: set[str], what: str) -> str | None:
     raw = section.raw.get("name")
     if raw is None:
         section.problem("name", f"required ({what} name)")
         return None
     if not isinstance(raw, str) or not raw.strip():
-        section.problem("name", f"expected a non-empty string, got {_show(raw)}")
+        section.problem("name", f"expected a non-empty string, got {show(raw)}")
         return None
     # Names become folder names under runs/.
     if any(ch in raw for ch in "/\\") or raw in (".", ".."):
-        section.problem("name", f"must be usable as a folder name (no / or \\), got {_show(raw)}")
+        section.problem("name", f"must be usable as a folder name (no / or \\), got {show(raw)}")
         return None
     if raw in taken:
         section.problem("name", f"{raw!r} is used twice")
@@ -615,23 +193,23 @@ def _name(section: _Section, taken: set[str], what: str) -> str | None:
     return raw
 
 
-def _items(root: _Section, key: str, what: str) -> list[Any]:
+def _items(root: Section, key: str, what: str) -> list[Any]:
     raw = root.raw.get(key)
     if raw is None:
         root.problem(key, f"required (a list of {what})")
         return []
     if not isinstance(raw, list) or not raw:
-        root.problem(key, f"expected a non-empty list of {what}, got {_show(raw)}")
+        root.problem(key, f"expected a non-empty list of {what}, got {show(raw)}")
         return []
     return raw
 
 
 # ----------------------------------------------------------------------------- sections
 
-def _parse_sets(root: _Section, base_dir: Path) -> list[SuiteSet]:
+def _parse_sets(root: Section, base_dir: Path) -> list[SuiteSet]:
     sets, taken = [], set()
     for index, raw in enumerate(_items(root, "sets", "{name, path} image sets")):
-        section = _Section(root.problems, f"suite.sets[{index}]", raw, _SET_KEYS)
+        section = Section(root.problems, f"suite.sets[{index}]", raw, _SET_KEYS)
         name = _name(section, taken, "set")
         seq = _existing_path(section, "path", base_dir, required="image sequence folder or file")
         truth = (_existing_path(section, "truth", base_dir, required=None)
@@ -646,15 +224,15 @@ def _parse_sets(root: _Section, base_dir: Path) -> list[SuiteSet]:
     return sets
 
 
-def _parse_variants(root: _Section) -> list[tuple[int, SuiteVariant]]:
+def _parse_variants(root: Section) -> list[tuple[int, SuiteVariant]]:
     """The valid variants with their index in the file (for messages)."""
     variants, taken = [], set()
     for index, raw in enumerate(_items(root, "variants", "{name, set} variants")):
-        section = _Section(root.problems, f"suite.variants[{index}]", raw, _VARIANT_KEYS)
+        section = Section(root.problems, f"suite.variants[{index}]", raw, _VARIANT_KEYS)
         name = _name(section, taken, "variant")
         label = section.raw.get("label", name)
         if not isinstance(label, str):
-            section.problem("label", f"expected a string, got {_show(label)}")
+            section.problem("label", f"expected a string, got {show(label)}")
         overrides = _overrides(section)
         explicit = section.raw.get("needs_classifier")
         needs = section.boolean("needs_classifier", False)
@@ -667,31 +245,31 @@ def _parse_variants(root: _Section) -> list[tuple[int, SuiteVariant]]:
     return variants
 
 
-def _overrides(section: _Section) -> tuple[str, ...] | None:
+def _overrides(section: Section) -> tuple[str, ...] | None:
     """The ``set`` mapping as ``--set`` strings (values JSON-encoded, which YAML reads back)."""
     raw = section.raw.get("set")
     if raw is None:
         return ()
     if not isinstance(raw, Mapping):
-        section.problem("set", f"expected a mapping of dotted.key: value, got {_show(raw)}")
+        section.problem("set", f"expected a mapping of dotted.key: value, got {show(raw)}")
         return None
     out, valid = [], True
     for key, value in raw.items():
         parts = str(key).split(".")
         if not isinstance(key, str) or not all(p.strip() for p in parts):
-            section.problem("set", f"{_show(key)}: expected a dotted config key, e.g. "
+            section.problem("set", f"{show(key)}: expected a dotted config key, e.g. "
                                    f"error.measure")
             valid = False
             continue
         try:
             out.append(f"{key}={json.dumps(value, allow_nan=False)}")
         except (TypeError, ValueError):
-            section.problem(f"set.{key}", f"cannot use {_show(value)} as a config value")
+            section.problem(f"set.{key}", f"cannot use {show(value)} as a config value")
             valid = False
     return tuple(out) if valid else None
 
 
-def _parse_training(root: _Section, base_dir: Path,
+def _parse_training(root: Section, base_dir: Path,
                     variants: list[SuiteVariant]) -> SuiteTraining | None:
     raw = root.raw.get("training")
     needing = [v.name for v in variants if v.needs_classifier]
@@ -718,7 +296,7 @@ def _parse_training(root: _Section, base_dir: Path,
     return SuiteTraining(path=images, solutions=solutions, frames=frames)
 
 
-def _training_frames(section: _Section) -> str | None | bool:
+def _training_frames(section: Section) -> str | None | bool:
     """A --frames spec string, None for all, False when invalid (problem recorded)."""
     raw = section.raw.get("frames")
     if raw is None:
@@ -729,7 +307,7 @@ def _training_frames(section: _Section) -> str | None | bool:
             isinstance(f, int) and not isinstance(f, bool) and f >= 0 for f in raw):
         return ",".join(map(str, raw))
     section.problem("frames", f"expected null, a spec like '0-7' or a list of frame numbers, "
-                              f"got {_show(raw)}")
+                              f"got {show(raw)}")
     return False
 
 
@@ -740,15 +318,15 @@ def _number_or_null(value: Any) -> bool:
             and math.isfinite(value) and value >= 0)
 
 
-def _variant_key(section: _Section, key: Any, variant_names: list[str]) -> bool:
+def _variant_key(section: Section, key: Any, variant_names: list[str]) -> bool:
     if key in variant_names:
         return True
-    section.problem(key, "not a variant" + _did_you_mean(key, variant_names)
+    section.problem(key, "not a variant" + did_you_mean(key, variant_names)
                     + (f" (variants: {', '.join(variant_names)})" if variant_names else ""))
     return False
 
 
-def _parse_paper(root: _Section, set_names: list[str], variant_names: list[str]
+def _parse_paper(root: Section, set_names: list[str], variant_names: list[str]
                  ) -> dict[str, dict[str, float | None]]:
     raw = root.raw.get("paper")
     if raw is None:
@@ -766,22 +344,22 @@ def _parse_paper(root: _Section, set_names: list[str], variant_names: list[str]
             values = dict(zip(set_names, values))
         if not isinstance(values, Mapping):
             section.problem(key, f"expected a list of numbers (one per set) or a mapping "
-                                 f"set: number, got {_show(values)}")
+                                 f"set: number, got {show(values)}")
             continue
         entry = {}
         for set_name, value in values.items():
             if set_name not in set_names:
-                section.problem(f"{key}.{set_name}", "not a set" + _did_you_mean(set_name, set_names))
+                section.problem(f"{key}.{set_name}", "not a set" + did_you_mean(set_name, set_names))
             elif not _number_or_null(value):
                 section.problem(f"{key}.{set_name}", f"expected a number >= 0 or null, got "
-                                                     f"{_show(value)}")
+                                                     f"{show(value)}")
             else:
                 entry[set_name] = None if value is None else float(value)
         paper[key] = entry
     return paper
 
 
-def _parse_thresholds(root: _Section, set_names: list[str], variant_names: list[str]
+def _parse_thresholds(root: Section, set_names: list[str], variant_names: list[str]
                       ) -> dict[str, dict[str, float]]:
     raw = root.raw.get("thresholds")
     if raw is None:
@@ -792,15 +370,15 @@ def _parse_thresholds(root: _Section, set_names: list[str], variant_names: list[
         if not _variant_key(section, key, variant_names):
             continue
         if not isinstance(limits, Mapping):
-            section.problem(key, f"expected a mapping set: max mean error px, got {_show(limits)}")
+            section.problem(key, f"expected a mapping set: max mean error px, got {show(limits)}")
             continue
         entry = {}
         for set_name, limit in limits.items():
             if set_name not in set_names:
-                section.problem(f"{key}.{set_name}", "not a set" + _did_you_mean(set_name, set_names))
+                section.problem(f"{key}.{set_name}", "not a set" + did_you_mean(set_name, set_names))
             elif limit is None or not _number_or_null(limit) or limit <= 0:
                 section.problem(f"{key}.{set_name}", f"expected a number > 0 (px), got "
-                                                     f"{_show(limit)}")
+                                                     f"{show(limit)}")
             else:
                 entry[set_name] = float(limit)
         thresholds[key] = entry
@@ -872,7 +450,7 @@ class SuiteResult:
         return self.suite.paper.get(variant, {}).get(set_name)
 
     def to_dict(self) -> dict[str, Any]:
-        return _json_safe({
+        return json_safe({
             "suite": self.suite.source,
             "out_dir": self.out_dir,
             "classifier": self.classifier,

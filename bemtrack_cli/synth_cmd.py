@@ -6,7 +6,7 @@ from pathlib import Path
 
 import cv2
 
-from . import __version__, io
+from . import __version__, files
 from .errors import BemtrackError
 
 COORD_FORMAT = "{:.4f}"  # 0.1 millipixel: far below any tracking error, keeps the CSVs small
@@ -20,7 +20,7 @@ def _point_rows(frame: int, points) -> list[list]:
 def write_synthetic_set(body: str, set_name: str, folder: Path, seed: int = 0) -> int:
     """Render one set and write 000.png…, poses.csv, fiducials.csv, contour.csv, truth.json."""
     try:
-        from .core import synthetic
+        from .synth import sequences as synthetic
         frames = synthetic.make_sequence(body, set_name, seed)
     except ImportError as exc:
         raise BemtrackError(f"synthetic sets need scikit-fem ({exc.name} missing): "
@@ -35,13 +35,13 @@ def write_synthetic_set(body: str, set_name: str, folder: Path, seed: int = 0) -
         path = folder / f"{k:03d}.png"
         if not cv2.imwrite(str(path), frame.image, [cv2.IMWRITE_PNG_COMPRESSION, 9]):
             raise BemtrackError(f"{path}: could not write frame")
-    with io.CsvWriter(folder / "poses.csv", ["frame", "x", "y", "rotation_deg", "scale", "load"]) as out:
+    with files.CsvWriter(folder / "poses.csv", ["frame", "x", "y", "rotation_deg", "scale", "load"]) as out:
         out.write_rows([[k, COORD_FORMAT.format(f.pose.x), COORD_FORMAT.format(f.pose.y),
                          "{:.6f}".format(f.pose.rotation_deg), "{:.8f}".format(f.pose.scale),
                          "{:.6f}".format(f.load)] for k, f in enumerate(frames)])
-    with io.CsvWriter(folder / "fiducials.csv", ["frame", "id", "x", "y"]) as out:
+    with files.CsvWriter(folder / "fiducials.csv", ["frame", "id", "x", "y"]) as out:
         out.write_rows([row for k, f in enumerate(frames) for row in _point_rows(k, f.fiducials_xy)])
-    with io.CsvWriter(folder / "contour.csv", ["frame", "point", "x", "y"]) as out:
+    with files.CsvWriter(folder / "contour.csv", ["frame", "point", "x", "y"]) as out:
         out.write_rows([row for k, f in enumerate(frames) for row in _point_rows(k, f.contour_xy)])
-    io.write_json(folder / "truth.json", parameters)
+    files.write_json(folder / "truth.json", parameters)
     return len(frames)

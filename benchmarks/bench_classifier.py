@@ -15,9 +15,9 @@ import time
 import cv2
 import numpy as np
 
-from bemtrack_cli.core.classifier import (
-    intensity_keep, nn_keep, synthetic_cluttered_scene, train_mlp, training_pairs)
+from bemtrack_cli.core.classifier import intensity_keep, nn_keep, train_mlp, training_pairs
 from bemtrack_cli.core.edge_samples import as_float_image, gradient_normals, sample_along_normals
+from bemtrack_cli.synth.scenes import synthetic_cluttered_scene
 
 SHAPE = (480, 640)
 CANNY_LOW, CANNY_HIGH = 50, 150

@@ -19,7 +19,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from bemtrack_cli import io, pipeline
+from bemtrack_cli import files, pipeline, readers
 from bemtrack_cli.config import load_config
 from bemtrack_cli.core.track import make_problem, track_one
 
@@ -76,10 +76,10 @@ def main() -> None:
     args = parser.parse_args()
     folder = REPO / "sample_data" / "gripper" / args.set
     config_path = REPO / "configs" / "gripper.yaml"
-    source = io.open_sequence(folder)
+    source = readers.open_sequence(folder)
     frames = [source.read(i) for i in range(len(source))]
     labels = source.labels
-    table = io.read_csv_columns(folder / "fiducials.csv", ["frame", "id", "x", "y"])
+    table = files.read_csv_columns(folder / "fiducials.csv", ["frame", "id", "x", "y"])
     truth = {int(f): np.column_stack([table["x"][table["frame"] == f], table["y"][table["frame"] == f]])
              for f in np.unique(table["frame"])}
     floor = floor_ms(frames, load_config(config_path))

@@ -6,7 +6,7 @@
 writes ``<out>/gripper/{control,occlusion,spurious,training}/`` (frames ``000.png`` …, ``poses.csv``,
 ``fiducials.csv``, ``contour.csv``, ``truth.json``) and ``<out>/README.md``. ``--cell`` also writes
 ``<out>/cell/control/``. Deterministic: the same seed gives byte-identical files.
-The numerics live in ``bemtrack_cli.core.synthetic``; this script only writes files.
+The numerics live in ``bemtrack_cli.synth.sequences``; this script only writes files.
 """
 
 from __future__ import annotations
@@ -20,9 +20,8 @@ try:
 except ImportError:  # run from a checkout without installing
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     import bemtrack_cli  # noqa: F401  (only checks that the package imports)
-from bemtrack_cli.core import synthetic
+from bemtrack_cli.synth import sequences as synthetic
 from bemtrack_cli.synth_cmd import REGENERATE, write_synthetic_set
-
 
 
 def write_set(folder: Path, body: str, set_name: str, seed: int) -> dict:

@@ -37,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bemtrack_cli import cardiac, io, pipeline
+from bemtrack_cli import cardiac, files, pipeline
 from bemtrack_cli.config import load_config
 from bemtrack_cli.core.evaluate import polygon_area
 
@@ -148,7 +148,7 @@ def main(argv=None) -> int:
         cardiac.write_truth_csv(out / f"s{s}-truth.csv", {cardiac.ED_PHASE: ed, cardiac.ES_PHASE: es})
         hold = cardiac.hold_still(ed, es)
         contours = {d: cardiac.run_contours(out / f"s{s}-{d}") for d in DIRECTIONS}
-        offset = io.read_json(out / f"s{s}-bwd" / "run.json").get("edge_offset_px")
+        offset = files.read_json(out / f"s{s}-bwd" / "run.json").get("edge_offset_px")
         scores = {d: cardiac.score_es(out / f"s{s}-{d}", es, ed) for d in DIRECTIONS}
         fused = cardiac.score_es(out / f"s{s}-bwd", es, ed,
                                  contours=cardiac.fuse_contours(contours["bwd"], contours["fwd"]))
@@ -173,7 +173,7 @@ def main(argv=None) -> int:
     table = format_table(rows, args) + "\n\n" + timing
     print(table)
     (out / "table.md").write_text(table + "\n")
-    with io.CsvWriter(out / "table.csv", list(rows[0])) as writer:
+    with files.CsvWriter(out / "table.csv", list(rows[0])) as writer:
         writer.write_rows([[r[k] for k in rows[0]] for r in rows])
     cardiac.plot_areas(out / "area.png", curves, expert_areas,
                        title="SC-HF-I-1 LV cavity area, backward 18,17..7 (stars: experts)")

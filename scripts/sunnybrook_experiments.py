@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bemtrack_cli import cardiac, io, pipeline
+from bemtrack_cli import cardiac, pipeline, readers
 from bemtrack_cli.config import load_config
 from bemtrack_cli.core import track as T
 from bemtrack_cli.core.bem import Material
@@ -47,7 +47,7 @@ EXPERTS = cardiac.find_expert_contours(DATA / "contours")
 def slice_setup(s: int):
     """The slice's config (template = its expert ED contour) and its backward frames."""
     config = load_config(CONFIG, cardiac.slice_overrides(EXPERTS.endo_path(s, 18)))
-    source = io.open_sequence(DATA / "dicom", slice_index=s)
+    source = readers.open_sequence(DATA / "dicom", slice_index=s)
     images = {label: source.read(source.labels.index(label)) for label in BACKWARD}
     return config, images
 
@@ -141,7 +141,7 @@ def expert_training_rows(s, phase):
     model = pipeline.model_for_tracking(config, None)
     settings = pipeline.settings_from_config(config, len(model.template_points))
     free = dataclasses.replace(settings, regularization=1e-3 * settings.regularization)
-    source = io.open_sequence(DATA / "dicom", slice_index=s)
+    source = readers.open_sequence(DATA / "dicom", slice_index=s)
     image = source.read(source.labels.index(phase))
     init = pipeline.init_pose(config)
     fit = T.track_one(image, phase, model, T.make_problem(model, free), free, init, np.zeros(model.n_modes))

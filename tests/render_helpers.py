@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from bemtrack_cli.core.synthetic import render
+from bemtrack_cli.synth.sequences import render
 
 GRIPPER = np.array([[-160, -25], [110, -25], [150, -60], [175, -45], [135, 25], [-160, 25]], float)
 GRIPPER_FIDUCIALS = np.array([[-130, 0], [-60, 0], [0, 0], [60, 0], [110, 0], [150, -45]], float)

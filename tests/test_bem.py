@@ -2,9 +2,15 @@
 
 import numpy as np
 import pytest
+from bem_fixtures import (
+    RECT,
+    circle_mesh,
+    constant_stress,
+    nodal_tractions_from_stress,
+    relative_error,
+    remove_rigid,
+)
 
-from bem_fixtures import (RECT, circle_mesh, constant_stress, nodal_tractions_from_stress,
-                          relative_error, remove_rigid)
 from bemtrack_cli.core import bem
 from bemtrack_cli.core.mesh import build_mesh
 from bemtrack_cli.core.model import build_model

@@ -8,13 +8,24 @@ import cv2
 import numpy as np
 import pytest
 
-from bemtrack_cli.core import classifier as clf
 from bemtrack_cli.core.classifier import (
-    MlpWeights, check_samples, classify_edges, distance_to_polygon, intensity_keep, mlp_predict,
-    nn_keep, points_in_polygon, synthetic_cluttered_scene, train_mlp, training_pairs,
-    weights_from_arrays, weights_from_sklearn, weights_to_arrays)
+    MlpWeights,
+    check_samples,
+    classify_edges,
+    intensity_keep,
+    mlp_predict,
+    nn_keep,
+    train_mlp,
+    training_pairs,
+    weights_from_arrays,
+    weights_from_sklearn,
+    weights_to_arrays,
+)
 from bemtrack_cli.core.edge_samples import FALLBACK_NORMAL, gradient_normals, sample_along_normals
+from bemtrack_cli.core.geometry import distance_to_polygon, points_in_polygon
 from bemtrack_cli.errors import ArtifactError, BemtrackError
+from bemtrack_cli.synth import scenes
+from bemtrack_cli.synth.scenes import synthetic_cluttered_scene
 
 # Named tolerances and thresholds.
 BILINEAR_TOL = 1e-3          # float32 remap vs float64 formula, intensities 0–255
@@ -219,7 +230,7 @@ def test_nn_keeps_object_edges_and_rejects_clutter_on_held_out_frame(trained):
     assert 200 < is_object.sum() < 0.5 * len(pixels), "the scene should be mostly clutter"
 
     nn = classify_edges("nn", image, pixels, normals, n_samples=SAMPLES, weights=weights)
-    C, H = clf.OBJECT_INTENSITY, 25.0 * np.sqrt(SAMPLES)
+    C, H = scenes.OBJECT_INTENSITY, 25.0 * np.sqrt(SAMPLES)
     intensity = classify_edges("intensity", image, pixels, normals, n_samples=SAMPLES, C=C, H=H)
     nn_keep_rate, nn_reject_rate = keep_and_reject_rates(nn, is_object)
     int_keep_rate, int_reject_rate = keep_and_reject_rates(intensity, is_object)

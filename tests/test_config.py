@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import yaml
 
-from bemtrack_cli.config import (SECTIONS, Config, config_digest, load_config, parse_config)
+from bemtrack_cli.config import SECTIONS, Config, config_digest, load_config, parse_config
 from bemtrack_cli.errors import ConfigError
 
 CONFIGS_DIR = Path(__file__).resolve().parent.parent / "configs"

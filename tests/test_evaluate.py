@@ -21,15 +21,8 @@ from bemtrack_cli.core.evaluate import (
     polygon_area,
 )
 from bemtrack_cli.errors import BemtrackError, ConfigError, InputError
-from bemtrack_cli.suite import (
-    check_thresholds,
-    evaluate_run,
-    format_suite_table,
-    format_table,
-    load_suite,
-    run_suite,
-    write_errors,
-)
+from bemtrack_cli.scoring import evaluate_run, format_table, write_errors
+from bemtrack_cli.suite import check_thresholds, format_suite_table, load_suite, run_suite
 
 REPO = Path(__file__).resolve().parent.parent
 RTOL = 1e-3   # the brief's tolerance for metrics vs closed forms
@@ -571,7 +564,7 @@ def test_run_suite_skips_the_png_without_matplotlib(project, monkeypatch, caplog
 
 
 def test_physical_lengths_read_in_micrometres_or_millimetres():
-    from bemtrack_cli.suite import _physical_length
+    from bemtrack_cli.scoring import _physical_length
     assert _physical_length(0.000104) == "0.104 µm"      # gripper: 0.052 px at 2 µm/px
     assert _physical_length(1.3) == "1.3 mm"             # MRI
     assert _physical_length(float("nan")) == "- mm"

@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-from bemtrack_cli import io
+from bemtrack_cli import draw, files, readers
 from bemtrack_cli.errors import ArtifactError, BemtrackError, InputError
 
 # Non-square on purpose: catches row/column mix-ups.
@@ -35,7 +35,7 @@ def test_natural_sort_and_labels(tmp_path):
         cv2.imwrite(str(tmp_path / f"frame{k}.png"), gradient(k))
     (tmp_path / "notes.txt").write_text("ignored")
     (tmp_path / "FRAME3.PNG").write_bytes(cv2.imencode(".png", gradient(3))[1].tobytes())
-    source = io.open_sequence(tmp_path)
+    source = readers.open_sequence(tmp_path)
     assert source.kind == "folder"
     assert source.names == ["frame1.png", "frame2.png", "FRAME3.PNG", "frame10.png"]
     assert source.labels == [0, 1, 2, 3]
@@ -47,14 +47,14 @@ def test_natural_sort_and_labels(tmp_path):
 
 def test_natural_key_orders_numbers_numerically():
     names = ["img10.png", "img2.png", "img1.png", "img1a.png"]
-    assert sorted(names, key=io.natural_key) == ["img1.png", "img1a.png", "img2.png", "img10.png"]
+    assert sorted(names, key=readers.natural_key) == ["img1.png", "img1a.png", "img2.png", "img10.png"]
 
 
 def test_colour_converted_with_cv2_weights(tmp_path):
     rng = np.random.default_rng(0)
     bgr = rng.integers(0, 256, size=(H, W, 3), dtype=np.uint8)
     cv2.imwrite(str(tmp_path / "colour.png"), bgr)
-    grey = io.read_image(tmp_path / "colour.png")
+    grey = readers.read_image(tmp_path / "colour.png")
     assert grey.shape == (H, W)
     expected = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY).astype(float)
     assert np.abs(grey - expected).max() <= 0.51  # cv2 rounds to uint8, we keep floats
@@ -64,13 +64,13 @@ def test_16bit_png_values_kept(tmp_path):
     image = (gradient(0, np.uint16) * 500).astype(np.uint16)
     assert image.max() > 255
     cv2.imwrite(str(tmp_path / "deep.png"), image)
-    frame = io.open_sequence(tmp_path).read(0)
+    frame = readers.open_sequence(tmp_path).read(0)
     np.testing.assert_array_equal(frame, image.astype(float))
 
 
 def test_single_image_file_is_one_frame(tmp_path):
     cv2.imwrite(str(tmp_path / "one.png"), gradient())
-    source = io.open_sequence(tmp_path / "one.png")
+    source = readers.open_sequence(tmp_path / "one.png")
     assert len(source) == 1 and source.names == ["one.png"]
 
 
@@ -78,7 +78,7 @@ def test_multipage_tiff(tmp_path):
     pages = [gradient(0, np.uint16) * (k + 1) for k in range(3)]
     path = tmp_path / "stack.tif"
     assert cv2.imwritemulti(str(path), pages)
-    source = io.open_sequence(path)
+    source = readers.open_sequence(path)
     assert source.kind == "tiff"
     assert len(source) == 3
     assert source.names == ["page 0", "page 1", "page 2"]
@@ -94,7 +94,7 @@ def test_video_via_available_backend(tmp_path):
     for k in range(4):
         writer.write(np.full((h, w, 3), 40 * k + 20, np.uint8))
     writer.release()
-    source = io.open_sequence(path)
+    source = readers.open_sequence(path)
     assert source.kind == "video" and len(source) == 4
     frame = source.read(3)
     assert frame.shape == (h, w)
@@ -104,7 +104,7 @@ def test_video_via_available_backend(tmp_path):
 def test_corrupt_image_names_file(tmp_path):
     cv2.imwrite(str(tmp_path / "a.png"), gradient())
     (tmp_path / "b.png").write_bytes(b"this is not a png")
-    source = io.open_sequence(tmp_path)
+    source = readers.open_sequence(tmp_path)
     assert len(source) == 2
     with pytest.raises(InputError, match=r"b\.png: cannot read frame 1 .*--on-bad-frame skip"):
         source.read(1)
@@ -113,17 +113,17 @@ def test_corrupt_image_names_file(tmp_path):
 def test_empty_folder_and_missing_path(tmp_path):
     (tmp_path / "readme.txt").write_text("no images here")
     with pytest.raises(InputError, match=r"no images found \(looked for \.png"):
-        io.open_sequence(tmp_path)
+        readers.open_sequence(tmp_path)
     with pytest.raises(InputError, match="nowhere"):
-        io.open_sequence(tmp_path / "nowhere")
+        readers.open_sequence(tmp_path / "nowhere")
     with pytest.raises(InputError, match="missing.png: image not found"):
-        io.read_image(tmp_path / "missing.png")
+        readers.read_image(tmp_path / "missing.png")
 
 
 def test_slice_selection_refused_for_images(tmp_path):
     cv2.imwrite(str(tmp_path / "a.png"), gradient())
     with pytest.raises(InputError, match="only to DICOM"):
-        io.open_sequence(tmp_path, slice_index=0)
+        readers.open_sequence(tmp_path, slice_index=0)
 
 
 # ----------------------------------------------------------------------------- frame specs
@@ -141,12 +141,12 @@ LABELS = list(range(20))
     ("5", [5]),
 ])
 def test_frame_specs(spec, expected):
-    assert io.parse_frame_spec(spec, LABELS) == expected
+    assert readers.parse_frame_spec(spec, LABELS) == expected
 
 
 def test_frame_spec_maps_labels_to_positions():
     # Labels need not equal positions (e.g. a subset of phases).
-    assert io.parse_frame_spec("12,10", [10, 11, 12]) == [2, 0]
+    assert readers.parse_frame_spec("12,10", [10, 11, 12]) == [2, 0]
 
 
 @pytest.mark.parametrize("spec, part", [
@@ -155,30 +155,30 @@ def test_frame_spec_maps_labels_to_positions():
 ])
 def test_bad_frame_specs(spec, part):
     with pytest.raises(BemtrackError, match="--frames: ") as info:
-        io.parse_frame_spec(spec, LABELS)
+        readers.parse_frame_spec(spec, LABELS)
     assert part in str(info.value)
     assert "\n" not in str(info.value)
 
 
 def test_bad_frame_spec_names_valid_range():
     with pytest.raises(BemtrackError, match="valid frames are 0-19"):
-        io.parse_frame_spec("25", LABELS)
+        readers.parse_frame_spec("25", LABELS)
 
 
 # ----------------------------------------------------------------------------- CSV
 
 def test_csv_writer_header_flush_and_append(tmp_path):
     path = tmp_path / "run" / "poses.csv"
-    with io.CsvWriter(path, ["frame", "x", "converged"]) as writer:
+    with files.CsvWriter(path, ["frame", "x", "converged"]) as writer:
         writer.write_rows([(0, 1.5, True)])
         # Read back while still open: the row must already be on disk.
-        assert io.read_csv(path) == [{"frame": "0", "x": "1.5", "converged": "true"}]
+        assert files.read_csv(path) == [{"frame": "0", "x": "1.5", "converged": "true"}]
         writer.write_rows([{"frame": 1, "x": 0.1, "converged": False}])
-    with io.CsvWriter(path, ["frame", "x", "converged"], append=True) as writer:
+    with files.CsvWriter(path, ["frame", "x", "converged"], append=True) as writer:
         writer.write_rows([(2, np.float64(1 / 3), np.bool_(True))])
     lines = path.read_text().splitlines()
     assert lines[0] == "frame,x,converged" and lines.count(lines[0]) == 1
-    columns = io.read_csv_columns(path, ["frame", "x"])
+    columns = files.read_csv_columns(path, ["frame", "x"])
     np.testing.assert_array_equal(columns["frame"], [0, 1, 2])
     assert columns["x"][2] == 1 / 3  # repr precision round-trips exactly
     assert columns["converged"].dtype == bool
@@ -186,33 +186,33 @@ def test_csv_writer_header_flush_and_append(tmp_path):
 
 def test_csv_writer_append_to_new_file_writes_header(tmp_path):
     path = tmp_path / "new.csv"
-    with io.CsvWriter(path, ["a"], append=True) as writer:
+    with files.CsvWriter(path, ["a"], append=True) as writer:
         writer.write_rows([(1,)])
     assert path.read_text() == "a\n1\n"
 
 
 def test_csv_append_refuses_other_columns(tmp_path):
     path = tmp_path / "t.csv"
-    io.CsvWriter(path, ["a", "b"]).close()
+    files.CsvWriter(path, ["a", "b"]).close()
     with pytest.raises(BemtrackError, match="cannot append"):
-        io.CsvWriter(path, ["a", "c"], append=True)
+        files.CsvWriter(path, ["a", "c"], append=True)
 
 
 def test_read_csv_columns_names_missing(tmp_path):
     path = tmp_path / "contour.csv"
     path.write_text("frame,point,x\n0,0,1.0\n")
     with pytest.raises(InputError, match=r"contour\.csv: missing column\(s\) y"):
-        io.read_csv_columns(path, ["frame", "x", "y"])
+        files.read_csv_columns(path, ["frame", "x", "y"])
     with pytest.raises(InputError, match="not found"):
-        io.read_csv(tmp_path / "absent.csv")
+        files.read_csv(tmp_path / "absent.csv")
 
 
 def test_fmt():
-    assert io.fmt(0.1) == "0.1"
-    assert io.fmt(np.float32(0.5)) == "0.5"
-    assert io.fmt(3) == "3" and io.fmt(np.int64(3)) == "3"
-    assert io.fmt(False) == "false" and io.fmt(None) == ""
-    assert io.fmt(float("nan")) == "nan"
+    assert files.fmt(0.1) == "0.1"
+    assert files.fmt(np.float32(0.5)) == "0.5"
+    assert files.fmt(3) == "3" and files.fmt(np.int64(3)) == "3"
+    assert files.fmt(False) == "false" and files.fmt(None) == ""
+    assert files.fmt(float("nan")) == "nan"
 
 
 # ----------------------------------------------------------------------------- artifacts
@@ -222,7 +222,7 @@ RERUN = "bemtrack precompute --config c.yaml"
 
 def save_model(path, digest="abc", kind="model", format_version=1):
     arrays = {"A": np.arange(12.0).reshape(3, 4), "elements": np.array([[0, 1, 2]])}
-    io.save_artifact(path, arrays, {"kind": kind, "digest": digest, "note": "hi"},
+    files.save_artifact(path, arrays, {"kind": kind, "digest": digest, "note": "hi"},
                      format_version=format_version)
     return arrays
 
@@ -230,7 +230,7 @@ def save_model(path, digest="abc", kind="model", format_version=1):
 def test_artifact_round_trip(tmp_path):
     path = tmp_path / "model.npz"
     arrays = save_model(path)
-    loaded, meta = io.load_artifact(path, "model", digest="abc", rerun=RERUN)
+    loaded, meta = files.load_artifact(path, "model", digest="abc", rerun=RERUN)
     assert set(loaded) == {"A", "elements"}
     np.testing.assert_array_equal(loaded["A"], arrays["A"])
     assert meta["kind"] == "model" and meta["format_version"] == 1 and meta["note"] == "hi"
@@ -241,29 +241,29 @@ def test_artifact_round_trip(tmp_path):
 
 def test_artifact_missing(tmp_path):
     with pytest.raises(ArtifactError, match=r"not found; create it with `bemtrack precompute"):
-        io.load_artifact(tmp_path / "model.npz", "model", rerun=RERUN)
+        files.load_artifact(tmp_path / "model.npz", "model", rerun=RERUN)
 
 
 def test_artifact_stale_digest(tmp_path):
     path = tmp_path / "model.npz"
     save_model(path, digest="old")
     with pytest.raises(ArtifactError, match=r"stale: made from a different config .*re-run `"):
-        io.load_artifact(path, "model", digest="new", rerun=RERUN)
-    io.load_artifact(path, "model", rerun=RERUN)  # no digest given: not checked
+        files.load_artifact(path, "model", digest="new", rerun=RERUN)
+    files.load_artifact(path, "model", rerun=RERUN)  # no digest given: not checked
 
 
 def test_artifact_wrong_kind(tmp_path):
     path = tmp_path / "clf.npz"
     save_model(path, kind="classifier")
     with pytest.raises(ArtifactError, match="is a 'classifier' artifact, expected 'model'"):
-        io.load_artifact(path, "model", rerun=RERUN)
+        files.load_artifact(path, "model", rerun=RERUN)
 
 
 def test_artifact_wrong_format_version(tmp_path):
     path = tmp_path / "model.npz"
     save_model(path, format_version=1)
     with pytest.raises(ArtifactError, match=r"incompatible bemtrack \(format 1, need 2"):
-        io.load_artifact(path, "model", rerun=RERUN, format_version=2)
+        files.load_artifact(path, "model", rerun=RERUN, format_version=2)
 
 
 @pytest.mark.parametrize("content", [b"", b"garbage bytes", b"PK\x03\x04 truncated zip"])
@@ -271,14 +271,14 @@ def test_artifact_corrupt(tmp_path, content):
     path = tmp_path / "model.npz"
     path.write_bytes(content)
     with pytest.raises(ArtifactError, match="not a bemtrack artifact .*re-create it with `"):
-        io.load_artifact(path, "model", rerun=RERUN)
+        files.load_artifact(path, "model", rerun=RERUN)
 
 
 def test_artifact_foreign_npz_without_meta(tmp_path):
     path = tmp_path / "model.npz"
     np.savez(path, A=np.ones(3))
     with pytest.raises(ArtifactError, match="not a bemtrack artifact"):
-        io.load_artifact(path, "model", rerun=RERUN)
+        files.load_artifact(path, "model", rerun=RERUN)
 
 
 def test_artifact_pickled_object_array_refused(tmp_path, monkeypatch):
@@ -289,16 +289,16 @@ def test_artifact_pickled_object_array_refused(tmp_path, monkeypatch):
     # If anything unpickled, this would trip.
     monkeypatch.setattr(pickle, "loads", lambda *a, **k: pytest.fail("unpickled"))
     with pytest.raises(ArtifactError, match="pickled"):
-        io.load_artifact(path, "model", rerun=RERUN)
+        files.load_artifact(path, "model", rerun=RERUN)
     plain_pickle = tmp_path / "p.npz"
     plain_pickle.write_bytes(pickle.dumps({"kind": "model"}))
     with pytest.raises(ArtifactError, match="not a bemtrack artifact"):
-        io.load_artifact(plain_pickle, "model", rerun=RERUN)
+        files.load_artifact(plain_pickle, "model", rerun=RERUN)
 
 
 def test_save_artifact_refuses_object_arrays(tmp_path):
     with pytest.raises(ValueError, match="object"):
-        io.save_artifact(tmp_path / "x.npz", {"a": np.array([None], dtype=object)},
+        files.save_artifact(tmp_path / "x.npz", {"a": np.array([None], dtype=object)},
                          {"kind": "model", "digest": "d"})
 
 
@@ -313,20 +313,20 @@ def test_failed_save_keeps_previous_file(tmp_path, monkeypatch):
     with pytest.raises(RuntimeError):
         save_model(path, digest="second")
     monkeypatch.undo()
-    _, meta = io.load_artifact(path, "model", rerun=RERUN)
+    _, meta = files.load_artifact(path, "model", rerun=RERUN)
     assert meta["digest"] == "first"
     assert [p.name for p in tmp_path.iterdir()] == ["model.npz"]
 
 
 def test_json_round_trip(tmp_path):
     path = tmp_path / "run.json"
-    io.write_json(path, {"n": np.int64(3), "x": np.float32(0.5), "a": np.arange(2), "p": path})
-    assert io.read_json(path) == {"n": 3, "x": 0.5, "a": [0, 1], "p": str(path)}
+    files.write_json(path, {"n": np.int64(3), "x": np.float32(0.5), "a": np.arange(2), "p": path})
+    assert files.read_json(path) == {"n": 3, "x": 0.5, "a": [0, 1], "p": str(path)}
     assert [p.name for p in tmp_path.iterdir()] == ["run.json"]
     (tmp_path / "bad.json").write_text("{not json")
     with pytest.raises(InputError, match=r"bad\.json: not valid JSON"):
-        io.read_json(tmp_path / "bad.json")
-    assert io.json_digest({"a": 1, "b": 2}) == io.json_digest({"b": 2, "a": 1})
+        files.read_json(tmp_path / "bad.json")
+    assert files.json_digest({"a": 1, "b": 2}) == files.json_digest({"b": 2, "a": 1})
 
 
 # ----------------------------------------------------------------------------- overlays
@@ -334,45 +334,45 @@ def test_json_round_trip(tmp_path):
 def test_overlay_draws_contour(tmp_path):
     frame = np.full((H, W), 1000.0)  # float, constant: normalisation must not blow up
     contour = np.array([[10.0, 12.0], [40.0, 12.0], [40.0, 30.0], [10.0, 30.0]])
-    plain = io.render_overlay(frame)
-    drawn = io.render_overlay(frame, contour_xy=contour, label="f0")
+    plain = draw.render_overlay(frame)
+    drawn = draw.render_overlay(frame, contour_xy=contour, label="f0")
     assert drawn.shape == (H, W, 3) and drawn.dtype == np.uint8
     # The bottom edge of the contour (row 30, columns 10..40) is coloured green.
     row = drawn[30, 15:35].astype(int)
     assert (row[:, 1] - row[:, 0] > 100).all()
     assert (drawn != plain).any(axis=2)[20, 25] == np.False_  # interior untouched
-    io.write_png(tmp_path / "overlays" / "0.png", drawn)
-    assert io.read_image(tmp_path / "overlays" / "0.png").shape == (H, W)
+    files.write_png(tmp_path / "overlays" / "0.png", drawn)
+    assert readers.read_image(tmp_path / "overlays" / "0.png").shape == (H, W)
 
 
 def test_overlay_all_layers_and_scale():
     rng = np.random.default_rng(1)
     frame = rng.integers(0, 4000, size=(H, W)).astype(np.uint16)
     nodes = np.array([[10.0, 10.0], [20.0, 10.0], [np.nan, np.nan]])
-    out = io.render_overlay(frame, contour_xy=nodes[:2], nodes_xy=nodes,
+    out = draw.render_overlay(frame, contour_xy=nodes[:2], nodes_xy=nodes,
                             element_ends=[True, False, True], fiducials_xy=[[30, 20]],
                             truth_xy=[[31, 21]], arrows_from=[[25, 25]], arrows_vec=[[5, 0]],
                             edges_xy=[[2, 3]], rejected_xy=[[4, 5]], lost=True, scale=3)
     assert out.shape == (3 * H, 3 * W, 3) and out.dtype == np.uint8
     # Edge pixel (x=2, y=3) becomes a 3x3 block of the edge colour.
-    assert tuple(out[3 * 3 + 1, 3 * 2 + 1]) == io.COLOURS["edge"]
+    assert tuple(out[3 * 3 + 1, 3 * 2 + 1]) == draw.COLOURS["edge"]
     # LOST tag in the top-right corner is red.
-    assert tuple(out[1, 3 * W - 2]) == io.COLOURS["lost"]
+    assert tuple(out[1, 3 * W - 2]) == draw.COLOURS["lost"]
 
 
 def test_mesh_preview():
     angle = np.linspace(0, 2 * np.pi, 16, endpoint=False)
     contour = np.c_[100 + 40 * np.cos(angle), 50 + 20 * np.sin(angle)]
     nodes = contour[::2]
-    image = io.mesh_preview(contour, nodes, np.arange(8) % 2 == 0, nodes,
+    image = draw.mesh_preview(contour, nodes, np.arange(8) % 2 == 0, nodes,
                             nodes - [100, 50], size=(200, 120))
     assert image.shape == (120, 200, 3) and image.dtype == np.uint8
     assert (image < 250).any() and (image[0, 0] == 255).all()
 
 
 def test_write_video_gif(tmp_path):
-    frames = [io.render_overlay(gradient(k)) for k in range(3)]
-    io.write_video(tmp_path / "run.gif", frames, fps=5)
+    frames = [draw.render_overlay(gradient(k)) for k in range(3)]
+    files.write_video(tmp_path / "run.gif", frames, fps=5)
     assert (tmp_path / "run.gif").stat().st_size > 0
 
 
@@ -380,7 +380,7 @@ def test_write_video_gif(tmp_path):
 
 @needs_sunnybrook
 def test_sunnybrook_slices():
-    slices = io.dicom_slices(SUNNYBROOK)
+    slices = readers.dicom_slices(SUNNYBROOK)
     assert len(slices) == 12
     assert all(s.n_frames == 20 for s in slices)
     assert slices[0].location == pytest.approx(-16.634)
@@ -389,7 +389,7 @@ def test_sunnybrook_slices():
 
 @needs_sunnybrook
 def test_sunnybrook_slice_5_in_trigger_time_order():
-    source = io.open_sequence(SUNNYBROOK, slice_index=5)
+    source = readers.open_sequence(SUNNYBROOK, slice_index=5)
     assert source.kind == "dicom"
     assert source.names == [f"{n}.dcm" for n in range(101, 121)]
     assert source.labels == list(range(20))
@@ -400,17 +400,17 @@ def test_sunnybrook_slice_5_in_trigger_time_order():
 
 @needs_sunnybrook
 def test_sunnybrook_slice_location_picks_nearest():
-    assert io.open_sequence(SUNNYBROOK, slice_location=-49.0).slice_info.index == 5
-    assert io.open_sequence(SUNNYBROOK, slice_location=-1000).slice_info.index == 11
+    assert readers.open_sequence(SUNNYBROOK, slice_location=-49.0).slice_info.index == 5
+    assert readers.open_sequence(SUNNYBROOK, slice_location=-1000).slice_info.index == 11
 
 
 @needs_sunnybrook
 def test_sunnybrook_needs_a_slice():
     with pytest.raises(InputError, match="12 slices; pass --slice K or --slice-location MM") as e:
-        io.open_sequence(SUNNYBROOK)
+        readers.open_sequence(SUNNYBROOK)
     assert "slice 5: -50.23 mm, 20 frames" in str(e.value)
     with pytest.raises(InputError, match="valid: 0-11"):
-        io.open_sequence(SUNNYBROOK, slice_index=12)
+        readers.open_sequence(SUNNYBROOK, slice_index=12)
 
 
 # ----------------------------------------------------------------------------- DICOM (synthetic)
@@ -451,13 +451,13 @@ def test_dicom_two_series_refused(tmp_path):
     write_dicom(tmp_path / "b.dcm", series_uid="1.2.3.2", instance=2)
     write_dicom(tmp_path / "c.dcm", series_uid="1.2.3.2", instance=3)
     with pytest.raises(InputError, match=r"2 DICOM series .*1\.2\.3\.2 .*: 2 files.*own folder"):
-        io.open_sequence(tmp_path)
+        readers.open_sequence(tmp_path)
 
 
 def test_dicom_without_pixels_names_file(tmp_path):
     write_dicom(tmp_path / "1.dcm", instance=1, trigger=0)
     write_dicom(tmp_path / "2.dcm", instance=2, trigger=10, pixels=False)
-    source = io.open_sequence(tmp_path)
+    source = readers.open_sequence(tmp_path)
     assert source.read(0).shape == (H, W)
     with pytest.raises(InputError, match=r"2\.dcm: DICOM file has no pixel data"):
         source.read(1)
@@ -468,7 +468,7 @@ def test_dicom_order_rescale_and_magic_detection(tmp_path):
     write_dicom(tmp_path / "IM1", instance=1, trigger=50, slope=2.0, intercept=-10.0)
     write_dicom(tmp_path / "IM2", instance=2, trigger=5, slope=2.0, intercept=-10.0,
                 spacing=(0.5, 0.7))
-    source = io.open_sequence(tmp_path)
+    source = readers.open_sequence(tmp_path)
     assert source.kind == "dicom" and source.names == ["IM2", "IM1"]
     np.testing.assert_array_equal(source.read(1), gradient(1, np.int16) * 2.0 - 10.0)
     # Spacing comes from the first frame in order (IM2: not square → mean).
@@ -479,7 +479,7 @@ def test_dicom_without_pydicom_says_what_to_install(tmp_path, monkeypatch):
     write_dicom(tmp_path / "1.dcm")
     monkeypatch.setitem(__import__("sys").modules, "pydicom", None)  # import now fails
     with pytest.raises(InputError, match=r"pip install 'bemtrack\[dicom\]'"):
-        io.open_sequence(tmp_path)
+        readers.open_sequence(tmp_path)
 
 
 def test_artifact_with_changed_numbers_is_refused(tmp_path):
@@ -488,7 +488,7 @@ def test_artifact_with_changed_numbers_is_refused(tmp_path):
     arrays = dict(np.load(path, allow_pickle=False))
     np.savez(path, **{**arrays, "A": arrays["A"] + 1e-12})       # finite, plausible, wrong
     with pytest.raises(ArtifactError, match=r"changed after bemtrack wrote it .*re-run `bemtrack precompute"):
-        io.load_artifact(path, "model", rerun=RERUN)
+        files.load_artifact(path, "model", rerun=RERUN)
     np.savez(path, **{**arrays, "extra": np.zeros(2)})              # an array added
     with pytest.raises(ArtifactError, match="checksum mismatch"):
-        io.load_artifact(path, "model", rerun=RERUN)
+        files.load_artifact(path, "model", rerun=RERUN)

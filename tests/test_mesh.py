@@ -2,8 +2,8 @@
 
 import numpy as np
 import pytest
-
 from render_helpers import GRIPPER
+
 from bemtrack_cli.core.geometry import signed_area
 from bemtrack_cli.core.mesh import build_mesh, match_mask, node_normals, sample_boundary
 from bemtrack_cli.errors import GeometryError

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from bemtrack_cli import cardiac, io
+from bemtrack_cli import cardiac, files, readers
 from bemtrack_cli.cli import main
 from bemtrack_cli.core.evaluate import contour_metrics
 
@@ -45,7 +45,7 @@ def run_cli(*args):
 # --- slice grouping ----------------------------------------------------------------------------
 
 def test_slices_are_grouped_by_location_and_ordered_by_trigger_time(pydicom):
-    slices = io.dicom_slices(DICOM)
+    slices = readers.dicom_slices(DICOM)
     assert len(slices) == 12 and all(s.n_frames == 20 for s in slices)
     assert slices[5].instance_numbers == tuple(range(101, 121))
     assert [Path(f).name for f in slices[5].files] == [f"{n}.dcm" for n in range(101, 121)]
@@ -55,7 +55,7 @@ def test_slices_are_grouped_by_location_and_ordered_by_trigger_time(pydicom):
         triggers = [float(pydicom.dcmread(f, stop_before_pixels=True).TriggerTime)
                     for f in slices[s].files]
         assert triggers == sorted(triggers)
-    source = io.open_sequence(DICOM, slice_index=5)
+    source = readers.open_sequence(DICOM, slice_index=5)
     assert source.labels == list(range(20)) and source.names[0] == "101.dcm"
     assert source.pixel_spacing_mm == pytest.approx(1.367188)
 
@@ -75,7 +75,7 @@ def test_image_numbers_and_expert_files(experts):
 @pytest.mark.parametrize("slice_index", [3, 5, 7])
 @pytest.mark.parametrize("phase", [cardiac.ED_PHASE, cardiac.ES_PHASE])
 def test_expert_contour_has_bright_pool_inside_dark_wall_outside(slice_index, phase, experts):
-    image = io.open_sequence(DICOM, slice_index=slice_index).read(phase)
+    image = readers.open_sequence(DICOM, slice_index=slice_index).read(phase)
     contour = cardiac.read_expert_contour(experts.endo_path(slice_index, phase))
     inside, outside = cardiac.band_means(image, contour, width=2.0)
     assert inside > 1.2 * outside, (inside, outside)
@@ -86,7 +86,7 @@ def test_expert_coordinate_convention_is_pixel_corner(experts):
     y from the file's points (measured (-0.55, -0.42)); EXPERT_OFFSET reduces the translation."""
     raw, shifted = [], []
     for s in experts.slices():
-        source = io.open_sequence(DICOM, slice_index=s)
+        source = readers.open_sequence(DICOM, slice_index=s)
         for phase in (cardiac.ED_PHASE, cardiac.ES_PHASE):
             image = source.read(phase)
             path = experts.endo_path(s, phase)
@@ -134,7 +134,7 @@ def test_auto_edge_offset_is_recorded_and_keeps_the_ed_fit_on_the_expert_contour
     result = run_cli("track", DICOM, "--config", CONFIG, "-o", out, "--slice", 5,
                      "--frames", "18,17", "--no-overlays", "-q")
     assert result.exit_code == 0, result.output
-    info = io.read_json(out / "run.json")
+    info = files.read_json(out / "run.json")
     assert info["config"]["edges"]["offset"] == "auto-points"
     assert 0.3 < info["edge_offset_px"] < 2.0, info["edge_offset_px"]
     spread = info["edge_offset_points_px"]

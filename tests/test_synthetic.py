@@ -11,7 +11,8 @@ import cv2
 import numpy as np
 import pytest
 
-from bemtrack_cli.core import fem, synthetic
+from bemtrack_cli.synth import fem
+from bemtrack_cli.synth import sequences as synthetic
 
 E_STEEL, NU_STEEL = 2.0e11, 0.3
 COARSE_H = 10.0  # px: FEM element size used for generator tests

@@ -4,8 +4,8 @@ import dataclasses
 
 import numpy as np
 import pytest
-
 from render_helpers import GRIPPER, GRIPPER_FIDUCIALS, render_scene
+
 from bemtrack_cli.core import bem
 from bemtrack_cli.core.edges import NearestEdge, NearestEdgeGrid, detect_edges
 from bemtrack_cli.core.error import ErrorMeasure

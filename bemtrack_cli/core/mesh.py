@@ -11,9 +11,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..errors import GeometryError
-from .geometry import (describe_crossing, loops_meet, points_in_polygon, self_intersections, signed_area,
-                       turning_angles_deg)
+from .errors import GeometryError
+from .geometry import (
+    describe_crossing,
+    loops_meet,
+    points_in_polygon,
+    self_intersections,
+    signed_area,
+    turning_angles_deg,
+)
 
 
 @dataclass(frozen=True, eq=False)

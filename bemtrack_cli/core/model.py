@@ -17,8 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..errors import GeometryError
 from . import bem
+from .errors import GeometryError
 from .geometry import distance_to_polyline, points_in_polygon
 from .mesh import Mesh, match_mask, sample_boundary
 

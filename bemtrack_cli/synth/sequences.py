@@ -23,8 +23,8 @@ from typing import Callable, Sequence
 import cv2
 import numpy as np
 
+from ..core.geometry import turning_angles_deg
 from . import fem
-from .geometry import turning_angles_deg
 
 __all__ = [
     "BODY_NAMES",
@@ -611,7 +611,7 @@ def _plan_sequence(body_name: str, set_name: str, seed: int, mesh_size: float | 
         frames.append(_FramePlan(pose, float(load), fiducials, contour, layers, covered))
 
     parameters = {
-        "generator": "bemtrack_cli.core.synthetic",
+        "generator": "bemtrack_cli.synth.sequences",
         "body": body.name,
         "set": set_name,
         "seed": int(seed),

@@ -20,7 +20,7 @@ from typing import Callable, Sequence, Union
 import numpy as np
 from scipy.spatial import Delaunay, cKDTree
 
-from .geometry import points_in_polygon
+from ..core.geometry import points_in_polygon
 
 __all__ = [
     "mesh_polygon",

@@ -1,0 +1,201 @@
+"""Drawing: overlays of a tracked frame (contour, nodes, fiducials, traction arrows, edges) and
+the mesh preview. Arrays in, BGR uint8 arrays out; writing them is :mod:`bemtrack_cli.files`.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import cv2
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+
+# BGR colours picked to stay readable on grey images (bright, saturated, mutually distinct).
+COLOURS = {
+    "edge": (255, 160, 0),        # kept edge pixels: azure
+    "rejected": (80, 80, 255),    # rejected edge pixels: light red
+    "contour": (0, 255, 0),       # tracked contour: green
+    "node": (0, 255, 255),        # mesh nodes: yellow (element end nodes drawn larger)
+    "fiducial": (255, 0, 255),    # tracked fiducials: magenta crosses
+    "truth": (255, 255, 0),       # ground truth points: cyan circles
+    "arrow": (0, 165, 255),       # traction / displacement arrows: orange
+    "label_box": (32, 32, 32),    # label background: near black, white text
+    "lost": (0, 0, 255),          # LOST tag: white text on red
+}
+
+
+_SHIFT = 4                        # cv2 fractional bits: drawing precision 1/16 px
+
+
+_SUBPIXEL = 1 << _SHIFT
+
+
+def to_display(image: np.ndarray) -> np.ndarray:
+    """Grey or BGR image of any dtype → BGR uint8.  uint8 is shown as is; other data are
+    stretched between their 0.5th and 99.5th percentiles (robust to hot pixels)."""
+    arr = np.asarray(image)
+    if arr.dtype != np.uint8:
+        finite = arr[np.isfinite(arr)] if np.issubdtype(arr.dtype, np.floating) else arr.ravel()
+        low, high = (np.percentile(finite, [0.5, 99.5]) if finite.size else (0.0, 1.0))
+        if high <= low:
+            high = low + 1.0
+        scaled = (np.nan_to_num(arr.astype(np.float64), nan=low) - low) * (255.0 / (high - low))
+        arr = np.clip(scaled, 0, 255).round().astype(np.uint8)
+    if arr.ndim == 2:
+        return cv2.cvtColor(arr, cv2.COLOR_GRAY2BGR)
+    if arr.ndim == 3 and arr.shape[2] == 4:
+        return np.ascontiguousarray(arr[:, :, :3])
+    if arr.ndim == 3 and arr.shape[2] == 3:
+        return arr.copy()
+    raise ValueError(f"cannot display an image of shape {arr.shape}")
+
+
+def _finite_points(points: np.ndarray | None) -> np.ndarray:
+    if points is None:
+        return np.empty((0, 2))
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    return pts[np.all(np.isfinite(pts), axis=1)]
+
+
+def _fixed(points: np.ndarray, scale: float) -> np.ndarray:
+    """Pixel-centre coordinates → cv2 fixed-point coordinates at ``scale`` (nearest upscaling
+    puts the centre of source pixel x at scale*x + (scale-1)/2)."""
+    return np.round((points * scale + (scale - 1) / 2) * _SUBPIXEL).astype(np.int32)
+
+
+def _paint_pixels(canvas: np.ndarray, points: np.ndarray | None, colour) -> None:
+    pts = _finite_points(points)
+    if not len(pts):
+        return
+    cols, rows = np.round(pts[:, 0]).astype(int), np.round(pts[:, 1]).astype(int)
+    inside = (rows >= 0) & (rows < canvas.shape[0]) & (cols >= 0) & (cols < canvas.shape[1])
+    canvas[rows[inside], cols[inside]] = colour
+
+
+def _draw_cross(canvas, centre, half: int, colour) -> None:
+    x, y = int(centre[0]), int(centre[1])
+    d = half * _SUBPIXEL
+    cv2.line(canvas, (x - d, y), (x + d, y), colour, 1, cv2.LINE_AA, _SHIFT)
+    cv2.line(canvas, (x, y - d), (x, y + d), colour, 1, cv2.LINE_AA, _SHIFT)
+
+
+def _draw_tag(canvas, text: str, corner: str, box_colour, font_scale: float) -> None:
+    font, thickness = cv2.FONT_HERSHEY_SIMPLEX, 1
+    (w, h), baseline = cv2.getTextSize(text, font, font_scale, thickness)
+    pad = 3
+    if corner == "left":
+        x0 = 0
+    else:
+        x0 = max(canvas.shape[1] - w - 2 * pad, 0)
+    cv2.rectangle(canvas, (x0, 0), (x0 + w + 2 * pad, h + baseline + 2 * pad), box_colour, -1)
+    cv2.putText(canvas, text, (x0 + pad, h + pad), font, font_scale, (255, 255, 255),
+                thickness, cv2.LINE_AA)
+
+
+def render_overlay(image: np.ndarray, *, contour_xy=None, nodes_xy=None, element_ends=None,
+                   fiducials_xy=None, truth_xy=None, arrows_from=None, arrows_vec=None,
+                   edges_xy=None, rejected_xy=None, label: str = "", lost: bool = False,
+                   scale: int = 1) -> np.ndarray:
+    """Draw a tracking result on a frame; returns a BGR uint8 image (shape × ``scale``).
+
+    Colours (BGR, see ``COLOURS``): kept edges azure and rejected edges light red (single
+    pixels, under everything else); contour green (closed, anti-aliased, 1/16 px precision);
+    mesh nodes yellow, element end nodes (``element_ends`` mask) larger; fiducials magenta
+    crosses; truth cyan circles; arrows (``arrows_from`` + ``arrows_vec``, in px) orange;
+    ``label`` white on a dark box top-left; ``lost`` adds a white-on-red "LOST" tag top-right.
+    ``scale`` > 1 enlarges small frames (nearest neighbour) so marks stay legible.
+    Points are ``(x, y)`` with (0, 0) at the centre of the top-left pixel; NaN points are
+    skipped.
+    """
+    canvas = to_display(image)
+    _paint_pixels(canvas, edges_xy, COLOURS["edge"])
+    _paint_pixels(canvas, rejected_xy, COLOURS["rejected"])
+    scale = max(int(scale), 1)
+    if scale > 1:
+        canvas = cv2.resize(canvas, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
+    mark = max(2, round(min(canvas.shape[:2]) / 200))  # marker size grows with the image
+
+    contour = _finite_points(contour_xy)
+    if len(contour) >= 2:
+        cv2.polylines(canvas, [_fixed(contour, scale)], True, COLOURS["contour"], 1,
+                      cv2.LINE_AA, _SHIFT)
+    if arrows_from is not None and arrows_vec is not None:
+        starts = np.asarray(arrows_from, float).reshape(-1, 2)
+        ends = starts + np.asarray(arrows_vec, float).reshape(-1, 2)
+        for a, b in zip(_fixed_or_none(starts, scale), _fixed_or_none(ends, scale)):
+            if a is not None and b is not None and (a != b).any():
+                cv2.arrowedLine(canvas, tuple(map(int, a)), tuple(map(int, b)), COLOURS["arrow"],
+                                1, cv2.LINE_AA, _SHIFT, 0.25)
+    if nodes_xy is not None:
+        nodes = np.asarray(nodes_xy, float).reshape(-1, 2)
+        ends_mask = (np.zeros(len(nodes), bool) if element_ends is None
+                     else np.asarray(element_ends, bool).reshape(-1))
+        for point, is_end in zip(_fixed_or_none(nodes, scale), ends_mask):
+            if point is not None:
+                radius = (mark + 1 if is_end else mark - 1) * _SUBPIXEL
+                cv2.circle(canvas, tuple(map(int, point)), radius, COLOURS["node"],
+                           -1 if is_end else 1, cv2.LINE_AA, _SHIFT)
+    for point in _fixed(_finite_points(truth_xy), scale):
+        cv2.circle(canvas, tuple(map(int, point)), mark * _SUBPIXEL, COLOURS["truth"], 1,
+                   cv2.LINE_AA, _SHIFT)
+    for point in _fixed(_finite_points(fiducials_xy), scale):
+        _draw_cross(canvas, point, mark + 1, COLOURS["fiducial"])
+
+    font_scale = max(0.35, min(canvas.shape[:2]) / 900)
+    if label:
+        _draw_tag(canvas, label, "left", COLOURS["label_box"], font_scale)
+    if lost:
+        _draw_tag(canvas, "LOST", "right", COLOURS["lost"], font_scale)
+    return canvas
+
+
+def _fixed_or_none(points: np.ndarray, scale: float) -> list[np.ndarray | None]:
+    """Fixed-point coordinates per point, None where the point is not finite (keeps pairing)."""
+    finite = np.all(np.isfinite(points), axis=1)
+    fixed = _fixed(np.where(finite[:, None], points, 0.0), scale)
+    return [f if ok else None for f, ok in zip(fixed, finite)]
+
+
+def mesh_preview(contour_xy, nodes_xy, element_ends=None, normals_from=None, normals_vec=None,
+                 size: tuple[int, int] = (640, 480)) -> np.ndarray:
+    """A white ``size = (W, H)`` BGR canvas showing a mesh fitted with a margin: template
+    contour light grey, mesh boundary (nodes joined in order) dark blue, element end nodes
+    black dots, mid nodes hollow, outward normals red arrows (longest = 8 % of the canvas).
+    Image orientation is kept (y down), so the preview looks like the template on a frame."""
+    width, height = int(size[0]), int(size[1])
+    canvas = np.full((height, width, 3), 255, np.uint8)
+    contour, nodes = _finite_points(contour_xy), _finite_points(nodes_xy)
+    everything = np.vstack([contour, nodes])
+    if not len(everything):
+        return canvas
+    arrow_len = 0.08 * min(width, height)
+    margin = 0.06 * min(width, height) + (arrow_len if normals_vec is not None else 0)
+    low, high = everything.min(axis=0), everything.max(axis=0)
+    extent = np.maximum(high - low, 1e-9)
+    zoom = min((width - 2 * margin) / extent[0], (height - 2 * margin) / extent[1])
+    offset = np.array([width, height]) / 2 - zoom * (low + high) / 2
+
+    def to_canvas(points):
+        return np.round((np.asarray(points, float) * zoom + offset) * _SUBPIXEL).astype(np.int32)
+
+    if len(contour) >= 2:
+        cv2.polylines(canvas, [to_canvas(contour)], True, (190, 190, 190), 1, cv2.LINE_AA, _SHIFT)
+    if len(nodes) >= 2:
+        cv2.polylines(canvas, [to_canvas(nodes)], True, (140, 60, 0), 1, cv2.LINE_AA, _SHIFT)
+    if normals_from is not None and normals_vec is not None:
+        vec = np.asarray(normals_vec, float).reshape(-1, 2)
+        longest = np.nanmax(np.linalg.norm(vec, axis=1)) if len(vec) else 0.0
+        if longest > 0:
+            tips = np.asarray(normals_from, float).reshape(-1, 2) + vec * (arrow_len / zoom / longest)
+            for a, b in zip(to_canvas(np.asarray(normals_from, float).reshape(-1, 2)),
+                            to_canvas(tips)):
+                cv2.arrowedLine(canvas, tuple(map(int, a)), tuple(map(int, b)), (0, 0, 220), 1,
+                                cv2.LINE_AA, _SHIFT, 0.2)
+    ends_mask = (np.zeros(len(nodes), bool) if element_ends is None
+                 else np.asarray(element_ends, bool).reshape(-1))
+    for point, is_end in zip(to_canvas(nodes), ends_mask):
+        cv2.circle(canvas, tuple(map(int, point)), (4 if is_end else 3) * _SUBPIXEL, (0, 0, 0),
+                   -1 if is_end else 1, cv2.LINE_AA, _SHIFT)
+    return canvas

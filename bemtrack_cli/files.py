@@ -1,0 +1,452 @@
+"""Result and artifact files: CSV (written durably, row by row), JSON and plain text written
+atomically, ``.npz`` artifacts with format version, digest and checksum, PNG and video output,
+and point-list files.
+
+Every error a user can cause raises a :mod:`bemtrack_cli.errors` exception naming the file.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import hashlib
+import json
+import logging
+import math
+import os
+import tempfile
+from collections.abc import Iterable, Iterator, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from . import __version__
+from .draw import to_display
+from .errors import ArtifactError, BemtrackError, InputError
+from .readers import module_available
+
+log = logging.getLogger(__name__)
+
+
+def fmt(value: Any) -> str:
+    """Format one CSV cell: floats with repr precision (round-trip exact), bools as
+    ``true``/``false``, None and NaN-free text as is, ``nan`` for missing numbers."""
+    if value is None:
+        return ""
+    if isinstance(value, (bool, np.bool_)):
+        return "true" if value else "false"
+    if isinstance(value, (int, np.integer)):
+        return str(int(value))
+    if isinstance(value, (float, np.floating)):
+        return repr(float(value))
+    return str(value)
+
+
+class CsvWriter:
+    """Append rows to a CSV and make each call durable (flush + fsync), so an interrupted
+    run keeps every finished frame.  The header is written when the file is new or empty,
+    or when not appending; appending to a file with a different header is refused.
+
+    Rows are sequences in column order or mappings keyed by column name.
+    """
+
+    def __init__(self, path: str | Path, columns: Sequence[str], append: bool = False):
+        self.path = Path(path)
+        self.columns = list(columns)
+        has_content = append and self.path.is_file() and self.path.stat().st_size > 0
+        if has_content:
+            self._check_existing_header()
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            self._file = open(self.path, "a" if append else "w", newline="", encoding="utf-8")
+        except OSError as exc:
+            raise BemtrackError(f"{self.path}: cannot write CSV ({exc.strerror or exc})") from None
+        self._writer = csv.writer(self._file, lineterminator="\n")
+        if not has_content:
+            self._writer.writerow(self.columns)
+            self._sync()
+
+    def _check_existing_header(self) -> None:
+        with open(self.path, newline="", encoding="utf-8") as fh:
+            header = next(csv.reader(fh), [])
+        if header != self.columns:
+            raise BemtrackError(f"{self.path}: cannot append, its columns {','.join(header)} "
+                                f"differ from {','.join(self.columns)}; use a new output folder")
+
+    def _cells(self, row: Sequence[Any] | Mapping[str, Any]) -> list[str]:
+        if isinstance(row, Mapping):
+            missing = [c for c in self.columns if c not in row]
+            if missing:
+                raise ValueError(f"{self.path}: row lacks columns {missing}")
+            row = [row[c] for c in self.columns]
+        if len(row) != len(self.columns):
+            raise ValueError(f"{self.path}: row has {len(row)} cells, expected "
+                             f"{len(self.columns)} ({','.join(self.columns)})")
+        return [fmt(v) for v in row]
+
+    def write_rows(self, rows: Iterable[Sequence[Any] | Mapping[str, Any]]) -> None:
+        self._writer.writerows([self._cells(r) for r in rows])
+        self._sync()
+
+    def write_row(self, row: Sequence[Any] | Mapping[str, Any]) -> None:
+        self.write_rows([row])
+
+    def _sync(self) -> None:
+        self._file.flush()
+        os.fsync(self._file.fileno())
+
+    def close(self) -> None:
+        if not self._file.closed:
+            self._sync()
+            self._file.close()
+
+    def __enter__(self) -> CsvWriter:
+        return self
+
+    def __exit__(self, *exc_info) -> None:
+        self.close()
+
+
+def read_csv(path: str | Path) -> list[dict[str, str]]:
+    """Rows of a CSV with a header line, as dicts of strings."""
+    path = Path(path)
+    try:
+        with open(path, newline="", encoding="utf-8-sig") as fh:  # -sig: Excel's BOM
+            return [dict(row) for row in csv.DictReader(fh)]
+    except FileNotFoundError:
+        raise InputError(f"{path}: CSV file not found") from None
+    except (OSError, UnicodeDecodeError, csv.Error) as exc:
+        raise InputError(f"{path}: cannot read CSV ({exc})") from None
+
+
+def _column_array(values: list[str]) -> np.ndarray:
+    """int64 if every cell is an integer, float64 if numeric, bool for true/false, else str."""
+    lowered = [v.strip().lower() for v in values]
+    if values and all(v in ("true", "false") for v in lowered):
+        return np.array([v == "true" for v in lowered], dtype=bool)
+    try:
+        return np.array([int(v) for v in values], dtype=np.int64)
+    except ValueError:
+        pass
+    try:
+        return np.array([float(v) if v.strip() else math.nan for v in values], dtype=np.float64)
+    except ValueError:
+        return np.array(values, dtype=str)
+
+
+def read_csv_columns(path: str | Path, required: Sequence[str]) -> dict[str, np.ndarray]:
+    """All columns of a CSV as arrays (typed by :func:`_column_array`); InputError names any
+    ``required`` column that is missing."""
+    path = Path(path)
+    rows = read_csv(path)
+    try:
+        with open(path, newline="", encoding="utf-8-sig") as fh:
+            header = [c for c in next(csv.reader(fh), [])]
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read CSV ({exc})") from None
+    missing = [c for c in required if c not in header]
+    if missing:
+        raise InputError(f"{path}: missing column(s) {', '.join(missing)} (has "
+                         f"{', '.join(header) or 'no header'}; needs {', '.join(required)})")
+    return {c: _column_array([row.get(c) or "" for row in rows]) for c in header}
+
+
+@contextlib.contextmanager
+def _atomic_target(path: Path) -> Iterator[Any]:
+    """Yield a binary file in ``path``'s folder; on success it replaces ``path`` in one step,
+    on failure it is removed, so a crash never leaves a half-written artifact."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp_name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            yield fh
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp_name, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp_name)
+        raise
+
+
+def _json_default(obj: Any) -> Any:
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, (np.integer,)):
+        return int(obj)
+    if isinstance(obj, (np.floating,)):
+        return float(obj)
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    if isinstance(obj, Path):
+        return str(obj)
+    raise TypeError(f"cannot store {type(obj).__name__} in JSON")
+
+
+def json_digest(obj: Any) -> str:
+    """SHA-256 hex digest of ``obj``'s canonical JSON (sorted keys): a config-part digest."""
+    text = json.dumps(obj, sort_keys=True, separators=(",", ":"), default=_json_default)
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+def write_json(path: str | Path, obj: Any) -> None:
+    """Write ``obj`` as indented JSON, atomically (numpy scalars/arrays and Paths allowed)."""
+    path = Path(path)
+    text = json.dumps(obj, indent=2, sort_keys=False, default=_json_default) + "\n"
+    with _atomic_target(path) as fh:
+        fh.write(text.encode("utf-8"))
+
+
+def write_text(path: str | Path, text: str) -> None:
+    """Replace a text file atomically (UTF-8)."""
+    with _atomic_target(Path(path)) as fh:
+        fh.write(text.encode("utf-8"))
+
+
+def read_json(path: str | Path) -> Any:
+    path = Path(path)
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise InputError(f"{path}: JSON file not found") from None
+    except json.JSONDecodeError as exc:
+        raise InputError(f"{path}: not valid JSON (line {exc.lineno}: {exc.msg})") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"{path}: cannot read JSON ({exc})") from None
+
+
+_META_KEY = "__meta__"
+
+
+_REQUIRED_META = ("kind", "format_version", "package_version", "digest")
+
+
+def save_artifact(path: str | Path, arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any],
+                  *, format_version: int = 1) -> None:
+    """Save ``arrays`` plus ``meta`` (must hold ``kind`` and ``digest``) as an ``.npz``,
+    atomically.  ``format_version``, ``package_version`` and ``content_sha256`` (of the arrays,
+    see :func:`_content_hash`) are added to the meta, which is stored as JSON in a 0-d unicode
+    array so loading never needs pickle."""
+    path = Path(path)
+    for key in ("kind", "digest"):
+        if key not in meta:
+            raise ValueError(f"artifact meta needs {key!r}")
+    if _META_KEY in arrays:
+        raise ValueError(f"{_META_KEY!r} is reserved in artifacts")
+    stored = {}
+    for name, value in arrays.items():
+        array = np.asarray(value)
+        if array.dtype.hasobject:  # would need pickle to load: refuse at the source
+            raise ValueError(f"artifact array {name!r} has dtype object; store numbers or str")
+        stored[name] = array
+    full_meta = {**meta, "format_version": int(format_version), "package_version": __version__,
+                 "content_sha256": _content_hash(stored)}
+    stored[_META_KEY] = np.array(json.dumps(full_meta, default=_json_default))
+    with _atomic_target(path) as fh:
+        np.savez(fh, **stored)
+
+
+def load_artifact(path: str | Path, kind: str, *, digest: str | None = None, rerun: str,
+                  format_version: int = 1) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """Load an artifact made by :func:`save_artifact` and check it is the one wanted.
+
+    Refuses (ArtifactError naming ``rerun``, the command that re-creates it) a missing,
+    corrupt or pickled file, another kind, another format version, arrays that no longer match
+    their recorded checksum (an accident, not a forgery: the checksum sits in the same file), or
+    a stale ``digest``.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ArtifactError(f"{path}: not found; create it with `{rerun}`")
+    arrays, meta = _read_npz(path, rerun)
+    found_kind = meta["kind"]
+    if found_kind != kind:
+        raise ArtifactError(f"{path}: is a {found_kind!r} artifact, expected {kind!r}")
+    if meta["format_version"] != format_version:
+        raise ArtifactError(f"{path}: made by an incompatible bemtrack (format "
+                            f"{meta['format_version']}, need {format_version}, made by "
+                            f"{meta['package_version']}); re-run `{rerun}`")
+    recorded = meta.get("content_sha256")     # absent in artifacts written before it was added
+    if recorded is not None and recorded != _content_hash(arrays):
+        raise ArtifactError(f"{path}: its arrays were changed after bemtrack wrote it (content "
+                            f"checksum mismatch); re-run `{rerun}`")
+    if digest is not None and meta["digest"] != digest:
+        raise ArtifactError(f"{path}: stale: made from a different config "
+                            f"(template/mesh/material changed); re-run `{rerun}`")
+    return arrays, meta
+
+
+def _content_hash(arrays: Mapping[str, np.ndarray]) -> str:
+    """SHA-256 over every array's name, dtype, shape and bytes (in name order).
+
+    The zip CRC catches a damaged file, not one rewritten with other numbers (e.g. an edited
+    or mixed-up model.npz whose values are finite but wrong); this does.
+    """
+    digest = hashlib.sha256()
+    for name in sorted(arrays):
+        if name == _META_KEY:
+            continue
+        array = np.ascontiguousarray(arrays[name])
+        digest.update(f"{name}|{array.dtype.str}|{array.shape}|".encode())
+        digest.update(array.tobytes())
+    return digest.hexdigest()
+
+
+def _read_npz(path: Path, rerun: str) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    def foreign(reason: str) -> ArtifactError:
+        if path.suffix.lower() != ".npz":        # e.g. an image given by mistake: do not advise
+            return ArtifactError(f"{path}: not a bemtrack artifact ({reason}); artifacts are "
+                                 ".npz files written by bemtrack precompute / train-classifier")
+        return ArtifactError(f"{path}: not a bemtrack artifact ({reason}); re-create it "
+                             f"with `{rerun}`")
+
+    try:
+        with open(path, "rb") as fh:
+            magic = fh.read(6)
+    except OSError as exc:
+        raise foreign(f"unreadable: {exc.strerror or exc}") from None
+    if not magic.startswith(b"PK") and not magic.startswith(b"\x93NUMPY"):
+        raise foreign("holds pickled data" if magic[:1] == b"\x80" else "not an .npz archive")
+    try:
+        loaded = np.load(path, allow_pickle=False)
+    except ValueError as exc:  # a plain pickle file is refused here, before any unpickling
+        reason = "holds pickled data" if "pickle" in str(exc) else f"unreadable: {exc}"
+        raise foreign(reason) from None
+    except Exception as exc:  # noqa: BLE001 - zipfile/zlib/OSError on corrupt files
+        raise foreign(f"corrupt or not an .npz: {type(exc).__name__}") from None
+    if not isinstance(loaded, np.lib.npyio.NpzFile):
+        raise foreign("a single .npy array, not an .npz archive")
+    try:
+        arrays = {name: loaded[name] for name in loaded.files}  # read all now: fail here
+    except ValueError as exc:  # object arrays need pickle: refused, never unpickled
+        reason = "holds pickled objects" if "pickle" in str(exc) else f"unreadable: {exc}"
+        raise foreign(reason) from None
+    except Exception as exc:  # noqa: BLE001
+        raise foreign(f"corrupt member: {type(exc).__name__}") from None
+    finally:
+        loaded.close()
+    meta_array = arrays.pop(_META_KEY, None)
+    if meta_array is None or meta_array.dtype.kind != "U" or meta_array.ndim != 0:
+        raise foreign("no metadata")
+    try:
+        meta = json.loads(str(meta_array[()]))
+    except json.JSONDecodeError:
+        raise foreign("unreadable metadata") from None
+    if not isinstance(meta, dict) or any(k not in meta for k in _REQUIRED_META):
+        raise foreign("metadata lacks " + ", ".join(k for k in _REQUIRED_META
+                                                     if not isinstance(meta, dict) or k not in meta))
+    return arrays, meta
+
+
+def read_colour(path: str | Path) -> np.ndarray:
+    """A BGR uint8 image as written by write_png (e.g. overlays, for write_video)."""
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if image is None:
+        raise InputError(f"{path}: cannot read image")
+    return image
+
+
+def write_png(path: str | Path, image: np.ndarray) -> None:
+    """Write a uint8/uint16 grey or BGR image as PNG (other dtypes are display-normalised)."""
+    path = Path(path)
+    arr = np.asarray(image)
+    if arr.dtype not in (np.uint8, np.uint16):
+        arr = to_display(arr)
+    ok, encoded = cv2.imencode(".png", arr)
+    if not ok:
+        raise BemtrackError(f"{path}: cannot encode PNG (image shape {arr.shape})")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        encoded.tofile(str(path))
+    except OSError as exc:
+        raise BemtrackError(f"{path}: cannot write PNG ({exc.strerror or exc}); check the "
+                            f"folder is writable") from None
+
+
+def write_video(path: str | Path, frames: Iterable[np.ndarray], fps: float = 5) -> None:
+    """Write BGR (or grey) uint8 frames as a video (.mp4/.avi/.mov/.mkv) or animated .gif.
+
+    Uses imageio (pyav or ffmpeg plugin; pillow for .gif), falling back to OpenCV's bundled
+    FFmpeg; InputError when no backend can write the format.
+    """
+    path = Path(path)
+    bgr = [to_display(f) for f in frames]
+    if not bgr:
+        raise ValueError("write_video needs at least one frame")
+    if any(f.shape != bgr[0].shape for f in bgr):
+        raise ValueError("write_video frames must all have the same size")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    rgb = np.stack([f[:, :, ::-1] for f in bgr])
+    suffix = path.suffix.lower()
+    import imageio.v3 as iio
+    if suffix == ".gif":
+        iio.imwrite(path, rgb, plugin="pillow", duration=1000.0 / fps, loop=0)
+        return
+    for plugin, module in (("pyav", "av"), ("FFMPEG", "imageio_ffmpeg")):
+        if module_available(module):
+            try:
+                if plugin == "pyav":
+                    iio.imwrite(path, rgb, plugin=plugin, fps=fps, codec="libx264"
+                                if suffix in (".mp4", ".mov", ".mkv") else "mjpeg")
+                else:
+                    iio.imwrite(path, rgb, plugin=plugin, fps=fps)
+                return
+            except Exception as exc:  # noqa: BLE001 - try the next backend
+                log.debug("imageio %s could not write %s: %s", plugin, path, exc)
+    if _write_video_cv2(path, bgr, fps):
+        return
+    raise InputError(f"{path}: no video backend can write {suffix or 'this format'}; "
+                     f"pip install 'bemtrack[video]', or write a .gif")
+
+
+def _write_video_cv2(path: Path, bgr: list[np.ndarray], fps: float) -> bool:
+    fourcc = cv2.VideoWriter_fourcc(*("MJPG" if path.suffix.lower() == ".avi" else "mp4v"))
+    height, width = bgr[0].shape[:2]
+    writer = cv2.VideoWriter(str(path), fourcc, float(fps), (width, height))
+    if not writer.isOpened():
+        return False
+    try:
+        for frame in bgr:
+            writer.write(frame)
+    finally:
+        writer.release()
+    return path.is_file() and path.stat().st_size > 0
+
+
+def read_points_file(path: str | Path) -> np.ndarray:
+    """Read a point list as an ``(n, 2)`` float array of ``(x, y)``.
+
+    Accepts CSV with an optional ``x,y`` header (extra columns ignored when a header names
+    ``x`` and ``y``) and whitespace-separated ``x y`` lines (the Sunnybrook expert contours).
+    """
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read point file ({exc.strerror or exc})") from None
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
+    if not lines:
+        raise InputError(f"{path}: no points in file (expected lines of 'x,y' or 'x y')")
+    if "," in lines[0]:
+        rows = list(csv.reader(lines))
+        header = [c.strip().lower() for c in rows[0]]
+        if "x" in header and "y" in header:
+            ix, iy = header.index("x"), header.index("y")
+            rows = rows[1:]
+        else:
+            ix, iy = 0, 1
+        fields = [(r[ix], r[iy]) if len(r) > max(ix, iy) else None for r in rows]
+    else:
+        fields = [tuple(ln.split()[:2]) if len(ln.split()) >= 2 else None for ln in lines]
+    points = []
+    for lineno, pair in enumerate(fields, start=1):
+        try:
+            if pair is None:
+                raise ValueError
+            points.append((float(pair[0]), float(pair[1])))
+        except ValueError:
+            raise InputError(f"{path}: point {lineno} is not two numbers "
+                             f"(expected 'x,y' or 'x y')") from None
+    return np.asarray(points, dtype=np.float64).reshape(-1, 2)

@@ -1,0 +1,598 @@
+"""Frame input: image folders, multi-page TIFF, video and DICOM cine as lazy frame sources, and
+frame-spec parsing.
+
+Conventions (docs/architecture.md): images are ``frame[row, col]`` 2-D float64 grey; points are
+``(n, 2)`` float64 ``(x, y)`` pixel coordinates with ``(0, 0)`` at the centre of the top-left
+pixel (x = column, y = row). Every error a user can cause raises a :mod:`bemtrack_cli.errors`
+exception with one line naming the file (or frame) and what to do about it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import math
+import re
+import warnings
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from .errors import BadFrameError, BemtrackError, InputError
+
+log = logging.getLogger(__name__)
+
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
+
+
+TIFF_SUFFIXES = (".tif", ".tiff")
+
+
+VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv")
+
+
+DICOM_SUFFIXES = (".dcm",)
+
+
+# cv2's BGR2GRAY weights (ITU-R BT.601), applied in float so 16-bit colour is not rounded.
+_GREY_WEIGHTS_BGR = np.array([0.114, 0.587, 0.299])
+
+
+def natural_key(name: str) -> list:
+    """Sort key so that ``frame2`` sorts before ``frame10`` (case-insensitive)."""
+    # re.split with a capturing group alternates text, number, text, ...: positions line up.
+    return [int(tok) if tok.isdigit() else tok.lower() for tok in re.split(r"(\d+)", name)]
+
+
+def to_grey(image: np.ndarray, *, channel_order: str = "bgr") -> np.ndarray:
+    """Return ``image`` as 2-D float64 grey without rescaling its values.
+
+    Colour uses cv2's BGR2GRAY weights; an alpha channel is dropped; ``channel_order='rgb'``
+    for arrays from imageio/pydicom.
+    """
+    arr = np.asarray(image)
+    if arr.ndim == 2:
+        return arr.astype(np.float64, copy=False)
+    if arr.ndim != 3:
+        raise ValueError(f"expected a 2-D or 3-D image array, got shape {arr.shape}")
+    channels = arr.shape[2]
+    if channels == 1 or channels == 2:  # grey, grey + alpha
+        return arr[:, :, 0].astype(np.float64)
+    colour = arr[:, :, :3].astype(np.float64)
+    weights = _GREY_WEIGHTS_BGR if channel_order == "bgr" else _GREY_WEIGHTS_BGR[::-1]
+    return colour @ weights
+
+
+def _decode_image_file(path: Path) -> np.ndarray | None:
+    """Decode the first image in ``path`` with its own bit depth, or None if undecodable."""
+    try:
+        # imdecode on the bytes instead of imread: works for any path encoding on every OS.
+        data = np.fromfile(str(path), dtype=np.uint8)
+    except OSError:
+        return None
+    if data.size == 0:
+        return None
+    image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+    if image is None and path.suffix.lower() in TIFF_SUFFIXES:
+        try:  # some TIFF variants (exotic compressions) only imageio's tifffile decodes
+            return _imageio_grey(path)
+        except Exception:  # noqa: BLE001 - any decoder failure means "not readable"
+            return None
+    return image
+
+
+def _imageio_grey(path: Path, index: int = 0) -> np.ndarray:
+    import imageio.v3 as iio
+    with warnings.catch_warnings():  # imageio's vendored tifffile warns it is deprecated
+        warnings.simplefilter("ignore", DeprecationWarning)
+        image = iio.imread(path, index=index, plugin="tifffile")
+    return to_grey(np.asarray(image), channel_order="rgb")
+
+
+def read_image(path: str | Path) -> np.ndarray:
+    """Read one image file as 2-D float64 grey (16-bit values kept, not rescaled)."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: image not found")
+    image = _decode_image_file(path)
+    if image is None:
+        raise InputError(f"{path}: cannot read image (not an image or corrupt)")
+    return to_grey(image)
+
+
+@dataclass(frozen=True)
+class SliceInfo:
+    """One slice location of a DICOM series: frames ordered by TriggerTime."""
+
+    index: int                      # numbered in the order of each slice's first InstanceNumber
+    location: float | None          # SliceLocation in mm (None when the files have none)
+    n_frames: int
+    instance_numbers: tuple[int, ...]
+    files: tuple[str, ...] = ()     # full paths, same order as instance_numbers
+
+
+@dataclass
+class FrameSource:
+    """A sequence of 2-D float64 grey frames, opened by :func:`open_sequence`.
+
+    ``names[i]`` says where frame ``i`` came from (file name, ``'page 3'``, ``'frame 3'``);
+    ``labels[i]`` is the frame index written to outputs (position in the folder, page or
+    video frame number, or the cardiac phase for DICOM).  ``read(i)`` takes a position.
+    """
+
+    path: Path
+    kind: str                                   # 'folder' | 'tiff' | 'video' | 'dicom'
+    names: list[str]
+    labels: list[int]
+    _reader: Callable[[int], np.ndarray] = field(repr=False)
+    pixel_spacing_mm: float | None = None
+    slice_info: SliceInfo | None = None         # DICOM only: the selected slice
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+    def __iter__(self) -> Iterator[np.ndarray]:
+        return (self.read(i) for i in range(len(self)))
+
+    def read(self, i: int) -> np.ndarray:
+        """Frame at position ``i`` as 2-D float64 grey; InputError if it cannot be decoded."""
+        if not 0 <= i < len(self):
+            raise InputError(f"{self.path}: no frame at position {i} "
+                             f"(the sequence has {len(self)} frames, 0-{len(self) - 1})")
+        image = self._reader(i)
+        if image.ndim != 2:
+            image = to_grey(image)
+        return image
+
+    def describe(self) -> dict[str, Any]:
+        """JSON-ready summary for run.json."""
+        info: dict[str, Any] = {"path": str(self.path), "kind": self.kind, "n_frames": len(self),
+                                "pixel_spacing_mm": self.pixel_spacing_mm}
+        if self.slice_info is not None:
+            info["slice_index"] = self.slice_info.index
+            info["slice_location_mm"] = self.slice_info.location
+        return info
+
+
+def _bad_frame(file: Path | str, i: int, detail: str = "not an image or corrupt") -> BadFrameError:
+    return BadFrameError(f"{file}: cannot read frame {i} ({detail})")
+
+
+def open_sequence(path: str | Path, *, slice_index: int | None = None,
+                  slice_location: float | None = None) -> FrameSource:
+    """Open a folder of images, a multi-page TIFF, a video file or a DICOM folder.
+
+    ``slice_index`` / ``slice_location`` (mm, nearest wins) pick one slice of a multi-slice
+    DICOM series; they are refused for other inputs.  Frames are read lazily by ``read(i)``
+    (video frames are decoded once, on open, because codecs seek unreliably).
+    """
+    path = Path(path)
+    if not path.exists():
+        raise InputError(f"{path}: no such file or folder")
+    if slice_index is not None and slice_location is not None:
+        raise InputError(f"{path}: pass either --slice or --slice-location, not both")
+    if path.is_dir():
+        images, dicoms = _scan_folder(path)
+        if images and dicoms:
+            raise InputError(f"{path}: holds both images ({len(images)}) and DICOM files "
+                             f"({len(dicoms)}); put them in separate folders")
+        if dicoms:
+            return _open_dicom(path, dicoms, slice_index, slice_location)
+        _refuse_slice_selection(path, slice_index, slice_location)
+        if not images:
+            raise InputError(f"{path}: no images found (looked for "
+                             f"{', '.join(IMAGE_SUFFIXES)}, and DICOM files)")
+        return _open_folder(path, images)
+    suffix = path.suffix.lower()
+    if suffix in DICOM_SUFFIXES or (suffix not in IMAGE_SUFFIXES + VIDEO_SUFFIXES
+                                    and _has_dicom_magic(path)):
+        return _open_dicom(path, [path], slice_index, slice_location)
+    _refuse_slice_selection(path, slice_index, slice_location)
+    if suffix in TIFF_SUFFIXES:
+        return _open_tiff(path)
+    if suffix in VIDEO_SUFFIXES:
+        return _open_video(path)
+    if suffix in IMAGE_SUFFIXES:
+        # A single image is a one-frame sequence (handy for train-classifier and previews).
+        return _open_folder(path.parent, [path], display_path=path)
+    raise InputError(f"{path}: unsupported input (expected a folder of images, a multi-page "
+                     f"TIFF, a video {'/'.join(VIDEO_SUFFIXES)} or a DICOM folder)")
+
+
+def _refuse_slice_selection(path: Path, slice_index, slice_location) -> None:
+    if slice_index is not None or slice_location is not None:
+        raise InputError(f"{path}: --slice/--slice-location apply only to DICOM input")
+
+
+def _has_dicom_magic(path: Path) -> bool:
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(132)
+    except OSError:
+        return False
+    return len(head) == 132 and head[128:] == b"DICM"
+
+
+def _scan_folder(folder: Path) -> tuple[list[Path], list[Path]]:
+    """Image files and DICOM files in ``folder`` (not recursive), each naturally sorted."""
+    images, dicoms = [], []
+    for entry in folder.iterdir():
+        if not entry.is_file() or entry.name.startswith("."):
+            continue
+        suffix = entry.suffix.lower()
+        if suffix in IMAGE_SUFFIXES:
+            images.append(entry)
+        elif suffix in DICOM_SUFFIXES or (suffix not in VIDEO_SUFFIXES and _has_dicom_magic(entry)):
+            dicoms.append(entry)
+    by_name = lambda p: natural_key(p.name)  # noqa: E731
+    return sorted(images, key=by_name), sorted(dicoms, key=by_name)
+
+
+def _open_folder(folder: Path, files: list[Path], display_path: Path | None = None) -> FrameSource:
+    def read_file(i: int) -> np.ndarray:
+        image = _decode_image_file(files[i])
+        if image is None:
+            raise _bad_frame(files[i], i)
+        return to_grey(image)
+
+    return FrameSource(path=display_path or folder, kind="folder", names=[f.name for f in files],
+                       labels=list(range(len(files))), _reader=read_file)
+
+
+def _open_tiff(path: Path) -> FrameSource:
+    n_pages = cv2.imcount(str(path), cv2.IMREAD_UNCHANGED)
+    if n_pages <= 0:
+        n_pages = _imageio_page_count(path)
+    if n_pages <= 0:
+        raise InputError(f"{path}: cannot read TIFF (not an image or corrupt)")
+
+    def read_page(i: int) -> np.ndarray:
+        ok, pages = cv2.imreadmulti(str(path), start=i, count=1, flags=cv2.IMREAD_UNCHANGED)
+        if ok and pages:
+            return to_grey(pages[0])
+        try:
+            return _imageio_grey(path, index=i)
+        except Exception as exc:  # noqa: BLE001
+            raise _bad_frame(path, i, f"page {i} undecodable: {exc}") from None
+
+    return FrameSource(path=path, kind="tiff", names=[f"page {i}" for i in range(n_pages)],
+                       labels=list(range(n_pages)), _reader=read_page)
+
+
+def _imageio_page_count(path: Path) -> int:
+    try:
+        import imageio.v3 as iio
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)
+            props = iio.improps(path, index=None, plugin="tifffile")
+        return int(props.shape[0]) if props.is_batch or len(props.shape) >= 3 else 1
+    except Exception:  # noqa: BLE001
+        return 0
+
+
+def module_available(name: str) -> bool:
+    import importlib.util
+    return importlib.util.find_spec(name) is not None
+
+
+def _decode_video_imageio(path: Path) -> list[np.ndarray] | None:
+    import imageio.v3 as iio
+    for plugin, module in (("pyav", "av"), ("FFMPEG", "imageio_ffmpeg")):
+        if not module_available(module):
+            continue
+        try:
+            return [to_grey(np.asarray(f), channel_order="rgb").astype(np.float32)
+                    for f in iio.imiter(path, plugin=plugin)]
+        except Exception as exc:  # noqa: BLE001 - try the next backend
+            log.debug("imageio plugin %s failed on %s: %s", plugin, path, exc)
+    return None
+
+
+def _decode_video_cv2(path: Path) -> list[np.ndarray] | None:
+    # opencv-python wheels bundle FFmpeg, so this works without the [video] extra.
+    capture = cv2.VideoCapture(str(path))
+    if not capture.isOpened():
+        return None
+    frames = []
+    try:
+        while True:
+            ok, frame = capture.read()
+            if not ok:
+                break
+            frames.append(to_grey(frame).astype(np.float32))
+    finally:
+        capture.release()
+    return frames or None
+
+
+def _open_video(path: Path) -> FrameSource:
+    # Frames are decoded once and kept as float32 grey (1.2 MB per 640x480 frame): codecs
+    # seek unreliably and backwards frame specs (7-0) would otherwise re-decode each time.
+    frames = _decode_video_imageio(path)
+    if frames is None:
+        frames = _decode_video_cv2(path)
+    if frames is None:
+        raise InputError(f"{path}: cannot decode this video (no working backend); "
+                         f"pip install 'bemtrack[video]', or convert it to a folder of PNGs")
+    return FrameSource(path=path, kind="video", names=[f"frame {i}" for i in range(len(frames))],
+                       labels=list(range(len(frames))),
+                       _reader=lambda i: frames[i].astype(np.float64))
+
+
+_DICOM_HEADER_TAGS = ["SeriesInstanceUID", "SeriesNumber", "SeriesDescription", "SliceLocation",
+                      "ImagePositionPatient", "ImageOrientationPatient", "InstanceNumber",
+                      "TriggerTime", "PixelSpacing"]
+
+
+@dataclass(frozen=True)
+class _DicomHeader:
+    file: Path
+    series_uid: str
+    series_label: str
+    location: float | None
+    instance: int | None
+    trigger_time: float | None
+    pixel_spacing: tuple[float, float] | None
+
+
+def _import_pydicom():
+    try:
+        import pydicom
+    except ImportError:
+        raise InputError("DICOM input needs pydicom: pip install 'bemtrack[dicom]'") from None
+    return pydicom
+
+
+@contextlib.contextmanager
+def _lenient_dicom_reading(pydicom):
+    """Skip value validation while reading: scanner files often carry e.g. over-long UIDs,
+    and validating them costs time and floods the log with warnings the user cannot fix."""
+    settings = pydicom.config.settings
+    saved = settings.reading_validation_mode
+    settings.reading_validation_mode = pydicom.config.IGNORE
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            yield
+    finally:
+        settings.reading_validation_mode = saved
+
+
+def _optional_float(value) -> float | None:
+    try:
+        return None if value is None or value == "" else float(value)
+    except (TypeError, ValueError):
+        return None
+
+
+def _slice_position(ds) -> float | None:
+    """SliceLocation, else the image position projected on the slice normal (same idea)."""
+    location = _optional_float(ds.get("SliceLocation"))
+    if location is not None:
+        return location
+    position, orientation = ds.get("ImagePositionPatient"), ds.get("ImageOrientationPatient")
+    if position is None or orientation is None or len(orientation) != 6:
+        return None
+    normal = np.cross(np.asarray(orientation[:3], float), np.asarray(orientation[3:], float))
+    return float(np.dot(normal, np.asarray(position, float)))
+
+
+def _read_dicom_header(pydicom, file: Path) -> _DicomHeader:
+    try:
+        ds = pydicom.dcmread(file, stop_before_pixels=True, specific_tags=_DICOM_HEADER_TAGS,
+                             force=file.suffix.lower() in DICOM_SUFFIXES)
+    except Exception as exc:  # noqa: BLE001 - pydicom raises many types for bad files
+        raise InputError(f"{file}: not a readable DICOM file ({exc}); remove it from the "
+                         f"folder") from None
+    if not any(tag in ds for tag in _DICOM_HEADER_TAGS):
+        # pydicom reads any file named .dcm when forced; one without a single image tag is not one
+        raise InputError(f"{file}: not a DICOM image (none of the series, slice or instance "
+                         f"tags); remove it from the folder")
+    spacing = ds.get("PixelSpacing")
+    instance = ds.get("InstanceNumber")
+    series_number = ds.get("SeriesNumber")
+    return _DicomHeader(
+        file=file,
+        series_uid=str(ds.get("SeriesInstanceUID", "") or "(no SeriesInstanceUID)"),
+        series_label=(f"SeriesNumber {series_number}" if series_number not in (None, "")
+                      else "no SeriesNumber"),
+        location=_slice_position(ds),
+        instance=int(instance) if instance not in (None, "") else None,
+        trigger_time=_optional_float(ds.get("TriggerTime")),
+        pixel_spacing=(float(spacing[0]), float(spacing[1]))
+        if spacing is not None and len(spacing) == 2 else None,
+    )
+
+
+def _read_dicom_headers(folder: Path, files: list[Path]) -> list[_DicomHeader]:
+    pydicom = _import_pydicom()
+    with _lenient_dicom_reading(pydicom):
+        headers = [_read_dicom_header(pydicom, f) for f in files]
+    series: dict[str, list[_DicomHeader]] = {}
+    for h in headers:
+        series.setdefault(h.series_uid, []).append(h)
+    if len(series) > 1:
+        listing = "; ".join(f"{uid} ({hs[0].series_label}): {len(hs)} files"
+                            for uid, hs in series.items())
+        raise InputError(f"{folder}: holds {len(series)} DICOM series ({listing}); put each "
+                         f"series in its own folder")
+    return headers
+
+
+def _group_dicom_slices(headers: list[_DicomHeader]) -> list[SliceInfo]:
+    """Group by slice location; number slices by their first InstanceNumber; order each
+    slice's frames by TriggerTime (then InstanceNumber, then file name)."""
+    # Files without InstanceNumber keep their natural file order (they arrive sorted).
+    order_in_folder = {h.file: k for k, h in enumerate(headers)}
+    instance_of = {h.file: h.instance if h.instance is not None else order_in_folder[h.file] + 1
+                   for h in headers}
+    groups: dict[float | None, list[_DicomHeader]] = {}
+    for h in headers:
+        # DS strings round-trip to floats exactly per file, but positions computed from
+        # ImagePositionPatient can differ in the last digits: group at 1 µm.
+        key = None if h.location is None else round(h.location, 3)
+        groups.setdefault(key, []).append(h)
+
+    def frame_order(h: _DicomHeader):
+        trigger = h.trigger_time if h.trigger_time is not None else math.inf
+        return (trigger, instance_of[h.file], natural_key(h.file.name))
+
+    ordered = sorted(groups.items(), key=lambda kv: min(instance_of[h.file] for h in kv[1]))
+    slices = []
+    for index, (location, members) in enumerate(ordered):
+        members = sorted(members, key=frame_order)
+        slices.append(SliceInfo(index=index, location=location, n_frames=len(members),
+                                instance_numbers=tuple(instance_of[h.file] for h in members),
+                                files=tuple(str(h.file) for h in members)))
+    return slices
+
+
+def _dicom_files(path: Path) -> list[Path]:
+    if path.is_file():
+        return [path]
+    images, dicoms = _scan_folder(path)
+    if not dicoms:
+        raise InputError(f"{path}: no DICOM files found (looked for .dcm files and files with "
+                         f"the DICM marker)")
+    return dicoms
+
+
+def dicom_slices(path: str | Path) -> list[SliceInfo]:
+    """List the slices of a DICOM folder (header-only reads), numbered as ``--slice`` takes them."""
+    path = Path(path)
+    if not path.exists():
+        raise InputError(f"{path}: no such file or folder")
+    return _group_dicom_slices(_read_dicom_headers(path, _dicom_files(path)))
+
+
+def _format_location(location: float | None) -> str:
+    return "no location" if location is None else f"{location:g} mm"
+
+
+def _select_slice(path: Path, slices: list[SliceInfo], slice_index: int | None,
+                  slice_location: float | None) -> SliceInfo:
+    if slice_location is not None:
+        located = [s for s in slices if s.location is not None]
+        if not located:
+            raise InputError(f"{path}: the DICOM files have no SliceLocation; pass --slice K")
+        return min(located, key=lambda s: abs(s.location - slice_location))
+    if slice_index is not None:
+        if not 0 <= slice_index < len(slices):
+            raise InputError(f"{path}: --slice {slice_index} is out of range; this series has "
+                             f"{len(slices)} slice(s), valid: 0-{len(slices) - 1}")
+        return slices[slice_index]
+    if len(slices) > 1:
+        listing = "\n".join(f"  slice {s.index}: {_format_location(s.location)}, "
+                            f"{s.n_frames} frames" for s in slices)
+        raise InputError(f"{path}: this DICOM series has {len(slices)} slices; pass --slice K "
+                         f"or --slice-location MM to pick one:\n{listing}")
+    return slices[0]
+
+
+def _pixel_spacing_mm(header: _DicomHeader) -> float | None:
+    if header.pixel_spacing is None:
+        return None
+    row_mm, col_mm = header.pixel_spacing
+    if math.isclose(row_mm, col_mm, rel_tol=1e-6):
+        return row_mm
+    log.warning("%s: PixelSpacing %g x %g mm is not square; using the mean %g mm",
+                header.file, row_mm, col_mm, (row_mm + col_mm) / 2)
+    return (row_mm + col_mm) / 2
+
+
+def _read_dicom_pixels(pydicom, file: Path, i: int) -> np.ndarray:
+    try:
+        with _lenient_dicom_reading(pydicom):
+            ds = pydicom.dcmread(file, force=file.suffix.lower() in DICOM_SUFFIXES)
+    except Exception as exc:  # noqa: BLE001
+        raise _bad_frame(file, i, f"unreadable DICOM: {exc}") from None
+    if "PixelData" not in ds:
+        raise BadFrameError(f"{file}: DICOM file has no pixel data (frame {i})",
+                            "remove it from the folder")
+    try:
+        pixels = np.asarray(ds.pixel_array)
+    except Exception as exc:  # noqa: BLE001 - e.g. a compressed syntax without its decoder
+        raise _bad_frame(file, i, f"cannot decode DICOM pixels: {exc}") from None
+    if pixels.ndim == 3 and ds.get("SamplesPerPixel", 1) == 1:
+        log.warning("%s: multi-frame DICOM in a series folder; using its first frame", file)
+        pixels = pixels[0]
+    image = to_grey(pixels, channel_order="rgb")
+    slope = _optional_float(ds.get("RescaleSlope"))
+    intercept = _optional_float(ds.get("RescaleIntercept"))
+    if slope is not None and slope != 1.0:
+        image = image * slope
+    if intercept:
+        image = image + intercept
+    return image
+
+
+def _open_dicom(path: Path, files: list[Path], slice_index: int | None,
+                slice_location: float | None) -> FrameSource:
+    pydicom = _import_pydicom()
+    headers = _read_dicom_headers(path, files)
+    slices = _group_dicom_slices(headers)
+    chosen = _select_slice(path, slices, slice_index, slice_location)
+    header_of = {str(h.file): h for h in headers}
+    chosen_files = [Path(f) for f in chosen.files]
+    if len(slices) > 1:
+        log.info("%s: using slice %d at %s (%d frames)", path, chosen.index,
+                 _format_location(chosen.location), chosen.n_frames)
+    return FrameSource(path=path, kind="dicom", names=[f.name for f in chosen_files],
+                       labels=list(range(chosen.n_frames)),  # the cardiac phase
+                       _reader=lambda i: _read_dicom_pixels(pydicom, chosen_files[i], i),
+                       pixel_spacing_mm=_pixel_spacing_mm(header_of[chosen.files[0]]),
+                       slice_info=chosen)
+
+
+def _describe_labels(labels: Sequence[int]) -> str:
+    if not labels:
+        return "the sequence has no frames"
+    ordered = sorted(labels)
+    if ordered == list(range(ordered[0], ordered[-1] + 1)):
+        return f"valid frames are {ordered[0]}-{ordered[-1]}"
+    return f"valid frames are {', '.join(map(str, ordered))}"
+
+
+def _expand_spec_part(part: str, spec: str) -> range:
+    match = re.fullmatch(r"(\d+)(?:\s*-\s*(\d+))?", part)
+    if match is None:
+        raise BemtrackError(f"--frames: cannot read {part!r} in {spec!r} (write frames like "
+                            f"'0-7', '18,19,0-7' or '7-0')")
+    first = int(match.group(1))
+    last = int(match.group(2)) if match.group(2) is not None else first
+    step = 1 if last >= first else -1  # '7-0' runs backwards
+    return range(first, last + step, step)   # lazy: '0-99999999999' fails at its first bad label
+
+
+def parse_frame_spec(spec: str | None, labels: Sequence[int]) -> list[int]:
+    """Positions into a FrameSource for a ``--frames`` spec written in frame labels.
+
+    ``'0-7'``, ``'18,19,0-7'`` (wrap around a cardiac cycle), ``'7-0'`` (backwards); spaces
+    are ignored; ``None`` means every frame in order.  A label may appear only once, because
+    outputs are keyed by frame.
+    """
+    labels = list(labels)
+    if spec is None:
+        return list(range(len(labels)))
+    position_of = {label: pos for pos, label in enumerate(labels)}
+    parts = [p.strip() for p in spec.split(",")]
+    if not spec.strip() or any(not p for p in parts):
+        raise BemtrackError(f"--frames: empty entry in {spec!r}; {_describe_labels(labels)}")
+    positions: list[int] = []
+    seen: set[int] = set()
+    for part in parts:
+        for label in _expand_spec_part(part, spec):
+            if label not in position_of:
+                raise BemtrackError(f"--frames: frame {label} (in {part!r}) does not exist; "
+                                    f"{_describe_labels(labels)}")
+            if label in seen:
+                raise BemtrackError(f"--frames: frame {label} appears twice in {spec!r}; each "
+                                    f"frame can be tracked once per run")
+            seen.add(label)
+            positions.append(position_of[label])
+    return positions
