@@ -23,6 +23,7 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 import yaml
 
+from .core.track import TrackSettings
 from .errors import ConfigError, InputError
 from .files import read_points_file
 from .validate import (
@@ -67,6 +68,10 @@ _MAX_ITEM_PROBLEMS = 10
 # Dataclasses
 # --------------------------------------------------------------------------------------------
 
+# The tracking defaults have one home, core.track.TrackSettings; the sections below read them.
+_TRACK = TrackSettings()
+
+
 @dataclass(frozen=True, eq=False)
 class TemplateConfig:
     contour: np.ndarray                         # (n, 2) float64, reference px, as given
@@ -101,24 +106,24 @@ class InitConfig:
 
 @dataclass(frozen=True)
 class EdgesConfig:
-    low: float = 50.0
-    high: float = 150.0
-    sigma: float = 1.0
-    subpixel: bool = True
-    nearest: str = "grid"          # 'grid' (distance-transform labels) | 'kdtree' (exact)
-    corner_clearance: float = 1.0  # px: template points this close to a corner are not fitted
+    low: float = _TRACK.edge_low
+    high: float = _TRACK.edge_high
+    sigma: float = _TRACK.edge_sigma
+    subpixel: bool = _TRACK.subpixel
+    nearest: str = _TRACK.nearest  # 'grid' (distance-transform labels) | 'kdtree' (exact)
+    corner_clearance: float = _TRACK.corner_clearance  # px: template points this close to a corner are not fitted
     offset: float | str = 0.0      # px the boundary lies outside the detected edge, 'auto', 'auto-points'
 
 
 @dataclass(frozen=True)
 class ErrorConfig:
-    measure: str = "cauchy"
-    scale: float = 1.0
-    distance: str = "line"         # 'line' (edge tangent, beyond the paper) | 'point' (Eq. 2)
-    gate: float = 3.0              # px along the edge beyond which a point counts as unmatched
-    max_angle_deg: float | None = 45.0   # orientation gate; None = off (the paper)
-    flow_weight: float = 0.0       # optical-flow motion targets, weight per point; 0 = off (the paper)
-    flow_window: int = 5           # px, Farneback averaging window of that flow
+    measure: str = _TRACK.measure.kind
+    scale: float = _TRACK.measure.scale
+    distance: str = _TRACK.distance  # 'line' (edge tangent, beyond the paper) | 'point' (Eq. 2)
+    gate: float = _TRACK.gate        # px along the edge beyond which a point counts as unmatched
+    max_angle_deg: float | None = _TRACK.max_angle_deg   # orientation gate; None = off (the paper)
+    flow_weight: float = _TRACK.flow_weight  # optical-flow motion targets, weight per point; 0 = off
+    flow_window: int = _TRACK.flow_window    # px, Farneback averaging window of that flow
 
 
 @dataclass(frozen=True)
@@ -133,17 +138,17 @@ class ClassifierConfig:
 
 @dataclass(frozen=True)
 class OptimizerConfig:
-    method: str = "gn"
-    max_iter: int = 50
-    tol: float = 1e-3
-    regularization: float = 0.5
+    method: str = _TRACK.method
+    max_iter: int = _TRACK.max_iter
+    tol: float = _TRACK.tol
+    regularization: float = _TRACK.regularization   # per template point
     modes: int | None = 40
 
 
 @dataclass(frozen=True)
 class TrackConfig:
-    quality_radius: float = 2.0
-    min_quality: float = 0.5
+    quality_radius: float = _TRACK.quality_radius
+    min_quality: float = _TRACK.min_quality
     on_bad_frame: str = "error"
 
 
@@ -424,8 +429,8 @@ def _parse_template(root: Section, base_dir: Path) -> TemplateConfig:
         contour=contour,
         contour_file=contour_file,
         match=_parse_match(section, count),
-        corner_angle_deg=section.number("corner_angle_deg", 30.0, check=closed_interval(0, 180)),
-        spacing=section.number("spacing", 1.0, check=closed_interval(0.05, 100)),
+        corner_angle_deg=section.number("corner_angle_deg", TemplateConfig.corner_angle_deg, check=closed_interval(0, 180)),
+        spacing=section.number("spacing", TemplateConfig.spacing, check=closed_interval(0.05, 100)),
     )
 
 
@@ -507,38 +512,38 @@ def _parse_material(root: Section) -> MaterialConfig:
         E=section.number("E", required="Young's modulus in Pa, > 0", check=_young_modulus),
         nu=section.number("nu", required="Poisson's ratio, in (-1, 0.5)",
                           check=open_interval(-1, 0.5)),
-        plane=section.choice("plane", "stress", ("stress", "strain")),
+        plane=section.choice("plane", MaterialConfig.plane, ("stress", "strain")),
         thickness=section.number("thickness", None, check=greater(0), nullable=True),
         pixel_size=section.number("pixel_size", None, check=greater(0), nullable=True),
-        equilibrium=section.choice("equilibrium", "full", ("full", "force")),
+        equilibrium=section.choice("equilibrium", MaterialConfig.equilibrium, ("full", "force")),
     )
 
 
 def _parse_init(root: Section) -> InitConfig:
     section = root.sub("init", ("x", "y", "rotation_deg", "scale"))
     return InitConfig(
-        x=section.number("x", 0.0, check=closed_interval(-1e6, 1e6)),
-        y=section.number("y", 0.0, check=closed_interval(-1e6, 1e6)),
-        rotation_deg=section.number("rotation_deg", 0.0, check=closed_interval(-3600, 3600)),
-        scale=section.number("scale", 1.0, check=open_closed(0, 100)),
+        x=section.number("x", InitConfig.x, check=closed_interval(-1e6, 1e6)),
+        y=section.number("y", InitConfig.y, check=closed_interval(-1e6, 1e6)),
+        rotation_deg=section.number("rotation_deg", InitConfig.rotation_deg, check=closed_interval(-3600, 3600)),
+        scale=section.number("scale", InitConfig.scale, check=open_closed(0, 100)),
     )
 
 
 def _parse_edges(root: Section) -> EdgesConfig:
     section = root.sub("edges", ("low", "high", "sigma", "subpixel", "nearest", "corner_clearance",
                                  "offset"))
-    low = section.number("low", 50.0, check=at_least(0))
-    high = section.number("high", 150.0)
+    low = section.number("low", EdgesConfig.low, check=at_least(0))
+    high = section.number("high", EdgesConfig.high)
     if isinstance(low, float) and isinstance(high, float) and not high > low:
         section.problem("high", f"must be greater than edges.low ({show(low)}), got {show(high)}")
         high = INVALID
     return EdgesConfig(
         low=low,
         high=high,
-        sigma=section.number("sigma", 1.0, check=closed_interval(0, 20)),
-        subpixel=section.boolean("subpixel", True),
-        nearest=section.choice("nearest", "grid", ("grid", "kdtree")),
-        corner_clearance=section.number("corner_clearance", 1.0, check=at_least(0)),
+        sigma=section.number("sigma", EdgesConfig.sigma, check=closed_interval(0, 20)),
+        subpixel=section.boolean("subpixel", EdgesConfig.subpixel),
+        nearest=section.choice("nearest", EdgesConfig.nearest, ("grid", "kdtree")),
+        corner_clearance=section.number("corner_clearance", EdgesConfig.corner_clearance, check=at_least(0)),
         offset=_parse_offset(section),
     )
 
@@ -558,21 +563,21 @@ def _parse_error(root: Section) -> ErrorConfig:
     section = root.sub("error", ("measure", "scale", "distance", "gate", "max_angle_deg",
                                  "flow_weight", "flow_window"))
     return ErrorConfig(
-        measure=section.choice("measure", "cauchy", ("lse", "cauchy")),
-        scale=section.number("scale", 1.0, check=open_closed(0, 1000)),
-        distance=section.choice("distance", "line", ("line", "point")),
-        gate=section.number("gate", 3.0, check=open_closed(0, 1000)),
-        max_angle_deg=section.number("max_angle_deg", 45.0, check=closed_interval(0, 90),
+        measure=section.choice("measure", ErrorConfig.measure, ("lse", "cauchy")),
+        scale=section.number("scale", ErrorConfig.scale, check=open_closed(0, 1000)),
+        distance=section.choice("distance", ErrorConfig.distance, ("line", "point")),
+        gate=section.number("gate", ErrorConfig.gate, check=open_closed(0, 1000)),
+        max_angle_deg=section.number("max_angle_deg", ErrorConfig.max_angle_deg, check=closed_interval(0, 90),
                                      nullable=True),
-        flow_weight=section.number("flow_weight", 0.0, check=closed_interval(0, 1e6)),
-        flow_window=section.integer("flow_window", 5, check=integer_range(3, 255)),
+        flow_weight=section.number("flow_weight", ErrorConfig.flow_weight, check=closed_interval(0, 1e6)),
+        flow_window=section.integer("flow_window", ErrorConfig.flow_window, check=integer_range(3, 255)),
     )
 
 
 def _parse_classifier(root: Section, base_dir: Path) -> ClassifierConfig:
     section = root.sub("classifier", ("kind", "samples", "intensity", "threshold", "model",
                                       "hidden"))
-    kind = section.choice("kind", "none", ("none", "intensity", "nn"))
+    kind = section.choice("kind", ClassifierConfig.kind, ("none", "intensity", "nn"))
     intensity = section.number("intensity", None, nullable=True)
     threshold = section.number("threshold", None, check=greater(0), nullable=True)
     if kind == "intensity":
@@ -581,31 +586,31 @@ def _parse_classifier(root: Section, base_dir: Path) -> ClassifierConfig:
                 section.problem(key, "required when classifier.kind is 'intensity'")
     return ClassifierConfig(
         kind=kind,
-        samples=section.integer("samples", 5, check=integer_range(1, 50)),
+        samples=section.integer("samples", ClassifierConfig.samples, check=integer_range(1, 50)),
         intensity=intensity,
         threshold=threshold,
         model=section.path("model", base_dir),
-        hidden=section.integer("hidden", 10, check=integer_range(1, 1000)),
+        hidden=section.integer("hidden", ClassifierConfig.hidden, check=integer_range(1, 1000)),
     )
 
 
 def _parse_optimizer(root: Section) -> OptimizerConfig:
     section = root.sub("optimizer", ("method", "max_iter", "tol", "regularization", "modes"))
     return OptimizerConfig(
-        method=section.choice("method", "gn", ("gn", "bfgs")),
-        max_iter=section.integer("max_iter", 50, check=at_least(1)),
-        tol=section.number("tol", 1e-3, check=greater(0)),
-        regularization=section.number("regularization", 0.5, check=at_least(0)),
-        modes=section.integer("modes", 40, check=at_least(1), nullable=True),
+        method=section.choice("method", OptimizerConfig.method, ("gn", "bfgs")),
+        max_iter=section.integer("max_iter", OptimizerConfig.max_iter, check=at_least(1)),
+        tol=section.number("tol", OptimizerConfig.tol, check=greater(0)),
+        regularization=section.number("regularization", OptimizerConfig.regularization, check=at_least(0)),
+        modes=section.integer("modes", OptimizerConfig.modes, check=at_least(1), nullable=True),
     )
 
 
 def _parse_track(root: Section) -> TrackConfig:
     section = root.sub("track", ("quality_radius", "min_quality", "on_bad_frame"))
     return TrackConfig(
-        quality_radius=section.number("quality_radius", 2.0, check=greater(0)),
-        min_quality=section.number("min_quality", 0.5, check=closed_interval(0, 1)),
-        on_bad_frame=section.choice("on_bad_frame", "error", ("error", "skip")),
+        quality_radius=section.number("quality_radius", TrackConfig.quality_radius, check=greater(0)),
+        min_quality=section.number("min_quality", TrackConfig.min_quality, check=closed_interval(0, 1)),
+        on_bad_frame=section.choice("on_bad_frame", TrackConfig.on_bad_frame, ("error", "skip")),
     )
 
 
@@ -613,7 +618,7 @@ def _parse_overlay(root: Section) -> OverlayConfig:
     section = root.sub("overlay", ("traction_scale", "show_edges"))
     return OverlayConfig(
         traction_scale=section.number("traction_scale", None, check=greater(0), nullable=True),
-        show_edges=section.boolean("show_edges", True),
+        show_edges=section.boolean("show_edges", OverlayConfig.show_edges),
     )
 
 

@@ -170,7 +170,7 @@ def test_textured_disk_edges_only_show_the_outline():
 def test_flow_sees_the_turn_of_a_round_body_that_edges_cannot(disk_model, weight, expected_deg):
     """A textured disk turning 4° per frame: its outline never changes, so the edge fit keeps the
     rotation it started with; with the flow targets the pose follows the texture."""
-    settings = TrackSettings(edge_low=40, edge_high=120, regularization=0.5 * len(disk_model.template_points),
+    settings = TrackSettings(edge_low=40, edge_high=120, regularization=0.5,
                              max_angle_deg=45.0, flow_weight=weight)
     frames = [(k, _textured_disk(4.0 * k)) for k in range(3)]
     start = Pose(CENTRE[0], CENTRE[1], 0.0, 1.0)

@@ -26,19 +26,19 @@ def model():
 
 
 def _settings(**changes):
-    base = dict(edge_low=40, edge_high=120, regularization=0.5 * 799, max_angle_deg=45.0,
+    base = dict(edge_low=40, edge_high=120, regularization=0.5, max_angle_deg=45.0,
                 corner_clearance=1.0)
     base.update(changes)
     return TrackSettings(**base)
 
 
 def _frame(pose=TRUE_POSE, noise=0.0, extra=()):
-    return render_scene([(apply_pose(GRIPPER, pose.x, pose.y, pose.theta, pose.scale), 60.0), *extra],
+    return render_scene([(apply_pose(GRIPPER, pose), 60.0), *extra],
                         noise=noise)
 
 
 def _fiducial_error(result, pose=TRUE_POSE):
-    truth = apply_pose(GRIPPER_FIDUCIALS, pose.x, pose.y, pose.theta, pose.scale)
+    truth = apply_pose(GRIPPER_FIDUCIALS, pose)
     return np.linalg.norm(result.fiducials_xy - truth, axis=1)
 
 
@@ -184,7 +184,7 @@ def test_edge_offset_tracks_a_boundary_drawn_outside_the_edge():
     image = render_scene([(box + [320.0, 240.0], 60.0)], noise=2.0)
     box_model = keep_modes(build_model(build_mesh(drawn, 40), bem.Material(1e4, 0.3)), 20)
     start = Pose(320.0, 240.0, 0.0, 1.0)
-    settings = _settings(regularization=0.5 * len(box_model.template_points))
+    settings = _settings(regularization=0.5)
     offset = calibrate_edge_offset(image, box_model, settings, start)
     assert offset == pytest.approx(1.5, abs=0.1)
     half_width = {}

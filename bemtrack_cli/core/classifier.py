@@ -40,7 +40,6 @@ __all__ = [
     "intensity_keep", "mlp_predict", "nn_keep", "classify_edges",
     "weights_to_arrays", "weights_from_arrays", "check_samples",
     "training_pairs", "train_mlp", "weights_from_sklearn",
-    "distance_to_polygon", "points_in_polygon", "synthetic_cluttered_scene",
 ]
 
 CLASSIFIER_KINDS = ("none", "intensity", "nn")

@@ -27,9 +27,3 @@ class ErrorMeasure:
         if self.kind == "lse":
             return np.ones_like(sq)
         return 1.0 / (2.0 * self.scale**2 + sq)
-
-
-def measure_from_name(kind: str, scale: float = 1.0) -> ErrorMeasure:
-    if kind not in ("lse", "cauchy"):
-        raise ValueError(f"error measure must be 'lse' or 'cauchy', got {kind!r}")
-    return ErrorMeasure(kind, scale)

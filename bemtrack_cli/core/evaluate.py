@@ -26,6 +26,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import geometry
+from .geometry import signed_area as polygon_area  # one shoelace area, re-exported for scoring
 
 __all__ = ["DEFAULT_SPACING", "fiducial_errors", "contour_metrics", "polygon_area",
            "boundary_samples", "distance_to_polygon", "overlap_areas"]
@@ -96,13 +97,6 @@ def fiducial_errors(pred, truth) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------- areas
-
-def polygon_area(polygon) -> float:
-    """Signed shoelace area (positive when the (x, y) vertices run counter-clockwise)."""
-    points = np.asarray(polygon, dtype=np.float64)
-    x, y = points[:, 0], points[:, 1]
-    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y))
-
 
 def _crossing_xs(starts: np.ndarray, vectors: np.ndarray) -> np.ndarray:
     """x of every proper crossing between any two of the given segments (self included)."""

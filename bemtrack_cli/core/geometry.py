@@ -5,13 +5,24 @@ All points are ``(n, 2)`` float64 ``(x, y)`` arrays (x = column, y = row).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 
 def signed_area(polygon: np.ndarray) -> float:
     """Shoelace signed area; positive means counter-clockwise in (x, y) numbers."""
-    x, y = polygon[:, 0], polygon[:, 1]
+    points = np.asarray(polygon, dtype=np.float64)
+    x, y = points[:, 0], points[:, 1]
     return 0.5 * float(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
+
+
+def vertex_normals(polygon: np.ndarray) -> np.ndarray:
+    """Unit normals at the vertices of a closed polygon, from the central-difference tangent;
+    outward for a counter-clockwise (positive-area) polygon."""
+    tangent = np.roll(polygon, -1, axis=0) - np.roll(polygon, 1, axis=0)
+    tangent /= np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-12)
+    return np.column_stack([tangent[:, 1], -tangent[:, 0]])
 
 
 def turning_angles_deg(polygon: np.ndarray) -> np.ndarray:
@@ -128,11 +139,26 @@ def rotation(theta: float) -> np.ndarray:
     return np.array([[c, -s], [s, c]])
 
 
-def apply_pose(points: np.ndarray, x: float, y: float, theta: float, scale: float) -> np.ndarray:
+@dataclass(frozen=True)
+class Pose:
+    """Similarity pose r' = X + S·R(θ)·r: translation (x, y) px, rotation ``theta`` in radians
+    (positive turns +x towards +y), scale S. Configs, CSV files and printed output give the
+    rotation in degrees: :meth:`from_degrees` and :attr:`rotation_deg` convert at those edges."""
+
+    x: float
+    y: float
+    theta: float   # radians
+    scale: float
+
+    @classmethod
+    def from_degrees(cls, x: float, y: float, rotation_deg: float, scale: float) -> Pose:
+        return cls(float(x), float(y), float(np.deg2rad(rotation_deg)), float(scale))
+
+    @property
+    def rotation_deg(self) -> float:
+        return float(np.rad2deg(self.theta))
+
+
+def apply_pose(points: np.ndarray, pose: Pose) -> np.ndarray:
     """r' = X + S·R(θ)·r for reference points r (already deformed if wanted)."""
-    return np.array([x, y]) + scale * points @ rotation(theta).T
-
-
-def invert_pose(points: np.ndarray, x: float, y: float, theta: float, scale: float) -> np.ndarray:
-    """Reference coordinates of image points under the pose (inverse of apply_pose)."""
-    return (points - np.array([x, y])) @ rotation(theta) / scale
+    return np.array([pose.x, pose.y]) + pose.scale * (np.asarray(points, float) @ rotation(pose.theta).T)

@@ -148,16 +148,6 @@ def build_model(mesh: Mesh, material: bem.Material, *, equilibrium: str = "full"
                  fiducial_on_boundary=on_boundary)
 
 
-def nodal_tractions(model: Model, coeffs: np.ndarray) -> np.ndarray:
-    """Tractions (N, 3, 2) per element and local node for mode amplitudes c (units of E)."""
-    return (model.mode_tractions @ coeffs).reshape(-1, 3, 2)
-
-
-def nodal_displacements(model: Model, coeffs: np.ndarray) -> np.ndarray:
-    """Nodal displacements (2N, 2) in reference px."""
-    return (model.modes @ coeffs).reshape(-1, 2)
-
-
 # --- artifact arrays (io.py writes them; no pickling) -----------------------------------------
 
 MODEL_FORMAT_VERSION = 1

@@ -22,15 +22,7 @@ from scipy.optimize import minimize
 
 from .edges import NearestEdge
 from .error import ErrorMeasure
-from .geometry import rotation
-
-
-@dataclass(frozen=True)
-class Pose:
-    x: float
-    y: float
-    theta: float   # radians
-    scale: float
+from .geometry import Pose, rotation
 
 
 @dataclass(frozen=True)

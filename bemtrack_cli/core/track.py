@@ -26,6 +26,14 @@ from .optimize import FitResult, Pose, TemplateProblem, fit
 
 @dataclass(frozen=True)
 class TrackSettings:
+    """Everything that decides how a frame is tracked, with the package's one set of defaults.
+
+    The config dataclasses (:mod:`bemtrack_cli.config`) take their defaults from these fields, so
+    a run from Python and the same run from the CLI agree. ``regularization`` is per template
+    point (the penalty weight does not depend on the point density); :func:`make_problem`
+    multiplies it by the number of template points.
+    """
+
     edge_low: float = 50.0
     edge_high: float = 150.0
     edge_sigma: float = 1.0
@@ -34,14 +42,14 @@ class TrackSettings:
     method: str = "gn"
     max_iter: int = 50
     tol: float = 1e-3
-    regularization: float = 0.0
+    regularization: float = 0.5  # strain-energy penalty weight per template point
     distance: str = "line"       # 'line' (edge tangent near the edge point) or 'point' (paper Eq. 2)
     finite_difference: bool = False
     anneal: int = 1              # Cauchy scale stages (2^(k−1)·σ … σ); 1 = the paper's fixed scale
-    max_angle_deg: float | None = None  # orientation gate between template and edge normals
+    max_angle_deg: float | None = 45.0  # orientation gate between template and edge normals; None = off
     gate: float = 3.0            # px along the edge beyond which a point is unmatched
     edge_offset: float | tuple = 0.0  # px the boundary lies outside the detected edge (or per point)
-    corner_clearance: float = 0.0  # px: template points this close to a corner are not fitted
+    corner_clearance: float = 1.0  # px: template points this close to a corner are not fitted
     quality_radius: float = 2.0
     min_quality: float = 0.5
     roi_margin: float = 60.0     # px around the previous template where edges are used
@@ -103,8 +111,9 @@ def make_problem(model: Model, settings: TrackSettings) -> TemplateProblem:
     offset = np.broadcast_to(np.asarray(settings.edge_offset, dtype=np.float64),
                              (len(model.template_points),))
     matched_points = model.template_points - offset[:, None] * normals
+    n_points = len(model.template_points)
     return TemplateProblem(matched_points, model.template_map, model.mode_energy,
-                           settings.measure, settings.regularization, settings.distance,
+                           settings.measure, settings.regularization * n_points, settings.distance,
                            ref_normals=normals, max_angle_deg=settings.max_angle_deg,
                            gate_distance=settings.gate,
                            point_weights=corner_weights(model, settings.corner_clearance))

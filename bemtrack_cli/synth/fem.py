@@ -20,7 +20,7 @@ from typing import Callable, Sequence, Union
 import numpy as np
 from scipy.spatial import Delaunay, cKDTree
 
-from ..core.geometry import points_in_polygon
+from ..core.geometry import points_in_polygon, signed_area
 
 __all__ = [
     "mesh_polygon",
@@ -41,11 +41,6 @@ _CONFORMING_PASSES = 12  # boundary-segment splits tried before giving up on a p
 
 
 # --------------------------------------------------------------------------------------- meshing
-def _polygon_area(polygon: np.ndarray) -> float:
-    x, y = polygon[:, 0], polygon[:, 1]
-    return 0.5 * float(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
-
-
 def _distance_to_segments(points: np.ndarray, starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
     """Distance of every point to its nearest segment, shape (n_points,)."""
     d = ends - starts
@@ -96,10 +91,10 @@ def _triangulate_inside(points: np.ndarray, polygon: np.ndarray, h: float) -> np
     corners = points[triangles]
     centroids = corners.mean(axis=1)
     e1, e2 = corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]
-    signed_area = 0.5 * (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
-    keep = points_in_polygon(centroids, polygon) & (np.abs(signed_area) > 1e-10 * h * h)
+    triangle_area = 0.5 * (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+    keep = points_in_polygon(centroids, polygon) & (np.abs(triangle_area) > 1e-10 * h * h)
     triangles = triangles[keep]
-    flip = signed_area[keep] < 0  # make every triangle counter-clockwise in (x, y)
+    flip = triangle_area[keep] < 0  # make every triangle counter-clockwise in (x, y)
     triangles[flip] = triangles[flip][:, [0, 2, 1]]
     return triangles
 
@@ -131,7 +126,7 @@ def mesh_polygon(polygon_xy: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarr
     corners = points[triangles]
     e1, e2 = corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]
     mesh_area = 0.5 * float(np.sum(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]))
-    if not np.isclose(mesh_area, abs(_polygon_area(polygon)), rtol=1e-9):
+    if not np.isclose(mesh_area, abs(signed_area(polygon)), rtol=1e-9):
         raise ValueError(f"mesh_polygon: mesh area {mesh_area} differs from polygon area (h={h})")
     return points, triangles
 
@@ -163,7 +158,7 @@ def boundary_loop(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     if len(loop) != len(neighbours):
         raise ValueError("boundary_loop: the boundary is not a single closed loop")
     loop = np.asarray(loop, dtype=int)
-    if _polygon_area(np.asarray(points, float)[loop]) < 0:
+    if signed_area(np.asarray(points, float)[loop]) < 0:
         loop = np.concatenate([[0], loop[:0:-1]])
     return loop
 

@@ -23,7 +23,7 @@ from typing import Callable, Sequence
 import cv2
 import numpy as np
 
-from ..core.geometry import turning_angles_deg
+from ..core.geometry import Pose, apply_pose, turning_angles_deg, vertex_normals
 from . import fem
 
 __all__ = [
@@ -187,21 +187,6 @@ def body_model(body_name: str, mesh_size: float | None = None) -> BodyModel:
 
 
 # --------------------------------------------------------------------------------------- poses
-@dataclass(frozen=True)
-class Pose:
-    x: float
-    y: float
-    rotation_deg: float
-    scale: float
-
-
-def apply_pose(points_xy: np.ndarray, pose: Pose) -> np.ndarray:
-    """r′ = X + S·R(θ)·r with R(θ) = [[cos θ, −sin θ], [sin θ, cos θ]] acting on (x, y)."""
-    theta = np.deg2rad(pose.rotation_deg)
-    rotation = np.array([[np.cos(theta), -np.sin(theta)], [np.sin(theta), np.cos(theta)]])
-    return np.array([pose.x, pose.y]) + pose.scale * (np.asarray(points_xy, float) @ rotation.T)
-
-
 def _drift(rng: np.random.Generator, limit: float, t: np.ndarray) -> np.ndarray:
     """A smooth path from 0: a ramp (1 − cos πt)/2 plus a bump sin(πt)/2, never beyond ±limit."""
     ramp, bump = rng.uniform(-0.6, 0.6) * limit, rng.uniform(-0.8, 0.8) * limit
@@ -213,7 +198,7 @@ def _drifting_poses(rng: np.random.Generator, n_frames: int) -> list[Pose]:
     dx, dy = _drift(rng, MAX_SHIFT_PX, t), _drift(rng, MAX_SHIFT_PX, t)
     rotation, scale = _drift(rng, MAX_ROTATION_DEG, t), 1.0 + _drift(rng, MAX_SCALE_CHANGE, t)
     x0, y0 = INIT_POSE_XY
-    return [Pose(float(x0 + dx[k]), float(y0 + dy[k]), float(rotation[k]), float(scale[k])) for k in range(n_frames)]
+    return [Pose.from_degrees(float(x0 + dx[k]), float(y0 + dy[k]), float(rotation[k]), float(scale[k])) for k in range(n_frames)]
 
 
 def _random_poses(rng: np.random.Generator, n_frames: int) -> list[Pose]:
@@ -222,7 +207,7 @@ def _random_poses(rng: np.random.Generator, n_frames: int) -> list[Pose]:
     poses = [Pose(x0, y0, 0.0, 1.0)]
     for _ in range(n_frames - 1):
         dx, dy = rng.uniform(-MAX_SHIFT_PX, MAX_SHIFT_PX, 2)
-        poses.append(Pose(float(x0 + dx), float(y0 + dy), float(rng.uniform(-MAX_ROTATION_DEG, MAX_ROTATION_DEG)),
+        poses.append(Pose.from_degrees(float(x0 + dx), float(y0 + dy), float(rng.uniform(-MAX_ROTATION_DEG, MAX_ROTATION_DEG)),
                           float(1.0 + rng.uniform(-MAX_SCALE_CHANGE, MAX_SCALE_CHANGE))))
     return poses
 
@@ -297,7 +282,7 @@ def _centres_inside(polygon: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
 def _ellipse(center, radii, angle_deg: float = 0.0, sides: int = 48) -> np.ndarray:
     t = 2.0 * np.pi * np.arange(sides) / sides
     local = np.column_stack([radii[0] * np.cos(t), radii[1] * np.sin(t)])
-    return apply_pose(local, Pose(center[0], center[1], angle_deg, 1.0))
+    return apply_pose(local, Pose.from_degrees(center[0], center[1], angle_deg, 1.0))
 
 
 def _bar(start, end, width: float) -> np.ndarray:
@@ -396,7 +381,7 @@ def _clutter(rng: np.random.Generator, contour_xy: np.ndarray, shape: tuple[int,
     rows, cols = shape
     n = len(contour_xy)
     items: list[_Clutter] = []
-    normals = _outward_normals(contour_xy)
+    normals = vertex_normals(contour_xy)
     still = np.zeros(2)
 
     def touching_grey() -> float:
@@ -499,13 +484,6 @@ def _clutter(rng: np.random.Generator, contour_xy: np.ndarray, shape: tuple[int,
         items.append(_Clutter("line", _bar(start, end, rng.uniform(1.5, 3.0)), rng.uniform(*DARK_GREY_RANGE),
                               _slow_velocity(rng), False))
     return items
-
-
-def _outward_normals(contour_xy: np.ndarray) -> np.ndarray:
-    """Unit outward normals at the vertices of a CCW (positive-area) closed polygon."""
-    tangent = np.roll(contour_xy, -1, axis=0) - np.roll(contour_xy, 1, axis=0)
-    tangent /= np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-12)
-    return np.column_stack([tangent[:, 1], -tangent[:, 0]])
 
 
 # --------------------------------------------------------------------------------------- sequences
@@ -640,7 +618,8 @@ def _plan_sequence(body_name: str, set_name: str, seed: int, mesh_size: float | 
         },
         "reference_contour": body.contour.tolist(),
         "reference_fiducials": body.fiducials.tolist(),
-        "poses": [vars(f.pose) | {"load": f.load} for f in frames],
+        "poses": [{"x": f.pose.x, "y": f.pose.y, "rotation_deg": f.pose.rotation_deg, "scale": f.pose.scale,
+                   "load": f.load} for f in frames],
     }
     if set_name == "occlusion":
         parameters["occluder"] = {"grey": OCCLUDER_GREY, "covered_fraction": [f.covered_fraction for f in frames],
