@@ -277,9 +277,9 @@ def measure_edge_offset(config, dicom: str | Path, slice_index: int, phase: int 
     signed distance from the edge fit to the init template. ``config`` starts the template on the
     contour drawn on (slice_index, phase) (see :func:`slice_overrides`)."""
     from .core.track import calibrate_edge_offset
-    from .pipeline import init_pose, model_for_tracking, settings_from_config
+    from .build import init_pose, model_for_tracking, settings_from_config
     model = model_for_tracking(config, None)
-    settings = settings_from_config(config, len(model.template_points))
+    settings = settings_from_config(config)
     source = readers.open_sequence(dicom, slice_index=slice_index)
     return calibrate_edge_offset(source.read(source.labels.index(phase)), model, settings,
                                  init_pose(config))
@@ -293,7 +293,7 @@ def train_classifier_on_slices(config, dicom: str | Path, items: Iterable[tuple[
     ``clf.npz`` artifact as the CLI command, so ``bemtrack track --classifier`` accepts it.
     """
     from .config import config_digest
-    from .pipeline import CLASSIFIER_FORMAT_VERSION, versions
+    from .build import CLASSIFIER_FORMAT_VERSION, versions
     n = config.classifier.samples
     sources: dict[int, readers.FrameSource] = {}
     X_parts, y_parts = [], []

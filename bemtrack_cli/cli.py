@@ -16,7 +16,7 @@ from pathlib import Path
 
 import click
 
-from . import __version__, files, pipeline, scoring
+from . import __version__, build, files, pipeline, scoring
 from .config import load_config
 from .errors import BemtrackError
 
@@ -106,11 +106,11 @@ def mesh(config_path, overrides, output):
         raise BemtrackError(f"{out}: -o names the mesh JSON (the PNG preview goes beside it); "
                             f"use e.g. -o {out.with_suffix('.json')}")
     config = _config(config_path, overrides)
-    mesh_ = pipeline.mesh_from_config(config)
-    summary = pipeline.mesh_summary(mesh_)
+    mesh_ = build.mesh_from_config(config)
+    summary = build.mesh_summary(mesh_)
     files.write_json(out, summary)
     preview = out.with_suffix(".png")
-    files.write_png(preview, pipeline.mesh_preview_image(mesh_))
+    files.write_png(preview, build.mesh_preview_image(mesh_))
     flipped = " (contour was clockwise: reversed)" if mesh_.flipped else ""
     click.echo(f"{summary['n_elements']} elements, {summary['n_nodes']} nodes, "
                f"{summary['n_corners']} corners, perimeter {summary['perimeter_px']:.1f} px{flipped} "
@@ -130,9 +130,9 @@ def precompute(config_path, overrides, output):
     the deformation modes and template/fiducial maps (the per-object, off-line part)."""
     config = _config(config_path, overrides)
     started = time.perf_counter()
-    model = pipeline.build_model_from_config(config)
+    model = build.build_model_from_config(config)
     seconds = time.perf_counter() - started
-    pipeline.save_model(model, config, Path(output))
+    build.save_model(model, config, Path(output))
     click.echo(f"{model.mesh.n_elements} elements, {model.n_modes} deformation modes, "
                f"{len(model.template_points)} template points, {len(model.fiducials)} fiducials; "
                f"|F' rigid| / |F'| = {model.rigid_residual:.1e}; {seconds:.2f} s -> {output}")

@@ -1,198 +1,46 @@
-"""Command implementations between the CLI and the core: config → core calls → files.
+"""The jobs of `bemtrack track` and `bemtrack train-classifier` on files: a run folder written
+frame by frame from :func:`bemtrack_cli.api.track_iter` (with --resume and --force), and the
+classifier's training pairs read from tracked solutions.
 
-Each public ``run_*`` function takes a validated Config plus paths and does one command's job.
-Files are read and written only through :mod:`bemtrack_cli.io`; numbers come from
-:mod:`bemtrack_cli.core`. No click here, so the suite runner and tests can call these directly.
+Files are read and written only through :mod:`bemtrack_cli.readers` and :mod:`bemtrack_cli.files`;
+numbers come from :mod:`bemtrack_cli.core`. No click here, so batch, the suite runner and tests
+call these directly.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import logging
-import platform
 import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Sequence
 
-import cv2
 import numpy as np
-import scipy
 
-from . import __version__, draw, files, readers
+from . import api, draw, files, readers
+from .build import (
+    CLASSIFIER_FORMAT_VERSION,
+    model_for_tracking,
+    versions,
+)
 from .config import SECTIONS, Config, config_digest, load_config
-from .core import bem
 from .core import classifier as clf
-from .core.edges import EdgeMap, detect_edges
-from .core.error import ErrorMeasure
-from .core.mesh import Mesh, boundary_from_nodes, build_mesh, node_normals
-from .core.model import MODEL_FORMAT_VERSION, Model, build_model, model_from_arrays, model_to_arrays
+from .core.edges import detect_edges
+from .core.mesh import boundary_from_nodes
+from .core.model import Model
 from .core.optimize import Pose
-from .core.track import FrameResult, TrackSettings, calibrate_edge_offset, make_problem, track_one
-from .errors import ArtifactError, BadFrameError, BemtrackError, InputError
+from .core.track import FrameResult, TrackSettings
+from .errors import BadFrameError, BemtrackError, InputError
 
 log = logging.getLogger(__name__)
 
-MODEL_SECTIONS = ("template", "mesh", "material", "fiducials")
-CLASSIFIER_FORMAT_VERSION = 1
 FRAME_CSVS = ("poses.csv", "nodes.csv", "tractions.csv", "fiducials.csv", "contour.csv")
 RUN_FILES = (*FRAME_CSVS, "run.json", "state.json", "overlays")
 
 POSE_COLUMNS = ["frame", "file", "x", "y", "rotation_deg", "scale", "cost", "iterations",
                 "converged", "seconds", "lost", "quality", "n_edges", "n_rejected", "message"]
-
-
-# --- mesh and model ----------------------------------------------------------------------------
-
-def mesh_from_config(config: Config) -> Mesh:
-    return build_mesh(config.template.contour, config.mesh.nodes, config.template.corner_angle_deg)
-
-
-def material_from_config(config: Config) -> bem.Material:
-    return bem.Material(config.material.E, config.material.nu, config.material.plane)
-
-
-def model_digest(config: Config) -> str:
-    return config_digest(config, MODEL_SECTIONS)
-
-
-def build_model_from_config(config: Config) -> Model:
-    """The full model (all 4N − 3 modes); tracking keeps the first optimizer.modes of them."""
-    return build_model(mesh_from_config(config), material_from_config(config),
-                       equilibrium=config.material.equilibrium, spacing=config.template.spacing,
-                       match=config.template.match, fiducials=config.fiducials)
-
-
-def save_model(model: Model, config: Config, path: Path) -> None:
-    files.save_artifact(path, model_to_arrays(model),
-                     {"kind": "model", "digest": model_digest(config), "config": config.source,
-                      "n_elements": model.mesh.n_elements, "n_modes": model.n_modes},
-                     format_version=MODEL_FORMAT_VERSION)
-
-
-def load_model(path: Path, config: Config) -> Model:
-    rerun = f"bemtrack precompute --config {config.source} -o {path}"
-    arrays, _ = files.load_artifact(path, "model", digest=model_digest(config), rerun=rerun,
-                                 format_version=MODEL_FORMAT_VERSION)
-    try:
-        model = model_from_arrays(arrays)
-    except (KeyError, ValueError, TypeError) as exc:
-        raise ArtifactError(f"{path}: incomplete model ({exc}); re-run `{rerun}`") from None
-    problem = _model_inconsistency(model)
-    if problem:
-        raise ArtifactError(f"{path}: inconsistent model ({problem}); re-run `{rerun}`")
-    return model
-
-
-def _model_inconsistency(model: Model) -> str | None:
-    """What does not fit together in a loaded model (shapes, finiteness), or None."""
-    m = model.n_modes
-    expected = {"modes": (2 * len(model.mesh.nodes), m),
-                "mode_tractions": (6 * model.mesh.n_elements, m), "mode_energy": (m,),
-                "template_map": (2 * len(model.template_points), m),
-                "fiducial_map": (2 * len(model.fiducials), m)}
-    for name, shape in expected.items():
-        array = np.asarray(getattr(model, name))
-        if name == "fiducial_map" and not len(model.fiducials):
-            continue
-        if array.shape != shape:
-            return f"{name} has shape {array.shape}, expected {shape}"
-        if not np.isfinite(array).all():
-            return f"{name} holds NaN or infinite values"
-    if len(model.template_element) != len(model.template_points):
-        return "template_element does not match template_points"
-    return None
-
-
-def keep_modes(model: Model, n_modes: int | None) -> Model:
-    """The model restricted to its n lowest-energy deformation modes (None = all)."""
-    if n_modes is None or n_modes >= model.n_modes:
-        return model
-    n_points, n_fid = len(model.template_points), len(model.fiducials)
-    return dataclasses.replace(
-        model, modes=model.modes[:, :n_modes], mode_tractions=model.mode_tractions[:, :n_modes],
-        mode_energy=model.mode_energy[:n_modes],
-        template_map=model.template_map.reshape(2 * n_points, -1)[:, :n_modes],
-        fiducial_map=model.fiducial_map.reshape(2 * n_fid, -1)[:, :n_modes] if n_fid
-        else np.zeros((0, n_modes)))
-
-
-def model_for_tracking(config: Config, model_path: Path | None) -> Model:
-    model = load_model(model_path, config) if model_path else build_model_from_config(config)
-    return keep_modes(model, config.optimizer.modes)
-
-
-def mesh_summary(mesh: Mesh) -> dict:
-    from .core.mesh import element_lengths
-    lengths = element_lengths(mesh)
-    return {"nodes": mesh.nodes.tolist(), "elements": mesh.elements.tolist(),
-            "corner": mesh.corner.tolist(), "contour": mesh.contour.tolist(),
-            "flipped": mesh.flipped, "perimeter_px": mesh.perimeter,
-            "element_length_px": {"min": float(lengths.min()), "max": float(lengths.max())},
-            "n_nodes": len(mesh.nodes), "n_elements": mesh.n_elements,
-            "n_corners": int(mesh.corner.sum())}
-
-
-def mesh_preview_image(mesh: Mesh) -> np.ndarray:
-    normals = node_normals(mesh)
-    extent = float(np.ptp(mesh.nodes, axis=0).max())
-    return draw.mesh_preview(mesh.contour, mesh.nodes, element_ends=np.arange(len(mesh.nodes)) % 2 == 0,
-                           normals_from=mesh.nodes, normals_vec=normals * 0.04 * extent)
-
-
-# --- tracking settings and edge filters ----------------------------------------------------------
-
-def settings_from_config(config: Config, n_template_points: int) -> TrackSettings:
-    return TrackSettings(
-        edge_low=config.edges.low, edge_high=config.edges.high, edge_sigma=config.edges.sigma,
-        subpixel=config.edges.subpixel, nearest=config.edges.nearest,
-        corner_clearance=config.edges.corner_clearance,
-        edge_offset=0.0 if isinstance(config.edges.offset, str) else config.edges.offset,
-        measure=ErrorMeasure(config.error.measure, config.error.scale),
-        distance=config.error.distance, max_angle_deg=config.error.max_angle_deg,
-        gate=config.error.gate,
-        flow_weight=config.error.flow_weight, flow_window=config.error.flow_window,
-        method=config.optimizer.method, max_iter=config.optimizer.max_iter, tol=config.optimizer.tol,
-        # per template point in the config, so the weight does not depend on the point density
-        regularization=config.optimizer.regularization * n_template_points,
-        quality_radius=config.track.quality_radius, min_quality=config.track.min_quality)
-
-
-def init_pose(config: Config) -> Pose:
-    return Pose(config.init.x, config.init.y, np.radians(config.init.rotation_deg), config.init.scale)
-
-
-def load_classifier(path: Path, config: Config) -> clf.MlpWeights:
-    rerun = f"bemtrack train-classifier --config {config.source} --images SEQ --solutions RUN_DIR -o {path}"
-    arrays, _ = files.load_artifact(path, "classifier", rerun=rerun, format_version=CLASSIFIER_FORMAT_VERSION)
-    try:
-        weights = clf.weights_from_arrays(arrays)
-    except ValueError as exc:
-        raise ArtifactError(f"{path}: malformed classifier ({exc}); re-run `{rerun}`") from None
-    clf.check_samples(weights, config.classifier.samples)
-    return weights
-
-
-def edge_filter_from_config(config: Config, classifier_path: Path | None):
-    """The classifier hook for track_one, or None for classifier.kind: none."""
-    kind = config.classifier.kind
-    if kind == "none":
-        return None
-    weights = None
-    if kind == "nn":
-        path = classifier_path or (Path(config.classifier.model) if config.classifier.model else None)
-        if path is None:
-            raise BemtrackError("classifier.kind is 'nn' but no classifier was given: pass "
-                                "--classifier clf.npz or set classifier.model (train one with "
-                                "`bemtrack train-classifier`)")
-        weights = load_classifier(Path(path), config)
-    n_samples, C, H = config.classifier.samples, config.classifier.intensity, config.classifier.threshold
-
-    def keep(image: np.ndarray, edges: EdgeMap) -> np.ndarray:
-        return clf.classify_edges(kind, image, edges.pixels, edges.normals, n_samples=n_samples,
-                                  C=C, H=H, weights=weights)
-    return keep
 
 
 # --- run directory -----------------------------------------------------------------------------
@@ -238,10 +86,6 @@ def prepare_run_dir(run_dir: Path, *, force: bool, resume: bool) -> None:
     (run_dir / "overlays").mkdir(parents=True, exist_ok=True)
 
 
-def versions() -> dict:
-    import yaml
-    return {"bemtrack": __version__, "python": platform.python_version(), "numpy": np.__version__,
-            "scipy": scipy.__version__, "opencv": cv2.__version__, "pyyaml": yaml.__version__}
 
 
 class RunWriter:
@@ -264,6 +108,11 @@ class RunWriter:
     def close(self) -> None:
         for writer in (self.poses, self.nodes, self.tractions, self.fiducials, self.contour):
             writer.close()
+
+    def write_skipped(self, result: FrameResult) -> None:
+        """An unreadable frame: a poses.csv row saying why, no geometry."""
+        self.poses.write_row([result.label, result.file, "", "", "", "", "", 0, False, "", True, 0.0,
+                              0, 0, result.message])
 
     def write(self, result: FrameResult, name: str, image: np.ndarray | None) -> None:
         label = result.label
@@ -321,20 +170,21 @@ def run_track(seq: Path, config: Config, run_dir: Path, *, model_path: Path | No
               slice_location: float | None = None, overlays: bool = True,
               video: Path | None = None, overrides: Sequence[str] = (),
               progress: Callable[[int, int, FrameResult | None], None] | None = None) -> RunSummary:
-    """`bemtrack track`: the whole job for one sequence."""
+    """`bemtrack track`: :func:`bemtrack_cli.api.track_iter` over one sequence, into RUN_DIR."""
     source = readers.open_sequence(seq, slice_index=slice_index, slice_location=slice_location)
     positions = readers.parse_frame_spec(frames, source.labels)
     model = model_for_tracking(config, model_path)
-    edge_filter = edge_filter_from_config(config, classifier_path)
-    settings = settings_from_config(config, len(model.template_points))
-    policy = on_bad_frame or config.track.on_bad_frame
     identity = _run_identity(config, seq, source)
     state = _resume_state(run_dir, model, identity) if resume else None
     prepare_run_dir(run_dir, force=force, resume=resume)
-    pose, coeffs = init_pose(config), np.zeros(model.n_modes)
-    done: set[int] = set()
-    if state is not None:
-        done, pose, coeffs = set(state["done"]), Pose(*state["pose"]), np.asarray(state["coeffs"], float)
+    tracker = api.new_tracker(config, model, classifier_path, **_resumed_tracker_state(state))
+    if state is not None and "edge_offset" in state and not tracker.edge_offset_known:
+        saved = state["edge_offset"]
+        tracker.use_edge_offset(tuple(saved) if isinstance(saved, list) else float(saved))
+    done: set[int] = set(state["done"]) if state is not None else set()
+    # the frame the kept solution belongs to: the next frame's optical flow starts from it
+    flow_from = state.get("flow_from") if state is not None else None
+    tracker.previous_image = _resumed_previous_image(source, flow_from, tracker.settings)
     append = state is not None
     run_info = {"status": "running", "sequence": str(seq), "source": source.describe(),
                 "config": config.to_dict(), "config_file": config.source, "overrides": list(overrides),
@@ -349,60 +199,46 @@ def run_track(seq: Path, config: Config, run_dir: Path, *, model_path: Path | No
         if (run_dir / "run.json").exists():
             previous = files.read_json(run_dir / "run.json")
             run_info["frames"] = [f for f in previous.get("frames", []) if f.get("frame") in done]
+    _record_edge_offset(run_info, tracker, config)
     files.write_json(run_dir / "run.json", run_info)
 
-    if isinstance(config.edges.offset, str):
-        settings = _calibrated(settings, source, positions, model, edge_filter, run_info, state,
-                               per_point=config.edges.offset == "auto-points")
-        files.write_json(run_dir / "run.json", run_info)
-    problem = make_problem(model, settings)
     writer = RunWriter(run_dir, model, config, append=append)
     summary = RunSummary(run_dir)
     todo = [p for p in positions if source.labels[p] not in done]
-    # the frame the kept solution belongs to: the next frame's optical flow starts from it
-    flow_from = state.get("flow_from") if state is not None else None
-    previous_image = _resumed_previous_image(source, flow_from, settings)
-    # every frame must have the size of the first (kept across --resume in state.json)
-    frame_shape = tuple(state["frame_shape"]) if state is not None and state.get("frame_shape") \
-        else None
 
     def save_state():
-        _write_state(run_dir, done, pose, coeffs, settings.edge_offset, flow_from,
-                     {**identity, "frame_shape": frame_shape})
+        _write_state(run_dir, done, tracker.pose, tracker.coeffs, tracker.settings.edge_offset,
+                     flow_from, {**identity, "frame_shape": tracker.frame_shape})
+
+    class RunFolder:
+        """The output sink of track_iter: every frame's rows, overlay and resume state."""
+
+        def put(self, result: FrameResult, image: np.ndarray | None) -> None:
+            nonlocal flow_from
+            if "edge_offset_px" not in run_info:
+                _record_edge_offset(run_info, tracker, config)
+            if result.skipped:
+                summary.skipped += 1
+                reason = result.message.removeprefix("skipped: ")
+                run_info["frames"].append({"frame": result.label, "file": result.file,
+                                           "skipped": reason})
+                writer.write_skipped(result)
+            else:
+                writer.write(result, result.file, image if overlays else None)
+                summary.frames += 1
+                summary.lost += int(result.lost)
+                summary.not_converged += int(not result.converged)
+                summary.frame_seconds.append(result.timings.get("total", 0.0))
+                done.add(result.label)
+                run_info["frames"].append(_frame_record(result, result.file))
+            flow_from = None if result.lost else result.label
+            save_state()
 
     started = time.perf_counter()
     try:
-        for count, position in enumerate(todo, start=1):
-            label, name = source.labels[position], source.names[position]
-            try:
-                image = source.read(position)
-                frame_shape = _same_size(frame_shape, image, name, label)
-            except InputError as exc:
-                if policy != "skip":
-                    raise
-                exc = exc.reason if isinstance(exc, BadFrameError) else str(exc)
-                log.warning("skipping frame %s: %s", label, exc)
-                summary.skipped += 1
-                run_info["frames"].append({"frame": label, "file": name, "skipped": str(exc)})
-                writer.poses.write_row([label, name, "", "", "", "", "", 0, False, "", True, 0.0,
-                                        0, 0, f"skipped: {exc}"])
-                previous_image, flow_from = None, None
-                save_state()
-                continue
-            result = track_one(image, label, model, problem, settings, pose, coeffs, edge_filter,
-                               previous_image)
-            # after a lost frame the kept solution is an older frame's: no flow from either
-            previous_image, flow_from = (None, None) if result.lost else (image, label)
-            writer.write(result, name, image if overlays else None)
-            summary.frames += 1
-            summary.lost += int(result.lost)
-            summary.not_converged += int(not result.converged)
-            summary.frame_seconds.append(result.timings.get("total", 0.0))
-            if not result.lost:
-                pose, coeffs = result.pose, result.coeffs
-            done.add(label)
-            run_info["frames"].append(_frame_record(result, name))
-            save_state()
+        frames_iter = api.track_iter(source.subset(todo), config, on_bad_frame=on_bad_frame,
+                                     tracker=tracker, output=RunFolder())
+        for count, result in enumerate(frames_iter, start=1):
             if progress:
                 progress(count, len(todo), result)
     finally:
@@ -418,13 +254,23 @@ def run_track(seq: Path, config: Config, run_dir: Path, *, model_path: Path | No
     return summary
 
 
-def _same_size(shape, image: np.ndarray, name: str, label) -> tuple:
-    """The sequence's frame size; a frame of another size is a bad frame (the pose is in pixels)."""
-    if shape is not None and np.shape(image)[:2] != tuple(shape):
-        rows, cols = np.shape(image)[:2]
-        raise BadFrameError(f"{name}: frame {label} is {cols}x{rows} px, the sequence's frames are "
-                            f"{shape[1]}x{shape[0]}", "resize it or remove it")
-    return tuple(np.shape(image)[:2]) if shape is None else tuple(shape)
+def _resumed_tracker_state(state: dict | None) -> dict:
+    """Tracker arguments that continue an interrupted run from its state.json."""
+    if state is None:
+        return {}
+    shape = state.get("frame_shape")
+    return {"init": Pose(*state["pose"]), "coeffs": np.asarray(state["coeffs"], float),
+            "frame_shape": tuple(shape) if shape else None}
+
+
+def _record_edge_offset(run_info: dict, tracker, config: Config) -> None:
+    """edges.offset auto / auto-points: the measured offset in run.json, once it is known."""
+    if not isinstance(config.edges.offset, str) or not tracker.edge_offset_known:
+        return
+    values = np.atleast_1d(np.asarray(tracker.settings.edge_offset, dtype=np.float64))
+    run_info["edge_offset_px"] = float(np.median(values))
+    if config.edges.offset == "auto-points":
+        run_info["edge_offset_points_px"] = {"min": float(values.min()), "max": float(values.max())}
 
 
 def _run_identity(config: Config, seq: Path, source) -> dict:
@@ -507,29 +353,6 @@ def _write_state(run_dir: Path, done: set, pose: Pose, coeffs: np.ndarray, edge_
                                            "done": sorted(done), "pose": list(dataclasses.astuple(pose)),
                                            "flow_from": flow_from,
                                            "coeffs": coeffs.tolist(), "edge_offset": offset})
-
-
-def _calibrated(settings, source, positions, model, edge_filter, run_info, state, per_point=False):
-    """edges.offset: auto / auto-points — measured on the first frame against the init template."""
-    if state is not None and "edge_offset" in state:
-        saved = state["edge_offset"]
-        offset = tuple(saved) if isinstance(saved, list) else float(saved)
-    else:
-        first = source.read(positions[0])
-        offset = calibrate_edge_offset(first, model, settings, _pose_from_info(run_info), edge_filter,
-                                       per_point=per_point)
-    values = np.atleast_1d(np.asarray(offset, dtype=np.float64))
-    log.info("edge offset calibrated on frame %s: median %.3f px", source.labels[positions[0]],
-             float(np.median(values)))
-    run_info["edge_offset_px"] = float(np.median(values))
-    if per_point:
-        run_info["edge_offset_points_px"] = {"min": float(values.min()), "max": float(values.max())}
-    return dataclasses.replace(settings, edge_offset=offset)
-
-
-def _pose_from_info(run_info) -> Pose:
-    init = run_info["config"]["init"]
-    return Pose(init["x"], init["y"], np.radians(init["rotation_deg"]), init["scale"])
 
 
 def _frame_record(result: FrameResult, name: str) -> dict:

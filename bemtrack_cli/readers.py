@@ -10,11 +10,12 @@ exception with one line naming the file (or frame) and what to do about it.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import logging
 import math
 import re
 import warnings
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -132,6 +133,7 @@ class FrameSource:
     _reader: Callable[[int], np.ndarray] = field(repr=False)
     pixel_spacing_mm: float | None = None
     slice_info: SliceInfo | None = None         # DICOM only: the selected slice
+    total_frames: int | None = None             # a subset's whole sequence length
 
     def __len__(self) -> int:
         return len(self.names)
@@ -149,14 +151,44 @@ class FrameSource:
             image = to_grey(image)
         return image
 
+    def subset(self, positions: Sequence[int]) -> FrameSource:
+        """The frames at these positions, in this order (e.g. from :func:`parse_frame_spec`);
+        ``describe()`` still reports the whole sequence's frame count."""
+        positions = [int(p) for p in positions]
+        for p in positions:
+            if not 0 <= p < len(self):
+                raise InputError(f"{self.path}: no frame at position {p} "
+                                 f"(the sequence has {len(self)} frames, 0-{len(self) - 1})")
+        return dataclasses.replace(self, names=[self.names[p] for p in positions],
+                                   labels=[self.labels[p] for p in positions],
+                                   _reader=lambda i, read=self._reader: read(positions[i]),
+                                   total_frames=self.total_frames or len(self))
+
     def describe(self) -> dict[str, Any]:
         """JSON-ready summary for run.json."""
-        info: dict[str, Any] = {"path": str(self.path), "kind": self.kind, "n_frames": len(self),
+        info: dict[str, Any] = {"path": str(self.path), "kind": self.kind,
+                                "n_frames": self.total_frames or len(self),
                                 "pixel_spacing_mm": self.pixel_spacing_mm}
         if self.slice_info is not None:
             info["slice_index"] = self.slice_info.index
             info["slice_location_mm"] = self.slice_info.location
         return info
+
+
+def source_from_arrays(frames: Iterable) -> FrameSource:
+    """A FrameSource over in-memory frames: 2-D (or colour) arrays, labelled 0, 1, ..., or
+    ``(label, array)`` pairs."""
+    items = list(frames)
+    if items and isinstance(items[0], tuple) and len(items[0]) == 2:
+        labels, images = [int(label) for label, _ in items], [image for _, image in items]
+    else:
+        labels, images = list(range(len(items))), items
+    for label, image in zip(labels, images):
+        if np.ndim(image) not in (2, 3):
+            raise InputError(f"frame {label}: expected a 2-D grey or 3-D colour array, got "
+                             f"{np.ndim(image)} dimensions")
+    return FrameSource(Path("<arrays>"), "arrays", [f"array {label}" for label in labels], labels,
+                       lambda i: np.asarray(images[i], dtype=np.float64))
 
 
 def _bad_frame(file: Path | str, i: int, detail: str = "not an image or corrupt") -> BadFrameError:

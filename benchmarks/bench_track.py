@@ -19,7 +19,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from bemtrack_cli import files, pipeline, readers
+from bemtrack_cli import build, files, readers
 from bemtrack_cli.config import load_config
 from bemtrack_cli.core.track import make_problem, track_one
 
@@ -48,15 +48,15 @@ def floor_ms(frames, config) -> float:
 
 def run_variant(frames, labels, truth, config_path, overrides, finite_difference, repeat):
     config = load_config(config_path, overrides)
-    model = pipeline.model_for_tracking(config, None)
-    settings = pipeline.settings_from_config(config, len(model.template_points))
+    model = build.model_for_tracking(config, None)
+    settings = build.settings_from_config(config)
     if finite_difference:
         from dataclasses import replace
         settings = replace(settings, finite_difference=True)
     best, errors, iterations = None, [], []
     for _ in range(repeat):
         problem = make_problem(model, settings)
-        pose, coeffs = pipeline.init_pose(config), np.zeros(model.n_modes)
+        pose, coeffs = build.init_pose(config), np.zeros(model.n_modes)
         times, errors, iterations = [], [], []
         for label, image in zip(labels, frames):
             result = track_one(image, label, model, problem, settings, pose, coeffs)

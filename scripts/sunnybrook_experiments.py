@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bemtrack_cli import cardiac, pipeline, readers
+from bemtrack_cli import build, cardiac, readers
 from bemtrack_cli.config import load_config
 from bemtrack_cli.core import track as T
 from bemtrack_cli.core.bem import Material
@@ -109,7 +109,7 @@ def run_ring(args):
         n_outer_elements = args.outer // 2
         model = build_model(mesh, Material(config.material.E, args.nu, args.plane), n_modes=args.modes)
         inner = model.template_element >= n_outer_elements
-        settings = pipeline.settings_from_config(config, len(model.template_points))
+        settings = build.settings_from_config(config)
         init = Pose(0.0, 0.0, 0.0, 1.0)                  # the contours are in image coordinates
         settings = with_point_offsets(images, model, settings, init)
         problem = T.make_problem(model, settings)
@@ -138,12 +138,12 @@ def profiles(image, edge_points, normals, contour):
 def expert_training_rows(s, phase):
     """(profiles, offsets) of one expert contour: edges fitted nearly freely from it."""
     config = load_config(CONFIG, cardiac.slice_overrides(EXPERTS.endo_path(s, phase)))
-    model = pipeline.model_for_tracking(config, None)
-    settings = pipeline.settings_from_config(config, len(model.template_points))
+    model = build.model_for_tracking(config, None)
+    settings = build.settings_from_config(config)
     free = dataclasses.replace(settings, regularization=1e-3 * settings.regularization)
     source = readers.open_sequence(DATA / "dicom", slice_index=s)
     image = source.read(source.labels.index(phase))
-    init = pipeline.init_pose(config)
+    init = build.init_pose(config)
     fit = T.track_one(image, phase, model, T.make_problem(model, free), free, init, np.zeros(model.n_modes))
     drawn = init.scale * model.template_points @ rotation(init.theta).T + [init.x, init.y]
     normals = T.template_normals(model)
@@ -185,10 +185,9 @@ def run_learned_offset(args):
             profiles_sp, offsets_sp = data[(s, phase)]
             correlations.append(np.corrcoef(regressor.predict(profiles_sp), offsets_sp)[0, 1])
         config, images = slice_setup(s)
-        model = pipeline.model_for_tracking(config, None)
-        init = pipeline.init_pose(config)
-        settings = with_point_offsets(images, model, pipeline.settings_from_config(
-            config, len(model.template_points)), init)
+        model = build.model_for_tracking(config, None)
+        init = build.init_pose(config)
+        settings = with_point_offsets(images, model, build.settings_from_config(config), init)
         refine = offset_refiner(regressor, images, model, np.array(settings.edge_offset), args.beta)
         results = track(images, model, settings, init, T.make_problem(model, settings), refine)
         score(s, results[-1].template_xy, results[0].template_xy, rows)
@@ -224,10 +223,9 @@ def run_one_sided_gate(args):
     rows = []
     for s in EXPERTS.slices():
         config, images = slice_setup(s)
-        model = pipeline.model_for_tracking(config, None)
-        init = pipeline.init_pose(config)
-        settings = with_point_offsets(images, model, pipeline.settings_from_config(
-            config, len(model.template_points)), init)
+        model = build.model_for_tracking(config, None)
+        init = build.init_pose(config)
+        settings = with_point_offsets(images, model, build.settings_from_config(config), init)
         problem = T.make_problem(model, settings)
         problem.__class__ = OneSidedGate
         results = track(images, model, settings, init, problem)

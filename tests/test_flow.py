@@ -7,6 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
+from bemtrack_cli.build import keep_modes
 from bemtrack_cli.core import bem
 from bemtrack_cli.core.edges import NearestEdge, detect_edges
 from bemtrack_cli.core.error import ErrorMeasure
@@ -14,8 +15,7 @@ from bemtrack_cli.core.flow import flow_at, flow_confidence
 from bemtrack_cli.core.mesh import build_mesh
 from bemtrack_cli.core.model import build_model
 from bemtrack_cli.core.optimize import Pose, TemplateProblem
-from bemtrack_cli.core.track import TrackSettings, track_frames
-from bemtrack_cli.pipeline import keep_modes
+from bemtrack_cli.core.track import Tracker, TrackSettings
 
 CENTRE = np.array([160.0, 120.0])
 RADIUS = 50.0
@@ -86,20 +86,16 @@ def test_flow_does_not_drag_an_untextured_body_along_its_edges():
     ~4 px; weighted by the confidence, flow targets leave the track nearly as accurate as without."""
     import imageio.v3 as iio
 
+    from bemtrack_cli.build import init_pose, model_for_tracking, settings_from_config
     from bemtrack_cli.config import load_config
     from bemtrack_cli.core.evaluate import fiducial_errors
-    from bemtrack_cli.pipeline import (
-        init_pose,
-        model_for_tracking,
-        settings_from_config,
-    )
     root = Path(__file__).resolve().parents[1]
     config = load_config(root / "configs" / "gripper.yaml", ["error.flow_weight=0.5"])
     model = model_for_tracking(config, None)
-    settings = settings_from_config(config, len(model.template_points))
+    settings = settings_from_config(config)
     folder = root / "sample_data" / "gripper" / "control"
     frames = [(k, iio.imread(folder / f"{k:03d}.png").astype(float)) for k in range(4)]
-    results = list(track_frames(frames, model, settings, init_pose(config)))
+    results = _track_all(frames, Tracker(model, settings, init_pose(config)))
     truth = np.loadtxt(folder / "fiducials.csv", delimiter=",", skiprows=1, usecols=(2, 3)).reshape(-1, 6, 2)
     errors = np.concatenate([fiducial_errors(r.fiducials_xy, truth[r.label]) for r in results])
     assert errors.mean() < 0.1          # measured 0.036 px on these 4 frames (0.026 without flow)
@@ -174,7 +170,7 @@ def test_flow_sees_the_turn_of_a_round_body_that_edges_cannot(disk_model, weight
                              max_angle_deg=45.0, flow_weight=weight)
     frames = [(k, _textured_disk(4.0 * k)) for k in range(3)]
     start = Pose(CENTRE[0], CENTRE[1], 0.0, 1.0)
-    results = list(track_frames(frames, disk_model, settings, start))
+    results = _track_all(frames, Tracker(disk_model, settings, start))
     assert not any(r.lost for r in results)
     turned = [np.degrees(r.pose.theta) for r in results]
     assert turned[0] == pytest.approx(0.0, abs=0.5)          # no previous frame: edges only
@@ -195,3 +191,8 @@ def test_no_flow_targets_across_frames_of_different_sizes(disk_model):
     assert targets.shape == (len(disk_model.template_points), 2) and confidence.shape[1:] == (2, 2)
     assert motion_targets(problem, start, coeffs, image[:-10], image, settings) == (None, None)
     assert motion_targets(problem, start, coeffs, None, image, settings) == (None, None)
+
+
+def _track_all(frames, tracker):
+    """Each (label, image) tracked in turn from the previous solution."""
+    return [tracker.step(label, image) for label, image in frames]

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from render_helpers import GRIPPER, GRIPPER_FIDUCIALS, render_scene
 
+from bemtrack_cli.build import keep_modes
 from bemtrack_cli.core import bem
 from bemtrack_cli.core.edges import NearestEdge, NearestEdgeGrid, detect_edges
 from bemtrack_cli.core.error import ErrorMeasure
@@ -13,8 +14,7 @@ from bemtrack_cli.core.geometry import apply_pose
 from bemtrack_cli.core.mesh import build_mesh
 from bemtrack_cli.core.model import build_model
 from bemtrack_cli.core.optimize import Pose, TemplateProblem
-from bemtrack_cli.core.track import TrackSettings, make_problem, track_frames, track_one
-from bemtrack_cli.pipeline import keep_modes
+from bemtrack_cli.core.track import Tracker, TrackSettings, make_problem, track_one
 
 TRUE_POSE = Pose(324.3, 236.8, np.radians(2.0), 1.01)
 
@@ -136,7 +136,7 @@ def test_least_squares_fails_and_cauchy_holds_under_occlusion(model):
                           "cauchy": dict(measure=ErrorMeasure("cauchy"), **paper),
                           "default": {}}.items():
         settings = _settings(**changes)
-        results = list(track_frames(frames, model, settings, Pose(320.0, 240.0, 0.0, 1.0)))
+        results = _track_all(frames, Tracker(model, settings, Pose(320.0, 240.0, 0.0, 1.0)))
         errors[name] = np.mean([_fiducial_error(r, p).mean() for r, p in zip(results, poses)])
     assert errors["cauchy"] < 1.0
     assert errors["lse"] > 5.0 * errors["cauchy"] and errors["lse"] > 5.0
@@ -170,7 +170,7 @@ def test_tangential_gate_is_what_keeps_occluded_points_from_dragging(model):
     errors = {}
     for gate in (3.0, 1e6):
         settings = _settings(gate=gate)
-        results = list(track_frames(frames, model, settings, Pose(320.0, 240.0, 0.0, 1.0)))
+        results = _track_all(frames, Tracker(model, settings, Pose(320.0, 240.0, 0.0, 1.0)))
         errors[gate] = np.mean([_fiducial_error(r, p).mean() for r, p in zip(results, poses)])
     assert errors[3.0] < 0.7 * errors[1e6], errors
 
@@ -195,3 +195,8 @@ def test_edge_offset_tracks_a_boundary_drawn_outside_the_edge():
         half_width[used] = 0.5 * np.ptp(result.template_xy[:, 1])
     assert half_width[offset] == pytest.approx(31.5, abs=0.15)     # the drawing is kept
     assert half_width[0.0] < 31.0                                   # without: pulled onto the edge
+
+
+def _track_all(frames, tracker):
+    """Each (label, image) tracked in turn from the previous solution."""
+    return [tracker.step(label, image) for label, image in frames]

@@ -11,12 +11,13 @@ from __future__ import annotations
 import dataclasses
 import time
 from dataclasses import dataclass, field
-from typing import Callable, Iterable, Iterator
+from typing import Callable
 
 import numpy as np
 
 from .edges import EdgeMap, NearestEdge, NearestEdgeGrid, detect_edges
 from .error import ErrorMeasure
+from .errors import BadFrameError
 from .flow import flow_at
 from .geometry import rotation
 from .mesh import element_geometry
@@ -82,6 +83,25 @@ class FrameResult:
     kept_edges: np.ndarray = field(repr=False, default_factory=lambda: np.zeros((0, 2)))
     rejected_edges: np.ndarray = field(repr=False, default_factory=lambda: np.zeros((0, 2)))
     timings: dict = field(default_factory=dict)
+    file: str = ""           # where the frame came from (file name, 'page 3', ...), if known
+    skipped: bool = False    # an unreadable frame, recorded and not tracked
+
+    # The public names (bemtrack_cli.FrameResult): frame index and image-px geometry.
+    @property
+    def frame(self) -> int:
+        return self.label
+
+    @property
+    def contour(self) -> np.ndarray:
+        return self.template_xy
+
+    @property
+    def nodes(self) -> np.ndarray:
+        return self.nodes_xy
+
+    @property
+    def fiducials(self) -> np.ndarray:
+        return self.fiducials_xy
 
 
 def template_normals(model: Model) -> np.ndarray:
@@ -186,21 +206,75 @@ def _roi_edges(edges: EdgeMap, around: np.ndarray, margin: float) -> np.ndarray:
     return np.all((edges.points >= lo) & (edges.points <= hi), axis=1)
 
 
-def track_frames(frames: Iterable[tuple[int, np.ndarray]], model: Model, settings: TrackSettings,
-                 init: Pose, edge_filter: EdgeFilter | None = None,
-                 start_coeffs: np.ndarray | None = None) -> Iterator[FrameResult]:
-    """Track (label, image) pairs in order; yields one FrameResult per frame."""
-    problem = make_problem(model, settings)
-    pose = init
-    coeffs = np.zeros(model.n_modes) if start_coeffs is None else np.asarray(start_coeffs, float)
-    previous = None
-    for label, image in frames:
-        result = track_one(image, label, model, problem, settings, pose, coeffs, edge_filter, previous)
-        if not result.lost:
-            pose, coeffs = result.pose, result.coeffs
-        # flow is measured from the frame the current solution belongs to
-        previous = None if result.lost else image
-        yield result
+class Tracker:
+    """Tracks frames one by one, each from the previous good solution.
+
+    Holds what carries from frame to frame: the last good pose and deformation, the image that
+    solution belongs to (the optical-flow targets start from it) and the frame size. After a
+    lost or skipped frame the next one restarts from the last good solution, without flow.
+    ``bemtrack_cli.track_iter`` is the loop that feeds it.
+
+    Parameters
+    ----------
+    model, settings : Model, TrackSettings
+    init : Pose
+        Pose of the first frame (the last good pose when resuming).
+    edge_filter : callable, optional
+        The classifier hook ``(image, edges) -> keep mask``.
+    coeffs : (m,) array, optional
+        Deformation to start from (zero: the undeformed template).
+    previous_image, frame_shape
+        When resuming: the image the starting solution belongs to, and the sequence's frame size.
+    """
+
+    def __init__(self, model: Model, settings: TrackSettings, init: Pose,
+                 edge_filter: EdgeFilter | None = None, coeffs: np.ndarray | None = None,
+                 previous_image: np.ndarray | None = None, frame_shape: tuple | None = None):
+        self.model = model
+        self.edge_filter = edge_filter
+        self.pose = init
+        self.coeffs = np.zeros(model.n_modes) if coeffs is None else np.asarray(coeffs, float)
+        self.previous_image = previous_image
+        self.frame_shape = None if frame_shape is None else tuple(frame_shape)
+        self.settings = settings
+        self.problem = make_problem(model, settings)
+        self.edge_offset_known = True   # False: measure it on the first frame (edges.offset: auto)
+
+    def use_edge_offset(self, offset: float | tuple) -> None:
+        """Track with this edge offset from now on (e.g. one measured on the first frame)."""
+        self.settings = dataclasses.replace(self.settings, edge_offset=offset)
+        self.problem = make_problem(self.model, self.settings)
+        self.edge_offset_known = True
+
+    def step(self, label: int, image: np.ndarray) -> FrameResult:
+        """Track one frame; a frame of another size than the first is a BadFrameError."""
+        self._check_size(image, label)
+        result = track_one(image, label, self.model, self.problem, self.settings, self.pose,
+                           self.coeffs, self.edge_filter, self.previous_image)
+        if result.lost:
+            self.previous_image = None     # the kept solution is an older frame's: no flow from it
+        else:
+            self.pose, self.coeffs, self.previous_image = result.pose, result.coeffs, image
+        return result
+
+    def skip(self, label: int, reason: str) -> FrameResult:
+        """Record an unreadable frame: a lost result at the kept solution, no flow across it."""
+        self.previous_image = None
+        template, nodes, fiducials, tractions = frame_geometry(self.model, self.pose, self.coeffs)
+        return FrameResult(label=label, pose=self.pose, coeffs=self.coeffs.copy(), cost=float("nan"),
+                           iterations=0, converged=False, lost=True, quality=0.0,
+                           message=f"skipped: {reason}", template_xy=template, nodes_xy=nodes,
+                           fiducials_xy=fiducials, tractions=tractions, n_edges=0, n_rejected=0,
+                           skipped=True)
+
+    def _check_size(self, image: np.ndarray, label: int) -> None:
+        shape = tuple(np.shape(image)[:2])
+        if self.frame_shape is None:
+            self.frame_shape = shape
+        elif shape != self.frame_shape:
+            rows, cols = shape
+            raise BadFrameError(f"frame {label} is {cols}x{rows} px, the sequence's frames are "
+                                f"{self.frame_shape[1]}x{self.frame_shape[0]}", "resize it or remove it")
 
 
 def track_one(image: np.ndarray, label: int, model: Model, problem: TemplateProblem,

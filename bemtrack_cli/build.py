@@ -1,0 +1,192 @@
+"""From a validated Config to the core's objects: the mesh, the BEM model (built or loaded and
+checked), the tracking settings, the init pose and the edge classifier hook. No click, no run
+folders; the artifacts are read and written through :mod:`bemtrack_cli.files`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import os
+import platform
+from pathlib import Path
+
+import cv2
+import numpy as np
+import scipy
+
+from . import __version__, draw, files
+from .config import Config, config_digest
+from .core import bem
+from .core import classifier as clf
+from .core.edges import EdgeMap
+from .core.error import ErrorMeasure
+from .core.mesh import Mesh, build_mesh, node_normals
+from .core.model import MODEL_FORMAT_VERSION, Model, build_model, model_from_arrays, model_to_arrays
+from .core.optimize import Pose
+from .core.track import TrackSettings
+from .errors import ArtifactError, BemtrackError
+
+log = logging.getLogger(__name__)
+
+MODEL_SECTIONS = ("template", "mesh", "material", "fiducials")
+
+
+CLASSIFIER_FORMAT_VERSION = 1
+
+
+def mesh_from_config(config: Config) -> Mesh:
+    return build_mesh(config.template.contour, config.mesh.nodes, config.template.corner_angle_deg)
+
+
+def material_from_config(config: Config) -> bem.Material:
+    return bem.Material(config.material.E, config.material.nu, config.material.plane)
+
+
+def model_digest(config: Config) -> str:
+    return config_digest(config, MODEL_SECTIONS)
+
+
+def build_model_from_config(config: Config) -> Model:
+    """The full model (all 4N − 3 modes); tracking keeps the first optimizer.modes of them."""
+    return build_model(mesh_from_config(config), material_from_config(config),
+                       equilibrium=config.material.equilibrium, spacing=config.template.spacing,
+                       match=config.template.match, fiducials=config.fiducials)
+
+
+def save_model(model: Model, config: Config, path: Path) -> None:
+    files.save_artifact(path, model_to_arrays(model),
+                     {"kind": "model", "digest": model_digest(config), "config": config.source,
+                      "n_elements": model.mesh.n_elements, "n_modes": model.n_modes},
+                     format_version=MODEL_FORMAT_VERSION)
+
+
+def load_model(path: Path, config: Config) -> Model:
+    rerun = f"bemtrack precompute --config {config.source} -o {path}"
+    arrays, _ = files.load_artifact(path, "model", digest=model_digest(config), rerun=rerun,
+                                 format_version=MODEL_FORMAT_VERSION)
+    try:
+        model = model_from_arrays(arrays)
+    except (KeyError, ValueError, TypeError) as exc:
+        raise ArtifactError(f"{path}: incomplete model ({exc}); re-run `{rerun}`") from None
+    problem = _model_inconsistency(model)
+    if problem:
+        raise ArtifactError(f"{path}: inconsistent model ({problem}); re-run `{rerun}`")
+    return model
+
+
+def _model_inconsistency(model: Model) -> str | None:
+    """What does not fit together in a loaded model (shapes, finiteness), or None."""
+    m = model.n_modes
+    expected = {"modes": (2 * len(model.mesh.nodes), m),
+                "mode_tractions": (6 * model.mesh.n_elements, m), "mode_energy": (m,),
+                "template_map": (2 * len(model.template_points), m),
+                "fiducial_map": (2 * len(model.fiducials), m)}
+    for name, shape in expected.items():
+        array = np.asarray(getattr(model, name))
+        if name == "fiducial_map" and not len(model.fiducials):
+            continue
+        if array.shape != shape:
+            return f"{name} has shape {array.shape}, expected {shape}"
+        if not np.isfinite(array).all():
+            return f"{name} holds NaN or infinite values"
+    if len(model.template_element) != len(model.template_points):
+        return "template_element does not match template_points"
+    return None
+
+
+def keep_modes(model: Model, n_modes: int | None) -> Model:
+    """The model restricted to its n lowest-energy deformation modes (None = all)."""
+    if n_modes is None or n_modes >= model.n_modes:
+        return model
+    n_points, n_fid = len(model.template_points), len(model.fiducials)
+    return dataclasses.replace(
+        model, modes=model.modes[:, :n_modes], mode_tractions=model.mode_tractions[:, :n_modes],
+        mode_energy=model.mode_energy[:n_modes],
+        template_map=model.template_map.reshape(2 * n_points, -1)[:, :n_modes],
+        fiducial_map=model.fiducial_map.reshape(2 * n_fid, -1)[:, :n_modes] if n_fid
+        else np.zeros((0, n_modes)))
+
+
+def model_for_tracking(config: Config, model_path: Path | None) -> Model:
+    model = load_model(model_path, config) if model_path else build_model_from_config(config)
+    return keep_modes(model, config.optimizer.modes)
+
+
+def mesh_summary(mesh: Mesh) -> dict:
+    from .core.mesh import element_lengths
+    lengths = element_lengths(mesh)
+    return {"nodes": mesh.nodes.tolist(), "elements": mesh.elements.tolist(),
+            "corner": mesh.corner.tolist(), "contour": mesh.contour.tolist(),
+            "flipped": mesh.flipped, "perimeter_px": mesh.perimeter,
+            "element_length_px": {"min": float(lengths.min()), "max": float(lengths.max())},
+            "n_nodes": len(mesh.nodes), "n_elements": mesh.n_elements,
+            "n_corners": int(mesh.corner.sum())}
+
+
+def mesh_preview_image(mesh: Mesh) -> np.ndarray:
+    normals = node_normals(mesh)
+    extent = float(np.ptp(mesh.nodes, axis=0).max())
+    return draw.mesh_preview(mesh.contour, mesh.nodes, element_ends=np.arange(len(mesh.nodes)) % 2 == 0,
+                           normals_from=mesh.nodes, normals_vec=normals * 0.04 * extent)
+
+
+def settings_from_config(config: Config) -> TrackSettings:
+    return TrackSettings(
+        edge_low=config.edges.low, edge_high=config.edges.high, edge_sigma=config.edges.sigma,
+        subpixel=config.edges.subpixel, nearest=config.edges.nearest,
+        corner_clearance=config.edges.corner_clearance,
+        edge_offset=0.0 if isinstance(config.edges.offset, str) else config.edges.offset,
+        measure=ErrorMeasure(config.error.measure, config.error.scale),
+        distance=config.error.distance, max_angle_deg=config.error.max_angle_deg,
+        gate=config.error.gate,
+        flow_weight=config.error.flow_weight, flow_window=config.error.flow_window,
+        method=config.optimizer.method, max_iter=config.optimizer.max_iter, tol=config.optimizer.tol,
+        regularization=config.optimizer.regularization,   # per template point, as in the config
+        quality_radius=config.track.quality_radius, min_quality=config.track.min_quality)
+
+
+def init_pose(config: Config) -> Pose:
+    return Pose(config.init.x, config.init.y, np.radians(config.init.rotation_deg), config.init.scale)
+
+
+def load_classifier(path: Path, config: Config) -> clf.MlpWeights:
+    rerun = f"bemtrack train-classifier --config {config.source} --images SEQ --solutions RUN_DIR -o {path}"
+    arrays, _ = files.load_artifact(path, "classifier", rerun=rerun, format_version=CLASSIFIER_FORMAT_VERSION)
+    try:
+        weights = clf.weights_from_arrays(arrays)
+    except ValueError as exc:
+        raise ArtifactError(f"{path}: malformed classifier ({exc}); re-run `{rerun}`") from None
+    clf.check_samples(weights, config.classifier.samples)
+    return weights
+
+
+def edge_filter_from_config(config: Config, classifier: clf.MlpWeights | str | os.PathLike | None):
+    """The classifier hook for track_one, or None for classifier.kind: none. ``classifier``: the
+    NN's weights or a clf.npz path (default: classifier.model) for classifier.kind: nn."""
+    kind = config.classifier.kind
+    if kind == "none":
+        return None
+    weights = None
+    if kind == "nn" and isinstance(classifier, clf.MlpWeights):
+        clf.check_samples(classifier, config.classifier.samples)
+        weights = classifier
+    elif kind == "nn":
+        path = classifier or config.classifier.model
+        if path is None:
+            raise BemtrackError("classifier.kind is 'nn' but no classifier was given: pass "
+                                "--classifier clf.npz or set classifier.model (train one with "
+                                "`bemtrack train-classifier`)")
+        weights = load_classifier(Path(path), config)
+    n_samples, C, H = config.classifier.samples, config.classifier.intensity, config.classifier.threshold
+
+    def keep(image: np.ndarray, edges: EdgeMap) -> np.ndarray:
+        return clf.classify_edges(kind, image, edges.pixels, edges.normals, n_samples=n_samples,
+                                  C=C, H=H, weights=weights)
+    return keep
+
+
+def versions() -> dict:
+    import yaml
+    return {"bemtrack": __version__, "python": platform.python_version(), "numpy": np.__version__,
+            "scipy": scipy.__version__, "opencv": cv2.__version__, "pyyaml": yaml.__version__}
