@@ -13,7 +13,6 @@ x = column, y = row, pixel centres at integers; images are ``frame[row, col]``.
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import logging
 import os
@@ -23,11 +22,12 @@ from pathlib import Path
 import numpy as np
 
 from . import build, readers
-from .config import Config, load_config as _load_config_file, parse_config
+from .config import Config
+from .config import load_config as _load_config
 from .core.classifier import MlpWeights
 from .core.model import Model
 from .core.track import FrameResult, Tracker, calibrate_edge_offset
-from .errors import BadFrameError, ConfigError, InputError
+from .errors import BadFrameError, InputError
 from .readers import FrameSource
 
 log = logging.getLogger(__name__)
@@ -63,19 +63,7 @@ def load_config(path_or_dict: str | os.PathLike | Mapping, overrides: Sequence[s
     >>> config.optimizer.method, config.error.measure
     ('gn', 'cauchy')
     """
-    if isinstance(path_or_dict, Mapping):
-        return _config_from_dict(path_or_dict, overrides)
-    return _load_config_file(path_or_dict, overrides)
-
-
-def _config_from_dict(data: Mapping, overrides: Sequence[str]) -> Config:
-    from .config import _apply_overrides, _credit_overrides, _parse_overrides
-    parsed = _parse_overrides(overrides)
-    data = _apply_overrides(copy.deepcopy(dict(data)), parsed)
-    try:
-        return parse_config(data, source="<dict>", base_dir=Path.cwd())
-    except ConfigError as exc:
-        raise _credit_overrides(exc, parsed) from None
+    return _load_config(path_or_dict, overrides)
 
 
 def open_sequence(path: str | os.PathLike, frames: str | None = None, slice: int | None = None,

@@ -276,8 +276,8 @@ def measure_edge_offset(config, dicom: str | Path, slice_index: int, phase: int 
     """What ``edges.offset: auto`` measures on the first frame (px, outward positive): the median
     signed distance from the edge fit to the init template. ``config`` starts the template on the
     contour drawn on (slice_index, phase) (see :func:`slice_overrides`)."""
-    from .core.track import calibrate_edge_offset
     from .build import init_pose, model_for_tracking, settings_from_config
+    from .core.track import calibrate_edge_offset
     model = model_for_tracking(config, None)
     settings = settings_from_config(config)
     source = readers.open_sequence(dicom, slice_index=slice_index)
@@ -292,8 +292,8 @@ def train_classifier_on_slices(config, dicom: str | Path, items: Iterable[tuple[
     ``items``: (slice, phase, boundary polygon in image coordinates). Writes the same
     ``clf.npz`` artifact as the CLI command, so ``bemtrack track --classifier`` accepts it.
     """
-    from .config import config_digest
     from .build import CLASSIFIER_FORMAT_VERSION, versions
+    from .config import config_digest
     n = config.classifier.samples
     sources: dict[int, readers.FrameSource] = {}
     X_parts, y_parts = [], []

@@ -195,21 +195,25 @@ def _plain(value: Any) -> Any:
 # Public entry points
 # --------------------------------------------------------------------------------------------
 
-def load_config(path: str | os.PathLike, overrides: Sequence[str] = ()) -> Config:
-    """Read, override and validate a YAML config file.
+def load_config(path: str | os.PathLike | Mapping, overrides: Sequence[str] = ()) -> Config:
+    """Read, override and validate a YAML config file (or its content as a dict).
 
     ``overrides`` are ``--set`` strings ``dotted.key=value``; each value is parsed as YAML and
-    applied to the raw data (creating missing sections) before validation.
+    applied to the raw data (creating missing sections) before validation. Relative paths in a
+    dict resolve against the current folder, in a file against the file's folder.
     """
-    source = str(path)
     parsed_overrides = _parse_overrides(overrides)
-    data = read_yaml(Path(path), source)
+    if isinstance(path, Mapping):
+        source, data, base_dir = "<dict>", copy.deepcopy(dict(path)), Path.cwd()
+    else:
+        source = str(path)
+        data = read_yaml(Path(path), source)
+        base_dir = Path(os.path.abspath(path)).parent
     if data is None:
         raise ConfigError(source, ["file is empty (expected a mapping with the sections "
                                    + ", ".join(SECTIONS[:3]) + ", ...)"])
     if isinstance(data, Mapping):
         data = _apply_overrides(data, parsed_overrides)
-    base_dir = Path(os.path.abspath(path)).parent
     try:
         return parse_config(data, source=source, base_dir=base_dir)
     except ConfigError as exc:
