@@ -26,6 +26,7 @@ def _table(path: Path, id_column: str) -> dict:
     return {(int(r["frame"]), int(r[id_column])): (r["x"], r["y"]) for r in data}
 
 
+@pytest.mark.slow
 def test_api_and_cli_give_the_same_contour_and_fiducials(tmp_path):
     out = tmp_path / "cli"
     result = CliRunner().invoke(main, ["track", str(CONTROL), "--config", str(GRIPPER_CFG),
@@ -41,6 +42,7 @@ def test_api_and_cli_give_the_same_contour_and_fiducials(tmp_path):
             assert np.hypot(x - fiducials[r.frame, i][0], y - fiducials[r.frame, i][1]) <= SAME_PX
 
 
+@pytest.mark.slow
 def test_track_iter_takes_arrays_and_reports_the_public_fields():
     from imageio.v3 import imread
     images = [imread(CONTROL / f"{k:03d}.png").astype(float) for k in range(2)]
@@ -82,6 +84,7 @@ def test_python_defaults_are_the_cli_defaults():
     assert settings_from_config(minimal) == TrackSettings()
 
 
+@pytest.mark.slow
 def test_a_model_from_build_model_or_a_file_tracks_the_same(tmp_path):
     config = bt.load_config(GRIPPER_CFG)
     result = CliRunner().invoke(main, ["precompute", "--config", str(GRIPPER_CFG),
@@ -93,12 +96,14 @@ def test_a_model_from_build_model_or_a_file_tracks_the_same(tmp_path):
     assert np.allclose(built[-1].contour, loaded[-1].contour, atol=1e-9)
 
 
+@pytest.mark.slow
 def test_the_docstring_examples_run(monkeypatch):
     monkeypatch.chdir(REPO)
     failures, tried = doctest.testmod(api, optionflags=doctest.ELLIPSIS)
     assert tried >= 3 and failures == 0
 
 
+@pytest.mark.slow
 def test_the_gripper_example_script(capsys):
     spec = importlib.util.spec_from_file_location("track_gripper", REPO / "examples" / "track_gripper.py")
     example = importlib.util.module_from_spec(spec)

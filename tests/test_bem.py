@@ -145,6 +145,7 @@ def test_plane_strain_uniaxial():
     assert relative_error(u, stress_exact.ravel(), x) > 1e-2
 
 
+@pytest.mark.slow
 def test_disk_constant_stress_converges_at_fourth_order():
     pressure, radius = 1.0, 10.0
     errors, sizes = [], []
@@ -205,6 +206,7 @@ def _moment_response(mesh, equilibrium):
     return radial[:, 0] * u[:, 1] - radial[:, 1] * u[:, 0]
 
 
+@pytest.mark.slow
 def test_full_equilibrium_excludes_pure_moment_and_force_only_leaves_zigzag():
     amplitudes = []
     typical = 10.0 / E   # order of a real deformation of this disk under unit traction
@@ -306,6 +308,7 @@ def _lame_ring_case(inner_radius=5.0, outer_radius=10.0, p_inner=1.0, p_outer=0.
     return stress, displacement
 
 
+@pytest.mark.slow
 def test_lame_ring_converges_like_numerics_table():
     """Annulus 5 < r < 10 under inner pressure: the hole run clockwise, nothing else special.
     Measured 1.9e-3, 1.2e-4, 7.5e-6 (max nodal error / max deformation) at 8, 16, 32 elements per

@@ -223,6 +223,7 @@ def keep_and_reject_rates(keep, is_object):
     return float(keep[is_object].mean()), float(1.0 - keep[~is_object].mean())
 
 
+@pytest.mark.slow
 def test_nn_keeps_object_edges_and_rejects_clutter_on_held_out_frame(trained):
     weights, report, _, _ = trained
     image, boundary, pixels, normals = scene_edges(TEST_SEED)
@@ -245,6 +246,7 @@ def test_nn_keeps_object_edges_and_rejects_clutter_on_held_out_frame(trained):
     assert report["recall"] > 0.95 and report["positives"] > 1000
 
 
+@pytest.mark.slow
 def test_side_layout_follows_the_paper_literally(trained):
     """Layout 'side' (input = one side's vector only) still trains and runs through nn_keep."""
     _, _, X, y = trained
@@ -262,6 +264,7 @@ def test_side_layout_follows_the_paper_literally(trained):
 # Network: numpy inference equals scikit-learn; storage; checks; determinism
 # ---------------------------------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_mlp_predict_equals_sklearn_predict_proba(trained):
     from sklearn.neural_network import MLPClassifier
     _, _, X, y = trained
@@ -325,6 +328,7 @@ def test_check_samples_names_the_fix(trained):
         classify_edges("nn", image, pixels, normals, n_samples=20, weights=weights)
 
 
+@pytest.mark.slow
 def test_same_seed_gives_identical_weights(trained):
     _, _, X, y = trained
     X, y = X[::4], y[::4]

@@ -59,6 +59,7 @@ def test_mesh_command_writes_json_and_preview(tmp_path):
     assert (tmp_path / "mesh.png").stat().st_size > 1000
 
 
+@pytest.mark.slow
 def test_precompute_writes_the_contract_arrays(tmp_path):
     run("precompute", "--config", GRIPPER_CFG, "-o", tmp_path / "model.npz")
     with np.load(tmp_path / "model.npz", allow_pickle=False) as data:
@@ -86,6 +87,7 @@ def test_self_intersecting_contour_names_the_edges(tmp_path):
     assert "intersects itself: edge 0-1 crosses edge 2-3" in result.output
 
 
+@pytest.mark.slow
 def test_track_writes_every_contract_file(control_run):
     for name, columns in CONTRACT_COLUMNS.items():
         assert header(control_run / name)[:len(columns)] == columns
@@ -102,6 +104,7 @@ def test_track_writes_every_contract_file(control_run):
     assert info["versions"]["bemtrack"] and info["config"]["mesh"]["nodes"] == 90
 
 
+@pytest.mark.slow
 def test_tracked_control_set_matches_the_fem_truth(control_run):
     result = run("evaluate", control_run, "--truth", CONTROL, "--json")
     summary = json.loads(result.output)["summary"]
@@ -109,6 +112,7 @@ def test_tracked_control_set_matches_the_fem_truth(control_run):
     assert summary["fiducial_max_px"] < 0.5
 
 
+@pytest.mark.slow
 def test_non_empty_run_dir_needs_force(control_run, tmp_path):
     out = tmp_path / "again"
     shutil.copytree(control_run, out)
@@ -118,6 +122,7 @@ def test_non_empty_run_dir_needs_force(control_run, tmp_path):
     assert len(rows(out / "poses.csv")) == 2
 
 
+@pytest.mark.slow
 def test_frames_spec_orders_frames_and_set_overrides_config(tmp_path):
     out = tmp_path / "back"
     run("track", CONTROL, "--config", GRIPPER_CFG, "-o", out, "--frames", "2-0",
@@ -135,6 +140,7 @@ def test_stale_model_is_refused(tmp_path):
     assert "stale" in result.output and "bemtrack precompute" in result.output
 
 
+@pytest.mark.slow
 def test_model_from_precompute_gives_the_same_track(control_run, tmp_path):
     run("precompute", "--config", GRIPPER_CFG, "-o", tmp_path / "model.npz")
     out = tmp_path / "with_model"
@@ -156,6 +162,7 @@ def _interrupted(out, frames_done=3, overrides=(), seq=CONTROL):
         pipeline.run_track(seq, config, out, progress=stop, overlays=False)
 
 
+@pytest.mark.slow
 def test_interrupted_run_keeps_finished_frames_and_resumes(control_run, tmp_path):
     out = tmp_path / "interrupted"
     _interrupted(out, frames_done=3)
@@ -179,6 +186,7 @@ def sequence_with_bad_frame(tmp_path):
     return seq
 
 
+@pytest.mark.slow
 def test_unreadable_frame_names_the_file(sequence_with_bad_frame, tmp_path):
     result = run("track", sequence_with_bad_frame, "--config", GRIPPER_CFG, "-o", tmp_path / "r",
                  expect=1)
@@ -186,6 +194,7 @@ def test_unreadable_frame_names_the_file(sequence_with_bad_frame, tmp_path):
     assert len(rows(tmp_path / "r" / "poses.csv")) == 1      # frame 0 was kept
 
 
+@pytest.mark.slow
 def test_unreadable_frame_can_be_skipped_and_is_recorded(sequence_with_bad_frame, tmp_path):
     result = run("track", sequence_with_bad_frame, "--config", GRIPPER_CFG, "-o", tmp_path / "r",
                  "--on-bad-frame", "skip")
@@ -196,6 +205,7 @@ def test_unreadable_frame_can_be_skipped_and_is_recorded(sequence_with_bad_frame
     assert poses[1]["converged"] == "false" and poses[1]["x"] == ""
 
 
+@pytest.mark.slow
 def test_frame_with_no_edges_is_reported_lost(tmp_path):
     import cv2
     seq = tmp_path / "seq"
@@ -218,12 +228,14 @@ def test_missing_sequence_and_bad_frame_spec(tmp_path):
     assert "--frames" in result.output
 
 
+@pytest.mark.slow
 def test_nn_without_classifier_is_a_clear_error(tmp_path):
     result = run("track", CONTROL, "--config", GRIPPER_CFG, "--set", "classifier.kind=nn",
                  "-o", tmp_path / "r", expect=1)
     assert "--classifier" in result.output and "train-classifier" in result.output
 
 
+@pytest.mark.slow
 def test_track_without_fiducials(tmp_path):
     run("track", CONTROL, "--config", GRIPPER_CFG, "--set", "fiducials=[]", "-o", tmp_path / "r",
         "--frames", "0-1", "-q")
@@ -239,6 +251,7 @@ def test_bad_offset_value_is_a_config_error(tmp_path):
 
 @pytest.mark.parametrize("extra, stop_after", [([], 2), (["track.min_quality=0.998"], 6)],
                          ids=["all-tracked", "after-a-lost-frame"])
+@pytest.mark.slow
 def test_resume_with_flow_targets_tracks_as_the_uninterrupted_run(tmp_path, extra, stop_after):
     """With error.flow_weight the first resumed frame gets its flow from the frame the saved
     solution belongs to, or none after a lost frame (min_quality 0.998 loses frames 0, 5 and 7)."""
@@ -268,12 +281,14 @@ def test_resume_without_state_is_refused_and_keeps_the_files(control_run, tmp_pa
     assert (out / "poses.csv").read_text() == before
 
 
+@pytest.mark.slow
 def test_video_of_the_overlays(tmp_path):
     run("track", CONTROL, "--config", GRIPPER_CFG, "-o", tmp_path / "r", "--frames", "0-2",
         "--video", tmp_path / "overlay.gif", "-q")
     assert (tmp_path / "overlay.gif").stat().st_size > 10_000
 
 
+@pytest.mark.slow
 def test_cell_config_tracks_a_synthetic_cell_pushed_by_a_pipette(tmp_path):
     """configs/cell.yaml on `bemtrack synth cell control`: the outline is followed to a fraction
     of a pixel while the pipette indents it (measured 0.207 px mean contour distance)."""
@@ -286,6 +301,7 @@ def test_cell_config_tracks_a_synthetic_cell_pushed_by_a_pipette(tmp_path):
 
 # --- --resume guards ----------------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_resume_refuses_a_foreign_folder_and_leaves_it_alone(tmp_path):
     (tmp_path / "notes.txt").write_text("my notes")
     result = run("track", CONTROL, "--config", GRIPPER_CFG, "-o", tmp_path, "--resume", expect=1)
@@ -295,6 +311,7 @@ def test_resume_refuses_a_foreign_folder_and_leaves_it_alone(tmp_path):
 
 @pytest.mark.parametrize("change, what", [(["--set", "mesh.nodes=60"], "config"),
                                           (["--sequence"], "sequence")])
+@pytest.mark.slow
 def test_resume_refuses_another_config_or_sequence(tmp_path, change, what):
     out = tmp_path / "run"
     _interrupted(out)
@@ -318,6 +335,7 @@ def test_resume_of_a_finished_run_changes_nothing(control_run, tmp_path):
     assert info["status"] == "complete" and len(info["frames"]) == 8
 
 
+@pytest.mark.slow
 def test_resume_drops_rows_the_state_does_not_record(control_run, tmp_path):
     """A kill between writing a frame's rows and its state, or in the middle of a line: the
     resumed run has every frame once, as the uninterrupted run."""
@@ -336,6 +354,7 @@ def test_resume_drops_rows_the_state_does_not_record(control_run, tmp_path):
         assert ours.shape == straight.shape and np.allclose(ours, straight, atol=1e-9), name
 
 
+@pytest.mark.slow
 def test_resume_refuses_a_corrupt_state(tmp_path):
     out = tmp_path / "run"
     _interrupted(out)
@@ -369,6 +388,7 @@ def test_mesh_output_must_not_be_the_png_preview(tmp_path):
     assert "names the mesh JSON" in result.output and not (tmp_path / "mesh.png").exists()
 
 
+@pytest.mark.slow
 def test_a_frame_of_another_size_is_a_bad_frame(tmp_path):
     import cv2
     seq = tmp_path / "seq"
@@ -436,6 +456,7 @@ def test_slice_location_must_be_finite(tmp_path):
     assert "not a finite number" in result.output
 
 
+@pytest.mark.slow
 def test_resume_keeps_checking_the_frame_size(tmp_path):
     import cv2
     seq = tmp_path / "seq"
@@ -447,6 +468,7 @@ def test_resume_keeps_checking_the_frame_size(tmp_path):
     assert "frame 5 is 320x240 px, the sequence's frames are 640x480" in result.output
 
 
+@pytest.mark.slow
 def test_train_classifier_names_a_bad_frame_without_offering_skip(tmp_path):
     seq = tmp_path / "seq"
     shutil.copytree(REPO / "sample_data" / "gripper" / "training", seq)

@@ -449,6 +449,7 @@ def read_table_csv(path: Path) -> dict:
         return {(r["variant"], r["set"]): r for r in csv.DictReader(fh)}
 
 
+@pytest.mark.slow
 def test_run_suite_tables_reuse_force_and_training(project):
     suite = load_suite(write_suite(project, suite_dict()))
     out = project / "results"
@@ -499,6 +500,7 @@ def test_run_suite_tables_reuse_force_and_training(project):
     assert len(tools.track_calls) == 21 and len(tools.train_calls) == 2
 
 
+@pytest.mark.slow
 def test_run_suite_without_classifier_variants_never_trains(project):
     data = suite_dict()
     data["variants"] = data["variants"][:2]
@@ -570,6 +572,7 @@ def test_physical_lengths_read_in_micrometres_or_millimetres():
     assert _physical_length(float("nan")) == "- mm"
 
 
+@pytest.mark.slow
 def test_a_non_finite_truth_value_is_an_error_not_a_dropped_point(tmp_path):
     from click.testing import CliRunner
 

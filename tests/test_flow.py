@@ -81,6 +81,7 @@ def test_confidence_keeps_only_the_normal_on_a_featureless_edge():
     assert np.abs(flat).max() < 1e-3
 
 
+@pytest.mark.slow
 def test_flow_does_not_drag_an_untextured_body_along_its_edges():
     """The bundled gripper is uniformly grey: Farnebäck's tangential flow on its edges is off by
     ~4 px; weighted by the confidence, flow targets leave the track nearly as accurate as without."""

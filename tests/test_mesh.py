@@ -128,6 +128,7 @@ def test_hole_corners_and_arc_lengths_follow_the_reversed_loop():
     assert not join_loops(hole, []).has_holes
 
 
+@pytest.mark.slow
 def test_fiducials_in_the_ring_are_inside_and_in_the_hole_are_refused():
     from bemtrack_cli.core.bem import Material
     from bemtrack_cli.core.mesh import build_mesh_with_holes

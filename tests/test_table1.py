@@ -15,6 +15,8 @@ from click.testing import CliRunner
 
 from bemtrack_cli.cli import main
 
+pytestmark = pytest.mark.slow
+
 REPO = Path(__file__).resolve().parents[1]
 
 

@@ -44,6 +44,7 @@ def _fiducial_error(result, pose=TRUE_POSE):
 
 # --- gradients ---------------------------------------------------------------------------------
 
+@pytest.mark.slow
 @pytest.mark.parametrize("measure", ["lse", "cauchy"])
 @pytest.mark.parametrize("distance", ["point", "line"])
 def test_analytic_gradient_matches_finite_differences(model, measure, distance):
@@ -127,6 +128,7 @@ def _occluded_sequence(n=3):
     return poses, [(k, _frame(pose, noise=3.0, extra=[(tube, 130.0)])) for k, pose in enumerate(poses)]
 
 
+@pytest.mark.slow
 def test_least_squares_fails_and_cauchy_holds_under_occlusion(model):
     """The paper's Fig. 12: a large occluder drags the LSE fit away; the Cauchy fit stays."""
     poses, frames = _occluded_sequence()
