@@ -57,7 +57,7 @@ scale 0.98–1.02); frame 0 is undeformed at the init pose. Rendering: jaw grey 
 | `gripper/spurious` | 8 | plus static background clutter, all drawn behind the jaw so its whole outline stays visible (jaw grey 60 against the background or against clutter of grey 95–120): 80 short fibres (2–3 px wide, 8–35 px long, within ±30° of the local boundary direction) lying from 6 px under to 14 px beyond the outline; wires almost parallel to the long edges, from under the jaw out to 3–8 px beyond it, and 4–8 px outside; bars and blobs touching it from outside; a shade patch whose edge passes the finger at a shallow angle; away from the jaw, lit patches (grey 120–160) holding blobs of exactly the jaw's grey, blobs of grey 10–30 or 40–220 and a dark line. Free items drift ≤ 0.6 px/frame |
 | `gripper/training` | 4 | other poses, loads and clutter instances of the same kinds per frame (for training the edge classifier); frame 0 at the init pose |
 {cell_row}
-## Truth files (columns as in DESIGN.md)
+## Truth files (columns as in the README)
 - `poses.csv`: `frame, x, y, rotation_deg, scale, load`: the true pose r′ = X + S·R(θ)·(r + u),
   R(θ) = [[cos θ, −sin θ], [sin θ, cos θ]] on (x, y), and the load factor (traction =
   load × `fem.traction_max` of `truth.json`).

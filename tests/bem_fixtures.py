@@ -1,4 +1,4 @@
-"""Shared helpers for the BEM tests: exact meshes and exact elasticity fields (NUMERICS §6)."""
+"""Shared helpers for the BEM tests: exact meshes and exact elasticity fields (docs/numerics.md §10)."""
 
 from __future__ import annotations
 

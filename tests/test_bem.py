@@ -1,4 +1,4 @@
-"""The boundary-element core against kernel identities and exact plane-stress fields (NUMERICS.md)."""
+"""The boundary-element core against kernel identities and exact plane-stress fields (docs/numerics.md)."""
 
 import numpy as np
 import pytest
@@ -285,7 +285,7 @@ def test_lu_neumann_solve_equals_the_papers_svd_solve():
     assert model.rigid_residual < 1e-12
 
 
-# --- bodies with holes (NUMERICS §6, the Lamé ring) -------------------------------------------
+# --- bodies with holes (docs/numerics.md §10, the Lamé ring) -------------------------------------------
 
 def _lame_ring_case(inner_radius=5.0, outer_radius=10.0, p_inner=1.0, p_outer=0.0):
     """Plane-stress Lamé cylinder: stress σ(x) and exact displacement u(x)."""
@@ -312,7 +312,7 @@ def _lame_ring_case(inner_radius=5.0, outer_radius=10.0, p_inner=1.0, p_outer=0.
 def test_lame_ring_converges_like_numerics_table():
     """Annulus 5 < r < 10 under inner pressure: the hole run clockwise, nothing else special.
     Measured 1.9e-3, 1.2e-4, 7.5e-6 (max nodal error / max deformation) at 8, 16, 32 elements per
-    loop, rate ~4: NUMERICS §6's annulus row for 16, 32, 64 elements in all (1.6e-3, 1e-4,
+    loop, rate ~4: docs/numerics.md §10 annulus row for 16, 32, 64 elements in all (1.6e-3, 1e-4,
     6.5e-6). The hole run counter-clockwise instead gives an error of order 1."""
     from bemtrack_cli.core.mesh import join_loops
     stress, exact = _lame_ring_case()

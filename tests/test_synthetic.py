@@ -1,6 +1,6 @@
 """The FEM ground truth and the synthetic sequence generator (core.fem, core.synthetic).
 
-The FEM is checked against exact plane-stress fields (NUMERICS.md §6) and beam theory; the
+The FEM is checked against exact plane-stress fields (docs/numerics.md §10) and beam theory; the
 generator's truth is recomputed independently from its stored pose and load with a fresh FEM solve.
 Coarse meshes keep the whole file fast.
 """

@@ -170,7 +170,7 @@ def join_loops(outer: Mesh, holes: list[Mesh]) -> Mesh:
 
     The boundary-element equations need nothing more: with every loop oriented so the body lies
     on its left, the element normals point out of the body (into the holes), and the rigid-body
-    diagonal, the Neumann solve and the equilibrium constraints hold as for one loop (NUMERICS §6,
+    diagonal, the Neumann solve and the equilibrium constraints hold as for one loop (docs/numerics.md §10,
     the Lamé ring). Node and element numbers run loop after loop (``Mesh.loops``). The holes' arc
     lengths are offset past the outer loop's; ``template.match`` is not supported with holes.
     """

@@ -1,6 +1,6 @@
 """The precomputed deformation model (`bemtrack precompute`): everything that does not change per frame.
 
-Deformation parameterisation (NUMERICS §4). rank(A Z) = 4N − 3 < 6N − 3, so optimising over the
+Deformation parameterisation (docs/numerics.md §5–6). rank(A Z) = 4N − 3 < 6N − 3, so optimising over the
 traction parameters y is rank-deficient. We use instead the orthonormal basis of the displacements
 that tractions can produce (the left singular vectors of A Z), rotated into eigen-modes of the strain
 energy ½∫t·u dΓ (computed with the minimum-norm traction of each displacement). A deformation is then
@@ -158,7 +158,7 @@ _MODEL_FIELDS = ("A", "P", "Z", "singular_values", "modes", "mode_tractions", "m
 
 
 def model_to_arrays(model: Model) -> dict[str, np.ndarray]:
-    """Flat dict of arrays: DESIGN.md's contract names (nodes, elements, A, P, Z) and the rest."""
+    """Flat dict of arrays: the model.npz contract names (README) (nodes, elements, A, P, Z) and the rest."""
     arrays = {name: getattr(model.mesh, name) for name in _MESH_FIELDS}
     arrays.update({name: getattr(model, name) for name in _MODEL_FIELDS})
     arrays["perimeter"] = np.array(model.mesh.perimeter)
