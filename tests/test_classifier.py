@@ -376,6 +376,7 @@ def test_training_needs_both_classes():
 
 
 def test_weights_are_a_frozen_dataclass(trained):
-    with pytest.raises(Exception):
+    from dataclasses import FrozenInstanceError
+    with pytest.raises(FrozenInstanceError):
         trained[0].hidden = 3                                        # type: ignore[misc]
     assert isinstance(trained[0], MlpWeights)

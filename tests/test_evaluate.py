@@ -625,7 +625,8 @@ def test_a_truth_contour_of_fewer_than_three_distinct_points_is_refused(tmp_path
     run = write_run(tmp_path / "run")
     path = truth / "contour.csv"
     lines = path.read_text().splitlines()
-    rows = [lines[0]] + [ln for ln in lines[1:] if not ln.startswith("2,")] + ["2,0,1.0,1.0", "2,1,1.0,1.0", "2,2,3.0,3.0"]
+    rows = [lines[0]] + [ln for ln in lines[1:] if not ln.startswith("2,")]
+    rows += ["2,0,1.0,1.0", "2,1,1.0,1.0", "2,2,3.0,3.0"]
     path.write_text("\n".join(rows) + "\n")
     with pytest.raises(InputError, match=r"frame 2: truth contour unusable \(polygon needs at least 3 distinct"):
         evaluate_run(run, path)
