@@ -123,30 +123,34 @@ class TemplateProblem:
 
     def directional_jacobian(self, z: np.ndarray, direction: np.ndarray, n_params: int | None = None,
                              rows: np.ndarray | None = None) -> np.ndarray:
-        """dᵀ ∂r'/∂z for unit directions d (M, 2) or (2,): the Jacobian of a projected residual.
+        """dᵀ ∂r'/∂z for directions d (M, 2) or (2,): the Jacobian of a projected residual.
 
-        Projecting before multiplying keeps the mode block at two (M, m) scaled sums instead of an
-        (M, 2, m) rotation: d·(S R B c) = S (Rᵀd)·(B c).
+        Projecting before multiplying keeps the mode block at one batched (1×2)·(2×m) product per
+        point instead of an (M, 2, m) rotation: d·(S R B c) = S (Rᵀd)·(B c). ``d`` need not be a
+        unit vector: a direction scaled by √w gives the rows of √W J directly (the LM normal
+        equations use that).
         """
         pose, coeffs = self.unpack(z)
         q = self.deformed_reference(coeffs)
-        Bx, By = self.Bx, self.By
+        B = self.B
         if rows is not None:                     # only these template points (e.g. sliding ones)
-            q, Bx, By = q[rows], Bx[rows], By[rows]
+            q, B = q[rows], B[rows]
         c, s = np.cos(pose.theta), np.sin(pose.theta)
         d = np.broadcast_to(direction, q.shape)
+        dx, dy = d[:, 0], d[:, 1]
         n = 4 + self.n_modes if n_params is None else n_params
         J = np.empty((len(q), n))
-        rq = np.column_stack([c * q[:, 0] - s * q[:, 1], s * q[:, 0] + c * q[:, 1]])   # R q
-        J[:, 0] = pose.scale * (d[:, 0] * -rq[:, 1] + d[:, 1] * rq[:, 0]) / self.radius  # dR q = ⊥(R q)
-        J[:, 1] = (d[:, 0] * rq[:, 0] + d[:, 1] * rq[:, 1]) / self.radius
-        J[:, 2] = d[:, 0]
-        J[:, 3] = d[:, 1]
+        rqx = c * q[:, 0] - s * q[:, 1]          # R q
+        rqy = s * q[:, 0] + c * q[:, 1]
+        J[:, 0] = (pose.scale / self.radius) * (dy * rqx - dx * rqy)   # dR q = ⊥(R q)
+        J[:, 1] = (dx * rqx + dy * rqy) / self.radius
+        J[:, 2] = dx
+        J[:, 3] = dy
         if n > 4:
-            k = n - 4
-            local_x = c * d[:, 0] + s * d[:, 1]          # Rᵀ d
-            local_y = -s * d[:, 0] + c * d[:, 1]
-            J[:, 4:] = pose.scale * (local_x[:, None] * Bx[:, :k] + local_y[:, None] * By[:, :k])
+            local = np.empty((len(q), 2))        # S Rᵀ d, one (1×2) row per point
+            local[:, 0] = pose.scale * (c * dx + s * dy)
+            local[:, 1] = pose.scale * (c * dy - s * dx)
+            np.einsum("mi,mik->mk", local, B[:, :, :n - 4], out=J[:, 4:])
         return J
 
     # --- objective ---
@@ -335,27 +339,32 @@ def _lm_stage(problem, edges, z, n_active, budget, tol, stats, max_retries: int 
 
 
 def _normal_equations(problem: TemplateProblem, edges: NearestEdge, z: np.ndarray, n_active: int):
-    """JᵀWJ and JᵀWr of the IRLS-weighted residuals (data term only)."""
+    """JᵀWJ and JᵀWr of the IRLS-weighted residuals (data term only).
+
+    Built as (√W J)ᵀ(√W J): numpy hands a product of an array with its own transpose to BLAS
+    syrk (half the work of a general product), and the general (JᵀW)·J product of these small
+    matrices is split across BLAS threads, which on a loaded 2-core machine costs milliseconds
+    of waiting per iteration instead of ~0.1 ms of arithmetic.
+    """
     r, frame, sq = problem.residuals(z, edges)
     w = problem.measure.weight(sq) * problem.point_weights
     if frame is None or frame[0] is None:
         J = problem.residual_jacobian(z, frame, n_active).reshape(-1, n_active)
-        Jw = J * np.repeat(w, 2)[:, None]
-        return Jw.T @ J, Jw.T @ r.ravel()
+        root_w = np.sqrt(np.repeat(w, 2))
+        Js = J * root_w[:, None]
+        return Js.T @ Js, Js.T @ (root_w * r.ravel())
     normals, tangents, sliding, matched = frame
     # Normal rows for every matched point; tangent rows only where a point slides past its edge
     # point (few of them), so their Jacobian is computed for those rows alone.
-    Jn = problem.directional_jacobian(z, normals, n_active)
-    wn = w * matched
-    Jnw = Jn * wn[:, None]
-    H = Jnw.T @ Jn
-    g = Jnw.T @ r[:, 0]
+    root_w = np.sqrt(w * matched)
+    Js = problem.directional_jacobian(z, normals * root_w[:, None], n_active)
+    H = Js.T @ Js
+    g = Js.T @ (root_w * r[:, 0])
     rows = np.flatnonzero(sliding & matched)
     if rows.size:
-        Jt = problem.directional_jacobian(z, tangents[rows], n_active, rows=rows)
-        Jtw = Jt * w[rows, None]
-        H += Jtw.T @ Jt
-        g += Jtw.T @ r[rows, 1]
+        Jt = problem.directional_jacobian(z, tangents[rows] * root_w[rows, None], n_active, rows=rows)
+        H += Jt.T @ Jt
+        g += Jt.T @ (root_w[rows] * r[rows, 1])
     return H, g
 
 
