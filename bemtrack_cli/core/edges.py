@@ -70,6 +70,41 @@ def detect_edges(image: np.ndarray, low: float, high: float, sigma: float = 1.0,
     return EdgeMap(pixels, points, normals, magnitude, tuple(image.shape[:2]))
 
 
+#: px of image kept around a window so that its edges are those of the whole frame: the
+#: Gaussian (σ = 1: 4 px radius), Sobel (1), non-maximum suppression (1) and the sub-pixel
+#: samples (±1 px along the normal, bilinear) all read pixels within 8 px of an edge pixel.
+WINDOW_PAD = 16
+
+
+def window_box(lo: np.ndarray, hi: np.ndarray, shape: tuple[int, int], pad: float = WINDOW_PAD):
+    """Integer box (x0, y0, x1, y1), end-exclusive, holding image px [lo, hi] grown by ``pad``
+    and clipped to an image of ``shape`` (rows, cols); None when nothing of it is in the image."""
+    rows, cols = shape[:2]
+    x0, y0 = np.maximum(np.floor(np.asarray(lo, float) - pad).astype(int), 0)
+    x1, y1 = np.minimum(np.ceil(np.asarray(hi, float) + pad).astype(int) + 1, [cols, rows])
+    if x1 <= x0 or y1 <= y0:
+        return None
+    return int(x0), int(y0), int(x1), int(y1)
+
+
+def detect_edges_in(image: np.ndarray, box: tuple[int, int, int, int], low: float, high: float,
+                    sigma: float = 1.0, subpixel: bool = True) -> EdgeMap:
+    """Canny edges of the ``box`` (x0, y0, x1, y1) window of ``image``, in image coordinates.
+
+    Only the window is blurred, differentiated and thresholded, so the cost follows the window,
+    not the frame. Blur, Sobel, non-maximum suppression and the sub-pixel step are local: edge
+    pixels more than ``WINDOW_PAD`` px (for σ ≤ 2) inside the window are those of
+    :func:`detect_edges` on the whole frame. Canny's hysteresis is not strictly local: a weak edge
+    chain inside that is connected to a strong pixel only through pixels outside the window is
+    dropped here; a chain with a strong pixel of its own inside is kept as in the whole frame.
+    """
+    x0, y0, x1, y1 = box
+    local = detect_edges(image[y0:y1, x0:x1], low, high, sigma, subpixel)
+    origin = np.array([x0, y0])
+    return EdgeMap(local.pixels + origin, local.points + origin, local.normals, local.magnitude,
+                   tuple(image.shape[:2]))
+
+
 def _as_int16(gradient: np.ndarray) -> np.ndarray:
     """cv2.Canny on precomputed derivatives needs int16; clip only for >16-bit contrast."""
     _, peak, _, _ = cv2.minMaxLoc(np.abs(gradient))

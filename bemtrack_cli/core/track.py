@@ -15,7 +15,8 @@ from typing import Callable, Iterable, Iterator
 
 import numpy as np
 
-from .edges import EdgeMap, NearestEdge, NearestEdgeGrid, detect_edges
+from .edges import (WINDOW_PAD, EdgeMap, NearestEdge, NearestEdgeGrid, detect_edges, detect_edges_in,
+                    window_box)
 from .error import ErrorMeasure
 from .flow import flow_at
 from .geometry import rotation
@@ -48,6 +49,11 @@ class TrackSettings:
     nearest: str = "grid"        # 'grid' (distance-transform labels) or 'kdtree' (exact)
     flow_weight: float = 0.0     # β of the optical-flow motion targets per point; 0 = edges only
     flow_window: int = 5         # px, Farnebäck averaging window
+    # Edges only in the window of roi_margin around the predicted template (plus band_pad px of
+    # blur/Sobel/classifier support): the same edges as the whole frame there, at the window's
+    # cost. A frame the window loses is tracked again on the whole frame. False = whole frame.
+    band: bool = True
+    band_pad: float = WINDOW_PAD
 
 
 # classifier hook: (image, edges) -> boolean keep mask
@@ -201,14 +207,60 @@ def track_one(image: np.ndarray, label: int, model: Model, problem: TemplateProb
     """Fit one frame starting from (pose, coeffs), the solution on ``previous_image`` if given
     (with ``settings.flow_weight`` > 0 the optical flow from it adds motion targets)."""
     t0 = time.perf_counter()
-    edges = detect_edges(image, settings.edge_low, settings.edge_high, settings.edge_sigma,
-                         settings.subpixel)
+    template = template_xy(model, pose, coeffs)
+    box = _band_box(template, image.shape, settings)
+    if box is not None:
+        result = _track_edges(image, box, label, model, problem, settings, pose, coeffs, template,
+                              edge_filter, previous_image)
+        if not result.lost:
+            return result
+    # No window, or the window lost the object: the whole frame decides, exactly as without the
+    # band (the edges the fit uses are the same; this only guards hysteresis across the border).
+    result = _track_edges(image, None, label, model, problem, settings, pose, coeffs, template,
+                          edge_filter, previous_image)
+    result.timings["total"] = time.perf_counter() - t0
+    return result
+
+
+def _band_box(template: np.ndarray, shape, settings: TrackSettings):
+    """The image window (x0, y0, x1, y1) whose edges the fit can use, or None for the whole frame."""
+    if not settings.band:
+        return None
+    # one px more than the ROI: a sub-pixel edge point inside the ROI may come from a pixel outside
+    margin = settings.roi_margin + 1.0
+    return window_box(template.min(axis=0) - margin, template.max(axis=0) + margin, shape,
+                      settings.band_pad)
+
+
+def _band_edges(image: np.ndarray, box, template: np.ndarray, settings: TrackSettings,
+                edge_filter: EdgeFilter | None):
+    """Edges (image coordinates) of the window ``box`` (None = whole frame) and the classifier's
+    keep mask, computed on the window's pixels only."""
+    low, high, sigma, subpixel = settings.edge_low, settings.edge_high, settings.edge_sigma, settings.subpixel
+    if box is None:
+        edges = detect_edges(image, low, high, sigma, subpixel)
+        window, origin = image, np.zeros(2)
+    else:
+        edges = detect_edges_in(image, box, low, high, sigma, subpixel)
+        # only the ROI's edges: those are the whole frame's, the window's rim may not be
+        edges = edges.subset(_roi_edges(edges, template, settings.roi_margin + 1.0))
+        x0, y0, x1, y1 = box
+        window, origin = image[y0:y1, x0:x1], np.array([x0, y0])
     t_edges = time.perf_counter()
     keep = np.ones(len(edges), dtype=bool)
     if edge_filter is not None and len(edges):
-        keep = np.asarray(edge_filter(image, edges), dtype=bool)
+        local = EdgeMap(edges.pixels - origin.astype(np.int64), edges.points - origin, edges.normals,
+                        edges.magnitude, tuple(window.shape[:2]))
+        keep = np.asarray(edge_filter(window, local), dtype=bool)
+    return edges, keep, t_edges
+
+
+def _track_edges(image, box, label, model, problem, settings, pose, coeffs, template, edge_filter,
+                 previous_image) -> FrameResult:
+    """track_one on the edges of window ``box`` (None = the whole frame)."""
+    t0 = time.perf_counter()
+    edges, keep, t_edges = _band_edges(image, box, template, settings, edge_filter)
     t_classify = time.perf_counter()
-    template = template_xy(model, pose, coeffs)
     usable = keep & _roi_edges(edges, template, settings.roi_margin)
     kept, rejected = edges.points[keep], edges.points[~keep]
 
