@@ -178,14 +178,19 @@ class NearestEdgeGrid(NearestEdge):
         mask[px[:, 1], px[:, 0]] = 0
         _, labels = cv2.distanceTransformWithLabels(mask, cv2.DIST_L2, cv2.DIST_MASK_5,
                                                     labelType=cv2.DIST_LABEL_PIXEL)
-        lut = np.zeros(int(labels.max()) + 1, dtype=np.int64)
-        lut[labels[px[:, 1], px[:, 0]]] = np.arange(len(self.points))   # one point per pixel wins
-        self._index = lut[labels]
+        # Every pixel carries the label of an edge pixel, so the seeds' labels are all there are;
+        # label → point goes through a small table at query time instead of a full-grid gather.
+        seed_labels = labels[px[:, 1], px[:, 0]]
+        self._point_of_label = np.zeros(int(seed_labels.max()) + 1, dtype=np.int64)
+        self._point_of_label[seed_labels] = np.arange(len(self.points))   # one point per pixel wins
+        self._labels = labels
         self._size = size
 
     def query(self, xy: np.ndarray):
-        ij = np.clip(np.rint(xy).astype(int) - self.origin, 0, self._size - 1)
-        index = self._index[ij[:, 1], ij[:, 0]]
+        ij = np.rint(xy).astype(np.intp)
+        ij -= self.origin
+        np.clip(ij, 0, self._size - 1, out=ij)
+        index = self._point_of_label[self._labels[ij[:, 1], ij[:, 0]]]
         nearest = self.points[index]
         dist = np.hypot(xy[:, 0] - nearest[:, 0], xy[:, 1] - nearest[:, 1])
         return dist, nearest, None if self.normals is None else self.normals[index]

@@ -176,25 +176,34 @@ class TemplateProblem:
     def _residuals_from(self, e: np.ndarray, normals: np.ndarray | None):
         if self.distance == "point" or normals is None:
             return e, None, np.einsum("ij,ij->i", e, e)
-        tangents = np.column_stack([-normals[:, 1], normals[:, 0]])
-        along_normal = np.einsum("ij,ij->i", e, normals)
-        along_tangent = np.einsum("ij,ij->i", e, tangents)
-        sliding = np.abs(along_tangent) > self.slide_tolerance
-        slide = np.where(sliding, along_tangent - np.sign(along_tangent) * self.slide_tolerance, 0.0)
-        r = np.column_stack([along_normal, slide])
+        # column arithmetic instead of (M, 2) einsums: this runs at every cost evaluation
+        nx, ny = normals[:, 0], normals[:, 1]
+        tangents = np.empty_like(normals)
+        tangents[:, 0] = -ny
+        tangents[:, 1] = nx
+        along_normal = e[:, 0] * nx + e[:, 1] * ny
+        along_tangent = e[:, 1] * nx - e[:, 0] * ny
+        tolerance = self.slide_tolerance
+        sliding = np.abs(along_tangent) > tolerance
+        slide = along_tangent - np.clip(along_tangent, -tolerance, tolerance)  # sign(s)·max(0, |s| − δ)
         # Far along the tangent means the nearest edge *ends* before this point: the template point
         # has no edge (occluded or missing), so it is left unmatched instead of dragging the
         # template along the edge towards the edge's end.
         matched = np.abs(along_tangent) <= self.gate_distance
         sq = np.where(matched, along_normal**2 + slide**2, self.gate_sq)
-        return r * matched[:, None], (normals, tangents, sliding, matched), sq
+        r = np.empty_like(e)
+        np.multiply(along_normal, matched, out=r[:, 0])
+        np.multiply(slide, matched, out=r[:, 1])
+        return r, (normals, tangents, sliding, matched), sq
 
     def _gate(self, z, r, frame, sq, normals):
         if self.min_cos is None or self.ref_normals is None or normals is None:
             return r, frame, sq
-        theta = z[0] / self.radius
-        template_normals = self.ref_normals @ rotation(theta).T
-        matched = np.abs(np.einsum("ij,ij->i", template_normals, normals)) >= self.min_cos
+        c, s = np.cos(z[0] / self.radius), np.sin(z[0] / self.radius)
+        ref_x, ref_y = self.ref_normals[:, 0], self.ref_normals[:, 1]
+        # template normals R(θ)·n_ref against the edge normals
+        cosine = (c * ref_x - s * ref_y) * normals[:, 0] + (s * ref_x + c * ref_y) * normals[:, 1]
+        matched = np.abs(cosine) >= self.min_cos
         if frame is not None:
             matched &= frame[3]
         r = r * matched[:, None]
@@ -341,10 +350,8 @@ def _lm_stage(problem, edges, z, n_active, budget, tol, stats, max_retries: int 
 def _normal_equations(problem: TemplateProblem, edges: NearestEdge, z: np.ndarray, n_active: int):
     """JᵀWJ and JᵀWr of the IRLS-weighted residuals (data term only).
 
-    Built as (√W J)ᵀ(√W J): numpy hands a product of an array with its own transpose to BLAS
-    syrk (half the work of a general product), and the general (JᵀW)·J product of these small
-    matrices is split across BLAS threads, which on a loaded 2-core machine costs milliseconds
-    of waiting per iteration instead of ~0.1 ms of arithmetic.
+    Built as (√W J)ᵀ(√W J) with :func:`_gram`; the weights go into the projection directions, so
+    √W J comes out of one Jacobian evaluation.
     """
     r, frame, sq = problem.residuals(z, edges)
     w = problem.measure.weight(sq) * problem.point_weights
@@ -352,20 +359,42 @@ def _normal_equations(problem: TemplateProblem, edges: NearestEdge, z: np.ndarra
         J = problem.residual_jacobian(z, frame, n_active).reshape(-1, n_active)
         root_w = np.sqrt(np.repeat(w, 2))
         Js = J * root_w[:, None]
-        return Js.T @ Js, Js.T @ (root_w * r.ravel())
+        return _gram(Js), Js.T @ (root_w * r.ravel())
     normals, tangents, sliding, matched = frame
     # Normal rows for every matched point; tangent rows only where a point slides past its edge
     # point (few of them), so their Jacobian is computed for those rows alone.
     root_w = np.sqrt(w * matched)
     Js = problem.directional_jacobian(z, normals * root_w[:, None], n_active)
-    H = Js.T @ Js
+    H = _gram(Js)
     g = Js.T @ (root_w * r[:, 0])
     rows = np.flatnonzero(sliding & matched)
     if rows.size:
         Jt = problem.directional_jacobian(z, tangents[rows] * root_w[rows, None], n_active, rows=rows)
-        H += Jt.T @ Jt
+        H += _gram(Jt)
         g += Jt.T @ (root_w[rows] * r[rows, 1])
     return H, g
+
+
+# OpenBLAS splits a product across its threads once rows·cols² exceeds 4·65536 flops; for the
+# few-hundred-µs products of a fit, waiting for a second thread on a loaded 2-core machine costs
+# milliseconds (measured: median 30 ms for a 799×44 JᵀWJ, 0.1 ms on one thread).
+_SINGLE_THREAD_FLOPS = 4 * 65536
+
+
+def _gram(A: np.ndarray) -> np.ndarray:
+    """AᵀA, summed over row blocks small enough that BLAS computes each on the calling thread.
+
+    ``block.T @ block`` is numpy's symmetric (syrk) case: half the work of a general product.
+    """
+    n_cols = A.shape[1]
+    rows = max(1, _SINGLE_THREAD_FLOPS // max(n_cols * n_cols, 1))
+    if len(A) <= rows:
+        return A.T @ A
+    H = np.zeros((n_cols, n_cols))
+    for start in range(0, len(A), rows):
+        block = A[start:start + rows]
+        H += block.T @ block
+    return H
 
 
 def fit_bfgs(problem: TemplateProblem, edges: NearestEdge, z0: np.ndarray, *, max_iter: int = 500,

@@ -54,6 +54,9 @@ class TrackSettings:
     # cost. A frame the window loses is tracked again on the whole frame. False = whole frame.
     band: bool = True
     band_pad: float = WINDOW_PAD
+    # px the nearest-edge grid reaches beyond the box of the template and the usable edges: how
+    # far template points may wander in one fit before a lookup clips to the grid's border.
+    grid_margin: float = 24.0
 
 
 # classifier hook: (image, edges) -> boolean keep mask
@@ -139,9 +142,11 @@ def frame_geometry(model: Model, pose: Pose, coeffs: np.ndarray):
 def _edge_field(edges: EdgeMap, usable: np.ndarray, template: np.ndarray, settings: TrackSettings):
     if settings.nearest == "kdtree":
         return NearestEdge.from_edges(edges, usable)
-    # the grid must cover wherever template points may wander during the fit
-    lo = np.minimum(template.min(axis=0), edges.points[usable].min(axis=0)) - settings.roi_margin
-    hi = np.maximum(template.max(axis=0), edges.points[usable].max(axis=0)) + settings.roi_margin
+    # The grid must cover wherever template points may wander during the fit. It holds every
+    # usable edge already; beyond that box only the template's own motion in one frame matters.
+    points = edges.points[usable]
+    lo = np.minimum(template.min(axis=0), points.min(axis=0)) - settings.grid_margin
+    hi = np.maximum(template.max(axis=0), points.max(axis=0)) + settings.grid_margin
     return NearestEdgeGrid(edges.points[usable], edges.normals[usable], lo, hi)
 
 
