@@ -119,41 +119,43 @@ def _coincident_sides(local: int):
 
 
 def _coincident_integrals(mesh: Mesh, material: Material, n_gauss: int):
-    """Integrals over the elements that contain their collocation node.
+    """Integrals over the elements that contain their collocation node, all elements at once.
 
-    Returns (node i, element e, local a, G block (2, 3, 2), F block (2, 3, 2) with the b = a column 0).
+    Returns (node i (R,), element e (R,), local a (R,), G blocks (R, 2, 3, 2), F blocks
+    (R, 2, 3, 2) with the b = a column 0), R = 3 × elements, ordered element by element.
     """
     c1, c2, _, _ = _constants(material)
     g_tau, w_tau = gauss_unit(n_gauss)
     lg_tau, lw_tau = log_gauss(8)
-    records = []
-    for e, elem in enumerate(mesh.elements):
-        en = mesh.nodes[elem]
-        for a, node in enumerate(elem):
-            g_block = np.zeros((2, 3, 2))
-            f_block = np.zeros((2, 3, 2))
-            p = en[a]
-            for xi0, h in _coincident_sides(a):
-                # Smooth parts with ordinary Gauss in τ.
-                xi = xi0 + h * g_tau
-                x, jac, normal = element_geometry(np.broadcast_to(en, (len(xi), 3, 2)), xi)
-                d = x - p
-                r = np.hypot(d[:, 0], d[:, 1])
-                rh = d / r[:, None]
-                shp = shape_functions(xi) * (jac * abs(h) * w_tau)[:, None]
-                smooth_u = c1 * (-c2 * np.log(r / g_tau)[:, None, None] * np.eye(2)
-                                 + rh[:, :, None] * rh[:, None, :])
-                g_block += np.einsum("qlk,qb->lbk", smooth_u, shp)
-                _, T = kelvin_kernels(d, normal, material)
-                f_block += np.einsum("qlk,qb->lbk", T, shp)
-                # ln(1/τ) part with the log-weighted rule.
-                xi_l = xi0 + h * lg_tau
-                _, jac_l, _ = element_geometry(np.broadcast_to(en, (len(xi_l), 3, 2)), xi_l)
-                shp_l = shape_functions(xi_l) * (jac_l * abs(h) * lw_tau)[:, None]
-                g_block += c1 * c2 * np.einsum("lk,qb->lbk", np.eye(2), shp_l)
-            f_block[:, a, :] = 0.0  # the coincident node's own term comes from the rigid-body diagonal
-            records.append((int(node), e, a, g_block, f_block))
-    return records
+    en = mesh.nodes[mesh.elements]                               # (N, 3, 2)
+    n_el = len(en)
+    g_blocks = np.zeros((n_el, 3, 2, 3, 2))
+    f_blocks = np.zeros((n_el, 3, 2, 3, 2))
+    for a in range(3):
+        p = en[:, a]                                             # (N, 2) the collocation nodes
+        for xi0, h in _coincident_sides(a):
+            # Smooth parts with ordinary Gauss in τ, every element at the same τ points.
+            xi = xi0 + h * g_tau
+            x, jac, normal = element_geometry(en[:, None], np.broadcast_to(xi, (n_el, len(xi))))
+            d = x - p[:, None]                                   # (N, q, 2)
+            r = np.hypot(d[..., 0], d[..., 1])
+            rh = d / r[..., None]
+            shp = shape_functions(xi)[None] * (jac * abs(h) * w_tau)[..., None]       # (N, q, 3)
+            smooth_u = c1 * (-c2 * np.log(r / g_tau)[..., None, None] * np.eye(2)
+                             + rh[..., :, None] * rh[..., None, :])                  # (N, q, 2, 2)
+            g_blocks[:, a] += np.einsum("eqlk,eqb->elbk", smooth_u, shp)
+            _, T = kelvin_kernels(d.reshape(-1, 2), normal.reshape(-1, 2), material)
+            f_blocks[:, a] += np.einsum("eqlk,eqb->elbk", T.reshape(n_el, len(xi), 2, 2), shp)
+            # ln(1/τ) part with the log-weighted rule.
+            xi_l = xi0 + h * lg_tau
+            _, jac_l, _ = element_geometry(en[:, None], np.broadcast_to(xi_l, (n_el, len(xi_l))))
+            shp_l = shape_functions(xi_l)[None] * (jac_l * abs(h) * lw_tau)[..., None]
+            g_blocks[:, a] += c1 * c2 * np.einsum("lk,eqb->elbk", np.eye(2), shp_l)
+        f_blocks[:, a, :, a, :] = 0.0  # the coincident node's own term comes from the rigid-body diagonal
+    nodes = mesh.elements.reshape(-1)
+    elements = np.repeat(np.arange(n_el), 3)
+    local = np.tile(np.arange(3), n_el)
+    return nodes, elements, local, g_blocks.reshape(-1, 2, 3, 2), f_blocks.reshape(-1, 2, 3, 2)
 
 
 # --- assembly ---------------------------------------------------------------------------------
@@ -175,9 +177,9 @@ def assemble(mesh: Mesh, material: Material, n_gauss: int = 12, ratio: float = 1
         G[i_c, :, e_c] = u_int
         _scatter_f(F, i_c, mesh.elements[e_c], t_int)
 
-    for node, e, _a, g_block, f_block in _coincident_integrals(mesh, material, max(n_gauss, 12)):
-        G[node, :, e] = g_block
-        _scatter_f(F, np.array([node]), mesh.elements[[e]], f_block[None])
+    nodes, elements, _, g_blocks, f_blocks = _coincident_integrals(mesh, material, max(n_gauss, 12))
+    G[nodes, :, elements] = g_blocks
+    _scatter_f(F, nodes, mesh.elements[elements], f_blocks)
 
     F = F.reshape(2 * n_nodes, 2 * n_nodes)
     G = G.reshape(2 * n_nodes, 6 * n_el)
