@@ -21,6 +21,7 @@ import numpy as np
 import scipy
 
 from . import __version__, io
+from .background import BackgroundWriter
 from .config import SECTIONS, Config, config_digest, load_config
 from .core import bem, classifier as clf
 from .core.edges import EdgeMap, detect_edges
@@ -260,10 +261,14 @@ class RunWriter:
         self.fiducials = io.CsvWriter(run_dir / "fiducials.csv", ["frame", "id", "x", "y"], append=append)
         self.contour = io.CsvWriter(run_dir / "contour.csv", ["frame", "point", "x", "y"], append=append)
         self.traction_scale = config.overlay.traction_scale
+        self.overlays = BackgroundWriter()   # PNG overlays off the tracking loop, in frame order
 
     def close(self) -> None:
-        for writer in (self.poses, self.nodes, self.tractions, self.fiducials, self.contour):
-            writer.close()
+        try:
+            self.overlays.close()            # every queued overlay written (or its error raised)
+        finally:
+            for writer in (self.poses, self.nodes, self.tractions, self.fiducials, self.contour):
+                writer.close()
 
     def write(self, result: FrameResult, name: str, image: np.ndarray | None) -> None:
         label = result.label
@@ -287,7 +292,8 @@ class RunWriter:
                               result.timings.get("total", 0.0), result.lost, result.quality,
                               result.n_edges, result.n_rejected, result.message])
         if image is not None:
-            io.write_png(self.run_dir / "overlays" / f"{label:03d}.png", self.overlay(result, image))
+            self.overlays.submit(lambda: io.write_png(self.run_dir / "overlays" / f"{label:03d}.png",
+                                                      self.overlay(result, image)))
 
     def overlay(self, result: FrameResult, image: np.ndarray) -> np.ndarray:
         tractions = result.tractions.reshape(-1, 2)
