@@ -1,19 +1,29 @@
 #!/usr/bin/env python
-"""Per-frame tracking time and accuracy on a 640×480 sequence with the 90-node gripper.
+"""Per-frame tracking cost against the full-frame floor, on 640×480 and on a 1920×1440 canvas.
 
-    python benchmarks/bench_track.py [--set control] [--repeat 3]
+    python benchmarks/bench_track.py [--set control] [--repeat 3] [--solvers]
 
-For each configuration: median ms/frame over the sequence (edges + fit, best of --repeat runs),
-mean fiducial error against the FEM truth, and the ratio to the per-frame floor measured in the same
-run (Canny + an exact Euclidean distance transform of the same frames). Targets: default solver
-≤ 10 ms/frame and ≤ 3× the floor; ≥ 20× faster than the paper-faithful configuration (BFGS with
-finite-difference gradients on Eq. 2 point distances) at equal or better accuracy.
+Everything is measured in one run, so the ratios compare like with like on a loaded machine:
+
+- the floor: Canny (same pre-blur and thresholds) + an exact Euclidean distance transform
+  (cv2.DIST_L2, DIST_MASK_PRECISE) of the whole frame;
+- bemtrack per frame, split into edges (+ classifier), fit (nearest-edge field + solver) and
+  writing (the run's CSV rows and, by default, the PNG overlay), with frames/s of edges + fit;
+- the same frames pasted into a 1920×1440 constant-background canvas (init pose shifted): the cost
+  must follow the contour, not the image;
+- a dense-template gripper (template.spacing so that ≥ 1000 template points are fitted).
+
+Each figure is the median over the frames of the best of --repeat passes. Targets (issue 13):
+edges + fit ≤ 1.0× the floor (overlays off), with default outputs ≤ 1.5×, 1920×1440 ≤ 1.3× of
+640×480. ``--solvers`` adds the older solver comparison (BFGS, KD-tree, the paper's configuration).
 """
 
 from __future__ import annotations
 
 import argparse
+import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -24,9 +34,11 @@ from bemtrack_cli.config import load_config
 from bemtrack_cli.core.track import make_problem, track_one
 
 REPO = Path(__file__).resolve().parents[1]
+CONFIG = REPO / "configs" / "gripper.yaml"
+CANVAS = (1440, 1920)            # rows, cols
+DENSE = ["template.spacing=0.75"]  # 90 nodes, > 1000 template points on the gripper outline
 PAPER = ["error.distance=point", "error.max_angle_deg=null"]
-VARIANTS = {
-    "gn (default)": [],
+SOLVERS = {
     "bfgs, analytic gradient": ["optimizer.method=bfgs"],
     "gn, kdtree nearest edge": ["edges.nearest=kdtree"],
     "paper: bfgs, finite differences, Eq. 2": ["optimizer.method=bfgs", *PAPER],
@@ -34,7 +46,7 @@ VARIANTS = {
 
 
 def floor_ms(frames, config) -> float:
-    """Canny (same pre-blur and thresholds) + exact L2 distance transform, per frame."""
+    """Median ms per frame of full-frame Canny + exact L2 distance transform."""
     times = []
     for image in frames:
         start = time.perf_counter()
@@ -46,57 +58,131 @@ def floor_ms(frames, config) -> float:
     return float(np.median(times) * 1e3)
 
 
-def run_variant(frames, labels, truth, config_path, overrides, finite_difference, repeat):
-    config = load_config(config_path, overrides)
+def on_canvas(frames, offset):
+    """The frames pasted at ``offset`` (x, y) into a canvas of their background (border median)."""
+    pasted = []
+    for image in frames:
+        border = np.concatenate([image[0], image[-1], image[:, 0], image[:, -1]])
+        canvas = np.full(CANVAS, float(np.median(border)), dtype=image.dtype)
+        canvas[offset[1]:offset[1] + image.shape[0], offset[0]:offset[0] + image.shape[1]] = image
+        pasted.append(canvas)
+    return pasted
+
+
+def track_pass(frames, labels, model, settings, config, writer=None, overlays=False, finite_difference=False):
+    """One pass over the sequence: per-frame (edges, fit, writing) seconds, iterations, results."""
+    if finite_difference:
+        settings = replace(settings, finite_difference=True)
+    problem = make_problem(model, settings)
+    pose, coeffs = pipeline.init_pose(config), np.zeros(model.n_modes)
+    rows, results = [], []
+    for label, image in zip(labels, frames):
+        result = track_one(image, label, model, problem, settings, pose, coeffs)
+        t = result.timings
+        write = 0.0
+        if writer is not None:
+            start = time.perf_counter()
+            writer.write(result, f"{label:03d}.png", image if overlays else None)
+            write = time.perf_counter() - start
+        rows.append([t["edges"] + t["classify"], t["fit"] + t["flow"], write])
+        results.append(result)
+        if not result.lost:
+            pose, coeffs = result.pose, result.coeffs
+    if writer is not None:       # the background overlays still queued belong to this pass
+        start = time.perf_counter()
+        writer.close()
+        rows[-1][2] += time.perf_counter() - start
+    return np.array(rows), results
+
+
+def measure(frames, labels, truth, overrides, repeat, write=None, finite_difference=False):
+    """Best-of-``repeat`` medians (ms) of edges, fit, writing and total; error; iterations."""
+    config = load_config(CONFIG, overrides)
     model = pipeline.model_for_tracking(config, None)
     settings = pipeline.settings_from_config(config, len(model.template_points))
-    if finite_difference:
-        from dataclasses import replace
-        settings = replace(settings, finite_difference=True)
-    best, errors, iterations = None, [], []
+    best = None
     for _ in range(repeat):
-        problem = make_problem(model, settings)
-        pose, coeffs = pipeline.init_pose(config), np.zeros(model.n_modes)
-        times, errors, iterations = [], [], []
-        for label, image in zip(labels, frames):
-            result = track_one(image, label, model, problem, settings, pose, coeffs)
-            pose, coeffs = result.pose, result.coeffs
-            times.append(result.timings["total"])
-            iterations.append(result.iterations)
-            errors.append(np.linalg.norm(result.fiducials_xy - truth[label], axis=1).mean())
-        median = float(np.median(times) * 1e3)
-        best = median if best is None else min(best, median)
-    return best, float(np.mean(errors)), float(np.median(iterations))
+        with tempfile.TemporaryDirectory() as tmp:
+            writer = None if write is None else pipeline.RunWriter(Path(tmp), model, config, append=False)
+            rows, results = track_pass(frames, labels, model, settings, config, writer, write == "overlays",
+                                       finite_difference)
+        ms = np.median(rows, axis=0) * 1e3
+        # the pass's wall time per frame, writing included (the background queue drains at the end)
+        figures = {"edges": ms[0], "fit": ms[1], "write": float(np.sum(rows[:, 2]) / len(rows) * 1e3),
+                   "track": float(np.median(rows[:, 0] + rows[:, 1]) * 1e3),
+                   "wall": float(np.sum(rows) / len(rows) * 1e3)}
+        if best is None or figures["track"] < best["track"]:
+            best = figures
+    errors = [np.linalg.norm(r.fiducials_xy - truth[r.label], axis=1).mean() for r in results]
+    best.update(error=float(np.mean(errors)), iterations=float(np.median([r.iterations for r in results])),
+                points=len(model.template_points))
+    return best
+
+
+def load_set(name):
+    folder = REPO / "sample_data" / "gripper" / name
+    source = io.open_sequence(folder)
+    frames = [source.read(i) for i in range(len(source))]
+    table = io.read_csv_columns(folder / "fiducials.csv", ["frame", "id", "x", "y"])
+    truth = {int(f): np.column_stack([table["x"][table["frame"] == f], table["y"][table["frame"] == f]])
+             for f in np.unique(table["frame"])}
+    return frames, source.labels, truth
+
+
+def shifted_truth(truth, offset):
+    return {label: xy + np.asarray(offset, float) for label, xy in truth.items()}
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--set", default="control", help="sample set under sample_data/gripper")
     parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--solvers", action="store_true", help="also the older solver comparison")
     args = parser.parse_args()
-    folder = REPO / "sample_data" / "gripper" / args.set
-    config_path = REPO / "configs" / "gripper.yaml"
-    source = io.open_sequence(folder)
-    frames = [source.read(i) for i in range(len(source))]
-    labels = source.labels
-    table = io.read_csv_columns(folder / "fiducials.csv", ["frame", "id", "x", "y"])
-    truth = {int(f): np.column_stack([table["x"][table["frame"] == f], table["y"][table["frame"] == f]])
-             for f in np.unique(table["frame"])}
-    floor = floor_ms(frames, load_config(config_path))
-    print(f"{len(frames)} frames {frames[0].shape[1]}x{frames[0].shape[0]} ({args.set}); "
-          f"floor (Canny + exact distance transform) {floor:.2f} ms/frame")
-    print(f"{'configuration':42} {'ms/frame':>9} {'x floor':>8} {'iters':>6} {'fid err px':>10}")
-    results = {}
-    for name, overrides in VARIANTS.items():
-        fd = name.startswith("paper")
-        ms, err, its = run_variant(frames, labels, truth, config_path, overrides, fd,
-                                   1 if fd else args.repeat)
-        results[name] = (ms, err)
-        print(f"{name:42} {ms:>9.1f} {ms / floor:>8.1f} {its:>6.0f} {err:>10.3f}")
-    default_ms, default_err = results["gn (default)"]
-    paper_ms, paper_err = results["paper: bfgs, finite differences, Eq. 2"]
-    print(f"default vs paper-faithful: {paper_ms / default_ms:.0f}x faster, "
-          f"fiducial error {default_err:.3f} vs {paper_err:.3f} px")
+    frames, labels, truth = load_set(args.set)
+    base = load_config(CONFIG)
+    offset = (CANVAS[1] - frames[0].shape[1]) // 2, (CANVAS[0] - frames[0].shape[0]) // 2
+    canvas = on_canvas(frames, offset)
+    canvas_pose = [f"init.x={base.init.x + offset[0]}", f"init.y={base.init.y + offset[1]}"]
+
+    floor = min(floor_ms(frames, base) for _ in range(args.repeat))
+    floor_canvas = min(floor_ms(canvas, base) for _ in range(args.repeat))
+    print(f"{len(frames)} frames {frames[0].shape[1]}x{frames[0].shape[0]} ({args.set}), "
+          f"{args.repeat} passes each; median ms/frame")
+    print(f"floor, full-frame Canny + exact distance transform: {floor:.2f} ms "
+          f"(on the {CANVAS[1]}x{CANVAS[0]} canvas {floor_canvas:.2f} ms)")
+    print(f"{'configuration':38} {'points':>6} {'edges':>6} {'fit':>6} {'write':>6} {'e+f':>6} "
+          f"{'x floor':>7} {'wall':>6} {'x floor':>7} {'fps':>6} {'iters':>5} {'fid err':>7}")
+    rows = [
+        ("gripper, no outputs", frames, truth, [], None),
+        ("gripper, CSVs (--no-overlays)", frames, truth, [], "csv"),
+        ("gripper, CSVs + overlays (default)", frames, truth, [], "overlays"),
+        (f"gripper on {CANVAS[1]}x{CANVAS[0]} canvas", canvas, shifted_truth(truth, offset), canvas_pose, None),
+        ("dense gripper (spacing 0.75)", frames, truth, DENSE, None),
+        ("dense gripper, default outputs", frames, truth, DENSE, "overlays"),
+        (f"dense gripper on {CANVAS[1]}x{CANVAS[0]}", canvas, shifted_truth(truth, offset),
+         DENSE + canvas_pose, None),
+    ]
+    figures = {}
+    for name, seq, seq_truth, overrides, write in rows:
+        f = measure(seq, labels, seq_truth, overrides, args.repeat, write)
+        figures[name] = f
+        print(f"{name:38} {f['points']:>6} {f['edges']:>6.2f} {f['fit']:>6.2f} {f['write']:>6.2f} "
+              f"{f['track']:>6.2f} {f['track'] / floor:>7.2f} {f['wall']:>6.2f} {f['wall'] / floor:>7.2f} "
+              f"{1e3 / f['track']:>6.0f} {f['iterations']:>5.0f} {f['error']:>7.3f}")
+    small, large = figures["gripper, no outputs"], figures[f"gripper on {CANVAS[1]}x{CANVAS[0]} canvas"]
+    dense, dense_large = figures["dense gripper (spacing 0.75)"], figures[f"dense gripper on {CANVAS[1]}x{CANVAS[0]}"]
+    print(f"canvas / 640x480 (edges + fit): gripper {large['track'] / small['track']:.2f}x, "
+          f"dense {dense_large['track'] / dense['track']:.2f}x (target <= 1.3x)")
+    print("e+f = edges + fit; wall = edges + fit + writing (background overlays drained at the end)")
+
+    if args.solvers:
+        print(f"\n{'solver comparison':42} {'ms/frame':>9} {'x floor':>8} {'iters':>6} {'fid err':>8}")
+        for name, overrides in SOLVERS.items():
+            fd = name.startswith("paper")
+            f = measure(frames, labels, truth, overrides, 1 if fd else args.repeat, finite_difference=fd)
+            print(f"{name:42} {f['track']:>9.1f} {f['track'] / floor:>8.1f} {f['iterations']:>6.0f} "
+                  f"{f['error']:>8.3f}")
 
 
 if __name__ == "__main__":

@@ -43,14 +43,22 @@ def smoothed_gradients(image: np.ndarray, sigma: float):
 
 
 def _bilinear(field: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    rows, cols = field.shape
+    return _bilinear_many((field,), xy)[0]
+
+
+def _bilinear_many(fields, xy: np.ndarray) -> list[np.ndarray]:
+    """Bilinear samples of several same-shaped fields at the same points (one set of weights)."""
+    rows, cols = fields[0].shape
     x = np.clip(xy[:, 0], 0, cols - 1.000001)
     y = np.clip(xy[:, 1], 0, rows - 1.000001)
     x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
     fx, fy = x - x0, y - y0
-    top = field[y0, x0] * (1 - fx) + field[y0, x0 + 1] * fx
-    bottom = field[y0 + 1, x0] * (1 - fx) + field[y0 + 1, x0 + 1] * fx
-    return top * (1 - fy) + bottom * fy
+    samples = []
+    for field in fields:
+        top = field[y0, x0] * (1 - fx) + field[y0, x0 + 1] * fx
+        bottom = field[y0 + 1, x0] * (1 - fx) + field[y0 + 1, x0 + 1] * fx
+        samples.append(top * (1 - fy) + bottom * fy)
+    return samples
 
 
 def detect_edges(image: np.ndarray, low: float, high: float, sigma: float = 1.0,
@@ -107,14 +115,15 @@ def detect_edges_in(image: np.ndarray, box: tuple[int, int, int, int], low: floa
 
 def _as_int16(gradient: np.ndarray) -> np.ndarray:
     """cv2.Canny on precomputed derivatives needs int16; clip only for >16-bit contrast."""
-    _, peak, _, _ = cv2.minMaxLoc(np.abs(gradient))
-    if peak >= 32767:
+    low, high, _, _ = cv2.minMaxLoc(gradient)
+    if max(-low, high) >= 32767:
         gradient = np.clip(gradient, -32767, 32767)
     return gradient.astype(np.int16)
 
 
 def _magnitude_at(gx: np.ndarray, gy: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    return np.hypot(_bilinear(gx, xy), _bilinear(gy, xy))
+    sx, sy = _bilinear_many((gx, gy), xy)
+    return np.hypot(sx, sy)
 
 
 def _subpixel_offsets(gx, gy, points, normals, centre) -> np.ndarray:
