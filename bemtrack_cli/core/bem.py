@@ -51,13 +51,23 @@ def kelvin_kernels(d: np.ndarray, normal: np.ndarray, material: Material):
     """
     c1, c2, c3, c4 = _constants(material)
     r = np.hypot(d[:, 0], d[:, 1])
-    rh = d / r[:, None]
-    drdn = np.einsum("ij,ij->i", rh, normal)
-    eye = np.eye(2)
-    rr = rh[:, :, None] * rh[:, None, :]
-    U = c1 * (c2 * np.log(1.0 / r)[:, None, None] * eye + rr)
-    antisym = rh[:, :, None] * normal[:, None, :] - normal[:, :, None] * rh[:, None, :]
-    T = (c3 / r)[:, None, None] * (drdn[:, None, None] * (c4 * eye + 2.0 * rr) - c4 * antisym)
+    rx, ry = d[:, 0] / r, d[:, 1] / r
+    nx, ny = normal[:, 0], normal[:, 1]
+    drdn = rx * nx + ry * ny
+    # component by component: (n, 2, 2) broadcasts of δ_lk and r_,l r_,k cost more than the sums
+    rxy = rx * ry
+    log_term = c2 * np.log(1.0 / r)
+    U = np.empty((len(r), 2, 2))
+    U[:, 0, 0] = c1 * (log_term + rx * rx)
+    U[:, 1, 1] = c1 * (log_term + ry * ry)
+    U[:, 0, 1] = U[:, 1, 0] = c1 * rxy
+    scale = c3 / r
+    twist = c4 * (rx * ny - nx * ry)            # c4 (r_,l n_k − n_l r_,k) for (l, k) = (0, 1)
+    T = np.empty((len(r), 2, 2))
+    T[:, 0, 0] = scale * (drdn * (c4 + 2.0 * rx * rx))
+    T[:, 1, 1] = scale * (drdn * (c4 + 2.0 * ry * ry))
+    T[:, 0, 1] = scale * (drdn * (2.0 * rxy) - twist)
+    T[:, 1, 0] = scale * (drdn * (2.0 * rxy) + twist)
     return U, T
 
 
@@ -95,20 +105,26 @@ def _regular_integrals(points: np.ndarray, elem_of_pair: np.ndarray, mesh: Mesh,
     """∫ U N_b J dξ and ∫ T N_b J dξ for each (point, element) pair; shapes (p, 2, 3, 2)."""
     element_nodes = mesh.nodes[mesh.elements[elem_of_pair]]
     piece_pair, a, b = _adaptive_pieces(points, element_nodes, ratio)
+    order = np.argsort(piece_pair, kind="stable")           # pieces grouped by pair
+    piece_pair, a, b = piece_pair[order], a[order], b[order]
     g, w = gauss_legendre(n_gauss)
-    xi = (0.5 * (a + b))[:, None] + (0.5 * (b - a))[:, None] * g[None, :]
+    xi = (0.5 * (a + b))[:, None] + (0.5 * (b - a))[:, None] * g[None, :]     # (pieces, q)
     weight = (0.5 * (b - a))[:, None] * w[None, :]
     q_pair = np.repeat(piece_pair, n_gauss)
     xi, weight = xi.ravel(), weight.ravel()
-    order = np.argsort(q_pair, kind="stable")
-    q_pair, xi, weight = q_pair[order], xi[order], weight[order]
     x, jac, normal = element_geometry(element_nodes[q_pair], xi)
     U, T = kelvin_kernels(x - points[q_pair], normal, material)
-    nj = shape_functions(xi) * (jac * weight)[:, None]              # (q, 3)
-    starts = np.flatnonzero(np.r_[True, q_pair[1:] != q_pair[:-1]])
-    u_int = np.add.reduceat(U[:, :, None, :] * nj[:, None, :, None], starts, axis=0)
-    t_int = np.add.reduceat(T[:, :, None, :] * nj[:, None, :, None], starts, axis=0)
-    return u_int, t_int
+    n_pieces = len(piece_pair)
+    nj = (shape_functions(xi) * (jac * weight)[:, None]).reshape(n_pieces, n_gauss, 3)
+    # One small (4 × q)·(q × 3) product per piece instead of a (points, 2, 3, 2) temporary,
+    # then the pieces of each pair summed.
+    starts = np.flatnonzero(np.r_[True, piece_pair[1:] != piece_pair[:-1]])
+
+    def integrate(kernel):
+        per_piece = np.matmul(kernel.reshape(n_pieces, n_gauss, 4).transpose(0, 2, 1), nj)  # (pieces, lk, b)
+        per_pair = np.add.reduceat(per_piece, starts, axis=0) if len(starts) < n_pieces else per_piece
+        return per_pair.reshape(-1, 2, 2, 3).transpose(0, 1, 3, 2)                        # (pairs, l, b, k)
+    return integrate(U), integrate(T)
 
 
 # --- coincident (singular) integration -------------------------------------------------------
