@@ -13,7 +13,7 @@ Everything is measured in one run, so the ratios compare like with like on a loa
   must follow the contour, not the image;
 - a dense-template gripper (template.spacing so that ≥ 1000 template points are fitted).
 
-Each figure is the median over the frames of the best of --repeat passes. Targets (issue 13):
+Each figure is a median over the frames, from the median of --repeat passes. Targets (issue 13):
 edges + fit ≤ 1.0× the floor (overlays off), with default outputs ≤ 1.5×, 1920×1440 ≤ 1.3× of
 640×480. ``--solvers`` adds the older solver comparison (BFGS, KD-tree, the paper's configuration).
 """
@@ -45,17 +45,14 @@ SOLVERS = {
 }
 
 
-def floor_ms(frames, config) -> float:
-    """Median ms per frame of full-frame Canny + exact L2 distance transform."""
-    times = []
-    for image in frames:
-        start = time.perf_counter()
-        blurred = cv2.GaussianBlur(image.astype(np.float32), (0, 0), config.edges.sigma)
-        edges = cv2.Canny(np.clip(blurred, 0, 255).astype(np.uint8), config.edges.low, config.edges.high,
-                          L2gradient=True)
-        cv2.distanceTransform(255 - edges, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-        times.append(time.perf_counter() - start)
-    return float(np.median(times) * 1e3)
+def floor_seconds(image, config) -> float:
+    """Full-frame Canny (same pre-blur and thresholds) + exact L2 distance transform of one frame."""
+    start = time.perf_counter()
+    blurred = cv2.GaussianBlur(image.astype(np.float32), (0, 0), config.edges.sigma)
+    edges = cv2.Canny(np.clip(blurred, 0, 255).astype(np.uint8), config.edges.low, config.edges.high,
+                      L2gradient=True)
+    cv2.distanceTransform(255 - edges, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    return time.perf_counter() - start
 
 
 def on_canvas(frames, offset):
@@ -70,13 +67,18 @@ def on_canvas(frames, offset):
 
 
 def track_pass(frames, labels, model, settings, config, writer=None, overlays=False, finite_difference=False):
-    """One pass over the sequence: per-frame (edges, fit, writing) seconds, iterations, results."""
+    """One pass over the sequence: per-frame (edges, fit, writing, floor) seconds and the results.
+
+    The floor of each frame is measured right before the frame is tracked, so that both see the
+    same machine load (other jobs on a shared machine change it from second to second).
+    """
     if finite_difference:
         settings = replace(settings, finite_difference=True)
     problem = make_problem(model, settings)
     pose, coeffs = pipeline.init_pose(config), np.zeros(model.n_modes)
     rows, results = [], []
     for label, image in zip(labels, frames):
+        floor = floor_seconds(image, config)
         result = track_one(image, label, model, problem, settings, pose, coeffs)
         t = result.timings
         write = 0.0
@@ -84,7 +86,7 @@ def track_pass(frames, labels, model, settings, config, writer=None, overlays=Fa
             start = time.perf_counter()
             writer.write(result, f"{label:03d}.png", image if overlays else None)
             write = time.perf_counter() - start
-        rows.append([t["edges"] + t["classify"], t["fit"] + t["flow"], write])
+        rows.append([t["edges"] + t["classify"], t["fit"] + t["flow"], write, floor])
         results.append(result)
         if not result.lost:
             pose, coeffs = result.pose, result.coeffs
@@ -96,23 +98,23 @@ def track_pass(frames, labels, model, settings, config, writer=None, overlays=Fa
 
 
 def measure(frames, labels, truth, overrides, repeat, write=None, finite_difference=False):
-    """Best-of-``repeat`` medians (ms) of edges, fit, writing and total; error; iterations."""
+    """Per-frame medians (ms) of edges, fit, writing, total and floor from the pass whose
+    (edges + fit) / floor is the median of ``repeat`` passes; fiducial error; iterations."""
     config = load_config(CONFIG, overrides)
     model = pipeline.model_for_tracking(config, None)
     settings = pipeline.settings_from_config(config, len(model.template_points))
-    best = None
+    passes = []
     for _ in range(repeat):
         with tempfile.TemporaryDirectory() as tmp:
             writer = None if write is None else pipeline.RunWriter(Path(tmp), model, config, append=False)
             rows, results = track_pass(frames, labels, model, settings, config, writer, write == "overlays",
                                        finite_difference)
         ms = np.median(rows, axis=0) * 1e3
-        # the pass's wall time per frame, writing included (the background queue drains at the end)
-        figures = {"edges": ms[0], "fit": ms[1], "write": float(np.sum(rows[:, 2]) / len(rows) * 1e3),
-                   "track": float(np.median(rows[:, 0] + rows[:, 1]) * 1e3),
-                   "wall": float(np.sum(rows) / len(rows) * 1e3)}
-        if best is None or figures["track"] < best["track"]:
-            best = figures
+        # writing as a mean: the background queue drains at the end of the pass, in the last frame
+        passes.append({"edges": ms[0], "fit": ms[1], "write": float(np.mean(rows[:, 2]) * 1e3),
+                       "track": float(np.median(rows[:, 0] + rows[:, 1]) * 1e3),
+                       "wall": float(np.mean(np.sum(rows[:, :3], axis=1)) * 1e3), "floor": ms[3]})
+    best = sorted(passes, key=lambda f: f["track"] / f["floor"])[len(passes) // 2]
     errors = [np.linalg.norm(r.fiducials_xy - truth[r.label], axis=1).mean() for r in results]
     best.update(error=float(np.mean(errors)), iterations=float(np.median([r.iterations for r in results])),
                 points=len(model.template_points))
@@ -145,13 +147,10 @@ def main() -> None:
     canvas = on_canvas(frames, offset)
     canvas_pose = [f"init.x={base.init.x + offset[0]}", f"init.y={base.init.y + offset[1]}"]
 
-    floor = min(floor_ms(frames, base) for _ in range(args.repeat))
-    floor_canvas = min(floor_ms(canvas, base) for _ in range(args.repeat))
-    print(f"{len(frames)} frames {frames[0].shape[1]}x{frames[0].shape[0]} ({args.set}), "
-          f"{args.repeat} passes each; median ms/frame")
-    print(f"floor, full-frame Canny + exact distance transform: {floor:.2f} ms "
-          f"(on the {CANVAS[1]}x{CANVAS[0]} canvas {floor_canvas:.2f} ms)")
-    print(f"{'configuration':38} {'points':>6} {'edges':>6} {'fit':>6} {'write':>6} {'e+f':>6} "
+    print(f"{len(frames)} frames {frames[0].shape[1]}x{frames[0].shape[0]} ({args.set}), per-frame "
+          f"medians, ms, median of {args.repeat} passes; floor = full-frame Canny + exact distance "
+          f"transform of the same frames, measured frame by frame within each pass")
+    print(f"{'configuration':38} {'points':>6} {'floor':>6} {'edges':>6} {'fit':>6} {'write':>6} {'e+f':>6} "
           f"{'x floor':>7} {'wall':>6} {'x floor':>7} {'fps':>6} {'iters':>5} {'fid err':>7}")
     rows = [
         ("gripper, no outputs", frames, truth, [], None),
@@ -167,21 +166,25 @@ def main() -> None:
     for name, seq, seq_truth, overrides, write in rows:
         f = measure(seq, labels, seq_truth, overrides, args.repeat, write)
         figures[name] = f
-        print(f"{name:38} {f['points']:>6} {f['edges']:>6.2f} {f['fit']:>6.2f} {f['write']:>6.2f} "
-              f"{f['track']:>6.2f} {f['track'] / floor:>7.2f} {f['wall']:>6.2f} {f['wall'] / floor:>7.2f} "
+        floor = figures["gripper, no outputs"]["floor"] if name.startswith(("gripper on", "dense gripper on")) \
+            else f["floor"]   # canvas rows: against the 640x480 floor (the cost must not follow the image)
+        print(f"{name:38} {f['points']:>6} {f['floor']:>6.2f} {f['edges']:>6.2f} {f['fit']:>6.2f} "
+              f"{f['write']:>6.2f} {f['track']:>6.2f} {f['track'] / floor:>7.2f} {f['wall']:>6.2f} "
+              f"{f['wall'] / floor:>7.2f} "
               f"{1e3 / f['track']:>6.0f} {f['iterations']:>5.0f} {f['error']:>7.3f}")
     small, large = figures["gripper, no outputs"], figures[f"gripper on {CANVAS[1]}x{CANVAS[0]} canvas"]
     dense, dense_large = figures["dense gripper (spacing 0.75)"], figures[f"dense gripper on {CANVAS[1]}x{CANVAS[0]}"]
     print(f"canvas / 640x480 (edges + fit): gripper {large['track'] / small['track']:.2f}x, "
           f"dense {dense_large['track'] / dense['track']:.2f}x (target <= 1.3x)")
-    print("e+f = edges + fit; wall = edges + fit + writing (background overlays drained at the end)")
+    print("e+f = edges + fit; wall = edges + fit + writing (background overlays drained at the end); "
+          "x floor on the canvas rows is against the 640x480 floor")
 
     if args.solvers:
         print(f"\n{'solver comparison':42} {'ms/frame':>9} {'x floor':>8} {'iters':>6} {'fid err':>8}")
         for name, overrides in SOLVERS.items():
             fd = name.startswith("paper")
             f = measure(frames, labels, truth, overrides, 1 if fd else args.repeat, finite_difference=fd)
-            print(f"{name:42} {f['track']:>9.1f} {f['track'] / floor:>8.1f} {f['iterations']:>6.0f} "
+            print(f"{name:42} {f['track']:>9.1f} {f['track'] / f['floor']:>8.1f} {f['iterations']:>6.0f} "
                   f"{f['error']:>8.3f}")
 
 
