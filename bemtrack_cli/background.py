@@ -17,9 +17,11 @@ Guarantees, so that a run's files are the same as when written inline:
 
 from __future__ import annotations
 
+import contextlib
 import queue
 import threading
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 _STOP = object()
 
@@ -88,7 +90,7 @@ class BackgroundWriter:
             except BaseException as exc:   # noqa: BLE001 - handed to the main thread as is
                 self._error = exc
 
-    def __enter__(self) -> "BackgroundWriter":
+    def __enter__(self) -> BackgroundWriter:  # noqa: PYI034 - no subclasses, no Self on 3.10
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
@@ -97,7 +99,5 @@ class BackgroundWriter:
             return
         # Already unwinding (e.g. KeyboardInterrupt): still finish the files, but let the
         # original exception through rather than a later write error.
-        try:
+        with contextlib.suppress(Exception):
             self.close()
-        except Exception:   # noqa: BLE001
-            pass

@@ -71,11 +71,10 @@ def test_a_failure_not_yet_reported_is_raised_by_close_and_later_jobs_are_skippe
 
 def test_leaving_the_block_on_an_interrupt_still_finishes_the_queued_jobs():
     done = []
-    with pytest.raises(KeyboardInterrupt):
-        with BackgroundWriter(max_pending=4) as writer:
-            for i in range(4):
-                writer.submit(lambda i=i: (time.sleep(0.01), done.append(i)))
-            raise KeyboardInterrupt
+    with pytest.raises(KeyboardInterrupt), BackgroundWriter(max_pending=4) as writer:
+        for i in range(4):
+            writer.submit(lambda i=i: (time.sleep(0.01), done.append(i)))
+        raise KeyboardInterrupt
     assert done == [0, 1, 2, 3]
 
 

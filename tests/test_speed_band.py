@@ -8,7 +8,12 @@ import pytest
 
 from bemtrack_cli import io, pipeline
 from bemtrack_cli.config import load_config
-from bemtrack_cli.core.edges import WINDOW_PAD, detect_edges, detect_edges_in, window_box
+from bemtrack_cli.core.edges import (
+    WINDOW_PAD,
+    detect_edges,
+    detect_edges_in,
+    window_box,
+)
 from bemtrack_cli.core.track import make_problem, template_xy, track_one
 
 REPO = Path(__file__).resolve().parents[1]

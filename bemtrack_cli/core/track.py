@@ -15,8 +15,15 @@ from typing import Callable, Iterable, Iterator
 
 import numpy as np
 
-from .edges import (WINDOW_PAD, EdgeMap, NearestEdge, NearestEdgeGrid, detect_edges, detect_edges_in,
-                    window_box)
+from .edges import (
+    WINDOW_PAD,
+    EdgeMap,
+    NearestEdge,
+    NearestEdgeGrid,
+    detect_edges,
+    detect_edges_in,
+    window_box,
+)
 from .error import ErrorMeasure
 from .flow import flow_at
 from .geometry import rotation
