@@ -22,7 +22,6 @@ from scipy.optimize import minimize
 
 from .edges import NearestEdge
 from .error import ErrorMeasure
-from .geometry import rotation
 
 
 @dataclass(frozen=True)
@@ -108,10 +107,14 @@ class TemplateProblem:
     def transform(self, z: np.ndarray) -> np.ndarray:
         key = (z.dtype.str, z.shape, z.tobytes())
         if self._transform_key != key:
-            pose, coeffs = self.unpack(z)
-            q = self.deformed_reference(coeffs)
-            self._transformed = np.array([pose.x, pose.y]) + pose.scale * q @ rotation(pose.theta).T
-            self._transformed.setflags(write=False)
+            q = self.deformed_reference(z[4:])
+            theta, scale = z[0] / self.radius, z[1] / self.radius
+            c, s = np.cos(theta), np.sin(theta)
+            moved = np.empty_like(q)                 # X + S R(θ) q, column by column
+            moved[:, 0] = z[2] + scale * (c * q[:, 0] - s * q[:, 1])
+            moved[:, 1] = z[3] + scale * (s * q[:, 0] + c * q[:, 1])
+            moved.setflags(write=False)
+            self._transformed = moved
             self._transform_key = key
         return self._transformed
 
@@ -323,8 +326,9 @@ def _lm_stage(problem, edges, z, n_active, budget, tol, stats, max_retries: int 
             H += H_target
             g += g_target
         moved = problem.transform(z)
+        marquardt = np.diag(np.diag(H)) + 1e-9 * np.eye(n_active)   # the damped diagonal, per unit damping
         for _ in range(max_retries):
-            A = H + damping * (np.diag(np.diag(H)) + 1e-9 * np.eye(n_active))
+            A = H + damping * marquardt
             try:
                 step = -np.linalg.solve(A, g)
             except np.linalg.LinAlgError:
