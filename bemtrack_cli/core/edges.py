@@ -85,8 +85,22 @@ WINDOW_PAD = 16
 
 
 def window_box(lo: np.ndarray, hi: np.ndarray, shape: tuple[int, int], pad: float = WINDOW_PAD):
-    """Integer box (x0, y0, x1, y1), end-exclusive, holding image px [lo, hi] grown by ``pad``
-    and clipped to an image of ``shape`` (rows, cols); None when nothing of it is in the image."""
+    """The pixel window around a region, clipped to the image.
+
+    Parameters
+    ----------
+    lo, hi : array_like, (2,)
+        Corners (x, y) of the region, image px (inclusive).
+    shape : tuple
+        (rows, cols) of the image.
+    pad : float
+        px added on every side (the support :func:`detect_edges_in` needs).
+
+    Returns
+    -------
+    tuple of int or None
+        (x0, y0, x1, y1), end-exclusive, or None when nothing of the window is in the image.
+    """
     rows, cols = shape[:2]
     x0, y0 = np.maximum(np.floor(np.asarray(lo, float) - pad).astype(int), 0)
     x1, y1 = np.minimum(np.ceil(np.asarray(hi, float) + pad).astype(int) + 1, [cols, rows])
@@ -97,14 +111,28 @@ def window_box(lo: np.ndarray, hi: np.ndarray, shape: tuple[int, int], pad: floa
 
 def detect_edges_in(image: np.ndarray, box: tuple[int, int, int, int], low: float, high: float,
                     sigma: float = 1.0, subpixel: bool = True) -> EdgeMap:
-    """Canny edges of the ``box`` (x0, y0, x1, y1) window of ``image``, in image coordinates.
+    """Canny edges of one window of ``image``, in image coordinates.
 
-    Only the window is blurred, differentiated and thresholded, so the cost follows the window,
-    not the frame. Blur, Sobel, non-maximum suppression and the sub-pixel step are local: edge
-    pixels more than ``WINDOW_PAD`` px (for σ ≤ 2) inside the window are those of
+    Only the window is converted, blurred, differentiated and thresholded, so the cost follows
+    the window, not the frame. Blur, Sobel, non-maximum suppression and the sub-pixel step are
+    local: edge pixels more than ``WINDOW_PAD`` px (for σ ≤ 2) inside the window are those of
     :func:`detect_edges` on the whole frame. Canny's hysteresis is not strictly local: a weak edge
-    chain inside that is connected to a strong pixel only through pixels outside the window is
-    dropped here; a chain with a strong pixel of its own inside is kept as in the whole frame.
+    chain inside that reaches a strong pixel only through pixels outside the window is dropped
+    here; a chain with a strong pixel of its own inside is kept as in the whole frame.
+
+    Parameters
+    ----------
+    image : ndarray
+        Grey frame (rows, cols).
+    box : tuple of int
+        (x0, y0, x1, y1), end-exclusive, e.g. from :func:`window_box`.
+    low, high, sigma, subpixel
+        As for :func:`detect_edges`.
+
+    Returns
+    -------
+    EdgeMap
+        Edges of the window with pixels and points in image coordinates and ``shape`` the frame's.
     """
     x0, y0, x1, y1 = box
     local = detect_edges(image[y0:y1, x0:x1], low, high, sigma, subpixel)
