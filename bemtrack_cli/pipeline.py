@@ -25,6 +25,7 @@ from .build import (
     model_for_tracking,
     versions,
 )
+from .background import BackgroundWriter
 from .config import SECTIONS, Config, config_digest, load_config
 from .core import classifier as clf
 from .core.edges import detect_edges
@@ -104,10 +105,14 @@ class RunWriter:
         self.fiducials = files.CsvWriter(run_dir / "fiducials.csv", ["frame", "id", "x", "y"], append=append)
         self.contour = files.CsvWriter(run_dir / "contour.csv", ["frame", "point", "x", "y"], append=append)
         self.traction_scale = config.overlay.traction_scale
+        self.overlays = BackgroundWriter()   # PNG overlays off the tracking loop, in frame order
 
     def close(self) -> None:
-        for writer in (self.poses, self.nodes, self.tractions, self.fiducials, self.contour):
-            writer.close()
+        try:
+            self.overlays.close()            # every queued overlay written (or its error raised)
+        finally:
+            for writer in (self.poses, self.nodes, self.tractions, self.fiducials, self.contour):
+                writer.close()
 
     def write_skipped(self, result: FrameResult) -> None:
         """An unreadable frame: a poses.csv row saying why, no geometry."""
@@ -136,7 +141,8 @@ class RunWriter:
                               result.timings.get("total", 0.0), result.lost, result.quality,
                               result.n_edges, result.n_rejected, result.message])
         if image is not None:
-            files.write_png(self.run_dir / "overlays" / f"{label:03d}.png", self.overlay(result, image))
+            self.overlays.submit(lambda: files.write_png(self.run_dir / "overlays" / f"{label:03d}.png",
+                                                      self.overlay(result, image)))
 
     def overlay(self, result: FrameResult, image: np.ndarray) -> np.ndarray:
         tractions = result.tractions.reshape(-1, 2)

@@ -51,13 +51,23 @@ def kelvin_kernels(d: np.ndarray, normal: np.ndarray, material: Material):
     """
     c1, c2, c3, c4 = _constants(material)
     r = np.hypot(d[:, 0], d[:, 1])
-    rh = d / r[:, None]
-    drdn = np.einsum("ij,ij->i", rh, normal)
-    eye = np.eye(2)
-    rr = rh[:, :, None] * rh[:, None, :]
-    U = c1 * (c2 * np.log(1.0 / r)[:, None, None] * eye + rr)
-    antisym = rh[:, :, None] * normal[:, None, :] - normal[:, :, None] * rh[:, None, :]
-    T = (c3 / r)[:, None, None] * (drdn[:, None, None] * (c4 * eye + 2.0 * rr) - c4 * antisym)
+    rx, ry = d[:, 0] / r, d[:, 1] / r
+    nx, ny = normal[:, 0], normal[:, 1]
+    drdn = rx * nx + ry * ny
+    # component by component: (n, 2, 2) broadcasts of δ_lk and r_,l r_,k cost more than the sums
+    rxy = rx * ry
+    log_term = c2 * np.log(1.0 / r)
+    U = np.empty((len(r), 2, 2))
+    U[:, 0, 0] = c1 * (log_term + rx * rx)
+    U[:, 1, 1] = c1 * (log_term + ry * ry)
+    U[:, 0, 1] = U[:, 1, 0] = c1 * rxy
+    scale = c3 / r
+    twist = c4 * (rx * ny - nx * ry)            # c4 (r_,l n_k − n_l r_,k) for (l, k) = (0, 1)
+    T = np.empty((len(r), 2, 2))
+    T[:, 0, 0] = scale * (drdn * (c4 + 2.0 * rx * rx))
+    T[:, 1, 1] = scale * (drdn * (c4 + 2.0 * ry * ry))
+    T[:, 0, 1] = scale * (drdn * (2.0 * rxy) - twist)
+    T[:, 1, 0] = scale * (drdn * (2.0 * rxy) + twist)
     return U, T
 
 
@@ -95,20 +105,26 @@ def _regular_integrals(points: np.ndarray, elem_of_pair: np.ndarray, mesh: Mesh,
     """∫ U N_b J dξ and ∫ T N_b J dξ for each (point, element) pair; shapes (p, 2, 3, 2)."""
     element_nodes = mesh.nodes[mesh.elements[elem_of_pair]]
     piece_pair, a, b = _adaptive_pieces(points, element_nodes, ratio)
+    order = np.argsort(piece_pair, kind="stable")           # pieces grouped by pair
+    piece_pair, a, b = piece_pair[order], a[order], b[order]
     g, w = gauss_legendre(n_gauss)
-    xi = (0.5 * (a + b))[:, None] + (0.5 * (b - a))[:, None] * g[None, :]
+    xi = (0.5 * (a + b))[:, None] + (0.5 * (b - a))[:, None] * g[None, :]     # (pieces, q)
     weight = (0.5 * (b - a))[:, None] * w[None, :]
     q_pair = np.repeat(piece_pair, n_gauss)
     xi, weight = xi.ravel(), weight.ravel()
-    order = np.argsort(q_pair, kind="stable")
-    q_pair, xi, weight = q_pair[order], xi[order], weight[order]
     x, jac, normal = element_geometry(element_nodes[q_pair], xi)
     U, T = kelvin_kernels(x - points[q_pair], normal, material)
-    nj = shape_functions(xi) * (jac * weight)[:, None]              # (q, 3)
-    starts = np.flatnonzero(np.r_[True, q_pair[1:] != q_pair[:-1]])
-    u_int = np.add.reduceat(U[:, :, None, :] * nj[:, None, :, None], starts, axis=0)
-    t_int = np.add.reduceat(T[:, :, None, :] * nj[:, None, :, None], starts, axis=0)
-    return u_int, t_int
+    n_pieces = len(piece_pair)
+    nj = (shape_functions(xi) * (jac * weight)[:, None]).reshape(n_pieces, n_gauss, 3)
+    # One small (4 × q)·(q × 3) product per piece instead of a (points, 2, 3, 2) temporary,
+    # then the pieces of each pair summed.
+    starts = np.flatnonzero(np.r_[True, piece_pair[1:] != piece_pair[:-1]])
+
+    def integrate(kernel):
+        per_piece = np.matmul(kernel.reshape(n_pieces, n_gauss, 4).transpose(0, 2, 1), nj)  # (pieces, lk, b)
+        per_pair = np.add.reduceat(per_piece, starts, axis=0) if len(starts) < n_pieces else per_piece
+        return per_pair.reshape(-1, 2, 2, 3).transpose(0, 1, 3, 2)                        # (pairs, l, b, k)
+    return integrate(U), integrate(T)
 
 
 # --- coincident (singular) integration -------------------------------------------------------
@@ -119,41 +135,43 @@ def _coincident_sides(local: int):
 
 
 def _coincident_integrals(mesh: Mesh, material: Material, n_gauss: int):
-    """Integrals over the elements that contain their collocation node.
+    """Integrals over the elements that contain their collocation node, all elements at once.
 
-    Returns (node i, element e, local a, G block (2, 3, 2), F block (2, 3, 2) with the b = a column 0).
+    Returns (node i (R,), element e (R,), local a (R,), G blocks (R, 2, 3, 2), F blocks
+    (R, 2, 3, 2) with the b = a column 0), R = 3 × elements, ordered element by element.
     """
     c1, c2, _, _ = _constants(material)
     g_tau, w_tau = gauss_unit(n_gauss)
     lg_tau, lw_tau = log_gauss(8)
-    records = []
-    for e, elem in enumerate(mesh.elements):
-        en = mesh.nodes[elem]
-        for a, node in enumerate(elem):
-            g_block = np.zeros((2, 3, 2))
-            f_block = np.zeros((2, 3, 2))
-            p = en[a]
-            for xi0, h in _coincident_sides(a):
-                # Smooth parts with ordinary Gauss in τ.
-                xi = xi0 + h * g_tau
-                x, jac, normal = element_geometry(np.broadcast_to(en, (len(xi), 3, 2)), xi)
-                d = x - p
-                r = np.hypot(d[:, 0], d[:, 1])
-                rh = d / r[:, None]
-                shp = shape_functions(xi) * (jac * abs(h) * w_tau)[:, None]
-                smooth_u = c1 * (-c2 * np.log(r / g_tau)[:, None, None] * np.eye(2)
-                                 + rh[:, :, None] * rh[:, None, :])
-                g_block += np.einsum("qlk,qb->lbk", smooth_u, shp)
-                _, T = kelvin_kernels(d, normal, material)
-                f_block += np.einsum("qlk,qb->lbk", T, shp)
-                # ln(1/τ) part with the log-weighted rule.
-                xi_l = xi0 + h * lg_tau
-                _, jac_l, _ = element_geometry(np.broadcast_to(en, (len(xi_l), 3, 2)), xi_l)
-                shp_l = shape_functions(xi_l) * (jac_l * abs(h) * lw_tau)[:, None]
-                g_block += c1 * c2 * np.einsum("lk,qb->lbk", np.eye(2), shp_l)
-            f_block[:, a, :] = 0.0  # the coincident node's own term comes from the rigid-body diagonal
-            records.append((int(node), e, a, g_block, f_block))
-    return records
+    en = mesh.nodes[mesh.elements]                               # (N, 3, 2)
+    n_el = len(en)
+    g_blocks = np.zeros((n_el, 3, 2, 3, 2))
+    f_blocks = np.zeros((n_el, 3, 2, 3, 2))
+    for a in range(3):
+        p = en[:, a]                                             # (N, 2) the collocation nodes
+        for xi0, h in _coincident_sides(a):
+            # Smooth parts with ordinary Gauss in τ, every element at the same τ points.
+            xi = xi0 + h * g_tau
+            x, jac, normal = element_geometry(en[:, None], np.broadcast_to(xi, (n_el, len(xi))))
+            d = x - p[:, None]                                   # (N, q, 2)
+            r = np.hypot(d[..., 0], d[..., 1])
+            rh = d / r[..., None]
+            shp = shape_functions(xi)[None] * (jac * abs(h) * w_tau)[..., None]       # (N, q, 3)
+            smooth_u = c1 * (-c2 * np.log(r / g_tau)[..., None, None] * np.eye(2)
+                             + rh[..., :, None] * rh[..., None, :])                  # (N, q, 2, 2)
+            g_blocks[:, a] += np.einsum("eqlk,eqb->elbk", smooth_u, shp)
+            _, T = kelvin_kernels(d.reshape(-1, 2), normal.reshape(-1, 2), material)
+            f_blocks[:, a] += np.einsum("eqlk,eqb->elbk", T.reshape(n_el, len(xi), 2, 2), shp)
+            # ln(1/τ) part with the log-weighted rule.
+            xi_l = xi0 + h * lg_tau
+            _, jac_l, _ = element_geometry(en[:, None], np.broadcast_to(xi_l, (n_el, len(xi_l))))
+            shp_l = shape_functions(xi_l)[None] * (jac_l * abs(h) * lw_tau)[..., None]
+            g_blocks[:, a] += c1 * c2 * np.einsum("lk,eqb->elbk", np.eye(2), shp_l)
+        f_blocks[:, a, :, a, :] = 0.0  # the coincident node's own term comes from the rigid-body diagonal
+    nodes = mesh.elements.reshape(-1)
+    elements = np.repeat(np.arange(n_el), 3)
+    local = np.tile(np.arange(3), n_el)
+    return nodes, elements, local, g_blocks.reshape(-1, 2, 3, 2), f_blocks.reshape(-1, 2, 3, 2)
 
 
 # --- assembly ---------------------------------------------------------------------------------
@@ -175,9 +193,9 @@ def assemble(mesh: Mesh, material: Material, n_gauss: int = 12, ratio: float = 1
         G[i_c, :, e_c] = u_int
         _scatter_f(F, i_c, mesh.elements[e_c], t_int)
 
-    for node, e, _a, g_block, f_block in _coincident_integrals(mesh, material, max(n_gauss, 12)):
-        G[node, :, e] = g_block
-        _scatter_f(F, np.array([node]), mesh.elements[[e]], f_block[None])
+    nodes, elements, _, g_blocks, f_blocks = _coincident_integrals(mesh, material, max(n_gauss, 12))
+    G[nodes, :, elements] = g_blocks
+    _scatter_f(F, nodes, mesh.elements[elements], f_blocks)
 
     F = F.reshape(2 * n_nodes, 2 * n_nodes)
     G = G.reshape(2 * n_nodes, 6 * n_el)

@@ -43,14 +43,22 @@ def smoothed_gradients(image: np.ndarray, sigma: float):
 
 
 def _bilinear(field: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    rows, cols = field.shape
+    return _bilinear_many((field,), xy)[0]
+
+
+def _bilinear_many(fields, xy: np.ndarray) -> list[np.ndarray]:
+    """Bilinear samples of several same-shaped fields at the same points (one set of weights)."""
+    rows, cols = fields[0].shape
     x = np.clip(xy[:, 0], 0, cols - 1.000001)
     y = np.clip(xy[:, 1], 0, rows - 1.000001)
     x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
     fx, fy = x - x0, y - y0
-    top = field[y0, x0] * (1 - fx) + field[y0, x0 + 1] * fx
-    bottom = field[y0 + 1, x0] * (1 - fx) + field[y0 + 1, x0 + 1] * fx
-    return top * (1 - fy) + bottom * fy
+    samples = []
+    for field in fields:
+        top = field[y0, x0] * (1 - fx) + field[y0, x0 + 1] * fx
+        bottom = field[y0 + 1, x0] * (1 - fx) + field[y0 + 1, x0 + 1] * fx
+        samples.append(top * (1 - fy) + bottom * fy)
+    return samples
 
 
 def detect_edges(image: np.ndarray, low: float, high: float, sigma: float = 1.0,
@@ -70,16 +78,80 @@ def detect_edges(image: np.ndarray, low: float, high: float, sigma: float = 1.0,
     return EdgeMap(pixels, points, normals, magnitude, tuple(image.shape[:2]))
 
 
+#: px of image kept around a window so that its edges are those of the whole frame: the
+#: Gaussian (σ = 1: 4 px radius), Sobel (1), non-maximum suppression (1) and the sub-pixel
+#: samples (±1 px along the normal, bilinear) all read pixels within 8 px of an edge pixel.
+WINDOW_PAD = 16
+
+
+def window_box(lo: np.ndarray, hi: np.ndarray, shape: tuple[int, int], pad: float = WINDOW_PAD):
+    """The pixel window around a region, clipped to the image.
+
+    Parameters
+    ----------
+    lo, hi : array_like, (2,)
+        Corners (x, y) of the region, image px (inclusive).
+    shape : tuple
+        (rows, cols) of the image.
+    pad : float
+        px added on every side (the support :func:`detect_edges_in` needs).
+
+    Returns
+    -------
+    tuple of int or None
+        (x0, y0, x1, y1), end-exclusive, or None when nothing of the window is in the image.
+    """
+    rows, cols = shape[:2]
+    x0, y0 = np.maximum(np.floor(np.asarray(lo, float) - pad).astype(int), 0)
+    x1, y1 = np.minimum(np.ceil(np.asarray(hi, float) + pad).astype(int) + 1, [cols, rows])
+    if x1 <= x0 or y1 <= y0:
+        return None
+    return int(x0), int(y0), int(x1), int(y1)
+
+
+def detect_edges_in(image: np.ndarray, box: tuple[int, int, int, int], low: float, high: float,
+                    sigma: float = 1.0, subpixel: bool = True) -> EdgeMap:
+    """Canny edges of one window of ``image``, in image coordinates.
+
+    Only the window is converted, blurred, differentiated and thresholded, so the cost follows
+    the window, not the frame. Blur, Sobel, non-maximum suppression and the sub-pixel step are
+    local: edge pixels more than ``WINDOW_PAD`` px (for σ ≤ 2) inside the window are those of
+    :func:`detect_edges` on the whole frame. Canny's hysteresis is not strictly local: a weak edge
+    chain inside that reaches a strong pixel only through pixels outside the window is dropped
+    here; a chain with a strong pixel of its own inside is kept as in the whole frame.
+
+    Parameters
+    ----------
+    image : ndarray
+        Grey frame (rows, cols).
+    box : tuple of int
+        (x0, y0, x1, y1), end-exclusive, e.g. from :func:`window_box`.
+    low, high, sigma, subpixel
+        As for :func:`detect_edges`.
+
+    Returns
+    -------
+    EdgeMap
+        Edges of the window with pixels and points in image coordinates and ``shape`` the frame's.
+    """
+    x0, y0, x1, y1 = box
+    local = detect_edges(image[y0:y1, x0:x1], low, high, sigma, subpixel)
+    origin = np.array([x0, y0])
+    return EdgeMap(local.pixels + origin, local.points + origin, local.normals, local.magnitude,
+                   tuple(image.shape[:2]))
+
+
 def _as_int16(gradient: np.ndarray) -> np.ndarray:
     """cv2.Canny on precomputed derivatives needs int16; clip only for >16-bit contrast."""
-    _, peak, _, _ = cv2.minMaxLoc(np.abs(gradient))
-    if peak >= 32767:
+    low, high, _, _ = cv2.minMaxLoc(gradient)
+    if max(-low, high) >= 32767:
         gradient = np.clip(gradient, -32767, 32767)
     return gradient.astype(np.int16)
 
 
 def _magnitude_at(gx: np.ndarray, gy: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    return np.hypot(_bilinear(gx, xy), _bilinear(gy, xy))
+    sx, sy = _bilinear_many((gx, gy), xy)
+    return np.hypot(sx, sy)
 
 
 def _subpixel_offsets(gx, gy, points, normals, centre) -> np.ndarray:
@@ -143,14 +215,19 @@ class NearestEdgeGrid(NearestEdge):
         mask[px[:, 1], px[:, 0]] = 0
         _, labels = cv2.distanceTransformWithLabels(mask, cv2.DIST_L2, cv2.DIST_MASK_5,
                                                     labelType=cv2.DIST_LABEL_PIXEL)
-        lut = np.zeros(int(labels.max()) + 1, dtype=np.int64)
-        lut[labels[px[:, 1], px[:, 0]]] = np.arange(len(self.points))   # one point per pixel wins
-        self._index = lut[labels]
+        # Every pixel carries the label of an edge pixel, so the seeds' labels are all there are;
+        # label → point goes through a small table at query time instead of a full-grid gather.
+        seed_labels = labels[px[:, 1], px[:, 0]]
+        self._point_of_label = np.zeros(int(seed_labels.max()) + 1, dtype=np.int64)
+        self._point_of_label[seed_labels] = np.arange(len(self.points))   # one point per pixel wins
+        self._labels = labels
         self._size = size
 
     def query(self, xy: np.ndarray):
-        ij = np.clip(np.rint(xy).astype(int) - self.origin, 0, self._size - 1)
-        index = self._index[ij[:, 1], ij[:, 0]]
+        ij = np.rint(xy).astype(np.intp)
+        ij -= self.origin
+        np.clip(ij, 0, self._size - 1, out=ij)
+        index = self._point_of_label[self._labels[ij[:, 1], ij[:, 0]]]
         nearest = self.points[index]
         dist = np.hypot(xy[:, 0] - nearest[:, 0], xy[:, 1] - nearest[:, 1])
         return dist, nearest, None if self.normals is None else self.normals[index]

@@ -22,7 +22,7 @@ from scipy.optimize import minimize
 
 from .edges import NearestEdge
 from .error import ErrorMeasure
-from .geometry import Pose, rotation
+from .geometry import Pose
 
 
 @dataclass(frozen=True)
@@ -100,10 +100,14 @@ class TemplateProblem:
     def transform(self, z: np.ndarray) -> np.ndarray:
         key = (z.dtype.str, z.shape, z.tobytes())
         if self._transform_key != key:
-            pose, coeffs = self.unpack(z)
-            q = self.deformed_reference(coeffs)
-            self._transformed = np.array([pose.x, pose.y]) + pose.scale * q @ rotation(pose.theta).T
-            self._transformed.setflags(write=False)
+            q = self.deformed_reference(z[4:])
+            theta, scale = z[0] / self.radius, z[1] / self.radius
+            c, s = np.cos(theta), np.sin(theta)
+            moved = np.empty_like(q)                 # X + S R(θ) q, column by column
+            moved[:, 0] = z[2] + scale * (c * q[:, 0] - s * q[:, 1])
+            moved[:, 1] = z[3] + scale * (s * q[:, 0] + c * q[:, 1])
+            moved.setflags(write=False)
+            self._transformed = moved
             self._transform_key = key
         return self._transformed
 
@@ -115,30 +119,34 @@ class TemplateProblem:
 
     def directional_jacobian(self, z: np.ndarray, direction: np.ndarray, n_params: int | None = None,
                              rows: np.ndarray | None = None) -> np.ndarray:
-        """dᵀ ∂r'/∂z for unit directions d (M, 2) or (2,): the Jacobian of a projected residual.
+        """dᵀ ∂r'/∂z for directions d (M, 2) or (2,): the Jacobian of a projected residual.
 
-        Projecting before multiplying keeps the mode block at two (M, m) scaled sums instead of an
-        (M, 2, m) rotation: d·(S R B c) = S (Rᵀd)·(B c).
+        Projecting before multiplying keeps the mode block at one batched (1×2)·(2×m) product per
+        point instead of an (M, 2, m) rotation: d·(S R B c) = S (Rᵀd)·(B c). ``d`` need not be a
+        unit vector: a direction scaled by √w gives the rows of √W J directly (the LM normal
+        equations use that).
         """
         pose, coeffs = self.unpack(z)
         q = self.deformed_reference(coeffs)
-        Bx, By = self.Bx, self.By
+        B = self.B
         if rows is not None:                     # only these template points (e.g. sliding ones)
-            q, Bx, By = q[rows], Bx[rows], By[rows]
+            q, B = q[rows], B[rows]
         c, s = np.cos(pose.theta), np.sin(pose.theta)
         d = np.broadcast_to(direction, q.shape)
+        dx, dy = d[:, 0], d[:, 1]
         n = 4 + self.n_modes if n_params is None else n_params
         J = np.empty((len(q), n))
-        rq = np.column_stack([c * q[:, 0] - s * q[:, 1], s * q[:, 0] + c * q[:, 1]])   # R q
-        J[:, 0] = pose.scale * (d[:, 0] * -rq[:, 1] + d[:, 1] * rq[:, 0]) / self.radius  # dR q = ⊥(R q)
-        J[:, 1] = (d[:, 0] * rq[:, 0] + d[:, 1] * rq[:, 1]) / self.radius
-        J[:, 2] = d[:, 0]
-        J[:, 3] = d[:, 1]
+        rqx = c * q[:, 0] - s * q[:, 1]          # R q
+        rqy = s * q[:, 0] + c * q[:, 1]
+        J[:, 0] = (pose.scale / self.radius) * (dy * rqx - dx * rqy)   # dR q = ⊥(R q)
+        J[:, 1] = (dx * rqx + dy * rqy) / self.radius
+        J[:, 2] = dx
+        J[:, 3] = dy
         if n > 4:
-            k = n - 4
-            local_x = c * d[:, 0] + s * d[:, 1]          # Rᵀ d
-            local_y = -s * d[:, 0] + c * d[:, 1]
-            J[:, 4:] = pose.scale * (local_x[:, None] * Bx[:, :k] + local_y[:, None] * By[:, :k])
+            local = np.empty((len(q), 2))        # S Rᵀ d, one (1×2) row per point
+            local[:, 0] = pose.scale * (c * dx + s * dy)
+            local[:, 1] = pose.scale * (c * dy - s * dx)
+            np.einsum("mi,mik->mk", local, B[:, :, :n - 4], out=J[:, 4:])
         return J
 
     # --- objective ---
@@ -164,25 +172,34 @@ class TemplateProblem:
     def _residuals_from(self, e: np.ndarray, normals: np.ndarray | None):
         if self.distance == "point" or normals is None:
             return e, None, np.einsum("ij,ij->i", e, e)
-        tangents = np.column_stack([-normals[:, 1], normals[:, 0]])
-        along_normal = np.einsum("ij,ij->i", e, normals)
-        along_tangent = np.einsum("ij,ij->i", e, tangents)
-        sliding = np.abs(along_tangent) > self.slide_tolerance
-        slide = np.where(sliding, along_tangent - np.sign(along_tangent) * self.slide_tolerance, 0.0)
-        r = np.column_stack([along_normal, slide])
+        # column arithmetic instead of (M, 2) einsums: this runs at every cost evaluation
+        nx, ny = normals[:, 0], normals[:, 1]
+        tangents = np.empty_like(normals)
+        tangents[:, 0] = -ny
+        tangents[:, 1] = nx
+        along_normal = e[:, 0] * nx + e[:, 1] * ny
+        along_tangent = e[:, 1] * nx - e[:, 0] * ny
+        tolerance = self.slide_tolerance
+        sliding = np.abs(along_tangent) > tolerance
+        slide = along_tangent - np.clip(along_tangent, -tolerance, tolerance)  # sign(s)·max(0, |s| − δ)
         # Far along the tangent means the nearest edge *ends* before this point: the template point
         # has no edge (occluded or missing), so it is left unmatched instead of dragging the
         # template along the edge towards the edge's end.
         matched = np.abs(along_tangent) <= self.gate_distance
         sq = np.where(matched, along_normal**2 + slide**2, self.gate_sq)
-        return r * matched[:, None], (normals, tangents, sliding, matched), sq
+        r = np.empty_like(e)
+        np.multiply(along_normal, matched, out=r[:, 0])
+        np.multiply(slide, matched, out=r[:, 1])
+        return r, (normals, tangents, sliding, matched), sq
 
     def _gate(self, z, r, frame, sq, normals):
         if self.min_cos is None or self.ref_normals is None or normals is None:
             return r, frame, sq
-        theta = z[0] / self.radius
-        template_normals = self.ref_normals @ rotation(theta).T
-        matched = np.abs(np.einsum("ij,ij->i", template_normals, normals)) >= self.min_cos
+        c, s = np.cos(z[0] / self.radius), np.sin(z[0] / self.radius)
+        ref_x, ref_y = self.ref_normals[:, 0], self.ref_normals[:, 1]
+        # template normals R(θ)·n_ref against the edge normals
+        cosine = (c * ref_x - s * ref_y) * normals[:, 0] + (s * ref_x + c * ref_y) * normals[:, 1]
+        matched = np.abs(cosine) >= self.min_cos
         if frame is not None:
             matched &= frame[3]
         r = r * matched[:, None]
@@ -302,8 +319,9 @@ def _lm_stage(problem, edges, z, n_active, budget, tol, stats, max_retries: int 
             H += H_target
             g += g_target
         moved = problem.transform(z)
+        marquardt = np.diag(np.diag(H)) + 1e-9 * np.eye(n_active)   # the damped diagonal, per unit damping
         for _ in range(max_retries):
-            A = H + damping * (np.diag(np.diag(H)) + 1e-9 * np.eye(n_active))
+            A = H + damping * marquardt
             try:
                 step = -np.linalg.solve(A, g)
             except np.linalg.LinAlgError:
@@ -327,28 +345,53 @@ def _lm_stage(problem, edges, z, n_active, budget, tol, stats, max_retries: int 
 
 
 def _normal_equations(problem: TemplateProblem, edges: NearestEdge, z: np.ndarray, n_active: int):
-    """JᵀWJ and JᵀWr of the IRLS-weighted residuals (data term only)."""
+    """JᵀWJ and JᵀWr of the IRLS-weighted residuals (data term only).
+
+    Built as (√W J)ᵀ(√W J) with :func:`_gram`; the weights go into the projection directions, so
+    √W J comes out of one Jacobian evaluation.
+    """
     r, frame, sq = problem.residuals(z, edges)
     w = problem.measure.weight(sq) * problem.point_weights
     if frame is None or frame[0] is None:
         J = problem.residual_jacobian(z, frame, n_active).reshape(-1, n_active)
-        Jw = J * np.repeat(w, 2)[:, None]
-        return Jw.T @ J, Jw.T @ r.ravel()
+        root_w = np.sqrt(np.repeat(w, 2))
+        Js = J * root_w[:, None]
+        return _gram(Js), Js.T @ (root_w * r.ravel())
     normals, tangents, sliding, matched = frame
     # Normal rows for every matched point; tangent rows only where a point slides past its edge
     # point (few of them), so their Jacobian is computed for those rows alone.
-    Jn = problem.directional_jacobian(z, normals, n_active)
-    wn = w * matched
-    Jnw = Jn * wn[:, None]
-    H = Jnw.T @ Jn
-    g = Jnw.T @ r[:, 0]
+    root_w = np.sqrt(w * matched)
+    Js = problem.directional_jacobian(z, normals * root_w[:, None], n_active)
+    H = _gram(Js)
+    g = Js.T @ (root_w * r[:, 0])
     rows = np.flatnonzero(sliding & matched)
     if rows.size:
-        Jt = problem.directional_jacobian(z, tangents[rows], n_active, rows=rows)
-        Jtw = Jt * w[rows, None]
-        H += Jtw.T @ Jt
-        g += Jtw.T @ r[rows, 1]
+        Jt = problem.directional_jacobian(z, tangents[rows] * root_w[rows, None], n_active, rows=rows)
+        H += _gram(Jt)
+        g += Jt.T @ (root_w[rows] * r[rows, 1])
     return H, g
+
+
+# OpenBLAS splits a product across its threads once rows·cols² exceeds 4·65536 flops; for the
+# few-hundred-µs products of a fit, waiting for a second thread on a loaded 2-core machine costs
+# milliseconds (measured: median 30 ms for a 799×44 JᵀWJ, 0.1 ms on one thread).
+_SINGLE_THREAD_FLOPS = 4 * 65536
+
+
+def _gram(A: np.ndarray) -> np.ndarray:
+    """AᵀA, summed over row blocks small enough that BLAS computes each on the calling thread.
+
+    ``block.T @ block`` is numpy's symmetric (syrk) case: half the work of a general product.
+    """
+    n_cols = A.shape[1]
+    rows = max(1, _SINGLE_THREAD_FLOPS // max(n_cols * n_cols, 1))
+    if len(A) <= rows:
+        return A.T @ A
+    H = np.zeros((n_cols, n_cols))
+    for start in range(0, len(A), rows):
+        block = A[start:start + rows]
+        H += block.T @ block
+    return H
 
 
 def fit_bfgs(problem: TemplateProblem, edges: NearestEdge, z0: np.ndarray, *, max_iter: int = 500,
