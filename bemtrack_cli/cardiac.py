@@ -1,38 +1,38 @@
-"""Helpers for the Sunnybrook cardiac job (patient SC-HF-I-1, see docs/cardiac.md).
+"""The Sunnybrook cardiac job: a patient folder in, per-slice ES scores out (docs/cardiac.md).
 
 The job: start the template from an expert end-diastolic (ED) endocardial contour, track a
 short-axis slice through the cardiac cycle to end-systole (ES), and score the tracked ES contour
-against the expert ES contour. This module does the bookkeeping around ``bemtrack track`` /
-``bemtrack evaluate``:
+against the expert ES contour. ``bemtrack cardiac`` (:mod:`bemtrack_cli.cardiac_cli`) drives it;
+this module does the bookkeeping, from nothing but the patient folder:
 
-* finding the expert contour files of a slice/phase (``IM-0001-NNNN-icontour-manual.txt``,
-  image ``N`` = slice ``(N-1)//20``, phase ``(N-1)%20``);
-* converting them to image coordinates (:data:`EXPERT_OFFSET`) and to truth ``contour.csv``
-  rows (``frame`` = phase label, as ``bemtrack track`` labels DICOM frames);
-* training the NN edge classifier on expert contours of several slices at once (``bemtrack
-  train-classifier --slice K`` trains on one slice; this builds the same artifact from
-  (slice, phase) frames of a multi-slice series), optionally on the contours moved onto the
-  image edge by the measured ``edges.offset`` (:func:`measure_edge_offset`);
-* per-slice scores, forward/backward fusion, the hold-still floor and the enclosed area over the
-  cycle (``area.png``).
-
-Also a small command line for the walkthrough in docs/cardiac.md::
-
-    python -m bemtrack_cli.cardiac truth  CONTOURS --slice 5 -o truth.csv [--phases 18,7]
-    python -m bemtrack_cli.cardiac area   RUN_DIR CONTOURS --slice 5 [-o RUN_DIR/area.png]
+* :func:`load_patient` reads the DICOM headers of ``PATIENT/dicom`` (slices by SliceLocation,
+  phases by TriggerTime, the pixel size from PixelSpacing) and indexes the expert contour files
+  ``PATIENT/contours/IM-0001-NNNN-{i,o}contour-manual.txt`` by the (slice, phase) of image
+  ``NNNN`` (its InstanceNumber). Of the two contoured phases of a slice, ED is the one with the
+  larger cavity and ES the smaller (diastole fills the ventricle): no phase numbers, pixel
+  sizes or image counts are assumed;
+* converting the expert files to image coordinates (:data:`EXPERT_OFFSET`) and to truth
+  ``contour.csv`` rows (``frame`` = phase label, as ``bemtrack track`` labels DICOM frames);
+* one track per slice and direction through :func:`bemtrack_cli.pipeline.run_track`, the ES
+  scores, the hold-still floor, forward/backward fusion and the area over the cycle
+  (``area.png``);
+* training the NN edge classifier on the expert contours of several slices at once.
 
 Coordinate convention of the expert files (measured, see :func:`expert_offset_fit`): the
 points are ``x y`` with x = column, y = row, but their origin is the *corner* of pixel (0, 0):
 image coordinates (pixel centres, as bemtrack uses) are the file's minus 0.5 px in x and y.
+This is the Sunnybrook files' convention (checked on both patients), not a patient constant.
 """
 
 from __future__ import annotations
 
 import logging
+import os
 import re
-from dataclasses import dataclass
+import time
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Mapping, Sequence
 
 import numpy as np
 
@@ -40,37 +40,37 @@ from . import files, readers
 from .core import classifier as clf
 from .core.edges import detect_edges
 from .core.evaluate import contour_metrics, distance_to_polygon, polygon_area
-from .errors import InputError
+from .errors import BemtrackError, InputError
 
 log = logging.getLogger(__name__)
 
-__all__ = ["PHASES_PER_SLICE", "ED_PHASE", "ES_PHASE", "EXPERT_OFFSET", "PIXEL_SIZE_MM",
-           "ExpertContours", "find_expert_contours", "image_number", "slice_phase",
-           "read_expert_contour", "truth_rows", "write_truth_csv", "write_points_csv",
-           "band_means", "expert_offset_fit", "run_contours", "run_areas", "score_es",
-           "hold_still", "signed_distances", "offset_contour", "fuse_contours", "measure_edge_offset",
-           "train_classifier_on_slices", "slice_overrides", "plot_areas", "main"]
+__all__ = ["EXPERT_OFFSET", "DATA_ENV", "DIRECTIONS", "ExpertContours", "SliceContours", "Patient",
+           "load_patient", "find_expert_contours", "read_expert_contour", "check_in_image",
+           "truth_rows", "write_truth_csv", "band_means", "expert_offset_fit", "run_contours",
+           "run_areas", "score_es", "hold_still", "offset_contour", "fuse_contours",
+           "slice_overrides", "measure_edge_offset", "train_classifier_on_slices",
+           "evaluate_patient", "summarise", "format_table", "plot_areas", "default_data_root"]
 
-PHASES_PER_SLICE = 20
-ED_PHASE = 18
-ES_PHASE = 7
 #: (dx, dy) added to the expert file's points to get image (pixel-centre) coordinates.
 EXPERT_OFFSET = (-0.5, -0.5)
-#: PixelSpacing of SC-HF-I-1, mm/px.
-PIXEL_SIZE_MM = 1.367188
+#: Environment variable naming the folder that holds the Sunnybrook patient folders.
+DATA_ENV = "BEMTRACK_SUNNYBROOK"
+#: Tracking directions from ED to ES: backward through the cycle (chosen) or forward.
+DIRECTIONS = ("bwd", "fwd")
 
 _CONTOUR_NAME = re.compile(r"IM-\d+-(\d+)-([io])contour-manual\.txt$")
 
 
-def image_number(slice_index: int, phase: int, phases: int = PHASES_PER_SLICE) -> int:
-    """DICOM image number N (InstanceNumber, file N.dcm) of a slice and phase."""
-    return slice_index * phases + phase + 1
+def default_data_root(repo: Path | None = None) -> Path:
+    """Where the Sunnybrook patient folders are: ``$BEMTRACK_SUNNYBROOK``, else
+    ``../shared/data/sunnybrook`` beside the repository (which may not exist)."""
+    if os.environ.get(DATA_ENV):
+        return Path(os.environ[DATA_ENV])
+    repo = Path(__file__).resolve().parents[1] if repo is None else repo
+    return (repo / ".." / "shared" / "data" / "sunnybrook").resolve()
 
 
-def slice_phase(number: int, phases: int = PHASES_PER_SLICE) -> tuple[int, int]:
-    """(slice, phase) of image number N: ((N-1)//20, (N-1)%20)."""
-    return (number - 1) // phases, (number - 1) % phases
-
+# --- the patient folder -----------------------------------------------------------------------
 
 @dataclass(frozen=True)
 class ExpertContours:
@@ -79,24 +79,25 @@ class ExpertContours:
     endo: Mapping[tuple[int, int], Path]
     epi: Mapping[tuple[int, int], Path]
 
-    def slices(self, phases: Sequence[int] = (ED_PHASE, ES_PHASE)) -> list[int]:
-        """Slices with an endocardial contour at every one of ``phases`` (default ED and ES)."""
-        found = {s for s, _ in self.endo}
-        return sorted(s for s in found if all((s, p) in self.endo for p in phases))
+    def phases(self, slice_index: int) -> list[int]:
+        """Phases with an endocardial contour on this slice."""
+        return sorted(p for s, p in self.endo if s == slice_index)
 
     def endo_path(self, slice_index: int, phase: int) -> Path:
         try:
             return self.endo[(slice_index, phase)]
         except KeyError:
-            have = sorted(p for s, p in self.endo if s == slice_index)
             raise InputError(f"{self.folder}: no expert endocardial contour for slice "
-                             f"{slice_index} phase {phase} (image "
-                             f"{image_number(slice_index, phase)}); this slice has phases "
-                             f"{have or 'none'}") from None
+                             f"{slice_index} phase {phase}; this slice has phases "
+                             f"{self.phases(slice_index) or 'none'}") from None
 
 
-def find_expert_contours(folder: str | Path, phases: int = PHASES_PER_SLICE) -> ExpertContours:
-    """Index ``IM-0001-NNNN-{i,o}contour-manual.txt`` files by (slice, phase)."""
+def find_expert_contours(folder: str | Path,
+                         slice_phase_of: Mapping[int, tuple[int, int]]) -> ExpertContours:
+    """Index ``IM-0001-NNNN-{i,o}contour-manual.txt`` files by (slice, phase).
+
+    ``slice_phase_of`` maps a DICOM InstanceNumber to its (slice index, phase position), as
+    :func:`load_patient` reads them from the headers."""
     folder = Path(folder)
     if not folder.is_dir():
         raise InputError(f"{folder}: contour folder not found")
@@ -105,16 +106,123 @@ def find_expert_contours(folder: str | Path, phases: int = PHASES_PER_SLICE) -> 
         match = _CONTOUR_NAME.search(path.name)
         if match is None:
             continue
-        key = slice_phase(int(match.group(1)), phases)
-        (endo if match.group(2) == "i" else epi)[key] = path
+        number = int(match.group(1))
+        if number not in slice_phase_of:
+            raise InputError(f"{path}: drawn on image {number}, but no DICOM file of the series "
+                             f"has InstanceNumber {number}")
+        (endo if match.group(2) == "i" else epi)[slice_phase_of[number]] = path
     if not endo:
         raise InputError(f"{folder}: no IM-*-icontour-manual.txt files")
     return ExpertContours(folder, endo, epi)
 
 
+@dataclass(frozen=True)
+class SliceContours:
+    """The expert ED and ES endocardial contours of one slice (ED = the larger cavity)."""
+    index: int
+    ed_phase: int
+    es_phase: int
+    ed_file: Path
+    es_file: Path
+    instances: tuple[int, int]      # InstanceNumbers of the ED and ES images
+
+
+@dataclass(frozen=True)
+class Patient:
+    """One patient folder: its DICOM series (headers only) and its expert contours."""
+    folder: Path
+    dicom: Path
+    slices: tuple                   # readers.SliceInfo per slice, as ``--slice`` numbers them
+    pixel_size_mm: float
+    experts: ExpertContours
+    contoured: Mapping[int, SliceContours]
+    skipped: Mapping[int, str] = field(default_factory=dict)   # slice -> why it is not scored
+
+    @property
+    def name(self) -> str:
+        return self.folder.name
+
+    def n_phases(self, slice_index: int) -> int:
+        return self.slices[slice_index].n_frames
+
+    def frames(self, slice_index: int, direction: str) -> list[int]:
+        """Phase labels from ED to ES, backward (ED, ED−1, …) or forward (ED, ED+1, …, wrapping)."""
+        contours = self.contoured[slice_index]
+        n = self.n_phases(slice_index)
+        step = -1 if direction == "bwd" else 1
+        count = (step * (contours.es_phase - contours.ed_phase)) % n
+        return [(contours.ed_phase + step * k) % n for k in range(count + 1)]
+
+
+def _resolve_patient_folder(folder: str | Path) -> Path:
+    folder = Path(folder)
+    if not folder.exists() and not folder.is_absolute() and os.environ.get(DATA_ENV):
+        folder = Path(os.environ[DATA_ENV]) / folder      # a bare patient name
+    if not folder.is_dir():
+        raise InputError(f"{folder}: patient folder not found (expected PATIENT/dicom and "
+                         f"PATIENT/contours; the Sunnybrook Cardiac Data, see docs/cardiac.md)")
+    for sub in ("dicom", "contours"):
+        if not (folder / sub).is_dir():
+            raise InputError(f"{folder}: no {sub}/ folder (expected PATIENT/dicom with the "
+                             f"series and PATIENT/contours with the expert contour files)")
+    return folder
+
+
+def load_patient(folder: str | Path) -> Patient:
+    """Read a Sunnybrook patient folder: slices, phases, pixel size, contoured slices.
+
+    Raises :class:`InputError` when the series cannot be ordered into cardiac phases (a file
+    without TriggerTime), has no PixelSpacing, or a contour file names an image not in it."""
+    folder = _resolve_patient_folder(folder)
+    dicom = folder / "dicom"
+    slices = tuple(readers.dicom_slices(dicom))
+    no_trigger = [Path(f).name for s in slices for f, t in zip(s.files, s.trigger_times) if t is None]
+    if no_trigger:
+        shown = ", ".join(no_trigger[:5]) + (", ..." if len(no_trigger) > 5 else "")
+        raise InputError(f"{dicom}: {len(no_trigger)} DICOM file(s) have no TriggerTime ({shown}); "
+                         "the cardiac phases cannot be ordered without it")
+    pixel_size = readers.open_sequence(dicom, slice_index=0).pixel_spacing_mm
+    if not pixel_size:
+        raise InputError(f"{dicom}: the DICOM files have no PixelSpacing; the scores in mm need it")
+    slice_phase_of = {number: (s.index, phase) for s in slices
+                      for phase, number in enumerate(s.instance_numbers)}
+    experts = find_expert_contours(folder / "contours", slice_phase_of)
+    contoured, skipped = {}, {}
+    for index in sorted({s for s, _ in experts.endo}):
+        phases = experts.phases(index)
+        if len(phases) != 2:
+            skipped[index] = f"expert endocardium at {len(phases)} phase(s) {phases}, need ED and ES"
+            continue
+        areas = [abs(polygon_area(read_expert_contour(experts.endo_path(index, p)))) for p in phases]
+        es, ed = (phases[0], phases[1]) if areas[0] < areas[1] else (phases[1], phases[0])
+        numbers = slices[index].instance_numbers
+        contoured[index] = SliceContours(index, ed, es, experts.endo_path(index, ed),
+                                         experts.endo_path(index, es), (numbers[ed], numbers[es]))
+    return Patient(folder, dicom, slices, float(pixel_size), experts, contoured, skipped)
+
+
 def read_expert_contour(path: str | Path, offset: Sequence[float] = EXPERT_OFFSET) -> np.ndarray:
-    """An expert contour in image coordinates: ``(n, 2)`` (x, y), file points + ``offset``."""
-    return files.read_points_file(path) + np.asarray(offset, dtype=np.float64)
+    """An expert contour in image coordinates: ``(n, 2)`` (x, y), file points + ``offset``.
+
+    Raises :class:`InputError` for fewer than 3 points or non-finite coordinates."""
+    points = files.read_points_file(path)
+    if len(points) < 3:
+        raise InputError(f"{path}: {len(points)} point(s); a contour needs at least 3")
+    if not np.isfinite(points).all():
+        raise InputError(f"{path}: contains non-finite coordinates")
+    return points + np.asarray(offset, dtype=np.float64)
+
+
+def check_in_image(contour: np.ndarray, shape: Sequence[int], path: str | Path) -> None:
+    """Raise :class:`InputError` when a contour (image coordinates) leaves the image."""
+    rows, cols = shape[:2]
+    outside = ((contour[:, 0] < -0.5) | (contour[:, 0] > cols - 0.5)
+               | (contour[:, 1] < -0.5) | (contour[:, 1] > rows - 0.5))
+    if outside.any():
+        k = int(np.argmax(outside))
+        raise InputError(f"{path}: {int(outside.sum())} point(s) outside the {cols}x{rows} image, "
+                         f"e.g. point {k + 1} at ({contour[k, 0] + 0.5:g}, {contour[k, 1] + 0.5:g}) "
+                         f"(x = column, y = row)")
 
 
 def truth_rows(contours: Mapping[int, np.ndarray]) -> list[list]:
@@ -131,15 +239,6 @@ def write_truth_csv(path: str | Path, contours: Mapping[int, np.ndarray]) -> Pat
     path.parent.mkdir(parents=True, exist_ok=True)
     with files.CsvWriter(path, ["frame", "point", "x", "y"]) as writer:
         writer.write_rows(truth_rows(contours))
-    return path
-
-
-def write_points_csv(path: str | Path, points: np.ndarray) -> Path:
-    """Write an ``x,y`` CSV (for ``template.contour_file``)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with files.CsvWriter(path, ["x", "y"]) as writer:
-        writer.write_rows([[float(x), float(y)] for x, y in points])
     return path
 
 
@@ -208,8 +307,8 @@ def run_areas(run_dir: str | Path) -> dict[int, float]:
 
 
 def score_es(run_dir: str | Path, es_truth: np.ndarray, ed_truth: np.ndarray, *,
-             es_phase: int = ES_PHASE, ed_phase: int = ED_PHASE,
-             pixel_size: float = PIXEL_SIZE_MM, contours: Mapping[int, np.ndarray] | None = None) -> dict:
+             es_phase: int, ed_phase: int, pixel_size: float,
+             contours: Mapping[int, np.ndarray] | None = None) -> dict:
     """ES scores of a run (mm, Dice), the ES/ED area ratio (ours vs the experts') and lost frames.
 
     ``contours``: score these ({phase: contour}, e.g. :func:`fuse_contours`) instead of the
@@ -239,24 +338,18 @@ def fuse_contours(*runs: Mapping[int, np.ndarray]) -> dict[int, np.ndarray]:
     return {p: np.mean([r[p] for r in runs], axis=0) for p in common}
 
 
-def signed_distances(points: np.ndarray, polygon: np.ndarray) -> np.ndarray:
-    """Distance of each point to ``polygon``, negative inside it."""
-    d = distance_to_polygon(points, polygon)
-    return np.where(clf.points_in_polygon(points, polygon), -d, d)
-
-
 def offset_contour(contour: np.ndarray, distance: float) -> np.ndarray:
     """The contour moved ``distance`` px along its outward normals (negative = inward)."""
     return contour + distance * _outward_normals(contour)
 
 
-def hold_still(ed_truth: np.ndarray, es_truth: np.ndarray, pixel_size: float = PIXEL_SIZE_MM) -> dict:
+def hold_still(ed_truth: np.ndarray, es_truth: np.ndarray, pixel_size: float) -> dict:
     """The floor a tracker must beat: the ED contour scored unchanged against ES."""
     m = contour_metrics(ed_truth, es_truth, pixel_size)
     return {"mean_mm": m["mean_distance_mm"], "hausdorff_mm": m["hausdorff_mm"], "dice": m["dice"]}
 
 
-# --- template and classifier ------------------------------------------------------------------
+# --- template, classifier and the per-slice runs ------------------------------------------------
 
 def slice_overrides(contour_file: str | Path, offset: Sequence[float] = EXPERT_OFFSET) -> list[str]:
     """``--set`` overrides that start the template from an expert contour file as it is.
@@ -272,7 +365,14 @@ def slice_overrides(contour_file: str | Path, offset: Sequence[float] = EXPERT_O
             f"init.x={offset[0]:g}", f"init.y={offset[1]:g}", "init.rotation_deg=0", "init.scale=1"]
 
 
-def measure_edge_offset(config, dicom: str | Path, slice_index: int, phase: int = ED_PHASE) -> float:
+def patient_overrides(patient: Patient, slice_index: int) -> list[str]:
+    """The overrides that make the cardiac config track this slice of this patient: the template
+    from the slice's expert ED contour and the pixel size from the DICOM PixelSpacing."""
+    return (slice_overrides(patient.contoured[slice_index].ed_file)
+            + [f"material.pixel_size={patient.pixel_size_mm:.9g}"])
+
+
+def measure_edge_offset(config, dicom: str | Path, slice_index: int, phase: int) -> float:
     """What ``edges.offset: auto`` measures on the first frame (px, outward positive): the median
     signed distance from the edge fit to the init template. ``config`` starts the template on the
     contour drawn on (slice_index, phase) (see :func:`slice_overrides`)."""
@@ -283,6 +383,156 @@ def measure_edge_offset(config, dicom: str | Path, slice_index: int, phase: int 
     source = readers.open_sequence(dicom, slice_index=slice_index)
     return calibrate_edge_offset(source.read(source.labels.index(phase)), model, settings,
                                  init_pose(config))
+
+
+def _track_job(job: tuple) -> list[float] | str:
+    """One ``bemtrack track`` of one slice and direction (in a worker process when --jobs > 1);
+    returns the per-frame seconds, or the message of a user error (errors with several
+    arguments do not survive the trip back from a worker process)."""
+    from .config import load_config
+    from .pipeline import run_track
+    dicom, config_path, overrides, run_dir, frames, slice_index, classifier, overlays = job
+    try:
+        config = load_config(config_path, overrides)
+        summary = run_track(Path(dicom), config, Path(run_dir), frames=frames, force=True,
+                            slice_index=slice_index, overlays=overlays, overrides=overrides,
+                            classifier_path=Path(classifier) if classifier else None)
+    except BemtrackError as exc:
+        return str(exc)
+    return summary.frame_seconds
+
+
+def _check_contours(patient: Patient, slices: Sequence[int]) -> None:
+    shape = readers.open_sequence(patient.dicom, slice_index=slices[0]).read(0).shape
+    for s in slices:
+        c = patient.contoured[s]
+        for path in (c.ed_file, c.es_file):
+            check_in_image(read_expert_contour(path), shape, path)
+
+
+def evaluate_patient(patient: Patient, config_path: str | Path, out: str | Path, *,
+                     slices: Sequence[int] | None = None, directions: Sequence[str] = ("bwd",),
+                     overrides: Sequence[str] = (), classifier: str | Path | None = None,
+                     jobs: int = 1, overlays: bool = False) -> dict:
+    """Track every contoured slice (or ``slices``) of a patient from its expert ED contour to ES
+    and score it: ``{"rows": [per-slice dict], "frame_ms": [...], "wall_s": float}``.
+
+    Run folders go to ``OUT/s<K>-<direction>``, the truth to ``OUT/s<K>-truth.csv``. Each row
+    has the slice's ED/ES phases and images, the hold-still floor (``hold_mm``, ``hold_dice``),
+    the experts' ES/ED area ratio, and per result ``d`` (each direction, plus ``fused`` with
+    both) ``d_mm``, ``d_hd``, ``d_dice``, ``d_ratio``, ``d_ed_mm`` and ``d_lost``."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    unknown = [d for d in directions if d not in DIRECTIONS]
+    if unknown or not directions:
+        raise BemtrackError(f"directions must be among {', '.join(DIRECTIONS)}, got {list(directions)}")
+    available = sorted(patient.contoured)
+    if slices is None:
+        slices = available
+    missing = [s for s in slices if s not in patient.contoured]
+    if missing:
+        raise InputError(f"{patient.folder}: slice(s) {missing} have no expert ED and ES contours; "
+                         f"contoured slices: {available}")
+    if not slices:
+        raise InputError(f"{patient.folder}: no slice with expert ED and ES contours")
+    _check_contours(patient, slices)
+    started = time.perf_counter()
+    jobs_ = {(s, d): (str(patient.dicom), str(config_path),
+                      patient_overrides(patient, s) + list(overrides), str(out / f"s{s}-{d}"),
+                      ",".join(map(str, patient.frames(s, d))), s,
+                      str(classifier) if classifier else None, overlays)
+             for s in slices for d in directions}
+    if jobs > 1:
+        from concurrent.futures import ProcessPoolExecutor
+        with ProcessPoolExecutor(max_workers=jobs) as pool:
+            seconds = dict(zip(jobs_, pool.map(_track_job, jobs_.values())))
+    else:
+        seconds = {key: _track_job(job) for key, job in jobs_.items()}
+    failed = [f"slice {s} {d}: {text}" for (s, d), text in seconds.items() if isinstance(text, str)]
+    if failed:
+        raise BemtrackError(failed[0] if len(failed) == 1 else "; ".join(failed))
+    rows = [_score_slice(patient, s, out, directions) for s in slices]
+    return {"rows": rows, "frame_ms": [t * 1e3 for ts in seconds.values() for t in ts],
+            "wall_s": time.perf_counter() - started}
+
+
+def _score_slice(patient: Patient, s: int, out: Path, directions: Sequence[str]) -> dict:
+    c = patient.contoured[s]
+    px = patient.pixel_size_mm
+    ed, es = read_expert_contour(c.ed_file), read_expert_contour(c.es_file)
+    write_truth_csv(out / f"s{s}-truth.csv", {c.ed_phase: ed, c.es_phase: es})
+    hold = hold_still(ed, es, px)
+    phases = {"es_phase": c.es_phase, "ed_phase": c.ed_phase, "pixel_size": px}
+    scores = {d: score_es(out / f"s{s}-{d}", es, ed, **phases) for d in directions}
+    if len(directions) == 2:
+        fused = fuse_contours(*(run_contours(out / f"s{s}-{d}") for d in directions))
+        scores["fused"] = score_es(out / f"s{s}-{directions[0]}", es, ed, contours=fused, **phases)
+        scores["fused"]["lost"] = sum(scores[d]["lost"] for d in directions)
+    offset = files.read_json(out / f"s{s}-{directions[0]}" / "run.json").get("edge_offset_px")
+    row = {"slice": s, "images": f"{c.instances[0]}/{c.instances[1]}", "ed_phase": c.ed_phase,
+           "es_phase": c.es_phase, "edge_offset_px": np.nan if offset is None else offset,
+           "hold_mm": hold["mean_mm"], "hold_dice": hold["dice"],
+           "ratio_experts": scores[directions[0]]["ratio_experts"]}
+    for d, sc in scores.items():
+        row.update({f"{d}_mm": sc["es_mean_mm"], f"{d}_hd": sc["es_hausdorff_mm"],
+                    f"{d}_dice": sc["es_dice"], f"{d}_ratio": sc["ratio_ours"],
+                    f"{d}_ed_mm": sc["ed_mean_mm"], f"{d}_lost": sc["lost"]})
+    return row
+
+
+def result_names(rows: Sequence[Mapping]) -> list[str]:
+    """The results the rows hold, in table order (directions, then ``fused``)."""
+    return [d for d in (*DIRECTIONS, "fused") if rows and f"{d}_mm" in rows[0]]
+
+
+def summarise(rows: Sequence[Mapping], result: str, group: Iterable[int] | None = None) -> dict:
+    """Mean ES distance, Hausdorff and Dice, median Dice, worst slice and the slices not better
+    than hold-still, over the rows of ``group`` (slice indices; default all)."""
+    chosen = [r for r in rows if group is None or r["slice"] in set(group)]
+    if not chosen:
+        return {}
+    mm = np.array([r[f"{result}_mm"] for r in chosen])
+    return {"slices": [r["slice"] for r in chosen], "mean_mm": float(mm.mean()),
+            "mean_hd": float(np.mean([r[f"{result}_hd"] for r in chosen])),
+            "mean_dice": float(np.mean([r[f"{result}_dice"] for r in chosen])),
+            "median_dice": float(np.median([r[f"{result}_dice"] for r in chosen])),
+            "max_mm": float(mm.max()), "hold_mm": float(np.mean([r["hold_mm"] for r in chosen])),
+            "not_better": [r["slice"] for r in chosen if r[f"{result}_mm"] >= r["hold_mm"]]}
+
+
+_NAMES = {"bwd": "backward", "fwd": "forward", "fused": "fused"}
+
+
+def format_table(patient: Patient, rows: Sequence[Mapping], mid: Sequence[int] = ()) -> str:
+    """The per-slice Markdown table (mm, Dice, area ratio, hold-still floor, lost frames) with
+    the mean over ``mid`` (e.g. the mid-ventricular slices 3-7) and over all slices."""
+    head = ("| slice | images ED/ES | phases ED→ES | direction | ES mean mm | HD mm | Dice | "
+            "area ratio ours / experts | hold-still mm | lost |")
+    lines = [f"{patient.name}: pixel size {patient.pixel_size_mm:g} mm (DICOM PixelSpacing)", "",
+             head, "|" + "---|" * (head.count("|") - 1)]
+    for d in result_names(rows):
+        for r in rows:
+            flag = "" if r[f"{d}_mm"] < r["hold_mm"] else " (not better than hold-still)"
+            lines.append(f"| {r['slice']} | {r['images']} | {r['ed_phase']}→{r['es_phase']} | "
+                         f"{_NAMES[d]} | {r[f'{d}_mm']:.2f} | {r[f'{d}_hd']:.2f} | "
+                         f"{r[f'{d}_dice']:.3f} | {r[f'{d}_ratio']:.3f} / {r['ratio_experts']:.3f} | "
+                         f"{r['hold_mm']:.2f}{flag} | {r[f'{d}_lost']} |")
+        for label, group in ((f"mean {_span(mid)}", mid), ("mean all", None)):
+            summary = summarise(rows, d, group) if group is None or len(group) else {}
+            if summary:
+                lines.append(f"| **{label}** | | | {_NAMES[d]} | **{summary['mean_mm']:.2f}** | "
+                             f"{summary['mean_hd']:.2f} | **{summary['mean_dice']:.3f}** "
+                             f"(median {summary['median_dice']:.3f}) | | {summary['hold_mm']:.2f} | |")
+    if patient.skipped:
+        lines += ["", "not scored: " + "; ".join(f"slice {s}: {why}" for s, why in patient.skipped.items())]
+    return "\n".join(lines)
+
+
+def _span(slices: Sequence[int]) -> str:
+    slices = sorted(slices)
+    if slices and slices == list(range(slices[0], slices[-1] + 1)):
+        return f"{slices[0]}-{slices[-1]}"
+    return ",".join(map(str, slices))
 
 
 def train_classifier_on_slices(config, dicom: str | Path, items: Iterable[tuple[int, int, np.ndarray]],
@@ -328,12 +578,12 @@ def train_classifier_on_slices(config, dicom: str | Path, items: Iterable[tuple[
 # --- area over the cycle ----------------------------------------------------------------------
 
 def plot_areas(path: str | Path, curves: Mapping[str, Mapping[int, float]],
-               experts: Mapping[str, Mapping[int, float]], *, pixel_size: float = PIXEL_SIZE_MM,
-               title: str = "", es_phase: int = ES_PHASE, ed_phase: int = ED_PHASE) -> Path:
+               experts: Mapping[str, Mapping[int, float]], *, pixel_size: float,
+               title: str = "") -> Path:
     """``area.png``: enclosed area (mm²) against tracking step, one line per curve, with the
     experts' ED and ES areas as stars and the ES/ED area ratio (ours vs the experts') in the
-    legend. ``curves``: name -> {phase: area px²} in tracking order; ``experts``: name ->
-    {phase: area px²} (same names; missing names are skipped)."""
+    legend. ``curves``: name -> {phase: area px²} in tracking order, from ED to ES; ``experts``:
+    name -> {phase: area px²} at the ED and ES phases (same names; missing names are skipped)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -344,10 +594,10 @@ def plot_areas(path: str | Path, curves: Mapping[str, Mapping[int, float]],
         colour = f"C{k % 10}"
         label = name
         theirs = experts.get(name, {})
-        if es_phase in areas and ed_phase in areas:
-            label += f": ES/ED {areas[es_phase] / areas[ed_phase]:.2f}"
-            if es_phase in theirs and ed_phase in theirs:
-                label += f" (experts {theirs[es_phase] / theirs[ed_phase]:.2f})"
+        ed_phase, es_phase = phases[0], phases[-1]
+        label += f": ES/ED {areas[es_phase] / areas[ed_phase]:.2f}"
+        if es_phase in theirs and ed_phase in theirs:
+            label += f" (experts {theirs[es_phase] / theirs[ed_phase]:.2f})"
         ax.plot(range(len(phases)), [areas[p] * mm2 for p in phases], "-o", ms=3, color=colour,
                 label=label)
         for phase, area in theirs.items():
@@ -365,56 +615,3 @@ def plot_areas(path: str | Path, curves: Mapping[str, Mapping[int, float]],
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return path
-
-
-# --- command line (docs/cardiac.md walkthrough) -----------------------------------------------
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m bemtrack_cli.cardiac truth|area ...`` (see the module docstring)."""
-    import argparse
-    import sys
-    parser = argparse.ArgumentParser(prog="python -m bemtrack_cli.cardiac",
-                                     description="Sunnybrook helpers for docs/cardiac.md")
-    sub = parser.add_subparsers(dest="command", required=True)
-    truth = sub.add_parser("truth", help="expert endocardial contours of a slice -> contour.csv "
-                                         "(frame = phase, image coordinates)")
-    truth.add_argument("contours", type=Path, help="the folder of IM-*-icontour-manual.txt files")
-    truth.add_argument("--slice", type=int, required=True)
-    truth.add_argument("--phases", default=f"{ED_PHASE},{ES_PHASE}", help="default: 18,7")
-    truth.add_argument("--inward", type=float, default=0.0, metavar="PX",
-                       help="move the contours PX px inwards (e.g. the run's edge_offset_px, to "
-                            "train the classifier on the image edge the tracker uses)")
-    truth.add_argument("-o", "--output", type=Path, required=True)
-    area = sub.add_parser("area", help="RUN_DIR/area.png: tracked area over the cycle, experts' "
-                                       "ED/ES areas, ES/ED ratios")
-    area.add_argument("run_dir", type=Path)
-    area.add_argument("contours", type=Path)
-    area.add_argument("--slice", type=int, required=True)
-    area.add_argument("-o", "--output", type=Path)
-    args = parser.parse_args(argv)
-    try:
-        experts = find_expert_contours(args.contours)
-        if args.command == "truth":
-            phases = [int(p) for p in args.phases.split(",")]
-            contours = {p: offset_contour(read_expert_contour(experts.endo_path(args.slice, p)),
-                                          -args.inward) for p in phases}
-            print(write_truth_csv(args.output, contours))
-            return 0
-        areas = run_areas(args.run_dir)
-        theirs = {p: abs(polygon_area(read_expert_contour(experts.endo_path(args.slice, p))))
-                  for p in (ED_PHASE, ES_PHASE)}
-        name = f"slice {args.slice}"
-        out = plot_areas(args.output or args.run_dir / "area.png", {name: areas}, {name: theirs},
-                         title=f"{args.run_dir.name}: LV cavity area (stars: experts)")
-        if ED_PHASE in areas and ES_PHASE in areas:
-            print(f"ES/ED area ratio: ours {areas[ES_PHASE] / areas[ED_PHASE]:.3f}, experts "
-                  f"{theirs[ES_PHASE] / theirs[ED_PHASE]:.3f}")
-        print(out)
-        return 0
-    except InputError as exc:
-        print(f"Error: {exc}", file=sys.stderr)
-        return 1
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -287,5 +287,10 @@ def synth(body, set_name, output, seed, force):
     click.echo(f"{n} frames with truth -> {output}")
 
 
+from .cardiac_cli import cardiac_group  # noqa: E402 - after main, so the group can join it
+
+main.add_command(cardiac_group, name="cardiac")
+
+
 if __name__ == "__main__":  # pragma: no cover
     main()

@@ -310,10 +310,21 @@ def _parse_overrides(overrides: Sequence[str]) -> list[tuple[str, list[str], Any
     return parsed
 
 
+# Keys of which a config gives exactly one: --set of one replaces the other from the file, so
+# e.g. `--set template.contour_file=...` works on a config with an inline template.contour.
+_EXCLUSIVE_KEYS = {("template", "contour"): "contour_file", ("template", "contour_file"): "contour"}
+
+
 def _apply_overrides(data: Mapping, overrides: list[tuple[str, list[str], Any]]) -> dict:
     data = copy.deepcopy(dict(data))
     problems = []
+    overridden = {tuple(parts) for _, parts, _ in overrides}
     for text, parts, value in overrides:
+        other = _EXCLUSIVE_KEYS.get(tuple(parts))
+        # only the file's key gives way: both given with --set is still reported as a conflict
+        if other is not None and (parts[0], other) not in overridden \
+                and isinstance(data.get(parts[0]), dict):
+            data[parts[0]].pop(other, None)
         node = data
         for depth, part in enumerate(parts[:-1]):
             child = node.get(part)

@@ -114,6 +114,7 @@ class SliceInfo:
     n_frames: int
     instance_numbers: tuple[int, ...]
     files: tuple[str, ...] = ()     # full paths, same order as instance_numbers
+    trigger_times: tuple[float | None, ...] = ()   # ms (TriggerTime), None where a file has none
 
 
 @dataclass
@@ -448,7 +449,8 @@ def _group_dicom_slices(headers: list[_DicomHeader]) -> list[SliceInfo]:
         members = sorted(members, key=frame_order)
         slices.append(SliceInfo(index=index, location=location, n_frames=len(members),
                                 instance_numbers=tuple(instance_of[h.file] for h in members),
-                                files=tuple(str(h.file) for h in members)))
+                                files=tuple(str(h.file) for h in members),
+                                trigger_times=tuple(h.trigger_time for h in members)))
     return slices
 
 

@@ -1,19 +1,26 @@
-# Left-ventricle endocardium in short-axis cine MRI (Sunnybrook SC-HF-I-1), see docs/cardiac.md.
+# Left-ventricle endocardium in short-axis cine MRI (Sunnybrook Cardiac Data), see docs/cardiac.md.
 #
-# As written this tracks slice 5 (images 101-120) from the expert ED endocardial contour on
-# image 119 (phase 18) backward through the cycle to ES (phase 7; backward measured better than
-# forward 18,19,0-7 on slices 3-7, see docs/cardiac.md):
-#   bemtrack track ../shared/data/sunnybrook/SC-HF-I-1/dicom --config configs/lv-sunnybrook.yaml \
-#       --slice 5 --frames 18-7 -o runs/lv-s5
-# For another slice K, point template.contour_file at image 20*K+19 and move the fiducial to
-# that contour's centroid (scripts/sunnybrook_eval.py does this with --set).
-# Every value below was measured on slices 3-7 (ES mean contour distance); see docs/cardiac.md.
-# Re-measured with edges.offset: auto: none of the alternatives noted below beat these values by
-# more than the run-to-run scatter between neighbouring settings (~0.1-0.2 mm).
+# Tracker settings only: nothing here belongs to one patient. `bemtrack cardiac` supplies, per
+# slice, what does: the template (the expert ED endocardial contour of that slice, started exactly
+# on it with the files' -0.5 px pixel-corner convention), a fiducial at its centroid, the pixel
+# size (DICOM PixelSpacing) and the ED/ES phases (from the DICOM headers and contour names):
+#   bemtrack cardiac eval $BEMTRACK_SUNNYBROOK/SC-HF-I-1 -o runs/sunnybrook-I1
+# To track one slice with plain `bemtrack track`, give the template from the command line, e.g.
+#   D=$BEMTRACK_SUNNYBROOK/SC-HF-I-1
+#   bemtrack track $D/dicom --config configs/lv-sunnybrook.yaml --slice 5 --frames 18-7 -o runs/lv-s5 \
+#       --set template.contour_file=$D/contours/IM-0001-0119-icontour-manual.txt \
+#       --set init.x=-0.5 --set init.y=-0.5 --set material.pixel_size=1.367188
+# Chosen on SC-HF-I-1 (slices 3-7, ES mean contour distance); checked on SC-HF-I-4, see
+# docs/cardiac.md. Re-measured with edges.offset: auto: none of the alternatives noted below beat
+# these values by more than the run-to-run scatter between neighbouring settings (~0.1-0.2 mm).
 
 template:
-  # The expert ED contour, as drawn (x = column, y = row, origin at the CORNER of pixel (0,0)).
-  contour_file: ../../shared/data/sunnybrook/SC-HF-I-1/contours/IM-0001-0119-icontour-manual.txt
+  # Placeholder (a 20 px circle mid-image) so the file is a complete config; `bemtrack cardiac`
+  # and --set template.contour_file=... replace it with the expert ED contour of the slice.
+  contour: [[148, 128], [147.02, 134.18], [144.18, 139.76], [139.76, 144.18], [134.18, 147.02],
+            [128, 148], [121.82, 147.02], [116.24, 144.18], [111.82, 139.76], [108.98, 134.18],
+            [108, 128], [108.98, 121.82], [111.82, 116.24], [116.24, 111.82], [121.82, 108.98],
+            [128, 108], [134.18, 108.98], [139.76, 111.82], [144.18, 116.24], [147.02, 121.82]]
   # Expert contours are pixel staircases (45/90 degree turns every half pixel): no corners.
   corner_angle_deg: 179
   spacing: 1.0
@@ -25,7 +32,7 @@ material:
   E: 1.0e4               # does not change the fitted shape (only the reported tractions)
   nu: 0.45               # nu 0.49 + plane strain measured the same (+0.03 mm)
   plane: stress
-  pixel_size: 1.367188   # mm/px (DICOM PixelSpacing): evaluate reports mm
+  # pixel_size: from the DICOM PixelSpacing (`bemtrack cardiac` sets it; evaluate reports mm)
 
 init:
   # The expert file's coordinates are image coordinates + 0.5 px (measured: the intensity edge
@@ -87,5 +94,5 @@ track:
 overlay:
   show_edges: true
 
-# The LV centre (centroid of the ED contour of slice 5), in the file's coordinates.
-fiducials: [[127.424, 135.269]]
+# The LV centre: `bemtrack cardiac` puts one fiducial at the centroid of the slice's ED contour.
+fiducials: [[128, 128]]

@@ -6,7 +6,7 @@
 
 Each tracks slices 3-10 (2-10 where possible) backward 18, 17 .. 7 from the expert ED endocardium
 with configs/lv-sunnybrook.yaml (auto-points edge offsets) and prints the ES mean contour distance,
-Hausdorff, Dice and the hold-still floor per slice, like scripts/sunnybrook_eval.py.
+Hausdorff, Dice and the hold-still floor per slice, like `bemtrack cardiac eval`.
 
 * ring: the myocardium as a body with a hole -- the expert ED epicardium as the outer loop
   (counter-clockwise), the endocardium as the hole (clockwise), meshed by
@@ -38,15 +38,17 @@ from bemtrack_cli.core.model import build_model
 from bemtrack_cli.core.optimize import Pose, TemplateProblem
 
 REPO = Path(__file__).resolve().parents[1]
-DATA = REPO / ".." / "shared" / "data" / "sunnybrook" / "SC-HF-I-1"
+DATA = cardiac.default_data_root(REPO) / "SC-HF-I-1"      # $BEMTRACK_SUNNYBROOK/SC-HF-I-1
 CONFIG = REPO / "configs" / "lv-sunnybrook.yaml"
-BACKWARD = list(range(18, 6, -1))
-EXPERTS = cardiac.find_expert_contours(DATA / "contours")
+PATIENT = cardiac.load_patient(DATA)
+EXPERTS = PATIENT.experts
+PIXEL_SIZE_MM = PATIENT.pixel_size_mm
+BACKWARD = PATIENT.frames(5, "bwd")          # 18, 17, .. 7 (ED -> ES, the same on every slice)
 
 
 def slice_setup(s: int):
     """The slice's config (template = its expert ED contour) and its backward frames."""
-    config = load_config(CONFIG, cardiac.slice_overrides(EXPERTS.endo_path(s, 18)))
+    config = load_config(CONFIG, cardiac.patient_overrides(PATIENT, s))
     source = readers.open_sequence(DATA / "dicom", slice_index=s)
     images = {label: source.read(source.labels.index(label)) for label in BACKWARD}
     return config, images
@@ -63,8 +65,8 @@ def report(rows) -> None:
 def score(s: int, es_contour: np.ndarray, ed_contour: np.ndarray, rows: list) -> None:
     ed = cardiac.read_expert_contour(EXPERTS.endo_path(s, 18))
     es = cardiac.read_expert_contour(EXPERTS.endo_path(s, 7))
-    m = contour_metrics(es_contour, es, cardiac.PIXEL_SIZE_MM)
-    hold = cardiac.hold_still(ed, es)["mean_mm"]
+    m = contour_metrics(es_contour, es, PIXEL_SIZE_MM)
+    hold = cardiac.hold_still(ed, es, PIXEL_SIZE_MM)["mean_mm"]
     ratio = abs(polygon_area(es_contour)) / abs(polygon_area(ed_contour))
     rows.append((s, m["mean_distance_mm"], m["hausdorff_mm"], m["dice"], hold))
     print(f"slice {s}: ES {m['mean_distance_mm']:.2f} mm, HD {m['hausdorff_mm']:.2f}, Dice "
@@ -137,7 +139,8 @@ def profiles(image, edge_points, normals, contour):
 
 def expert_training_rows(s, phase):
     """(profiles, offsets) of one expert contour: edges fitted nearly freely from it."""
-    config = load_config(CONFIG, cardiac.slice_overrides(EXPERTS.endo_path(s, phase)))
+    config = load_config(CONFIG, cardiac.slice_overrides(EXPERTS.endo_path(s, phase))
+                         + [f"material.pixel_size={PIXEL_SIZE_MM}"])
     model = pipeline.model_for_tracking(config, None)
     settings = pipeline.settings_from_config(config, len(model.template_points))
     free = dataclasses.replace(settings, regularization=1e-3 * settings.regularization)
@@ -172,7 +175,7 @@ def offset_refiner(regressor, images, model, ed_offsets, beta):
 def run_learned_offset(args):
     from sklearn.ensemble import GradientBoostingRegressor
     from sklearn.linear_model import Ridge
-    slices = EXPERTS.slices()
+    slices = sorted(PATIENT.contoured)
     data = {(s, p): expert_training_rows(s, p) for s in slices for p in (18, 7)}
     rows, correlations = [], []
     for s in slices:
@@ -222,7 +225,7 @@ class OneSidedGate(TemplateProblem):
 def run_one_sided_gate(args):
     OneSidedGate.inside = args.inside
     rows = []
-    for s in EXPERTS.slices():
+    for s in sorted(PATIENT.contoured):
         config, images = slice_setup(s)
         model = pipeline.model_for_tracking(config, None)
         init = pipeline.init_pose(config)

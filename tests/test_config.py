@@ -335,6 +335,24 @@ def test_overrides_replace_create_and_null(tmp_path):
     assert config.track.on_bad_frame == "skip"
 
 
+def test_template_override_replaces_the_other_template_form(tmp_path):
+    """--set template.contour_file on a config with an inline contour (and the reverse) swaps
+    the template; both forms given with --set are still a conflict."""
+    contour_file = tmp_path / "square.txt"
+    contour_file.write_text("0 0\n10 0\n10 10\n0 10\n")
+    inline = write(tmp_path / "inline.yaml", yaml.safe_dump(MINIMAL))
+    config = load_config(inline, [f"template.contour_file={contour_file}"])
+    assert config.template.contour.tolist() == [[0, 0], [10, 0], [10, 10], [0, 10]]
+    assert config.template.contour_file == str(contour_file)
+    from_file = write(tmp_path / "file.yaml", yaml.safe_dump(
+        with_changes({"template.contour": DELETE, "template.contour_file": str(contour_file)})))
+    config = load_config(from_file, ["template.contour=[[0, 0], [5, 0], [0, 5]]"])
+    assert len(config.template.contour) == 3 and config.template.contour_file is None
+    error = pytest.raises(ConfigError, load_config, inline, [
+        f"template.contour_file={contour_file}", "template.contour=[[0, 0], [5, 0], [0, 5]]"]).value
+    assert error.problems == ["template: give either contour or contour_file, not both"]
+
+
 def test_override_values_are_validated_like_the_file(tmp_path):
     path = write(tmp_path / "c.yaml", yaml.safe_dump(MINIMAL))
     error = pytest.raises(ConfigError, load_config, path, ["material.nu=0.5", "mesh.nodes=3"]).value

@@ -1,7 +1,12 @@
-"""The Sunnybrook cardiac job on real data (patient SC-HF-I-1); skipped when the data is absent.
+"""The Sunnybrook cardiac job on real data (patients SC-HF-I-1 and SC-HF-I-4).
 
-Checks the DICOM slice grouping, the expert contours' coordinate convention against their
-images, a short real track through the CLI, and the user errors of bad DICOM input.
+Checks the DICOM slice grouping, the patient folder reading (phases, ED/ES, pixel size from the
+files), the expert contours' coordinate convention against their images, real tracks through
+the CLI, and the user errors of bad DICOM and contour input.
+
+The data is the public Sunnybrook Cardiac Data (CC0; Radau et al. 2009, see docs/cardiac.md).
+Tests that need it look in ``$BEMTRACK_SUNNYBROOK`` (the folder holding SC-HF-I-1/ and
+SC-HF-I-4/), else in ``../shared/data/sunnybrook`` beside the repository, and skip otherwise.
 """
 
 import csv
@@ -17,15 +22,23 @@ from bemtrack_cli.cli import main
 from bemtrack_cli.core.evaluate import contour_metrics
 
 REPO = Path(__file__).resolve().parents[1]
-DATA = (REPO / ".." / "shared" / "data" / "sunnybrook" / "SC-HF-I-1").resolve()
+ROOT = cardiac.default_data_root(REPO)
+DATA = ROOT / "SC-HF-I-1"
+DATA4 = ROOT / "SC-HF-I-4"
 DICOM = DATA / "dicom"
 CONTOURS = DATA / "contours"
 CONFIG = REPO / "configs" / "lv-sunnybrook.yaml"
+HOW_TO_GET = (f"Sunnybrook data not found in {ROOT}: download the Sunnybrook Cardiac Data "
+              f"(CC0, see docs/cardiac.md) and set {cardiac.DATA_ENV} to the folder holding "
+              "SC-HF-I-1/ and SC-HF-I-4/")
 
-pytestmark = [
-    pytest.mark.skipif(not DICOM.is_dir() or not CONTOURS.is_dir(),
-                       reason=f"Sunnybrook data not found at {DATA}"),
-]
+
+def _have(folder: Path) -> bool:
+    return (folder / "dicom").is_dir() and (folder / "contours").is_dir()
+
+
+needs_i4 = pytest.mark.skipif(not _have(DATA4), reason=HOW_TO_GET)
+pytestmark = [pytest.mark.skipif(not _have(DATA), reason=HOW_TO_GET)]
 
 
 @pytest.fixture(scope="module")
@@ -34,15 +47,24 @@ def pydicom():
 
 
 @pytest.fixture(scope="module")
-def experts():
-    return cardiac.find_expert_contours(CONTOURS)
+def patient(pydicom):
+    return cardiac.load_patient(DATA)
+
+
+@pytest.fixture(scope="module")
+def experts(patient):
+    return patient.experts
 
 
 def run_cli(*args):
     return CliRunner().invoke(main, [str(a) for a in args])
 
 
-# --- slice grouping ----------------------------------------------------------------------------
+def slice_sets(patient, s):
+    return [arg for item in cardiac.patient_overrides(patient, s) for arg in ("--set", item)]
+
+
+# --- slice grouping and the patient folder ---------------------------------------------------
 
 def test_slices_are_grouped_by_location_and_ordered_by_trigger_time(pydicom):
     slices = readers.dicom_slices(DICOM)
@@ -55,41 +77,65 @@ def test_slices_are_grouped_by_location_and_ordered_by_trigger_time(pydicom):
         triggers = [float(pydicom.dcmread(f, stop_before_pixels=True).TriggerTime)
                     for f in slices[s].files]
         assert triggers == sorted(triggers)
+        assert list(slices[s].trigger_times) == triggers
     source = readers.open_sequence(DICOM, slice_index=5)
     assert source.labels == list(range(20)) and source.names[0] == "101.dcm"
     assert source.pixel_spacing_mm == pytest.approx(1.367188)
 
 
-def test_image_numbers_and_expert_files(experts):
-    assert cardiac.image_number(5, 7) == 108 and cardiac.image_number(5, 18) == 119
-    assert cardiac.slice_phase(119) == (5, 18) and cardiac.slice_phase(101) == (5, 0)
-    assert experts.slices() == list(range(2, 11))
-    assert experts.endo_path(5, 7).name == "IM-0001-0108-icontour-manual.txt"
+def test_patient_folder_gives_phases_ed_es_and_pixel_size(patient, experts):
+    """Everything from the files: the README's ED 18 / ES 7 (images 20K+19 / 20K+8) and
+    1.367188 mm come out of the headers and contour names, not from constants."""
+    assert patient.pixel_size_mm == pytest.approx(1.367188)
+    assert sorted(patient.contoured) == list(range(2, 11)) and not patient.skipped
+    five = patient.contoured[5]
+    assert (five.ed_phase, five.es_phase, five.instances) == (18, 7, (119, 108))
+    assert five.ed_file.name == "IM-0001-0119-icontour-manual.txt"
     assert (5, 18) in experts.epi and (5, 7) not in experts.epi
+    assert patient.frames(5, "bwd") == list(range(18, 6, -1))
+    assert patient.frames(5, "fwd") == [18, 19, *range(8)]
     with pytest.raises(Exception, match="no expert endocardial contour for slice 11"):
         experts.endo_path(11, 7)
+
+
+@needs_i4
+def test_second_patient_has_its_own_phases_and_pixel_size():
+    patient = cardiac.load_patient(DATA4)
+    assert patient.pixel_size_mm == pytest.approx(1.2891)
+    assert sorted(patient.contoured) == list(range(10))
+    assert {(c.ed_phase, c.es_phase) for c in patient.contoured.values()} == {(19, 6)}
+    assert patient.contoured[0].instances == (20, 7)
+    assert patient.frames(3, "fwd") == [19, *range(7)]
+
+
+def test_info_lists_the_slices_through_the_cli(tmp_path):
+    result = run_cli("cardiac", "info", DATA)
+    assert result.exit_code == 0, result.output
+    assert "pixel size 1.36719 mm" in result.output
+    assert "slice 5: " in result.output and "ED phase 18 (image 119), ES phase 7 (image 108)" in result.output
+    assert "slice 11: " in result.output and "no expert contours" in result.output
 
 
 # --- the expert contours overlay their images ---------------------------------------------------
 
 @pytest.mark.parametrize("slice_index", [3, 5, 7])
-@pytest.mark.parametrize("phase", [cardiac.ED_PHASE, cardiac.ES_PHASE])
-def test_expert_contour_has_bright_pool_inside_dark_wall_outside(slice_index, phase, experts):
-    image = readers.open_sequence(DICOM, slice_index=slice_index).read(phase)
-    contour = cardiac.read_expert_contour(experts.endo_path(slice_index, phase))
+@pytest.mark.parametrize("which", ["ed", "es"])
+def test_expert_contour_has_bright_pool_inside_dark_wall_outside(slice_index, which, patient):
+    c = patient.contoured[slice_index]
+    image = readers.open_sequence(DICOM, slice_index=slice_index).read(getattr(c, f"{which}_phase"))
+    contour = cardiac.read_expert_contour(getattr(c, f"{which}_file"))
     inside, outside = cardiac.band_means(image, contour, width=2.0)
     assert inside > 1.2 * outside, (inside, outside)
 
 
-def test_expert_coordinate_convention_is_pixel_corner(experts):
+def test_expert_coordinate_convention_is_pixel_corner(patient):
     """Averaged over all 18 contours, the intensity edge is translated by about -0.5 px in x and
     y from the file's points (measured (-0.55, -0.42)); EXPERT_OFFSET reduces the translation."""
     raw, shifted = [], []
-    for s in experts.slices():
+    for s, c in patient.contoured.items():
         source = readers.open_sequence(DICOM, slice_index=s)
-        for phase in (cardiac.ED_PHASE, cardiac.ES_PHASE):
+        for phase, path in ((c.ed_phase, c.ed_file), (c.es_phase, c.es_file)):
             image = source.read(phase)
-            path = experts.endo_path(s, phase)
             raw.append(cardiac.expert_offset_fit(image, cardiac.read_expert_contour(path, (0, 0)))[1:])
             shifted.append(cardiac.expert_offset_fit(image, cardiac.read_expert_contour(path))[1:])
     raw, shifted = np.mean(raw, axis=0), np.mean(shifted, axis=0)
@@ -97,21 +143,25 @@ def test_expert_coordinate_convention_is_pixel_corner(experts):
     assert np.all(np.abs(shifted) < np.abs(raw)), (raw, shifted)
 
 
-def test_truth_rows_label_frames_by_phase(tmp_path, experts):
-    es = cardiac.read_expert_contour(experts.endo_path(5, 7))
-    path = cardiac.write_truth_csv(tmp_path / "contour.csv", {7: es})
-    with open(path, newline="") as fh:
+def test_truth_file_labels_frames_by_phase(tmp_path, patient):
+    out = tmp_path / "contour.csv"
+    result = run_cli("cardiac", "truth", DATA, "--slice", 5, "-o", out)
+    assert result.exit_code == 0, result.output
+    with open(out, newline="") as fh:
         rows = list(csv.DictReader(fh))
-    assert len(rows) == len(es) and {r["frame"] for r in rows} == {"7"}
-    assert float(rows[0]["x"]) == pytest.approx(es[0, 0])
+    es = cardiac.read_expert_contour(patient.contoured[5].es_file)
+    ed = cardiac.read_expert_contour(patient.contoured[5].ed_file)
+    assert len(rows) == len(es) + len(ed) and {r["frame"] for r in rows} == {"7", "18"}
+    es_rows = [r for r in rows if r["frame"] == "7"]
+    assert float(es_rows[0]["x"]) == pytest.approx(es[0, 0])
 
 
-# --- a short real track through the CLI ---------------------------------------------------------
+# --- real tracks through the CLI -----------------------------------------------------------------
 
-def test_short_track_of_slice_5_runs_through_the_cli(tmp_path, pydicom):
+def test_short_track_of_slice_5_runs_through_the_cli(tmp_path, patient):
     out = tmp_path / "run"
     result = run_cli("track", DICOM, "--config", CONFIG, "-o", out, "--slice", 5,
-                     "--frames", "18,19,0", "--no-overlays", "-q")
+                     "--frames", "18,19,0", "--no-overlays", "-q", *slice_sets(patient, 5))
     assert result.exit_code == 0, result.output
     with open(out / "poses.csv", newline="") as fh:
         poses = list(csv.DictReader(fh))
@@ -120,59 +170,50 @@ def test_short_track_of_slice_5_runs_through_the_cli(tmp_path, pydicom):
     assert [p["file"] for p in poses] == ["119.dcm", "120.dcm", "101.dcm"]
     # the ED fit stays on the expert ED contour (within the experts' ~1.3 px drawing offset)
     truth = cardiac.write_truth_csv(tmp_path / "truth.csv", {
-        18: cardiac.read_expert_contour(cardiac.find_expert_contours(CONTOURS).endo_path(5, 18))})
+        18: cardiac.read_expert_contour(patient.contoured[5].ed_file)})
     scored = run_cli("evaluate", out, "--truth", truth, "--frames", "18", "--json")
     assert scored.exit_code == 0, scored.output
     assert '"dice"' in scored.output
 
 
-def test_auto_edge_offset_is_recorded_and_keeps_the_ed_fit_on_the_expert_contour(tmp_path, pydicom,
-                                                                                   experts):
+def test_auto_edge_offset_is_recorded_and_keeps_the_ed_fit_on_the_expert_contour(tmp_path, patient):
     """The config's edges.offset: auto-points measures the experts' drawing offset on frame 18 (run.json
     edge_offset_px, ~1 px outside the edge on slice 5) and the ED fit stays on their contour."""
     out = tmp_path / "run"
     result = run_cli("track", DICOM, "--config", CONFIG, "-o", out, "--slice", 5,
-                     "--frames", "18,17", "--no-overlays", "-q")
+                     "--frames", "18,17", "--no-overlays", "-q", *slice_sets(patient, 5))
     assert result.exit_code == 0, result.output
     info = files.read_json(out / "run.json")
     assert info["config"]["edges"]["offset"] == "auto-points"
+    assert info["config"]["material"]["pixel_size"] == pytest.approx(1.367188)
     assert 0.3 < info["edge_offset_px"] < 2.0, info["edge_offset_px"]
     spread = info["edge_offset_points_px"]
     assert -1.0 <= spread["min"] < spread["max"] <= 4.0
-    ed = cardiac.read_expert_contour(experts.endo_path(5, cardiac.ED_PHASE))
+    ed = cardiac.read_expert_contour(patient.contoured[5].ed_file)
     tracked = cardiac.run_contours(out)
     assert list(tracked) == [18, 17]
     mean_px = contour_metrics(tracked[18], ed)["mean_distance"]
     assert mean_px < 1.0, mean_px
-    # the area plot and the truth file of the walkthrough (python -m bemtrack_cli.cardiac)
-    assert cardiac.main(["truth", str(CONTOURS), "--slice", "5", "-o", str(tmp_path / "t.csv")]) == 0
-    assert cardiac.main(["area", str(out), str(CONTOURS), "--slice", "5"]) == 0
+    # the area plot of the walkthrough
+    result = run_cli("cardiac", "area", out, DATA, "--slice", 5)
+    assert result.exit_code == 0, result.output
     assert (out / "area.png").stat().st_size > 0
 
 
-def test_mid_ventricular_slices_meet_the_accuracy_target(tmp_path, pydicom, experts):
-    """The shipped config, backward from the expert ED contour to ES on slices 3-7 (never used
-    to train anything; the config's values were chosen on them, so this guards against
-    regressions, it does not validate on unseen data): mean ES contour distance <= 1.5 mm and Dice >= 0.92 over the slices,
-    every slice well under its hold-still floor. Measured: 1.22 mm, Dice 0.948, per slice
-    1.37, 1.21, 1.30, 1.55, 0.68 mm against hold-still 6.53, 6.28, 3.37, 3.30, 2.46 mm."""
-    scores = {}
-    for s in range(3, 8):
-        ed_file = experts.endo_path(s, cardiac.ED_PHASE)
-        sets = [arg for item in cardiac.slice_overrides(ed_file) for arg in ("--set", item)]
-        out = tmp_path / f"s{s}"
-        result = run_cli("track", DICOM, "--config", CONFIG, "--slice", s, "--frames", "18-7",
-                         "-o", out, "--no-overlays", "-q", *sets)
-        assert result.exit_code == 0, result.output
-        ed = cardiac.read_expert_contour(ed_file)
-        es = cardiac.read_expert_contour(experts.endo_path(s, cardiac.ES_PHASE))
-        scores[s] = (cardiac.score_es(out, es, ed), cardiac.hold_still(ed, es))
-    mean_mm = np.mean([sc["es_mean_mm"] for sc, _ in scores.values()])
-    mean_dice = np.mean([sc["es_dice"] for sc, _ in scores.values()])
-    assert mean_mm <= 1.5 and mean_dice >= 0.92, (mean_mm, mean_dice)
-    for s, (sc, hold) in scores.items():
-        assert sc["lost"] == 0 and sc["es_dice"] >= 0.92, (s, sc)
-        assert sc["es_mean_mm"] <= 0.6 * hold["mean_mm"], (s, sc["es_mean_mm"], hold["mean_mm"])
+@pytest.mark.slow
+def test_cardiac_eval_scores_slices_from_the_patient_folder_alone(tmp_path):
+    """`bemtrack cardiac eval` on I-1's slices 5 and 7 (backward): the table and its files, and
+    the scores documented in docs/cardiac.md (1.30 and 0.68 mm; hold-still 3.37, 2.46 mm)."""
+    out = tmp_path / "eval"
+    result = run_cli("cardiac", "eval", DATA, "-o", out, "--slices", "5,7")
+    assert result.exit_code == 0, result.output
+    assert "| 5 | 119/108 | 18→7 | backward |" in result.output
+    for name in ("table.md", "table.csv", "area.png", "s5-truth.csv", "s7-bwd/poses.csv"):
+        assert (out / name).exists(), name
+    rows = files.read_csv_columns(out / "table.csv", ["slice", "bwd_mm", "hold_mm"])
+    assert rows["slice"].astype(int).tolist() == [5, 7]
+    assert np.allclose(rows["bwd_mm"].astype(float), [1.30, 0.68], atol=0.01)
+    assert np.allclose(rows["hold_mm"].astype(float), [3.37, 2.46], atol=0.01)
 
 
 def test_fused_contours_average_point_by_point():
@@ -186,7 +227,7 @@ def test_fused_contours_average_point_by_point():
 # --- bad input -> one Error: line, exit 1 --------------------------------------------------------
 
 def _copy(names, folder):
-    folder.mkdir()
+    folder.mkdir(parents=True)
     for name in names:
         shutil.copy(DICOM / name, folder / name)
     return folder
@@ -198,6 +239,69 @@ def _assert_user_error(result, *needles):
     assert result.output.startswith("Error:"), result.output
     for needle in needles:
         assert needle in result.output, result.output
+
+
+def _small_patient(tmp_path, pydicom):
+    """A patient folder with slice 5 of I-1 only (images 101-120) and its two expert contours."""
+    folder = tmp_path / "patient"
+    _copy([f"{n}.dcm" for n in range(101, 121)], folder / "dicom")
+    (folder / "contours").mkdir()
+    for n in (108, 119):
+        name = f"IM-0001-{n:04d}-icontour-manual.txt"
+        shutil.copy(CONTOURS / name, folder / "contours" / name)
+    return folder
+
+
+def test_small_patient_folder_is_read_from_its_files(tmp_path, pydicom):
+    patient = cardiac.load_patient(_small_patient(tmp_path, pydicom))
+    assert len(patient.slices) == 1 and sorted(patient.contoured) == [0]
+    assert (patient.contoured[0].ed_phase, patient.contoured[0].es_phase) == (18, 7)
+
+
+def test_series_without_trigger_time_is_refused(tmp_path, pydicom):
+    folder = _small_patient(tmp_path, pydicom)
+    for n in (103, 104):
+        ds = pydicom.dcmread(folder / "dicom" / f"{n}.dcm")
+        del ds.TriggerTime
+        ds.save_as(folder / "dicom" / f"{n}.dcm")
+    result = run_cli("cardiac", "eval", folder, "-o", tmp_path / "out")
+    _assert_user_error(result, "2 DICOM file(s) have no TriggerTime", "103.dcm",
+                       "cardiac phases cannot be ordered")
+    assert len(result.output.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("lines, needle", [
+    ("10 10\n11 11\n", "2 point(s); a contour needs at least 3"),
+    ("", "no points in file"),
+    ("10 10\n300 12\n12 40\n", "1 point(s) outside the 256x256 image, e.g. point 2 at (300, 12)"),
+    ("10 10\n20 -4\n12 40\n", "outside the 256x256 image"),
+])
+def test_bad_expert_contour_is_one_error_line(tmp_path, pydicom, lines, needle):
+    folder = _small_patient(tmp_path, pydicom)
+    (folder / "contours" / "IM-0001-0108-icontour-manual.txt").write_text(lines)
+    result = run_cli("cardiac", "eval", folder, "-o", tmp_path / "out")
+    _assert_user_error(result, "IM-0001-0108-icontour-manual.txt", needle)
+    assert len(result.output.strip().splitlines()) == 1
+
+
+def test_contour_of_an_image_not_in_the_series_is_named(tmp_path, pydicom):
+    folder = _small_patient(tmp_path, pydicom)
+    shutil.copy(CONTOURS / "IM-0001-0068-icontour-manual.txt", folder / "contours")
+    result = run_cli("cardiac", "eval", folder, "-o", tmp_path / "out")
+    _assert_user_error(result, "IM-0001-0068", "no DICOM file of the series has InstanceNumber 68")
+
+
+def test_patient_folder_without_dicom_or_unknown_slices(tmp_path, pydicom):
+    (tmp_path / "empty").mkdir()
+    _assert_user_error(run_cli("cardiac", "eval", tmp_path / "empty", "-o", tmp_path / "o"),
+                       "no dicom/ folder")
+    _assert_user_error(run_cli("cardiac", "eval", tmp_path / "nowhere", "-o", tmp_path / "o"),
+                       "patient folder not found")
+    folder = _small_patient(tmp_path, pydicom)
+    _assert_user_error(run_cli("cardiac", "eval", folder, "-o", tmp_path / "o", "--slices", "3"),
+                       "slice(s) [3] have no expert ED and ES contours", "contoured slices: [0]")
+    _assert_user_error(run_cli("cardiac", "eval", folder, "-o", tmp_path / "o", "--slices", "x"),
+                       "--slices: 'x' is not a slice list")
 
 
 def test_folder_mixing_series_is_refused(tmp_path, pydicom):
