@@ -29,7 +29,9 @@ from .core.error import ErrorMeasure
 from .core.mesh import Mesh, boundary_from_nodes, build_mesh, node_normals
 from .core.model import MODEL_FORMAT_VERSION, Model, build_model, model_from_arrays, model_to_arrays
 from .core.optimize import Pose
-from .core.track import FrameResult, TrackSettings, calibrate_edge_offset, make_problem, track_one
+from .core.polarity import PROFILE_KINDS, ProfileGate
+from .core.track import (FrameResult, TrackSettings, calibrate_edge_offset, make_problem, template_xy,
+                         track_one)
 from .errors import ArtifactError, BadFrameError, BemtrackError, InputError
 
 log = logging.getLogger(__name__)
@@ -179,6 +181,10 @@ def edge_filter_from_config(config: Config, classifier_path: Path | None):
     kind = config.classifier.kind
     if kind == "none":
         return None
+    if kind in PROFILE_KINDS:       # stateful: run_track tells it the contour (follow/learn)
+        e = config.edges
+        return ProfileGate(kind, config.classifier.samples, config.classifier.threshold,
+                           edges=lambda image: detect_edges(image, e.low, e.high, e.sigma, e.subpixel))
     weights = None
     if kind == "nn":
         path = classifier_path or (Path(config.classifier.model) if config.classifier.model else None)
@@ -351,6 +357,7 @@ def run_track(seq: Path, config: Config, run_dir: Path, *, model_path: Path | No
             run_info["frames"] = [f for f in previous.get("frames", []) if f.get("frame") in done]
     files.write_json(run_dir / "run.json", run_info)
 
+    _start_gate(edge_filter, source, positions, model, init_pose(config))
     if isinstance(config.edges.offset, str):
         settings = _calibrated(settings, source, positions, model, edge_filter, run_info, state,
                                per_point=config.edges.offset == "auto-points")
@@ -389,6 +396,8 @@ def run_track(seq: Path, config: Config, run_dir: Path, *, model_path: Path | No
                 previous_image, flow_from = None, None
                 save_state()
                 continue
+            if hasattr(edge_filter, "follow"):     # polarity/profile gates: the current contour
+                edge_filter.follow(template_xy(model, pose, coeffs))
             result = track_one(image, label, model, problem, settings, pose, coeffs, edge_filter,
                                previous_image)
             # after a lost frame the kept solution is an older frame's: no flow from either
@@ -416,6 +425,13 @@ def run_track(seq: Path, config: Config, run_dir: Path, *, model_path: Path | No
     if video is not None and overlays:
         files.write_video(video, (files.read_colour(p) for p in sorted((run_dir / "overlays").glob("*.png"))))
     return summary
+
+
+def _start_gate(edge_filter, source, positions, model: Model, init: Pose) -> None:
+    """classifier.kind polarity/profile: learn from the first frame of the run (the frame the
+    template was drawn on) with the init template, also when a --resume starts later."""
+    if hasattr(edge_filter, "learn"):
+        edge_filter.learn(source.read(positions[0]), template_xy(model, init, np.zeros(model.n_modes)))
 
 
 def _same_size(shape, image: np.ndarray, name: str, label) -> tuple:
