@@ -451,7 +451,14 @@ def evaluate_patient(patient: Patient, config_path: str | Path, out: str | Path,
     failed = [f"slice {s} {d}: {text}" for (s, d), text in seconds.items() if isinstance(text, str)]
     if failed:
         raise BemtrackError(failed[0] if len(failed) == 1 else "; ".join(failed))
+    suspect = {(s, d): mark_suspect_frames(out / f"s{s}-{d}", patient.dicom, s)
+               for s in slices for d in directions}
     rows = [_score_slice(patient, s, out, directions) for s in slices]
+    for row in rows:
+        for d in directions:
+            row[f"{d}_suspect"] = suspect[(row["slice"], d)]
+        if "fused_mm" in row:
+            row["fused_suspect"] = sum(suspect[(row["slice"], d)] for d in directions)
     return {"rows": rows, "frame_ms": [t * 1e3 for ts in seconds.values() for t in ts],
             "wall_s": time.perf_counter() - started}
 
@@ -478,6 +485,59 @@ def _score_slice(patient: Patient, s: int, out: Path, directions: Sequence[str])
                     f"{d}_dice": sc["es_dice"], f"{d}_ratio": sc["ratio_ours"],
                     f"{d}_ed_mm": sc["ed_mean_mm"], f"{d}_lost": sc["lost"]})
     return row
+
+
+#: Failure detector thresholds (:func:`mark_suspect_frames`), set on the polarity-gated runs of
+#: both patients (docs/cardiac.md, section 6): a frame is suspect when the cavity area changes by
+#: more than this fraction from the previous frame ...
+MAX_AREA_STEP = 0.2
+#: ... or the band outside the contour got brighter by more than this fraction of the first
+#: frame's contrast (the contour slid into the pool) ...
+MAX_OUTSIDE_BRIGHTENING = 0.2
+#: ... or the band inside got darker by more than this (the contour jumped onto the outer wall).
+MAX_INSIDE_DARKENING = 0.35
+SUSPECT_COLUMNS = ["area_change", "inside_shift", "outside_shift", "suspect"]
+
+
+def mark_suspect_frames(run_dir: str | Path, dicom: str | Path, slice_index: int) -> int:
+    """Add the failure detector's columns to RUN_DIR/poses.csv; returns the suspect frames.
+
+    Per frame: ``area_change`` (cavity area / previous frame's − 1), ``inside_shift`` and
+    ``outside_shift`` (:func:`bemtrack_cli.core.polarity.profile_shift` of the tracked contour
+    against the run's first frame, same material points) and ``suspect`` (true when one of
+    :data:`MAX_AREA_STEP`, :data:`MAX_OUTSIDE_BRIGHTENING`, :data:`MAX_INSIDE_DARKENING` is
+    exceeded). Rewrites the file with the extra columns (existing columns unchanged)."""
+    import csv
+
+    from .core.polarity import band_profiles, profile_shift
+    path = Path(run_dir) / "poses.csv"
+    with open(path, newline="", encoding="utf-8") as fh:
+        reader = csv.DictReader(fh)
+        columns = [c for c in reader.fieldnames or [] if c not in SUSPECT_COLUMNS]
+        poses = list(reader)
+    contours = run_contours(run_dir)
+    source = readers.open_sequence(dicom, slice_index=slice_index)
+    first, previous_area, n_suspect = None, None, 0
+    for row in poses:
+        frame = int(row["frame"])
+        if frame not in contours:
+            row.update(dict.fromkeys(SUSPECT_COLUMNS, ""))
+            continue
+        contour = contours[frame]
+        bands = band_profiles(source.read(source.labels.index(frame)), contour)
+        first = bands if first is None else first
+        inside, outside = profile_shift(first, bands)
+        area = abs(polygon_area(contour))
+        change = 0.0 if previous_area is None else area / previous_area - 1.0
+        previous_area = area
+        suspect = (abs(change) > MAX_AREA_STEP or outside > MAX_OUTSIDE_BRIGHTENING
+                   or inside < -MAX_INSIDE_DARKENING)
+        n_suspect += int(suspect)
+        row.update({"area_change": f"{change:.4f}", "inside_shift": f"{inside:.4f}",
+                    "outside_shift": f"{outside:.4f}", "suspect": "true" if suspect else "false"})
+    with files.CsvWriter(path, columns + SUSPECT_COLUMNS) as writer:
+        writer.write_rows([[row.get(c, "") for c in columns + SUSPECT_COLUMNS] for row in poses])
+    return n_suspect
 
 
 def result_names(rows: Sequence[Mapping]) -> list[str]:
@@ -507,7 +567,7 @@ def format_table(patient: Patient, rows: Sequence[Mapping], mid: Sequence[int] =
     """The per-slice Markdown table (mm, Dice, area ratio, hold-still floor, lost frames) with
     the mean over ``mid`` (e.g. the mid-ventricular slices 3-7) and over all slices."""
     head = ("| slice | images ED/ES | phases ED→ES | direction | ES mean mm | HD mm | Dice | "
-            "area ratio ours / experts | hold-still mm | lost |")
+            "area ratio ours / experts | hold-still mm | lost | suspect frames |")
     lines = [f"{patient.name}: pixel size {patient.pixel_size_mm:g} mm (DICOM PixelSpacing)", "",
              head, "|" + "---|" * (head.count("|") - 1)]
     for d in result_names(rows):
@@ -516,13 +576,14 @@ def format_table(patient: Patient, rows: Sequence[Mapping], mid: Sequence[int] =
             lines.append(f"| {r['slice']} | {r['images']} | {r['ed_phase']}→{r['es_phase']} | "
                          f"{_NAMES[d]} | {r[f'{d}_mm']:.2f} | {r[f'{d}_hd']:.2f} | "
                          f"{r[f'{d}_dice']:.3f} | {r[f'{d}_ratio']:.3f} / {r['ratio_experts']:.3f} | "
-                         f"{r['hold_mm']:.2f}{flag} | {r[f'{d}_lost']} |")
+                         f"{r['hold_mm']:.2f}{flag} | {r[f'{d}_lost']} | "
+                         f"{r.get(f'{d}_suspect', 0) or ''} |")
         for label, group in ((f"mean {_span(mid)}", mid), ("mean all", None)):
             summary = summarise(rows, d, group) if group is None or len(group) else {}
             if summary:
                 lines.append(f"| **{label}** | | | {_NAMES[d]} | **{summary['mean_mm']:.2f}** | "
                              f"{summary['mean_hd']:.2f} | **{summary['mean_dice']:.3f}** "
-                             f"(median {summary['median_dice']:.3f}) | | {summary['hold_mm']:.2f} | |")
+                             f"(median {summary['median_dice']:.3f}) | | {summary['hold_mm']:.2f} | | |")
     if patient.skipped:
         lines += ["", "not scored: " + "; ".join(f"slice {s}: {why}" for s, why in patient.skipped.items())]
     return "\n".join(lines)

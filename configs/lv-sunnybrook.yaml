@@ -67,15 +67,20 @@ error:
   distance: line         # point measured worse (+0.3 mm)
   gate: 3.0              # 1.5 and 6 within the scatter
   max_angle_deg: 45      # 30 and 60 not better on 3-7 (30 helps slice 9 forward only)
-  # Optical-flow motion targets (beyond the paper) measured as a trade, not a gain (docs/cardiac.md
-  # section 5): flow_weight 50 -> slices 3-7 1.23 mm (Hausdorff 3.32 instead of 3.47), apical
-  # slice 9 1.02 instead of 1.63 mm (hold-still 1.24), but slice 10 1.95 instead of 0.95 and the
-  # ES/ED area ratio (the ejection-fraction analogue) further from the experts' (mean |error|
-  # 0.058 instead of 0.037). Off.
-  flow_weight: 0
+  # Optical-flow motion targets (beyond the paper). Alone (no polarity gate) a trade on SC-HF-I-1
+  # (docs/cardiac.md section 5: 100 -> slices 3-7 1.22 mm, slice 9 1.00, slice 10 1.98 mm).
+  # With the polarity gate below they hold SC-HF-I-4, which the gate alone does not (slices 3-7
+  # 1.26 -> 0.90 mm; slice 6 1.62 -> 0.82 mm, under its 1.53 mm hold-still floor). 100 was chosen
+  # on SC-HF-I-1 (section 5) and checked on SC-HF-I-4; 50 and 200 measured the same within 0.01 mm.
+  flow_weight: 100
 
 classifier:
-  kind: none             # NN (20 samples, 20 hidden, even/odd slices) measured mixed, see docs
+  # Edge polarity learned from the first frame: only edges whose bright side faces into the
+  # current contour (the blood pool) are matched, so the template cannot jump onto the stronger
+  # epicardial edge outside the wall (SC-HF-I-4 slice 6: 3.25 -> 1.62 mm; no parameter to tune).
+  # kind: profile (also the ED bright/dark profile, threshold = tolerance) measured no better;
+  # NN (20 samples, 20 hidden, even/odd slices) measured mixed, see docs/cardiac.md section 6.
+  kind: polarity
   samples: 10
   hidden: 20
 

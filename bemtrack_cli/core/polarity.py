@@ -33,7 +33,7 @@ from .edge_samples import sample_along_normals
 from .errors import BemtrackError
 
 __all__ = ["PROFILE_KINDS", "ProfileModel", "contour_normals", "learn_profile", "polarity_keep",
-           "profile_distance", "profile_keep", "ProfileGate"]
+           "profile_distance", "profile_keep", "ProfileGate", "band_profiles", "profile_shift"]
 
 #: classifier kinds this module implements
 PROFILE_KINDS = ("polarity", "profile")
@@ -181,3 +181,30 @@ class ProfileGate:
                                        self.n_samples, self.step)
         return profile_keep(image, edges.points, edges.normals, self.contour, self.model,
                             self.tolerance, self.min_cos, self.reach)
+
+
+# --- failure detection: does the tracked contour still look like the first frame's? -------------
+
+def band_profiles(image: np.ndarray, contour: np.ndarray, n_samples: int = 4, step: float = 1.0
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Mean intensity ``(n,)`` over ``n_samples`` samples inside and outside each vertex of a
+    closed contour, along its outward normals: ``(inside, outside)``."""
+    contour = np.asarray(contour, dtype=np.float64)
+    S_out, S_in = sample_along_normals(image, contour, contour_normals(contour), n_samples, step)
+    return S_in.mean(axis=1, dtype=np.float64), S_out.mean(axis=1, dtype=np.float64)
+
+
+def profile_shift(first: tuple[np.ndarray, np.ndarray], current: tuple[np.ndarray, np.ndarray]
+                  ) -> tuple[float, float]:
+    """How the bands around a tracked contour changed since the first frame, point by point
+    (the same material points), in units of the first frame's contrast: ``(inside, outside)``
+    = median change of the inside and of the outside band.
+
+    A contour that stays on the endocardium keeps a bright inside and a dark outside (shifts
+    near 0). One that slid into the pool gets a brighter outside (``outside`` > 0); one that
+    jumped outwards onto the epicardium gets a darker inside (``inside`` < 0)."""
+    (in0, out0), (in1, out1) = first, current
+    contrast = float(np.median(in0) - np.median(out0))
+    if not contrast > 0:
+        return float("nan"), float("nan")
+    return float(np.median(in1 - in0) / contrast), float(np.median(out1 - out0) / contrast)
