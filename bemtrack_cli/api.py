@@ -26,7 +26,7 @@ from .config import Config
 from .config import load_config as _load_config
 from .core.classifier import MlpWeights
 from .core.model import Model
-from .core.track import FrameResult, Tracker, calibrate_edge_offset
+from .core.track import FrameResult, Tracker, calibrate_edge_offset, template_xy
 from .errors import BadFrameError, InputError
 from .readers import FrameSource
 
@@ -174,6 +174,9 @@ def track_iter(frames: FrameInput, config: Config | Mapping | str | os.PathLike,
             result = _skipped(tracker, label, exc.reason if isinstance(exc, BadFrameError) else str(exc))
         else:
             try:
+                if hasattr(tracker.edge_filter, "learn") and tracker.edge_filter.contour is None:
+                    # polarity/profile gates learn on the frame the template was drawn on
+                    tracker.edge_filter.learn(image, template_xy(tracker.model, tracker.pose, tracker.coeffs))
                 if not tracker.edge_offset_known:
                     _measure_edge_offset(tracker, image, label, config.edges.offset == "auto-points")
                 result = tracker.step(label, image)

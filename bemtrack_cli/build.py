@@ -19,9 +19,10 @@ from . import __version__, draw, files
 from .config import Config, config_digest
 from .core import bem
 from .core import classifier as clf
-from .core.edges import EdgeMap
+from .core.edges import EdgeMap, detect_edges
 from .core.error import ErrorMeasure
 from .core.mesh import Mesh, build_mesh, node_normals
+from .core.polarity import PROFILE_KINDS, ProfileGate
 from .core.model import MODEL_FORMAT_VERSION, Model, build_model, model_from_arrays, model_to_arrays
 from .core.optimize import Pose
 from .core.track import TrackSettings
@@ -167,6 +168,10 @@ def edge_filter_from_config(config: Config, classifier: clf.MlpWeights | str | o
     kind = config.classifier.kind
     if kind == "none":
         return None
+    if kind in PROFILE_KINDS:       # stateful: the tracker tells it the current contour (follow)
+        e = config.edges
+        return ProfileGate(kind, config.classifier.samples, config.classifier.threshold,
+                           edges=lambda image: detect_edges(image, e.low, e.high, e.sigma, e.subpixel))
     weights = None
     if kind == "nn" and isinstance(classifier, clf.MlpWeights):
         clf.check_samples(classifier, config.classifier.samples)

@@ -22,6 +22,7 @@ import numpy as np
 from . import api, draw, files, readers
 from .build import (
     CLASSIFIER_FORMAT_VERSION,
+    init_pose,
     model_for_tracking,
     versions,
 )
@@ -32,7 +33,7 @@ from .core.edges import detect_edges
 from .core.mesh import boundary_from_nodes
 from .core.model import Model
 from .core.optimize import Pose
-from .core.track import FrameResult, TrackSettings
+from .core.track import FrameResult, TrackSettings, template_xy
 from .errors import BadFrameError, BemtrackError, InputError
 
 log = logging.getLogger(__name__)
@@ -191,6 +192,11 @@ def run_track(seq: Path, config: Config, run_dir: Path, *, model_path: Path | No
     # the frame the kept solution belongs to: the next frame's optical flow starts from it
     flow_from = state.get("flow_from") if state is not None else None
     tracker.previous_image = _resumed_previous_image(source, flow_from, tracker.settings)
+    if state is not None and hasattr(tracker.edge_filter, "learn"):
+        # polarity/profile gates learn on the run's first frame with the init template, as the
+        # uninterrupted run did
+        init = init_pose(config)
+        tracker.edge_filter.learn(source.read(positions[0]), template_xy(model, init, np.zeros(model.n_modes)))
     append = state is not None
     run_info = {"status": "running", "sequence": str(seq), "source": source.describe(),
                 "config": config.to_dict(), "config_file": config.source, "overrides": list(overrides),

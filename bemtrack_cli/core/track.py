@@ -267,6 +267,8 @@ class Tracker:
     def step(self, label: int, image: np.ndarray) -> FrameResult:
         """Track one frame; a frame of another size than the first is a BadFrameError."""
         self._check_size(image, label)
+        if hasattr(self.edge_filter, "follow"):   # polarity/profile gates: the current contour
+            self.edge_filter.follow(template_xy(self.model, self.pose, self.coeffs))
         result = track_one(image, label, self.model, self.problem, self.settings, self.pose,
                            self.coeffs, self.edge_filter, self.previous_image)
         if result.lost:
@@ -346,7 +348,9 @@ def _band_edges(image: np.ndarray, box, template: np.ndarray, settings: TrackSet
     if edge_filter is not None and len(edges):
         local = EdgeMap(edges.pixels - origin.astype(np.int64), edges.points - origin, edges.normals,
                         edges.magnitude, tuple(window.shape[:2]))
-        keep = np.asarray(edge_filter(window, local), dtype=bool)
+        # a gate that compares edges with the contour works in image coordinates, on the frame
+        keep = np.asarray(edge_filter(image, edges) if getattr(edge_filter, "image_coordinates", False)
+                          else edge_filter(window, local), dtype=bool)
     return edges, keep, t_edges
 
 
