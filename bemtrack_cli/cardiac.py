@@ -40,6 +40,7 @@ from . import files, readers
 from .core import classifier as clf
 from .core.edges import detect_edges
 from .core.evaluate import contour_metrics, distance_to_polygon, polygon_area
+from .core.polarity import contour_normals
 from .errors import BemtrackError, InputError
 
 log = logging.getLogger(__name__)
@@ -257,15 +258,6 @@ def band_means(image: np.ndarray, contour: np.ndarray, width: float = 2.0) -> tu
     return float(values[near & inside].mean()), float(values[near & ~inside].mean())
 
 
-def _outward_normals(contour: np.ndarray) -> np.ndarray:
-    tangent = np.roll(contour, -1, axis=0) - np.roll(contour, 1, axis=0)
-    tangent /= np.maximum(np.linalg.norm(tangent, axis=1), 1e-12)[:, None]
-    normals = np.column_stack([tangent[:, 1], -tangent[:, 0]])
-    if np.mean(np.sum((contour - contour.mean(axis=0)) * normals, axis=1)) < 0:
-        normals = -normals
-    return normals
-
-
 def expert_offset_fit(image: np.ndarray, contour: np.ndarray, reach: float = 3.0,
                       sigma: float = 0.7) -> tuple[float, float, float]:
     """Where the image's bright-to-dark edge lies relative to a contour: ``(d0, tx, ty)``.
@@ -279,7 +271,7 @@ def expert_offset_fit(image: np.ndarray, contour: np.ndarray, reach: float = 3.0
 
     from .core.edges import _bilinear
     smooth = cv2.GaussianBlur(image.astype(np.float32), (0, 0), sigma) if sigma > 0 else image
-    normals = _outward_normals(contour)
+    normals = contour_normals(contour)
     steps = np.arange(-reach, reach + 1e-9, 0.25)
     profile = np.stack([_bilinear(smooth, contour + s * normals) for s in steps], axis=1)
     drop = np.gradient(profile, steps, axis=1)
@@ -340,7 +332,7 @@ def fuse_contours(*runs: Mapping[int, np.ndarray]) -> dict[int, np.ndarray]:
 
 def offset_contour(contour: np.ndarray, distance: float) -> np.ndarray:
     """The contour moved ``distance`` px along its outward normals (negative = inward)."""
-    return contour + distance * _outward_normals(contour)
+    return contour + distance * contour_normals(contour)
 
 
 def hold_still(ed_truth: np.ndarray, es_truth: np.ndarray, pixel_size: float) -> dict:
