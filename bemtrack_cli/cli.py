@@ -287,5 +287,76 @@ def synth(body, set_name, output, seed, force):
     click.echo(f"{n} frames with truth -> {output}")
 
 
+# --- batch -------------------------------------------------------------------------------------------
+
+class _RowProgress:
+    """A one-line bar over batch rows on stderr (done, failed, ETA); only on a terminal."""
+
+    def __init__(self, enabled: bool):
+        self.enabled = enabled and sys.stderr.isatty()
+        self.started = time.perf_counter()
+        self.first_done: int | None = None
+
+    def __call__(self, done: int, failed: int, total: int) -> None:
+        if not self.enabled:
+            return
+        if self.first_done is None:          # rows skipped by --resume do not count for the ETA
+            self.first_done, self.started = done, time.perf_counter()
+        width, ran = 30, done - self.first_done
+        filled = int(width * done / max(total, 1))
+        elapsed = time.perf_counter() - self.started
+        eta = f"ETA {elapsed / ran * (total - done):.0f} s" if ran and done < total else ""
+        sys.stderr.write(f"\r[{'#' * filled}{'.' * (width - filled)}] {done}/{total} rows, "
+                         f"{failed} failed {eta}    ")
+        if done == total:
+            sys.stderr.write("\n")
+        sys.stderr.flush()
+
+
+@main.command()
+@click.argument("manifest", type=click.Path(dir_okay=False))
+@click.option("-o", "--output", "out_dir", required=True, type=click.Path(file_okay=False),
+              help="Batch folder: OUT/<name>/ per row, summary.csv, batch.json.")
+@click.option("--jobs", "-j", type=click.IntRange(min=0), default=None,
+              help="Local worker processes [default: 1, in this process; 0 = all cores].")
+@click.option("--scheduler", metavar="ADDRESS",
+              help="Run on an existing Dask cluster, e.g. tcp://10.0.0.5:8786 (shared filesystem).")
+@click.option("--resume", is_flag=True, help="Skip finished rows, continue interrupted ones.")
+@click.option("--force", is_flag=True, help="Overwrite the run folders of an earlier batch.")
+@click.option("-q", "--quiet", is_flag=True, help="No progress bar and no summary line.")
+@user_errors
+def batch(manifest, out_dir, jobs, scheduler, resume, force, quiet):
+    """Track many sequences: one `bemtrack track` run per row of MANIFEST (CSV or YAML list) with
+    columns name, sequence, config and optional frames, slice, slice_location, model, classifier,
+    set (overrides key=value;key=value); paths relative to the manifest. Every row is checked
+    before anything runs. OUT/<name>/ is that row's RUN_DIR; OUT/summary.csv and OUT/batch.json
+    record each row (ok, failed, skipped). A failed row does not stop the others; the exit code is
+    1 when any row failed.
+
+    \b
+    Example:
+      bemtrack batch study.csv -o runs/study --jobs 0
+      bemtrack batch study.csv -o runs/study --scheduler tcp://10.0.0.5:8786
+    """
+    from . import batch as batch_mod
+    if jobs is not None and scheduler:
+        raise click.UsageError("give either --jobs or --scheduler, not both")
+    rows = batch_mod.load_manifest(manifest)
+    executor = batch_mod.make_executor(jobs, scheduler)
+    try:
+        if scheduler:
+            executor.check_workers_read(rows.rows[0].sequence)
+        outcome = batch_mod.run_batch(rows, Path(out_dir), executor, resume=resume, force=force,
+                                      progress=_RowProgress(not quiet))
+    finally:
+        executor.close()
+    if not quiet:
+        click.echo(outcome.line())
+    if outcome.failed:
+        raise click.ClickException(f"{len(outcome.failed)} row(s) failed: "
+                                   f"{', '.join(outcome.failed[:10])} (messages in "
+                                   f"{Path(out_dir) / batch_mod.SUMMARY_FILE})")
+
+
 if __name__ == "__main__":  # pragma: no cover
     main()
