@@ -17,6 +17,7 @@ No click here: the command in :mod:`bemtrack_cli.cli` passes a progress callback
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import datetime as _dt
@@ -33,7 +34,7 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterable, Mapping, Sequence
+from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence
 
 import numpy as np
 import yaml
@@ -232,8 +233,12 @@ def _validate_row(raw: Mapping[str, Any], base_dir: Path,
     if config is not None and overrides is not None:
         try:
             load_config(config, overrides)
+        except ConfigError as exc:
+            problems.extend(f"config {raw['config']}: "
+                            + problem.replace("(from --set)", "(from the set column)")
+                            for problem in exc.problems)
         except BemtrackError as exc:
-            problems.append(f"config {raw['config']}: " + str(exc).replace("\n", "\n    "))
+            problems.append(f"config {raw['config']}: {exc}")
     if sequence is not None:
         _check_sequence(sequence, frames, slice_index, slice_location, sequences_opened, problems)
     if problems:
@@ -393,15 +398,39 @@ def run_is_complete(run_dir: Path) -> bool:
 
 @dataclass(frozen=True)
 class RowTask:
-    """What an executor runs: ``run_row(row, run_dir, resume, force)``."""
+    """What an executor runs: one row into its run folder.
+
+    ``fresh`` (``--force``): start the run folder again. Otherwise the mode is decided when the
+    task runs, from what the folder holds then, so that a retried task (its worker died, or Dask
+    recomputed a lost result) continues its own earlier attempt instead of failing on it.
+    """
 
     row: BatchRow
     run_dir: str
-    resume: bool
-    force: bool
+    fresh: bool = False
 
     def run(self) -> dict:
-        return run_row(self.row, self.run_dir, self.resume, self.force)
+        resume, force = (False, True) if self.fresh else continue_mode(Path(self.run_dir))
+        with one_blas_thread():
+            return run_row(self.row, self.run_dir, resume, force)
+
+
+@contextlib.contextmanager
+def one_blas_thread() -> Iterator[None]:
+    """Run with a single BLAS thread (through threadpoolctl, when installed).
+
+    Dask workers start with one BLAS thread (``OMP_NUM_THREADS=1`` …); a multi-threaded BLAS sums
+    in another order and changes the last bits of the results. Pinning every executor to one
+    thread makes a row's CSVs byte-identical whichever executor ran it (rows, not BLAS calls,
+    are the parallel unit of a batch). Without threadpoolctl they agree to ~1e-12.
+    """
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:
+        yield
+        return
+    with threadpool_limits(limits=1, user_api="blas"):
+        yield
 
 
 def execute_task(task: RowTask) -> dict:
@@ -410,11 +439,10 @@ def execute_task(task: RowTask) -> dict:
 
 
 def continue_mode(run_dir: Path) -> tuple[bool, bool]:
-    """(resume, force) for a row that must be (re)run in a folder an earlier attempt may have
-    left: resume when its state.json records tracked frames, else start it again."""
-    if (run_dir / "state.json").is_file():
-        return True, False
-    return False, run_dir.exists()
+    """(resume, force) for a row in a folder an earlier attempt may have left: resume when its
+    state.json records tracked frames, else start again (removing only bemtrack's files)."""
+    resumable = (run_dir / "state.json").is_file()
+    return resumable, not resumable
 
 
 def failed_result(row: BatchRow, message: str, run_dir: Path, wall_s: float = 0.0) -> dict:
@@ -470,9 +498,8 @@ class ProcessExecutor:
             suspects = self._run_pool(pending, self.jobs, on_result)
             for task in suspects:
                 log.warning("row %s: its worker process died; retrying it alone", task.row.name)
-                retry = _retry_task(task)
-                if self._run_pool([retry], 1, on_result, attempts=MAX_ATTEMPTS):
-                    on_result(retry, failed_result(task.row, (
+                if self._run_pool([task], 1, on_result, attempts=MAX_ATTEMPTS):
+                    on_result(task, failed_result(task.row, (
                         f"the worker process died while running this row ({MAX_ATTEMPTS} "
                         "attempts; killed, out of memory or a crash in a native library)"),
                         Path(task.run_dir)), MAX_ATTEMPTS)
@@ -506,11 +533,6 @@ class ProcessExecutor:
 
     def close(self) -> None:
         pass
-
-
-def _retry_task(task: RowTask) -> RowTask:
-    resume, force = continue_mode(Path(task.run_dir))
-    return dataclasses.replace(task, resume=resume, force=force)
 
 
 class DaskExecutor:
@@ -685,8 +707,7 @@ def run_batch(manifest: Manifest, out_dir: str | os.PathLike, executor, *, resum
             record.add(row.name, {**earlier, **run_counts(run_dir), "status": "skipped",
                                   "message": "finished in an earlier batch run (--resume)"}, 0)
             continue
-        row_resume, row_force = continue_mode(run_dir) if resume else (False, force)
-        tasks.append(RowTask(row, str(run_dir), row_resume, row_force))
+        tasks.append(RowTask(row, str(run_dir), fresh=force))
     record.write()
     total = len(manifest.rows)
     if progress:
