@@ -30,11 +30,12 @@ import os
 import re
 import socket
 import time
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 import yaml
@@ -584,7 +585,7 @@ class DaskExecutor:
                 task = futures[future]
                 try:
                     result = future.result()
-                except Exception as exc:     # KilledWorker, a worker that cannot unpickle, ...
+                except Exception as exc:  # noqa: BLE001 -- KilledWorker, unpicklable task, ...
                     result = failed_result(task.row, _dask_failure(exc), Path(task.run_dir))
                 on_result(task, result, 1)
                 future.release()

@@ -238,8 +238,11 @@ def train_classifier(config_path, overrides, images, solutions, output, frames, 
 @click.option("--force", is_flag=True, help="--suite: re-run finished runs.")
 @click.option("--check", is_flag=True, help="--suite: exit 1 when a threshold in the suite fails.")
 @click.option("--json", "as_json", is_flag=True, help="Print machine-readable JSON instead of a table.")
+@click.option("--jobs", "-j", type=click.IntRange(min=0), default=None,
+              help="--suite: run the variant x set runs in N local processes (0 = all cores).")
+@click.option("--scheduler", metavar="ADDRESS", help="--suite: run them on a Dask cluster.")
 @user_errors
-def evaluate(run_dir, truth, frames, suite, output, force, check, as_json):
+def evaluate(run_dir, truth, frames, suite, output, force, check, as_json, jobs, scheduler):
     """Score a run against truth (fiducial error px/mm; contour distance, Hausdorff, Dice), or run
     a suite of image sets x variants and write a table like the paper's Table 1."""
     from . import suite as suite_mod
@@ -249,8 +252,7 @@ def evaluate(run_dir, truth, frames, suite, output, force, check, as_json):
         spec = suite_mod.load_suite(suite)
         out = Path(output or "runs/table1")
         progress = None if as_json else (lambda done, total, text: click.echo(f"[{done}/{total}] {text}", err=True))
-        result = suite_mod.run_suite(spec, out, track_fn=pipeline.suite_track_fn(),
-                                     train_fn=pipeline.suite_train_fn, force=force, progress=progress)
+        result = _run_suite_on(jobs, scheduler, spec, out, force, progress)
         failures = suite_mod.check_thresholds(result, spec)
         if as_json:
             click.echo(json.dumps({"table": str(out / "table.md"), "failures": failures}))
@@ -263,9 +265,29 @@ def evaluate(run_dir, truth, frames, suite, output, force, check, as_json):
         return
     if not run_dir or not truth:
         raise click.UsageError("give RUN_DIR and --truth FILE (or --suite FILE)")
+    if jobs is not None or scheduler:
+        raise click.UsageError("--jobs and --scheduler apply to --suite runs")
     result = suite_mod.evaluate_run(run_dir, truth, frames=frames)
     suite_mod.write_errors(result, Path(output) if output else Path(run_dir) / "errors.csv")
     click.echo(result.to_json() if as_json else suite_mod.format_table(result))
+
+
+def _run_suite_on(jobs, scheduler, spec, out, force, progress):
+    """run_suite, through a batch executor when --jobs or --scheduler is given."""
+    from . import batch as batch_mod
+    from . import suite as suite_mod
+    if jobs is not None and scheduler:
+        raise click.UsageError("give either --jobs or --scheduler, not both")
+    executor = batch_mod.make_executor(jobs, scheduler) if jobs is not None or scheduler else None
+    try:
+        if scheduler:
+            executor.check_workers_read(str(spec.sets[0].path))
+        return suite_mod.run_suite(spec, out, track_fn=pipeline.suite_track_fn(),
+                                   train_fn=pipeline.suite_train_fn, force=force,
+                                   progress=progress, executor=executor)
+    finally:
+        if executor is not None:
+            executor.close()
 
 
 # --- synth -------------------------------------------------------------------------------------------

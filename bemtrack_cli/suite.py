@@ -378,7 +378,7 @@ def _require_simple_truth(truth_path: Path, truth: dict, selected: Sequence[int]
 
 
 def _contour_summary(rows: list[dict], pixel_size: float | None) -> dict[str, Any]:
-    column = lambda name: np.array([row[name] for row in rows], dtype=np.float64)  # noqa: E731
+    column = lambda name: np.array([row[name] for row in rows], dtype=np.float64)
     summary = {"contour_mean_px": _nanmean(column("contour_mean_px")),
                "hausdorff_max_px": _nanmax(column("hausdorff_px")),
                "dice_mean": _nanmean(column("dice"))}
@@ -891,7 +891,8 @@ class SuiteResult:
 
 
 def run_suite(suite: Suite, out_dir: str | Path, *, track_fn: TrackFn, train_fn: TrainFn,
-              force: bool = False, progress: ProgressFn | None = None) -> SuiteResult:
+              force: bool = False, progress: ProgressFn | None = None,
+              executor: Any = None) -> SuiteResult:
     """Track every variant × set into ``out_dir/runs/<variant>/<set>/``, score and tabulate.
 
     A finished run (run.json present, made from the same overrides, config file and
@@ -899,6 +900,10 @@ def run_suite(suite: Suite, out_dir: str | Path, *, track_fn: TrackFn, train_fn:
     ``out_dir/classifier.npz``, before the first variant that needs it (reused unless
     ``force``).  Writes table.md, table.csv, table.png (when matplotlib is installed) and
     suite.json in ``out_dir``, and errors.csv in each run folder.
+
+    ``executor`` (from :func:`bemtrack_cli.batch.make_executor`, for ``--jobs N`` or
+    ``--scheduler ADDRESS``): the runs to do go through it, as batch rows, instead of one
+    after another through ``track_fn``; a failed run is an error once all have finished.
     """
     out_dir = Path(out_dir)
     if out_dir.exists() and not out_dir.is_dir():
@@ -906,9 +911,9 @@ def run_suite(suite: Suite, out_dir: str | Path, *, track_fn: TrackFn, train_fn:
                             "folder with -o")
     jobs = [(variant, seq) for variant in suite.variants for seq in suite.sets]
     classifier: Path | None = None
-    entries = []
+    planned, deferred = [], []
     for done, (variant, seq) in enumerate(jobs):
-        if progress is not None:
+        if progress is not None and executor is None:
             progress(done, len(jobs), f"{variant.name} / {seq.name}")
         if variant.needs_classifier and classifier is None:
             classifier = _ensure_classifier(suite, out_dir, train_fn, force)
@@ -920,8 +925,16 @@ def run_suite(suite: Suite, out_dir: str | Path, *, track_fn: TrackFn, train_fn:
             log.info("%s / %s: reusing the finished run in %s", variant.name, seq.name, run_dir)
         else:
             _clear_run(run_dir)
-            track_fn(seq.path, suite.config, list(variant.overrides), run_dir, used_classifier)
-            write_json(run_dir / RUN_RECORD_FILE, record)
+            if executor is None:
+                track_fn(seq.path, suite.config, list(variant.overrides), run_dir, used_classifier)
+                write_json(run_dir / RUN_RECORD_FILE, record)
+            else:
+                deferred.append((variant, seq, run_dir, used_classifier, record))
+        planned.append((variant, seq, run_dir, reused))
+    if deferred:
+        _run_deferred(suite, deferred, executor, progress, len(jobs) - len(deferred), len(jobs))
+    entries = []
+    for variant, seq, run_dir, reused in planned:
         result = evaluate_run(run_dir, seq.fiducials)
         write_errors(result, run_dir / "errors.csv")
         entries.append(SuiteEntry(variant.name, seq.name, run_dir, result, reused))
@@ -930,6 +943,35 @@ def run_suite(suite: Suite, out_dir: str | Path, *, track_fn: TrackFn, train_fn:
     outcome = SuiteResult(suite=suite, out_dir=out_dir, entries=entries, classifier=classifier)
     _write_tables(outcome)
     return outcome
+
+
+def _run_deferred(suite: Suite, deferred: list, executor: Any, progress: ProgressFn | None,
+                  done: int, total: int) -> None:
+    """Run the suite's variant × set runs through a batch executor, as batch rows."""
+    from .batch import BatchRow, RowTask
+    tasks, records = [], {}
+    for variant, seq, run_dir, classifier, record in deferred:
+        row = BatchRow(name=f"{variant.name} / {seq.name}", sequence=str(Path(seq.path).resolve()),
+                       config=str(Path(suite.config).resolve()), overrides=tuple(variant.overrides),
+                       classifier=str(Path(classifier).resolve()) if classifier else None)
+        tasks.append(RowTask(row, str(Path(run_dir).resolve()), fresh=True))
+        records[row.name] = (run_dir, record)
+    failures = []
+
+    def on_result(task, result, attempts) -> None:
+        nonlocal done
+        done += 1
+        run_dir, record = records[task.row.name]
+        if result["status"] == "ok":
+            write_json(run_dir / RUN_RECORD_FILE, record)
+        else:
+            failures.append(f"{task.row.name}: {result['message']}")
+        if progress is not None:
+            progress(done, total, f"{task.row.name} {result['status']}")
+
+    executor.run(tasks, on_result)
+    if failures:
+        raise BemtrackError(f"{len(failures)} suite run(s) failed:\n  " + "\n  ".join(failures))
 
 
 def _ensure_classifier(suite: Suite, out_dir: Path, train_fn: TrainFn, force: bool) -> Path:

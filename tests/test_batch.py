@@ -132,7 +132,7 @@ def test_relative_paths_and_yaml_manifest(reference, tmp_path):
     """A YAML manifest with paths relative to itself gives the CSV manifest's numbers."""
     manifest = tmp_path / "study" / "runs.yaml"
     manifest.parent.mkdir()
-    relative = lambda path: os.path.relpath(path, manifest.parent)  # noqa: E731
+    relative = lambda path: os.path.relpath(path, manifest.parent)
     manifest.write_text(f"- {{name: control-ce, sequence: {relative(GRIPPER / 'control')},\n"
                         f"   config: {relative(GRIPPER_CFG)}, frames: 0-2}}\n")
     run("batch", manifest, "-o", tmp_path / "out", "-q")
@@ -359,3 +359,18 @@ def test_scheduler_worker_killed_mid_run_is_rescheduled(cluster, tmp_path):
     summary = read_table(tmp_path / "out" / "summary.csv")
     assert [r["status"] for r in summary] == ["ok"] * 3 and summary[1]["frames"] == "2"
     client.wait_for_workers(2, timeout=20)               # the nanny restarted it
+
+
+# ----------------------------------------------------------------------------- evaluate --suite
+
+def test_suite_runs_through_the_executor(tmp_path):
+    """`evaluate --suite --jobs 2` tabulates what the sequential suite does (to 1e-12)."""
+    suite = tmp_path / "suite.yaml"
+    suite.write_text(f"config: {GRIPPER_CFG}\n"
+                     f"sets:\n  - {{name: control, path: {GRIPPER / 'control'}}}\n"
+                     f"  - {{name: spurious, path: {GRIPPER / 'spurious'}}}\n"
+                     "variants:\n  - {name: CE-C, set: {classifier.kind: none}}\n")
+    run("evaluate", "--suite", suite, "-o", tmp_path / "one")
+    run("evaluate", "--suite", suite, "-o", tmp_path / "two", "--jobs", "2")
+    assert_tables_equal(tmp_path / "one" / "table.csv", tmp_path / "two" / "table.csv")
+    assert (tmp_path / "two" / "runs" / "CE-C" / "spurious" / "errors.csv").is_file()
