@@ -581,7 +581,7 @@ class DaskExecutor:
             key = f"bemtrack-batch-{task.row.name}-{os.urandom(4).hex()}"
             futures[self.client.submit(execute_task, task, key=key, pure=False)] = task
         try:
-            for future in as_completed(futures):
+            for future in as_completed(futures, loop=self.client.loop):
                 task = futures[future]
                 try:
                     result = future.result()

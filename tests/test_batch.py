@@ -291,7 +291,7 @@ def cluster():
     try:
         with distributed.LocalCluster(processes=True, n_workers=2, threads_per_worker=1,
                                       dashboard_address=None, silence_logs=logging.ERROR) as local, \
-                distributed.Client(local) as client:
+                distributed.Client(local, set_as_default=False) as client:   # as the CLI's
             imported = client.run(lambda: __import__("bemtrack_cli").__file__)
             assert all(Path(f).is_relative_to(REPO) for f in imported.values()), imported
             yield local.scheduler_address, client
