@@ -335,7 +335,8 @@ def _check_sequence(sequence: str, frames: str | None, slice_index, slice_locati
 # One row: the single call into the one-sequence job
 # =============================================================================================
 
-def run_row(row: BatchRow, run_dir: str | os.PathLike, resume: bool, force: bool) -> dict:
+def run_row(row: BatchRow, run_dir: str | os.PathLike, resume: bool, force: bool,
+            overlays: bool = True) -> dict:
     """Track one manifest row into ``run_dir`` (the RUN_DIR of `bemtrack track`).
 
     The only place the batch calls :func:`bemtrack_cli.pipeline.run_track`. Runs in a worker
@@ -349,6 +350,8 @@ def run_row(row: BatchRow, run_dir: str | os.PathLike, resume: bool, force: bool
         Its run folder, ``OUT/<name>/``.
     resume, force : bool
         Passed to ``run_track`` (continue an interrupted run / overwrite the folder).
+    overlays : bool
+        Write ``overlays/NNN.png`` (``--no-overlays``: off; they are ~90 % of a run's bytes).
 
     Returns
     -------
@@ -366,7 +369,7 @@ def run_row(row: BatchRow, run_dir: str | os.PathLike, resume: bool, force: bool
             model_path=Path(row.model) if row.model else None,
             classifier_path=Path(row.classifier) if row.classifier else None,
             frames=row.frames, force=force, resume=resume, slice_index=row.slice_index,
-            slice_location=row.slice_location, overrides=row.overrides)
+            slice_location=row.slice_location, overlays=overlays, overrides=row.overrides)
     except BemtrackError as exc:
         status, message = "failed", str(exc)
     except Exception as exc:     # a bug or an unforeseen library error: this row alone fails
@@ -409,11 +412,12 @@ class RowTask:
     row: BatchRow
     run_dir: str
     fresh: bool = False
+    overlays: bool = True
 
     def run(self) -> dict:
         resume, force = (False, True) if self.fresh else continue_mode(Path(self.run_dir))
         with one_blas_thread():
-            return run_row(self.row, self.run_dir, resume, force)
+            return run_row(self.row, self.run_dir, resume, force, self.overlays)
 
 
 @contextlib.contextmanager
@@ -669,7 +673,8 @@ class BatchOutcome:
 
 
 def run_batch(manifest: Manifest, out_dir: str | os.PathLike, executor, *, resume: bool = False,
-              force: bool = False, progress: ProgressFn | None = None) -> BatchOutcome:
+              force: bool = False, overlays: bool = True,
+              progress: ProgressFn | None = None) -> BatchOutcome:
     """Run every row of ``manifest`` into ``out_dir/<name>/`` through ``executor``.
 
     Parameters
@@ -685,6 +690,8 @@ def run_batch(manifest: Manifest, out_dir: str | os.PathLike, executor, *, resum
         continue interrupted ones from their state.json.
     force : bool
         Overwrite the run folders of an earlier batch.
+    overlays : bool
+        Write each run's ``overlays/`` (False: ``--no-overlays``).
     progress : callable, optional
         ``progress(done, failed, total)``.
 
@@ -708,7 +715,7 @@ def run_batch(manifest: Manifest, out_dir: str | os.PathLike, executor, *, resum
             record.add(row.name, {**earlier, **run_counts(run_dir), "status": "skipped",
                                   "message": "finished in an earlier batch run (--resume)"}, 0)
             continue
-        tasks.append(RowTask(row, str(run_dir), fresh=force))
+        tasks.append(RowTask(row, str(run_dir), fresh=force, overlays=overlays))
     record.write()
     total = len(manifest.rows)
     if progress:

@@ -345,9 +345,10 @@ class _RowProgress:
               help="Run on an existing Dask cluster, e.g. tcp://10.0.0.5:8786 (shared filesystem).")
 @click.option("--resume", is_flag=True, help="Skip finished rows, continue interrupted ones.")
 @click.option("--force", is_flag=True, help="Overwrite the run folders of an earlier batch.")
+@click.option("--no-overlays", is_flag=True, help="Do not write OUT/<name>/overlays/NNN.png.")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar and no summary line.")
 @user_errors
-def batch(manifest, out_dir, jobs, scheduler, resume, force, quiet):
+def batch(manifest, out_dir, jobs, scheduler, resume, force, no_overlays, quiet):
     """Track many sequences: one `bemtrack track` run per row of MANIFEST (CSV or YAML list) with
     columns name, sequence, config and optional frames, slice, slice_location, model, classifier,
     set (overrides key=value;key=value); paths relative to the manifest. Every row is checked
@@ -369,7 +370,7 @@ def batch(manifest, out_dir, jobs, scheduler, resume, force, quiet):
         if scheduler:
             executor.check_workers_read(rows.rows[0].sequence)
         outcome = batch_mod.run_batch(rows, Path(out_dir), executor, resume=resume, force=force,
-                                      progress=_RowProgress(not quiet))
+                                      overlays=not no_overlays, progress=_RowProgress(not quiet))
     finally:
         executor.close()
     if not quiet:

@@ -129,13 +129,15 @@ def test_batch_row_is_the_track_run_dir(reference, tmp_path):
 
 
 def test_relative_paths_and_yaml_manifest(reference, tmp_path):
-    """A YAML manifest with paths relative to itself gives the CSV manifest's numbers."""
+    """A YAML manifest with paths relative to itself gives the CSV manifest's numbers
+    (--no-overlays leaves overlays/ empty)."""
     manifest = tmp_path / "study" / "runs.yaml"
     manifest.parent.mkdir()
     relative = lambda path: os.path.relpath(path, manifest.parent)
     manifest.write_text(f"- {{name: control-ce, sequence: {relative(GRIPPER / 'control')},\n"
                         f"   config: {relative(GRIPPER_CFG)}, frames: 0-2}}\n")
-    run("batch", manifest, "-o", tmp_path / "out", "-q")
+    run("batch", manifest, "-o", tmp_path / "out", "-q", "--no-overlays")
+    assert not any((tmp_path / "out" / "control-ce" / "overlays").iterdir())
     assert (tmp_path / "out" / "control-ce" / "nodes.csv").read_bytes() == \
         (reference / "control-ce" / "nodes.csv").read_bytes()
 
