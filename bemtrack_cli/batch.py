@@ -17,6 +17,7 @@ No click here: the command in :mod:`bemtrack_cli.cli` passes a progress callback
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import csv
 import dataclasses
@@ -25,6 +26,7 @@ import hashlib
 import io as _stdio
 import json
 import logging
+import math
 import multiprocessing
 import os
 import re
@@ -57,6 +59,8 @@ FINISHED_STATUSES = ("ok", "skipped")
 #: a row whose worker process dies is run this many times in all before it is recorded failed
 MAX_ATTEMPTS = 2
 CONNECT_TIMEOUT_S = 5.0
+#: summary.csv and batch.json are rewritten at most this often while rows finish (and at the end)
+WRITE_INTERVAL_S = 0.25
 _NAME_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._+-]*$")
 _FRAMES_PATTERN = re.compile(r"^\s*\d+(\s*-\s*\d+)?(\s*,\s*\d+(\s*-\s*\d+)?)*\s*$")
 
@@ -124,9 +128,9 @@ def load_manifest(path: str | os.PathLike) -> Manifest:
     problems: list[str] = []
     rows: list[BatchRow] = []
     seen_names: dict[str, str] = {}
-    sequences_opened: dict[tuple, str | None] = {}
+    checked: dict[tuple, Any] = {}      # sequences opened and configs loaded, by arguments
     for label, raw in zip(labels, raw_rows):
-        row, row_problems = _validate_row(raw, path.parent.resolve(), sequences_opened)
+        row, row_problems = _validate_row(raw, path.parent.resolve(), checked)
         if row is not None and row.name in seen_names:
             row_problems.append(f"duplicate name {row.name!r} (also {seen_names[row.name]}); "
                                 "names become folder names and must be unique")
@@ -209,8 +213,9 @@ def _check_columns(path: Path, header: Sequence[str]) -> None:
 
 
 def _validate_row(raw: Mapping[str, Any], base_dir: Path,
-                  sequences_opened: dict) -> tuple[BatchRow | None, list[str]]:
-    """A BatchRow and the problems of one raw row (None when it cannot be built)."""
+                  checked: dict) -> tuple[BatchRow | None, list[str]]:
+    """A BatchRow and the problems of one raw row (None when it cannot be built); ``checked``
+    caches the config and sequence checks shared by many rows."""
     problems: list[str] = []
     if "__extra__" in raw:
         problems.append(f"too many cells ({raw['__extra__']})")
@@ -232,20 +237,27 @@ def _validate_row(raw: Mapping[str, Any], base_dir: Path,
     slice_location = _typed(raw, "slice_location", float, "a number (mm)", problems)
     overrides = _overrides(raw.get("set"), problems)
     if config is not None and overrides is not None:
-        try:
-            load_config(config, overrides)
-        except ConfigError as exc:
-            problems.extend(f"config {raw['config']}: "
-                            + problem.replace("(from --set)", "(from the set column)")
-                            for problem in exc.problems)
-        except BemtrackError as exc:
-            problems.append(f"config {raw['config']}: {exc}")
+        key = ("config", config, tuple(overrides))
+        if key not in checked:
+            checked[key] = _config_problems(config, overrides)
+        problems.extend(f"config {raw['config']}: {problem}" for problem in checked[key])
     if sequence is not None:
-        _check_sequence(sequence, frames, slice_index, slice_location, sequences_opened, problems)
+        _check_sequence(sequence, frames, slice_index, slice_location, checked, problems)
     if problems:
         return None, problems
     return BatchRow(name, sequence, config, frames, slice_index, slice_location, model,
                     classifier, tuple(overrides)), []
+
+
+def _config_problems(config: str, overrides: Sequence[str]) -> list[str]:
+    """What :func:`load_config` finds wrong with a config file plus the row's overrides."""
+    try:
+        load_config(config, overrides)
+    except ConfigError as exc:
+        return [problem.replace("(from --set)", "(from the set column)") for problem in exc.problems]
+    except BemtrackError as exc:
+        return [str(exc)]
+    return []
 
 
 def _existing(raw: Mapping, column: str, base_dir: Path, problems: list[str], *,
@@ -498,18 +510,18 @@ class ProcessExecutor:
         return {"kind": self.kind, "workers": self.jobs, "start_method": "spawn"}
 
     def run(self, tasks: Sequence[RowTask], on_result: ResultFn) -> None:
-        pending = list(tasks)
+        pending = collections.deque(tasks)
         while pending:
             suspects = self._run_pool(pending, self.jobs, on_result)
             for task in suspects:
                 log.warning("row %s: its worker process died; retrying it alone", task.row.name)
-                if self._run_pool([task], 1, on_result, attempts=MAX_ATTEMPTS):
+                if self._run_pool(collections.deque([task]), 1, on_result, attempts=MAX_ATTEMPTS):
                     on_result(task, failed_result(task.row, (
                         f"the worker process died while running this row ({MAX_ATTEMPTS} "
                         "attempts; killed, out of memory or a crash in a native library)"),
                         Path(task.run_dir)), MAX_ATTEMPTS)
 
-    def _run_pool(self, pending: list[RowTask], workers: int, on_result: ResultFn,
+    def _run_pool(self, pending: collections.deque, workers: int, on_result: ResultFn,
                   attempts: int = 1) -> list[RowTask]:
         """Run tasks from ``pending`` (consumed) until done or the pool breaks; return the
         tasks that were in flight when it broke (empty when all finished)."""
@@ -518,7 +530,7 @@ class ProcessExecutor:
             try:
                 while pending or in_flight:
                     while pending and len(in_flight) < workers:
-                        task = pending.pop(0)
+                        task = pending.popleft()
                         in_flight[pool.submit(execute_task, task)] = task
                     finished, _ = wait(in_flight, return_when=FIRST_COMPLETED)
                     broken = False
@@ -723,7 +735,7 @@ def run_batch(manifest: Manifest, out_dir: str | os.PathLike, executor, *, resum
 
     def on_result(task: RowTask, result: dict, attempts: int) -> None:
         record.add(task.row.name, result, attempts)
-        record.write()
+        record.write(throttled=True)
         if progress:
             progress(len(record.results), len(record.failed), total)
 
@@ -769,6 +781,7 @@ class _BatchRecord:
         self.digests = {row.name: row.digest() for row in manifest.rows}
         self.results: dict[str, dict] = {}
         self.started = time.time()
+        self.written = -math.inf
         self.info = {"manifest": str(Path(manifest.source).resolve()),
                      "manifest_sha256": manifest.sha256, "rows_total": len(manifest.rows),
                      "versions": pipeline.versions(), "executor": executor,
@@ -786,7 +799,14 @@ class _BatchRecord:
         return {row.name: self.results[row.name] for row in self.manifest.rows
                 if row.name in self.results}
 
-    def write(self) -> None:
+    def write(self, throttled: bool = False) -> None:
+        """Rewrite summary.csv and batch.json; ``throttled``: at most every WRITE_INTERVAL_S
+        (both files hold every row: rewriting them per row would be quadratic in a large
+        batch). A row finished but not yet recorded is found complete again by --resume."""
+        now = time.monotonic()
+        if throttled and now - self.written < WRITE_INTERVAL_S:
+            return
+        self.written = now
         io.write_text(self.out_dir / SUMMARY_FILE, summary_csv(self.ordered().values()))
         counts = {s: sum(r["status"] == s for r in self.results.values())
                   for s in ("ok", "skipped", "failed")}

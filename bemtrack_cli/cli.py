@@ -87,8 +87,9 @@ def main(verbose: int) -> None:
 
     Typical use: bemtrack track SEQ --config configs/gripper.yaml -o runs/demo
 
-    Many sequences (a manifest CSV, all cores or a Dask cluster):
-    bemtrack batch study.csv -o runs/study --jobs 0
+    \b
+    Many sequences (a manifest CSV, on all cores or a Dask cluster):
+      bemtrack batch study.csv -o runs/study --jobs 0
     """
     level = logging.WARNING if verbose == 0 else logging.INFO if verbose == 1 else logging.DEBUG
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
