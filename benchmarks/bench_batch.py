@@ -7,7 +7,8 @@ Eight rows (the bundled gripper sets control, occlusion, spurious, training, eac
 config's Cauchy measure and with the intensity classifier; all 8 frames) run through
 ``--jobs 1``, ``--jobs 2`` and a ``distributed.LocalCluster(n_workers=2, threads_per_worker=1)``;
 best wall time of --repeat runs each, executor start included for ``--jobs 2`` (a fresh process
-pool per batch, as the CLI does) and excluded for Dask (an existing cluster, warmed up once).
+pool per batch, as the CLI does; the start alone is reported too) and excluded for Dask (an
+existing cluster, warmed up once).
 Then the per-task overhead of the Dask path: a 1-frame row submitted alone and waited for,
 minus the same row run in this process (median of --tasks). Targets on a 2-core machine:
 speed-up ≥ 1.7× (--jobs 2), ≥ 1.6× (Dask), overhead ≤ 100 ms per task.
@@ -16,17 +17,20 @@ speed-up ≥ 1.7× (--jobs 2), ≥ 1.6× (Dask), overhead ≤ 100 ms per task.
 from __future__ import annotations
 
 import argparse
+import importlib
 import logging
+import multiprocessing
 import os
 import statistics
 import tempfile
 import time
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 os.environ["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")]))
 
-from bemtrack_cli import batch  # noqa: E402
+from bemtrack_cli import batch
 
 CONFIG = REPO / "configs" / "gripper.yaml"
 SETS = ("control", "occlusion", "spurious", "training")
@@ -34,12 +38,14 @@ VARIANTS = {"ce": (), "int": ("classifier.kind=intensity",)}
 
 
 def bench_rows(n_rows: int) -> list[batch.BatchRow]:
-    rows = [batch.BatchRow(f"{s}-{v}", str(REPO / "sample_data" / "gripper" / s), str(CONFIG),
-                           overrides=overrides) for v, overrides in VARIANTS.items() for s in SETS]
-    return rows[:n_rows]
+    """``n_rows`` rows cycling through the 4 sets x 2 variants (8 distinct rows)."""
+    kinds = [(s, v, overrides) for v, overrides in VARIANTS.items() for s in SETS]
+    return [batch.BatchRow(f"{s}-{v}-{i}", str(REPO / "sample_data" / "gripper" / s), str(CONFIG),
+                           overrides=overrides)
+            for i, (s, v, overrides) in ((i, kinds[i % len(kinds)]) for i in range(n_rows))]
 
 
-def best_wall(rows, make_executor, repeat: int) -> tuple[float, list[dict]]:
+def best_wall(rows, make_executor, repeat: int, overlays: bool = True) -> tuple[float, list[dict]]:
     """Best wall time (s) of ``repeat`` batches into fresh folders; the results of the last."""
     manifest = batch.Manifest("<bench>", tuple(rows), "0" * 64)
     walls = []
@@ -47,7 +53,7 @@ def best_wall(rows, make_executor, repeat: int) -> tuple[float, list[dict]]:
         with tempfile.TemporaryDirectory() as out:
             executor = make_executor()
             started = time.perf_counter()
-            outcome = batch.run_batch(manifest, Path(out) / "batch", executor)
+            outcome = batch.run_batch(manifest, Path(out) / "batch", executor, overlays=overlays)
             walls.append(time.perf_counter() - started)
             executor.close()
             assert not outcome.failed, outcome.line()
@@ -69,6 +75,20 @@ class _Existing:
 
     def close(self):
         pass
+
+
+def _import_bemtrack(_) -> str:
+    return importlib.import_module("bemtrack_cli.batch").__name__
+
+
+def pool_start_s(workers: int = 2) -> float:
+    """Wall time to start ``workers`` spawned processes that import bemtrack (what --jobs N pays
+    once per batch before its first row)."""
+    context = multiprocessing.get_context("spawn")
+    started = time.perf_counter()
+    with ProcessPoolExecutor(workers, mp_context=context) as pool:
+        list(pool.map(_import_bemtrack, range(workers)))
+    return time.perf_counter() - started
 
 
 def task_overhead_ms(client, row: batch.BatchRow, n_tasks: int) -> tuple[float, float, float]:
@@ -97,14 +117,19 @@ def main() -> None:
     import distributed
 
     rows = bench_rows(args.rows)
-    print(f"{len(rows)} rows x 8 frames, {os.cpu_count()} cores, load average "
-          f"{os.getloadavg()[0]:.2f} at start")
+    print(f"{time.strftime('%Y-%m-%d %H:%M')}: {len(rows)} rows x 8 frames, {os.cpu_count()} "
+          f"cores, load average {os.getloadavg()[0]:.2f} at start")
     one, results = best_wall(rows, lambda: batch.make_executor(1), args.repeat)
     frame_ms = statistics.median(r["median_ms"] for r in results)
     print(f"--jobs 1          {one:6.2f} s   (median {frame_ms:.1f} ms/frame, "
           f"{statistics.median(r['wall_s'] for r in results):.2f} s/row)")
+    bare, _ = best_wall(rows, lambda: batch.make_executor(1), args.repeat, overlays=False)
+    print(f"  --no-overlays   {bare:6.2f} s   (overlay PNGs: {(one - bare) / len(rows) / 8 * 1e3:.0f} "
+          "ms/frame)")
     two, _ = best_wall(rows, lambda: batch.make_executor(2), args.repeat)
-    print(f"--jobs 2          {two:6.2f} s   speed-up {one / two:.2f}x (target >= 1.7x)")
+    start = min(pool_start_s() for _ in range(args.repeat))
+    print(f"--jobs 2          {two:6.2f} s   speed-up {one / two:.2f}x (target >= 1.7x); "
+          f"{start:.2f} s of it starting 2 spawned workers, {one / (two - start):.2f}x without")
     with distributed.LocalCluster(processes=True, n_workers=2, threads_per_worker=1,
                                   dashboard_address=None, silence_logs=logging.ERROR) as cluster:
         dask_executor = batch.DaskExecutor(cluster.scheduler_address)
