@@ -619,11 +619,12 @@ def _connect(address: str, timeout: float):
         from distributed import Client
     except ImportError:
         raise BemtrackError("--scheduler needs Dask distributed: pip install 'bemtrack[dask]'") from None
+    _probe_scheduler(address, timeout)
     try:
         client = Client(address, timeout=timeout, set_as_default=False)
-    except (OSError, TimeoutError, ValueError) as exc:
-        raise BemtrackError(f"{address}: no Dask scheduler answered within {timeout:g} s ({exc}); "
-                            "start one with `dask scheduler` and pass its tcp://host:port") from None
+    except Exception as exc:  # noqa: BLE001 -- whatever the connection raises, one clear error
+        raise BemtrackError(f"{address}: cannot connect to the Dask scheduler "
+                            f"({type(exc).__name__}: {exc})") from None
     try:
         client.wait_for_workers(1, timeout=timeout)
     except (OSError, TimeoutError) as exc:
@@ -631,6 +632,30 @@ def _connect(address: str, timeout: float):
         raise BemtrackError(f"{address}: the Dask scheduler has no workers ({exc}); start some "
                             f"with `dask worker {address}`") from None
     return client
+
+
+def _probe_scheduler(address: str, timeout: float) -> None:
+    """Fail fast, before a Client exists (whose clean-up would block on a dead address): the
+    address must parse, accept a connection and complete Dask's handshake within ``timeout``."""
+    import asyncio
+
+    from distributed.comm import connect
+
+    async def handshake() -> None:
+        comm = await connect(address, timeout=timeout)
+        await comm.close()
+
+    hint = "start one with `dask scheduler` and pass its address, e.g. tcp://10.0.0.5:8786"
+    try:
+        asyncio.run(asyncio.wait_for(handshake(), timeout))
+    except (asyncio.TimeoutError, TimeoutError):
+        raise BemtrackError(f"{address}: no Dask scheduler answered within {timeout:g} s; "
+                            f"{hint}") from None
+    except (OSError, ValueError) as exc:
+        raise BemtrackError(f"{address}: no Dask scheduler there ({exc}); {hint}") from None
+    except Exception as exc:  # noqa: BLE001 -- something answered that does not speak Dask
+        raise BemtrackError(f"{address}: something answered, but not a Dask scheduler "
+                            f"({type(exc).__name__}); check the address and port") from None
 
 
 def _dask_failure(exc: BaseException) -> str:
