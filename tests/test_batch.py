@@ -142,6 +142,12 @@ def test_relative_paths_and_yaml_manifest(reference, tmp_path):
         (reference / "control-ce" / "nodes.csv").read_bytes()
 
 
+def test_bundled_example_manifest_is_valid():
+    manifest = batch_mod.load_manifest(REPO / "configs" / "gripper-batch.csv")
+    assert len(manifest.rows) == 6 and manifest.rows[-1].frames == "7-0"
+    assert manifest.rows[4].overrides == ("error.measure=lse", "error.distance=point")
+
+
 def test_jobs_2_equals_jobs_1(manifest6, reference, tmp_path):
     run("batch", manifest6, "-o", tmp_path / "out", "--jobs", "2", "-q")
     assert_batches_equal(reference, tmp_path / "out", names_of(manifest6))
