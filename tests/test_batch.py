@@ -212,8 +212,9 @@ def test_resume_after_a_killed_batch_equals_an_uninterrupted_one(manifest6, refe
         time.sleep(0.02)
     process.send_signal(signal.SIGKILL)
     process.wait()
-    finished = len(read_table(out / "summary.csv"))
-    assert 2 <= finished < 6, "the batch finished before it could be killed"
+    assert len(read_table(out / "summary.csv")) < 6, "the batch finished before it was killed"
+    # what --resume goes by (written after summary.csv: a kill between the two re-runs a row)
+    finished = len(batch_mod.io.read_json(out / "batch.json")["rows"])
     run("batch", manifest6, "-o", out, expect=1)        # a non-empty OUT needs --resume/--force
     run("batch", manifest6, "-o", out, "--resume", "-q")
     assert_tables_equal(reference / "summary.csv", out / "summary.csv",
