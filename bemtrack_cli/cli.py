@@ -86,6 +86,10 @@ def main(verbose: int) -> None:
     (after Greminger & Nelson, IJCV 2008).
 
     Typical use: bemtrack track SEQ --config configs/gripper.yaml -o runs/demo
+
+    \b
+    Many sequences (a manifest CSV, on all cores or a Dask cluster):
+      bemtrack batch study.csv -o runs/study --jobs 0
     """
     level = logging.WARNING if verbose == 0 else logging.INFO if verbose == 1 else logging.DEBUG
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
@@ -238,8 +242,11 @@ def train_classifier(config_path, overrides, images, solutions, output, frames, 
 @click.option("--force", is_flag=True, help="--suite: re-run finished runs.")
 @click.option("--check", is_flag=True, help="--suite: exit 1 when a threshold in the suite fails.")
 @click.option("--json", "as_json", is_flag=True, help="Print machine-readable JSON instead of a table.")
+@click.option("--jobs", "-j", type=click.IntRange(min=0), default=None,
+              help="--suite: run the variant x set runs in N local processes (0 = all cores).")
+@click.option("--scheduler", metavar="ADDRESS", help="--suite: run them on a Dask cluster.")
 @user_errors
-def evaluate(run_dir, truth, frames, suite, output, force, check, as_json):
+def evaluate(run_dir, truth, frames, suite, output, force, check, as_json, jobs, scheduler):
     """Score a run against truth (fiducial error px/mm; contour distance, Hausdorff, Dice), or run
     a suite of image sets x variants and write a table like the paper's Table 1."""
     from . import suite as suite_mod
@@ -249,8 +256,7 @@ def evaluate(run_dir, truth, frames, suite, output, force, check, as_json):
         spec = suite_mod.load_suite(suite)
         out = Path(output or "runs/table1")
         progress = None if as_json else (lambda done, total, text: click.echo(f"[{done}/{total}] {text}", err=True))
-        result = suite_mod.run_suite(spec, out, track_fn=pipeline.suite_track_fn(),
-                                     train_fn=pipeline.suite_train_fn, force=force, progress=progress)
+        result = _run_suite_on(jobs, scheduler, spec, out, force, progress)
         failures = suite_mod.check_thresholds(result, spec)
         if as_json:
             click.echo(json.dumps({"table": str(out / "table.md"), "failures": failures}))
@@ -263,9 +269,29 @@ def evaluate(run_dir, truth, frames, suite, output, force, check, as_json):
         return
     if not run_dir or not truth:
         raise click.UsageError("give RUN_DIR and --truth FILE (or --suite FILE)")
+    if jobs is not None or scheduler:
+        raise click.UsageError("--jobs and --scheduler apply to --suite runs")
     result = scoring.evaluate_run(run_dir, truth, frames=frames)
     scoring.write_errors(result, Path(output) if output else Path(run_dir) / "errors.csv")
     click.echo(result.to_json() if as_json else scoring.format_table(result))
+
+
+def _run_suite_on(jobs, scheduler, spec, out, force, progress):
+    """run_suite, through a batch executor when --jobs or --scheduler is given."""
+    from . import batch as batch_mod
+    from . import suite as suite_mod
+    if jobs is not None and scheduler:
+        raise click.UsageError("give either --jobs or --scheduler, not both")
+    executor = batch_mod.make_executor(jobs, scheduler) if jobs is not None or scheduler else None
+    try:
+        if scheduler:
+            executor.check_workers_read(str(spec.sets[0].path))
+        return suite_mod.run_suite(spec, out, track_fn=pipeline.suite_track_fn(),
+                                   train_fn=pipeline.suite_train_fn, force=force,
+                                   progress=progress, executor=executor)
+    finally:
+        if executor is not None:
+            executor.close()
 
 
 # --- synth -------------------------------------------------------------------------------------------
@@ -285,6 +311,78 @@ def synth(body, set_name, output, seed, force):
         raise BemtrackError(f"{folder}: not empty; pass --force to overwrite it or choose another -o")
     n = write_synthetic_set(body, set_name, folder, seed=seed)
     click.echo(f"{n} frames with truth -> {output}")
+
+
+# --- batch -------------------------------------------------------------------------------------------
+
+class _RowProgress:
+    """A one-line bar over batch rows on stderr (done, failed, ETA); only on a terminal."""
+
+    def __init__(self, enabled: bool):
+        self.enabled = enabled and sys.stderr.isatty()
+        self.started = time.perf_counter()
+        self.first_done: int | None = None
+
+    def __call__(self, done: int, failed: int, total: int) -> None:
+        if not self.enabled:
+            return
+        if self.first_done is None:          # rows skipped by --resume do not count for the ETA
+            self.first_done, self.started = done, time.perf_counter()
+        width, ran = 30, done - self.first_done
+        filled = int(width * done / max(total, 1))
+        elapsed = time.perf_counter() - self.started
+        eta = f"ETA {elapsed / ran * (total - done):.0f} s" if ran and done < total else ""
+        sys.stderr.write(f"\r[{'#' * filled}{'.' * (width - filled)}] {done}/{total} rows, "
+                         f"{failed} failed {eta}    ")
+        if done == total:
+            sys.stderr.write("\n")
+        sys.stderr.flush()
+
+
+@main.command()
+@click.argument("manifest", type=click.Path(dir_okay=False))
+@click.option("-o", "--output", "out_dir", required=True, type=click.Path(file_okay=False),
+              help="Batch folder: OUT/<name>/ per row, summary.csv, batch.json.")
+@click.option("--jobs", "-j", type=click.IntRange(min=0), default=None,
+              help="Local worker processes [default: 1, in this process; 0 = all cores].")
+@click.option("--scheduler", metavar="ADDRESS",
+              help="Run on an existing Dask cluster, e.g. tcp://10.0.0.5:8786 (shared filesystem).")
+@click.option("--resume", is_flag=True, help="Skip finished rows, continue interrupted ones.")
+@click.option("--force", is_flag=True, help="Overwrite the run folders of an earlier batch.")
+@click.option("--no-overlays", is_flag=True, help="Do not write OUT/<name>/overlays/NNN.png.")
+@click.option("-q", "--quiet", is_flag=True, help="No progress bar and no summary line.")
+@user_errors
+def batch(manifest, out_dir, jobs, scheduler, resume, force, no_overlays, quiet):
+    """Track many sequences: one `bemtrack track` run per row of MANIFEST (CSV or YAML list) with
+    columns name, sequence, config and optional frames, slice, slice_location, model, classifier,
+    set (overrides key=value;key=value); paths relative to the manifest. Every row is checked
+    before anything runs. OUT/<name>/ is that row's RUN_DIR; OUT/summary.csv and OUT/batch.json
+    record each row (ok, failed, skipped). A failed row does not stop the others; the exit code is
+    1 when any row failed.
+
+    \b
+    Example:
+      bemtrack batch study.csv -o runs/study --jobs 0
+      bemtrack batch study.csv -o runs/study --scheduler tcp://10.0.0.5:8786
+    """
+    from . import batch as batch_mod
+    if jobs is not None and scheduler:
+        raise click.UsageError("give either --jobs or --scheduler, not both")
+    rows = batch_mod.load_manifest(manifest)
+    executor = batch_mod.make_executor(jobs, scheduler)
+    try:
+        if scheduler:
+            executor.check_workers_read(rows.rows[0].sequence)
+        outcome = batch_mod.run_batch(rows, Path(out_dir), executor, resume=resume, force=force,
+                                      overlays=not no_overlays, progress=_RowProgress(not quiet))
+    finally:
+        executor.close()
+    if not quiet:
+        click.echo(outcome.line())
+    if outcome.failed:
+        raise click.ClickException(f"{len(outcome.failed)} row(s) failed: "
+                                   f"{', '.join(outcome.failed[:10])} (messages in "
+                                   f"{Path(out_dir) / batch_mod.SUMMARY_FILE})")
 
 
 from .cardiac_cli import cardiac_group  # noqa: E402 - after main, so the group can join it
