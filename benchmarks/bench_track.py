@@ -21,6 +21,7 @@ edges + fit ≤ 1.0× the floor (overlays off), with default outputs ≤ 1.5×, 
 from __future__ import annotations
 
 import argparse
+import os
 import tempfile
 import time
 from dataclasses import replace
@@ -78,15 +79,18 @@ def track_pass(frames, labels, model, settings, config, writer=None, overlays=Fa
     pose, coeffs = pipeline.init_pose(config), np.zeros(model.n_modes)
     rows, results = [], []
     for label, image in zip(labels, frames):
+        cpu_start = time.process_time()
         floor = floor_seconds(image, config)
+        cpu_floor = time.process_time() - cpu_start
         result = track_one(image, label, model, problem, settings, pose, coeffs)
+        cpu_track = time.process_time() - cpu_start - cpu_floor
         t = result.timings
         write = 0.0
         if writer is not None:
             start = time.perf_counter()
             writer.write(result, f"{label:03d}.png", image if overlays else None)
             write = time.perf_counter() - start
-        rows.append([t["edges"] + t["classify"], t["fit"] + t["flow"], write, floor])
+        rows.append([t["edges"] + t["classify"], t["fit"] + t["flow"], write, floor, cpu_track, cpu_floor])
         results.append(result)
         if not result.lost:
             pose, coeffs = result.pose, result.coeffs
@@ -113,7 +117,8 @@ def measure(frames, labels, truth, overrides, repeat, write=None, finite_differe
         # writing as a mean: the background queue drains at the end of the pass, in the last frame
         passes.append({"edges": ms[0], "fit": ms[1], "write": float(np.mean(rows[:, 2]) * 1e3),
                        "track": float(np.median(rows[:, 0] + rows[:, 1]) * 1e3),
-                       "wall": float(np.mean(np.sum(rows[:, :3], axis=1)) * 1e3), "floor": ms[3]})
+                       "wall": float(np.mean(np.sum(rows[:, :3], axis=1)) * 1e3), "floor": ms[3],
+                       "cpu_track": ms[4], "cpu_floor": ms[5]})
     best = sorted(passes, key=lambda f: f["track"] / f["floor"])[len(passes) // 2]
     errors = [np.linalg.norm(r.fiducials_xy - truth[r.label], axis=1).mean() for r in results]
     best.update(error=float(np.mean(errors)), iterations=float(np.median([r.iterations for r in results])),
@@ -151,7 +156,7 @@ def main() -> None:
           f"medians, ms, median of {args.repeat} passes; floor = full-frame Canny + exact distance "
           f"transform of the same frames, measured frame by frame within each pass")
     print(f"{'configuration':38} {'points':>6} {'floor':>6} {'edges':>6} {'fit':>6} {'write':>6} {'e+f':>6} "
-          f"{'x floor':>7} {'wall':>6} {'x floor':>7} {'fps':>6} {'iters':>5} {'fid err':>7}")
+          f"{'x floor':>7} {'wall':>6} {'x floor':>7} {'cpu x':>6} {'fps':>6} {'iters':>5} {'fid err':>7}")
     rows = [
         ("gripper, no outputs", frames, truth, [], None),
         ("gripper, CSVs (--no-overlays)", frames, truth, [], "csv"),
@@ -166,18 +171,23 @@ def main() -> None:
     for name, seq, seq_truth, overrides, write in rows:
         f = measure(seq, labels, seq_truth, overrides, args.repeat, write)
         figures[name] = f
-        floor = figures["gripper, no outputs"]["floor"] if name.startswith(("gripper on", "dense gripper on")) \
-            else f["floor"]   # canvas rows: against the 640x480 floor (the cost must not follow the image)
+        # canvas rows: against the 640x480 floor (the cost must not follow the image)
+        reference = figures["gripper, no outputs"] if name.startswith(("gripper on", "dense gripper on")) else f
+        floor, cpu_ratio = reference["floor"], f["cpu_track"] / reference["cpu_floor"]
         print(f"{name:38} {f['points']:>6} {f['floor']:>6.2f} {f['edges']:>6.2f} {f['fit']:>6.2f} "
               f"{f['write']:>6.2f} {f['track']:>6.2f} {f['track'] / floor:>7.2f} {f['wall']:>6.2f} "
-              f"{f['wall'] / floor:>7.2f} "
+              f"{f['wall'] / floor:>7.2f} {cpu_ratio if write is None else float('nan'):>6.2f} "
               f"{1e3 / f['track']:>6.0f} {f['iterations']:>5.0f} {f['error']:>7.3f}")
     small, large = figures["gripper, no outputs"], figures[f"gripper on {CANVAS[1]}x{CANVAS[0]} canvas"]
     dense, dense_large = figures["dense gripper (spacing 0.75)"], figures[f"dense gripper on {CANVAS[1]}x{CANVAS[0]}"]
     print(f"canvas / 640x480 (edges + fit): gripper {large['track'] / small['track']:.2f}x, "
-          f"dense {dense_large['track'] / dense['track']:.2f}x (target <= 1.3x)")
+          f"dense {dense_large['track'] / dense['track']:.2f}x wall; gripper "
+          f"{large['cpu_track'] / small['cpu_track']:.2f}x, dense {dense_large['cpu_track'] / dense['cpu_track']:.2f}x "
+          f"CPU time (target <= 1.3x)")
     print("e+f = edges + fit; wall = edges + fit + writing (background overlays drained at the end); "
-          "x floor on the canvas rows is against the 640x480 floor")
+          "x floor on the canvas rows is against the 640x480 floor; cpu x = process CPU time of edges + "
+          "fit over that of the same frames' floor (robust to other jobs' load; rows without writing)")
+    print(f"load average during the run: {' '.join(f'{v:.1f}' for v in os.getloadavg())}")
 
     if args.solvers:
         print(f"\n{'solver comparison':42} {'ms/frame':>9} {'x floor':>8} {'iters':>6} {'fid err':>8}")

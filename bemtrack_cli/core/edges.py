@@ -226,7 +226,8 @@ class NearestEdgeGrid(NearestEdge):
     def query(self, xy: np.ndarray):
         ij = np.rint(xy).astype(np.intp)
         ij -= self.origin
-        np.clip(ij, 0, self._size - 1, out=ij)
+        np.maximum(ij, 0, out=ij)                    # clipped to the grid (np.clip costs more here)
+        np.minimum(ij, self._size - 1, out=ij)
         index = self._point_of_label[self._labels[ij[:, 1], ij[:, 0]]]
         nearest = self.points[index]
         dist = np.hypot(xy[:, 0] - nearest[:, 0], xy[:, 1] - nearest[:, 1])
