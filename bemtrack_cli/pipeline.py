@@ -157,7 +157,9 @@ def settings_from_config(config: Config, n_template_points: int) -> TrackSetting
         method=config.optimizer.method, max_iter=config.optimizer.max_iter, tol=config.optimizer.tol,
         # per template point in the config, so the weight does not depend on the point density
         regularization=config.optimizer.regularization * n_template_points,
-        quality_radius=config.track.quality_radius, min_quality=config.track.min_quality)
+        quality_radius=config.track.quality_radius, min_quality=config.track.min_quality,
+        # the classifier samples up to `samples` px along each edge normal inside the edge window
+        band_pad=max(TrackSettings.band_pad, config.classifier.samples + 3.0))
 
 
 def init_pose(config: Config) -> Pose:

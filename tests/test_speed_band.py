@@ -49,9 +49,10 @@ def test_window_box_is_clipped_to_the_image_and_none_outside_it():
     assert window_box([500, 10], [600, 20], (100, 200)) is None
 
 
-@pytest.mark.parametrize("kind", ["none", "intensity"])
-def test_band_tracking_matches_whole_frame_tracking(kind):
-    config = load_config(REPO / "configs" / "gripper.yaml", [f"classifier.kind={kind}"])
+@pytest.mark.parametrize(("kind", "samples"), [("none", 5), ("intensity", 5), ("intensity", 30)])
+def test_band_tracking_matches_whole_frame_tracking(kind, samples):
+    config = load_config(REPO / "configs" / "gripper.yaml",
+                         [f"classifier.kind={kind}", f"classifier.samples={samples}"])
     model = pipeline.model_for_tracking(config, None)
     settings = pipeline.settings_from_config(config, len(model.template_points))
     edge_filter = pipeline.edge_filter_from_config(config, None)
@@ -85,3 +86,38 @@ def test_a_window_that_loses_the_object_falls_back_to_the_whole_frame():
                       np.zeros(model.n_modes))
     assert result.lost == whole.lost
     np.testing.assert_allclose(result.fiducials_xy, whole.fiducials_xy, atol=1e-9)
+
+
+def _far_contrast_filter(samples):
+    """A keep mask that flips with about any change in the samples farthest from the edge (a
+    parity of their sum: a test probe, not a classifier)."""
+    from bemtrack_cli.core.edge_samples import sample_along_normals
+
+    def keep(image, edges):
+        S_plus, S_minus = sample_along_normals(image, edges.pixels.astype(float), edges.normals, samples)
+        return np.floor(S_plus[:, -1] + S_minus[:, -1]) % 2 == 0
+    return keep
+
+
+@pytest.mark.parametrize(("pad", "same"), [(None, True), (16.0, False)])
+def test_classifier_on_the_window_sees_what_it_sees_on_the_whole_frame(pad, same):
+    """Edges next to the ROI's border on a textured frame: the window is padded by the classifier's
+    sampling reach (classifier.samples px along the normals), so its keep mask is the whole frame's
+    (and with the bare 16 px pad it is not: the test can tell)."""
+    from bemtrack_cli.core.track import _band_box, _band_edges
+
+    config = load_config(REPO / "configs" / "gripper.yaml", ["classifier.kind=intensity",
+                                                            "classifier.samples=30"])
+    model = pipeline.model_for_tracking(config, None)
+    settings = pipeline.settings_from_config(config, len(model.template_points))
+    assert settings.band_pad >= 33
+    if pad is not None:
+        settings = dataclasses.replace(settings, band_pad=pad)
+    edge_filter = _far_contrast_filter(config.classifier.samples)
+    rng = np.random.default_rng(5)
+    image = _sequence("spurious")[2] + rng.normal(0, 15, (480, 640))
+    template = template_xy(model, pipeline.init_pose(config), np.zeros(model.n_modes))
+    box = _band_box(template, image.shape, settings)
+    edges, keep, _ = _band_edges(image, box, template, settings, edge_filter)
+    assert len(edges) > 1000 and 0 < keep.sum() < len(edges)
+    assert np.array_equal(keep, edge_filter(image, edges)) == same
