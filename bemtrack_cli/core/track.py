@@ -4,6 +4,11 @@ Pure: images come in as arrays, results go out as dataclasses; the CLI writes th
 Frame 0 starts from the configured pose with zero traction; every later frame from the previous
 good solution. A frame with no edges, or whose fit leaves too few template points on an edge, is
 reported as lost (a result, not an exception).
+
+Per frame only the window of ``roi_margin`` around the predicted template (the previous solution)
+is converted, blurred, Canny-thresholded and classified, so the cost follows the contour, not the
+image; a frame that the window loses is tracked again on the whole frame. ``n_edges`` and the
+overlay's edges are those of that window.
 """
 
 from __future__ import annotations
