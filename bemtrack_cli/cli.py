@@ -271,7 +271,8 @@ def evaluate(run_dir, truth, frames, suite, output, force, check, as_json):
 # --- synth -------------------------------------------------------------------------------------------
 
 @main.command()
-@click.argument("body", type=click.Choice(["gripper", "cell"]))
+@click.argument("body", type=click.Choice(["gripper", "cell", "block", "cell-push", "cell-aspiration",
+                                           "beam"]))
 @click.argument("set_name", metavar="SET", type=click.Choice(["control", "occlusion", "spurious", "training"]))
 @click.option("-o", "--output", required=True, type=click.Path(file_okay=False), help="Folder for frames + truth.")
 @click.option("--seed", default=0, show_default=True, type=click.IntRange(0, 2**32 - 1))

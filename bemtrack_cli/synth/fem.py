@@ -30,6 +30,7 @@ __all__ = [
     "plane_stress_lame",
     "TractionEdge",
     "FemField",
+    "rigid_work",
 ]
 
 # A traction is a constant (tx, ty) or a function of the facet quadrature points and their outward
@@ -247,8 +248,12 @@ def solve_plane_stress(
         fixed = basis.get_dofs(facets=np.concatenate(clamped)).flatten()
     else:
         fixed = _rigid_pin_dofs(basis, points)
-    u = solve(*condense(stiffness, load, D=fixed))
-    return FemField(basis=basis, u=np.asarray(u, dtype=np.float64), E=float(E), nu=float(nu))
+    u = np.asarray(solve(*condense(stiffness, load, D=fixed)), dtype=np.float64)
+    # Nodal reactions K u − f: non-zero only on the clamped (or pinned) DOFs, where the supports
+    # act on the body. Their rigid work (rigid_work) is the supports' resultant force and moment.
+    reaction = np.zeros(basis.N)
+    reaction[fixed] = (stiffness @ u - load)[fixed]
+    return FemField(basis=basis, u=u, E=float(E), nu=float(nu), load=load, reaction=reaction)
 
 
 def _traction_form(traction: Traction):
@@ -278,6 +283,8 @@ class FemField:
     u: np.ndarray
     E: float
     nu: float
+    load: np.ndarray | None = None      # consistent nodal loads of the applied tractions
+    reaction: np.ndarray | None = None  # nodal support reactions K u − f (zero on free DOFs)
 
     @property
     def points(self) -> np.ndarray:
@@ -290,7 +297,10 @@ class FemField:
 
     def scaled(self, factor: float) -> "FemField":
         """The field of the load times ``factor`` (linear elasticity)."""
-        return FemField(self.basis, self.u * float(factor), self.E, self.nu)
+        factor = float(factor)
+        return FemField(self.basis, self.u * factor, self.E, self.nu,
+                        None if self.load is None else self.load * factor,
+                        None if self.reaction is None else self.reaction * factor)
 
     def displacement(self, query_xy: np.ndarray) -> np.ndarray:
         """u at ``query_xy`` (n, 2) → (n, 2), evaluated with the P2 basis of the containing element."""
@@ -331,6 +341,14 @@ class FemField:
             raise ValueError(f"FemField.displacement: point ({bad[0]:.6g}, {bad[1]:.6g}) is outside the mesh")
         return cells
 
+    def applied_resultant(self, about=(0.0, 0.0)) -> np.ndarray:
+        """(F_x, F_y, M) of the applied tractions (moment about ``about``, counter-clockwise in x, y)."""
+        return rigid_work(self.basis, self.load, about)
+
+    def reaction_resultant(self, about=(0.0, 0.0)) -> np.ndarray:
+        """(F_x, F_y, M) the supports exert on the body; equals −applied_resultant in equilibrium."""
+        return rigid_work(self.basis, self.reaction, about)
+
     @staticmethod
     def _min_barycentric(corners: np.ndarray, query: np.ndarray) -> np.ndarray:
         """Smallest barycentric coordinate of each query in each triangle (broadcast over leading axes)."""
@@ -340,3 +358,25 @@ class FemField:
         l1 = (vq[..., 0] * v1[..., 1] - vq[..., 1] * v1[..., 0]) / det
         l2 = (v0[..., 0] * vq[..., 1] - v0[..., 1] * vq[..., 0]) / det
         return np.minimum(np.minimum(l1, l2), 1.0 - l1 - l2)
+
+
+def rigid_work(basis, nodal_forces: np.ndarray, about=(0.0, 0.0)) -> np.ndarray:
+    """(F_x, F_y, M): the work of nodal forces on the unit rigid motions (1, 0), (0, 1), (−y, x).
+
+    Exact for consistent nodal loads: rigid motions are in the P2 space, so f·v(rigid) = ∫ t·v dΓ.
+    """
+    xy = np.asarray(basis.doflocs, dtype=np.float64)  # (2, n_dofs): where each DOF sits
+    component = np.zeros(basis.N, dtype=int)
+    component[_component_dofs(basis, 1)] = 1
+    f = np.asarray(nodal_forces, dtype=np.float64)
+    fx, fy = np.where(component == 0, f, 0.0), np.where(component == 1, f, 0.0)
+    rx, ry = xy[0] - about[0], xy[1] - about[1]
+    return np.array([fx.sum(), fy.sum(), float(np.sum(rx * fy - ry * fx))])
+
+
+def _component_dofs(basis, component: int) -> np.ndarray:
+    """The DOFs of one displacement component (0 = x, 1 = y) of an ElementVector(P2) basis."""
+    parts = [basis.nodal_dofs[component]]
+    if basis.facet_dofs.size:
+        parts.append(basis.facet_dofs[component])
+    return np.concatenate([p.ravel() for p in parts])

@@ -35,6 +35,11 @@ __all__ = [
     "BodyModel",
     "gripper_body",
     "cell_body",
+    "cell_push_body",
+    "cell_aspiration_body",
+    "block_body",
+    "beam_body",
+    "truth_loads",
     "get_body",
     "body_model",
     "apply_pose",
@@ -51,6 +56,8 @@ OBJECT_GREY = 60.0
 BACKGROUND_GREY = 200.0
 OCCLUDER_GREY = 130.0
 PIPETTE_GREY = 40.0
+PROBE_GREY = 150.0  # the bright glass probes of the newer bodies (indenter, pipettes): their
+# contact edge with the body (grey 60) keeps a contrast of 90, so the loaded boundary stays visible
 BLUR_SIGMA = 1.0
 NOISE_SIGMA = 3.0
 SUPERSAMPLE = 4
@@ -82,9 +89,35 @@ class Body:
     traction_direction: np.ndarray  # (2,) unit traction on the loaded edges (uniform)
     tip_deflection: float  # px: largest boundary displacement at load factor 1
     mesh_size: float  # px: FEM element size for the sample data
+    # Optional traction profile t(x, n) on the loaded edges (points and outward normals shaped
+    # (2, ...), returns (2, ...)), peak magnitude 1; None = the uniform ``traction_direction``.
+    traction_profile: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None
+    profile_description: str = "uniform"
+    probe: str | None = None  # what is drawn at the load: 'pipette' (dark bar, the cell's),
+    # 'push' (bright bar), 'indenter' (bright disc), 'aspiration' (bright pipette walls)
 
     def edge(self, i: int) -> tuple[np.ndarray, np.ndarray]:
         return self.contour[i], self.contour[(i + 1) % len(self.contour)]
+
+    def edge_range(self, edges: Sequence[int]) -> tuple[int, int]:
+        """The inclusive vertex range [first, last] of a contiguous (possibly wrapping) edge set."""
+        n = len(self.contour)
+        chosen = set(int(e) % n for e in edges)
+        first = next(e for e in sorted(chosen) if (e - 1) % n not in chosen)
+        count = len(chosen)
+        return first, (first + count) % n
+
+    @property
+    def regions(self) -> dict[str, tuple[int, int]]:
+        """Named truth regions as vertex ranges: 'contact' (loaded edges), 'support' (clamped)."""
+        return {"contact": self.edge_range(self.loaded_edges), "support": self.edge_range(self.clamped_edges)}
+
+    def traction(self, points: np.ndarray, normals: np.ndarray) -> np.ndarray:
+        """Traction at load factor 1 and unit peak, (2, ...) from points/normals (2, ...)."""
+        if self.traction_profile is not None:
+            return self.traction_profile(points, normals)
+        return np.asarray(self.traction_direction, float).reshape((2,) + (1,) * (np.ndim(points) - 1)) \
+            + 0.0 * points
 
 
 def gripper_body() -> Body:
@@ -127,10 +160,92 @@ def cell_body(radius: float = 60.0, sides: int = 96) -> Body:
         traction_direction=np.array([-1.0, 0.0]),  # the pipette pushes towards −x
         tip_deflection=8.0,
         mesh_size=4.0,
+        probe="pipette",
     )
 
 
-_BODIES: dict[str, Callable[[], Body]] = {"gripper": gripper_body, "cell": cell_body}
+def cell_push_body() -> Body:
+    """A larger push: radius 70 px, clamped on its left, pushed 12 px (17 % of the radius)."""
+    base = cell_body(radius=70.0)
+    return Body(**{**vars(base), "name": "cell-push", "tip_deflection": 12.0, "mesh_size": 3.0,
+                   "probe": "push",
+                   "fiducials": np.array([[0, 0], [35, 0], [-35, 0], [0, 35], [0, -35], [55, 0],
+                                          [70, 0]], float)})
+
+
+ASPIRATION_HALF_ANGLE_DEG = 12.0
+PIPETTE_WALL_PX = 6.0
+
+
+def cell_aspiration_body() -> Body:
+    """Micropipette aspiration: suction (traction along the outward normal) on the ±12° arc of a
+    radius-70 cell held on its left draws that part 12 px into a pipette lying against it."""
+    base = cell_body(radius=70.0)
+    angles = np.rad2deg(2.0 * np.pi * (np.arange(96) + 0.5) / 96)
+    wrapped = (angles + 180.0) % 360.0 - 180.0
+    aspirated = tuple(int(i) for i in np.flatnonzero(np.abs(wrapped) <= ASPIRATION_HALF_ANGLE_DEG))
+    return Body(**{**vars(base), "name": "cell-aspiration", "loaded_edges": aspirated,
+                   "traction_direction": np.array([1.0, 0.0]), "tip_deflection": 12.0,
+                   "mesh_size": 3.0, "probe": "aspiration",
+                   "traction_profile": lambda x, n: n + 0.0 * x,  # suction: pulls along the normal
+                   "profile_description": "uniform suction along the outward normal",
+                   "fiducials": np.array([[0, 0], [35, 0], [-35, 0], [0, 35], [0, -35], [55, 0],
+                                          [70, 0]], float)})
+
+
+INDENTER_SIGMA_PX = 12.5  # Gaussian pressure p(x) = exp(−x²/2σ²): 2σ = 25 px wide
+
+
+def _gaussian_pressure(x: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """A round indenter at x = 0 pressing along −n with peak pressure 1 and width 2σ = 25 px."""
+    pressure = np.exp(-0.5 * (x[0] / INDENTER_SIGMA_PX) ** 2)
+    return -pressure * n
+
+
+def block_body() -> Body:
+    """A soft 160×110 px block clamped on its bottom face, indented 16 px (15 % of its height) in
+    the middle of its top face by a round indenter (Gaussian pressure, 2σ = 25 px)."""
+    contour = np.array([[-80, -55], [80, -55], [80, 55], [-80, 55]], float)
+    return Body(
+        name="block",
+        contour=contour,
+        fiducials=np.array([[0, -55], [0, -40], [0, 0], [-50, 0], [50, 0], [0, 40], [-40, -40],
+                            [40, -40], [-80, 0], [80, 0]], float),
+        E=1.0e4,
+        nu=0.3,
+        clamped_edges=(2,),  # y = +55 (bottom in the image)
+        loaded_edges=(0,),  # y = −55, the top face
+        traction_direction=np.array([0.0, 1.0]),
+        tip_deflection=16.0,
+        mesh_size=2.5,
+        traction_profile=_gaussian_pressure,
+        profile_description=f"Gaussian pressure exp(-x^2/2s^2), s = {INDENTER_SIGMA_PX} px, along -n",
+        probe="indenter",
+    )
+
+
+def beam_body() -> Body:
+    """A long thin beam (300×20 px) clamped at its left end and bent by a uniform shear on its tip
+    face until the tip deflects 30 px (1.5 thicknesses, 10 % of the length)."""
+    contour = np.array([[-150, -10], [150, -10], [150, 10], [-150, 10]], float)
+    return Body(
+        name="beam",
+        contour=contour,
+        fiducials=np.array([[-100, 0], [-50, 0], [0, 0], [50, 0], [100, 0], [145, 0], [150, 0]], float),
+        E=1.0e6,
+        nu=0.3,
+        clamped_edges=(3,),  # x = −150
+        loaded_edges=(1,),  # the tip face x = +150
+        traction_direction=np.array([0.0, 1.0]),
+        tip_deflection=30.0,
+        mesh_size=2.0,
+    )
+
+
+_BODIES: dict[str, Callable[[], Body]] = {"gripper": gripper_body, "cell": cell_body,
+                                          "block": block_body, "cell-push": cell_push_body,
+                                          "cell-aspiration": cell_aspiration_body,
+                                          "beam": beam_body}
 BODY_NAMES = tuple(_BODIES)
 
 
@@ -167,7 +282,8 @@ def _dense_boundary(field_: fem.FemField, spacing: float) -> np.ndarray:
 
 def _solve_unit_traction(body: Body, mesh_size: float) -> fem.FemField:
     points, triangles = fem.mesh_polygon(body.contour, mesh_size)
-    loads = [fem.TractionEdge(*body.edge(i), body.traction_direction) for i in body.loaded_edges]
+    loads = [fem.TractionEdge(*body.edge(i), body.traction_profile or body.traction_direction)
+             for i in body.loaded_edges]
     clamps = [body.edge(i) for i in body.clamped_edges]
     return fem.solve_plane_stress(points, triangles, body.E, body.nu, clamps, loads)
 
@@ -184,6 +300,58 @@ def body_model(body_name: str, mesh_size: float | None = None) -> BodyModel:
     peak = float(np.max(np.linalg.norm(unit.displacement(contour), axis=1)))
     traction_max = body.tip_deflection / peak
     return BodyModel(body, unit.scaled(traction_max), traction_max, contour)
+
+
+# --------------------------------------------------------------------------------------- truth loads
+LOAD_UNITS = ("force: traction units (Pa, per unit thickness) x image px, image axes; moment: "
+              "x image px^2 about the image point of the reference origin (the pose's x, y), "
+              "M = x fy - y fx; frame k = load_k x the load-1 resultant, rotated by the pose "
+              "rotation, force x scale, moment x scale^2")
+
+
+def _rotated(vector: np.ndarray, rotation_deg: float) -> np.ndarray:
+    theta = np.deg2rad(rotation_deg)
+    c, s = np.cos(theta), np.sin(theta)
+    return np.array([c * vector[0] - s * vector[1], s * vector[0] + c * vector[1]])
+
+
+def traction_profile(model: BodyModel, spacing: float = 1.0) -> dict:
+    """The applied traction at load factor 1 along the loaded edges (reference px and axes)."""
+    body = model.body
+    points, tractions = [], []
+    for i in body.loaded_edges:
+        a, b = body.edge(i)
+        length = float(np.linalg.norm(b - a))
+        k = max(2, int(np.ceil(length / spacing)))
+        xy = a + (np.arange(k) + 0.5)[:, None] / k * (b - a)
+        along = (b - a) / length
+        normal = np.repeat(np.array([[along[1]], [-along[0]]]), k, axis=1)
+        points.append(xy)
+        tractions.append(model.traction_max * body.traction(xy.T, normal).T)
+    return {"reference_xy": np.round(np.vstack(points), 4).tolist(),
+            "traction": np.vstack(tractions).tolist()}
+
+
+def unit_resultants(model: BodyModel) -> dict[str, np.ndarray]:
+    """(fx, fy, moment) at load factor 1 in reference axes and px: the applied loads on the
+    contact region and the support reactions (from the FEM's nodal forces)."""
+    return {"contact": model.unit_field.applied_resultant(), "support": model.unit_field.reaction_resultant()}
+
+
+def truth_loads(model: BodyModel, frames: Sequence) -> dict:
+    """Per-frame truth loads on each named region, JSON-ready (see ``LOAD_UNITS``)."""
+    unit = unit_resultants(model)
+    per_frame = []
+    for k, frame in enumerate(frames):
+        row = {"frame": k, "load": float(frame.load)}
+        for name, (fx, fy, moment) in unit.items():
+            force = _rotated(np.array([fx, fy]), frame.pose.rotation_deg) * frame.load * frame.pose.scale
+            row[name] = {"fx": float(force[0]), "fy": float(force[1]),
+                         "moment": float(moment * frame.load * frame.pose.scale ** 2)}
+        per_frame.append(row)
+    return {"units": LOAD_UNITS, "regions": {k: list(v) for k, v in model.body.regions.items()},
+            "unloaded": "every other part of the boundary is traction-free",
+            "frames": per_frame, "traction_profile": {"contact": traction_profile(model)}}
 
 
 # --------------------------------------------------------------------------------------- poses
@@ -559,6 +727,52 @@ def _pipette(model: BodyModel, pose: Pose, load: float) -> np.ndarray:
     return apply_pose(bar_ref, pose)
 
 
+def _loaded_point(model: BodyModel, load: float) -> tuple[np.ndarray, np.ndarray]:
+    """The deformed middle of the loaded edges (reference px) and the unit outward normal there."""
+    body = model.body
+    mids = np.array([0.5 * (a + b) for a, b in (body.edge(i) for i in body.loaded_edges)])
+    middle = mids[np.argmin(np.linalg.norm(mids - mids.mean(axis=0), axis=1))]
+    normals = _outward_normals(body.contour)
+    nearest = int(np.argmin(np.linalg.norm(body.contour - middle, axis=1)))
+    normal = normals[nearest]
+    if len(body.loaded_edges) == 1:  # a single edge: its own normal
+        a, b = body.edge(body.loaded_edges[0])
+        along = (b - a) / np.linalg.norm(b - a)
+        normal = np.array([along[1], -along[0]])
+    return middle + model.displacement(middle[None], load)[0], normal
+
+
+def _probe_layers(model: BodyModel, pose: Pose, load: float) -> list[tuple[np.ndarray, float]]:
+    """What touches the body at its load, drawn behind it (its outline stays the body's own)."""
+    probe = model.body.probe
+    if probe == "pipette":
+        return [(_pipette(model, pose, load), PIPETTE_GREY)]
+    if probe == "push":
+        return [(_pipette(model, pose, load), PROBE_GREY)]
+    if probe == "indenter":
+        contact, normal = _loaded_point(model, load)
+        radius = 2.0 * INDENTER_SIGMA_PX
+        disc = _ellipse(contact + (radius - 3.0) * normal, (radius, radius), 0.0, sides=64)
+        stem = _bar(contact + radius * normal, contact + 300.0 * normal, radius)
+        return [(apply_pose(stem, pose), PROBE_GREY), (apply_pose(disc, pose), PROBE_GREY)]
+    if probe == "aspiration":
+        # Two walls along the pipette axis (the normal at the arc's middle, undeformed), their
+        # inner faces at the ends of the aspirated arc; they start 3 px inside the cell (hidden).
+        body = model.body
+        ends = [body.edge(i)[k] for i in body.loaded_edges for k in (0, 1)]
+        middle, normal = _loaded_point(model, 0.0)
+        side = np.array([-normal[1], normal[0]])
+        half_gap = float(np.max(np.abs((np.array(ends) - middle) @ side)))
+        start = float(np.min((np.array(ends) - middle) @ normal)) - 3.0
+        walls = []
+        for sign in (-1.0, 1.0):
+            offset = middle + sign * (half_gap + 0.5 * PIPETTE_WALL_PX) * side
+            walls.append((apply_pose(_bar(offset + start * normal, offset + 260.0 * normal,
+                                          PIPETTE_WALL_PX), pose), PROBE_GREY))
+        return walls
+    return []
+
+
 def _plan_sequence(body_name: str, set_name: str, seed: int, mesh_size: float | None) -> _SequencePlan:
     _check_names(body_name, set_name)
     model = body_model(body_name, mesh_size)
@@ -600,8 +814,7 @@ def _plan_sequence(body_name: str, set_name: str, seed: int, mesh_size: float | 
         behind = [(c.at(frame_index), c.grey) for c in clutter if not c.in_front]
         in_front = [(c.at(frame_index), c.grey) for c in clutter if c.in_front]
         layers = behind
-        if body.name == "cell":
-            layers = layers + [(_pipette(model, pose, load), PIPETTE_GREY)]
+        layers = layers + _probe_layers(model, pose, load)
         layers = layers + [(contour, OBJECT_GREY)] + in_front
         covered = None
         if set_name == "occlusion":
@@ -635,6 +848,7 @@ def _plan_sequence(body_name: str, set_name: str, seed: int, mesh_size: float | 
             "clamped_edges": list(body.clamped_edges),
             "loaded_edges": list(body.loaded_edges),
             "traction_direction": body.traction_direction.tolist(),
+            "traction_profile": body.profile_description,
             "traction_max": model.traction_max,
             "max_boundary_displacement_at_load_1_px": body.tip_deflection,
         },
@@ -647,8 +861,11 @@ def _plan_sequence(body_name: str, set_name: str, seed: int, mesh_size: float | 
                                   "polygons": [np.round(f.layers[-1][0], 3).tolist() for f in frames]}
     if clutter_log:
         parameters["clutter"] = clutter_log if set_name == "training" else clutter_log[0]
-    if body.name == "cell":
+    if body.probe == "pipette":
         parameters["pipette_grey"] = PIPETTE_GREY
+    elif body.probe:
+        parameters["probe"] = {"kind": body.probe, "grey": PROBE_GREY}
+    parameters["loads"] = truth_loads(model, frames)
     return _SequencePlan(frames, noise_rng, parameters)
 
 
