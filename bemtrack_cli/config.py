@@ -47,12 +47,12 @@ from .validate import (
 __all__ = [
     "SECTIONS", "Config", "TemplateConfig", "MeshConfig", "MaterialConfig", "InitConfig",
     "EdgesConfig", "ErrorConfig", "ClassifierConfig", "OptimizerConfig", "TrackConfig",
-    "OverlayConfig", "load_config", "parse_config", "config_digest",
+    "OverlayConfig", "LoadsConfig", "ForcesConfig", "load_config", "parse_config", "config_digest",
 ]
 
 #: Top-level sections, in the order they are validated and written by ``Config.to_dict``.
 SECTIONS = ("template", "mesh", "material", "init", "edges", "error", "classifier", "optimizer",
-            "track", "overlay", "fiducials")
+            "track", "overlay", "fiducials", "loads", "forces")
 
 # Keys holding file paths: left out of digests so that moving a project folder (which changes
 # the resolved absolute paths) does not make its artifacts stale. The contour itself is digested
@@ -153,6 +153,27 @@ class OverlayConfig:
     show_edges: bool = True
 
 
+@dataclass(frozen=True)
+class LoadsConfig:
+    """Where loads may act (inclusive vertex ranges of template.contour); None = anywhere."""
+    contact: tuple[tuple[int, int], ...] | None = None
+    support: tuple[tuple[int, int], ...] | None = None
+
+    @property
+    def declared(self) -> bool:
+        return self.contact is not None or self.support is not None
+
+    @property
+    def ranges(self) -> tuple[tuple[int, int], ...]:
+        return (self.contact or ()) + (self.support or ())
+
+
+@dataclass(frozen=True)
+class ForcesConfig:
+    """Named boundary regions for forces.csv; None = one region per edge between corners."""
+    regions: tuple[tuple[str, tuple[int, int]], ...] | None = None
+
+
 @dataclass(frozen=True, eq=False)
 class Config:
     template: TemplateConfig
@@ -166,6 +187,8 @@ class Config:
     track: TrackConfig
     overlay: OverlayConfig
     fiducials: np.ndarray                       # (k, 2) float64, reference px
+    loads: LoadsConfig = LoadsConfig()
+    forces: ForcesConfig = ForcesConfig()
     source: str = "<config>"
     base_dir: Path = Path(".")
 
@@ -236,6 +259,7 @@ def parse_config(data: Mapping, source: str = "<config>",
     problems: list[str] = []
     root = Section(problems, "", data, SECTIONS)
     template = _parse_template(root, base_dir)
+    contour_count = len(template.contour) if isinstance(template.contour, np.ndarray) else None
     config = Config(
         template=template,
         mesh=_parse_mesh(root),
@@ -248,6 +272,8 @@ def parse_config(data: Mapping, source: str = "<config>",
         track=_parse_track(root),
         overlay=_parse_overlay(root),
         fiducials=_parse_fiducials(root),
+        loads=_parse_loads(root, contour_count),
+        forces=_parse_forces(root, contour_count),
         source=source,
         base_dir=base_dir,
     )
@@ -622,3 +648,103 @@ def _parse_fiducials(root: Section) -> Any:
     if raw is MISSING:
         return _read_only(np.zeros((0, 2), dtype=np.float64))
     return _point_list(root, "fiducials", raw)
+
+
+# --------------------------------------------------------------------------------------------
+# Loads and forces: vertex-index ranges of the template contour
+# --------------------------------------------------------------------------------------------
+
+def _range_edges(pair: tuple[int, int], count: int) -> set[int]:
+    """Contour edges (i → i+1) an inclusive vertex range covers; first > last wraps past 0."""
+    first, last = pair
+    return {(first + k) % count for k in range((last - first) % count)}
+
+
+def _vertex_ranges(section: Section, key: str, raw: Any, count: int | None) -> Any:
+    """A list of [first, last] vertex ranges (each covering at least one edge), or INVALID."""
+    if not isinstance(raw, (list, tuple)) or not raw:
+        section.problem(key, f"expected a list of [first, last] vertex-index ranges, got {show(raw)}")
+        return INVALID
+    if integer_pair(raw) is not None:         # a single range written without the outer list
+        raw = [raw]
+    ranges = [_one_range(section, f"{key}[{index}]", item, count) for index, item in enumerate(raw)]
+    return INVALID if any(r is INVALID for r in ranges) else tuple(ranges)
+
+
+def _one_range(section: Section, key: str, item: Any, count: int | None) -> Any:
+    pair = integer_pair(item)
+    if pair is None:
+        section.problem(key, f"expected [first, last] vertex indices, got {show(item)}")
+        return INVALID
+    if count is not None:
+        outside = [v for v in pair if not 0 <= v < count]
+        if outside:
+            section.problem(key, f"index {outside[0]} outside the contour (vertices 0..{count - 1})")
+            return INVALID
+    if pair[0] == pair[1]:
+        section.problem(key, f"[{pair[0]}, {pair[1]}] covers no edge; give [first, last] with "
+                             "first != last (first > last wraps past vertex 0)")
+        return INVALID
+    return pair
+
+
+def _check_overlaps(section: Section, named: list[tuple[str, tuple[int, int]]], count: int | None) -> bool:
+    """One problem per pair of ranges sharing an edge (touching at a vertex is fine)."""
+    if count is None:
+        return True
+    ok = True
+    covered = [(name, _range_edges(pair, count)) for name, pair in named]
+    for i in range(len(covered)):
+        for j in range(i + 1, len(covered)):
+            if covered[i][1] & covered[j][1]:
+                section.problem(covered[j][0], f"overlaps {section.key_path(covered[i][0])} "
+                                               f"(both cover edge {min(covered[i][1] & covered[j][1])})")
+                ok = False
+    return ok
+
+
+def _parse_loads(root: Section, count: int | None) -> LoadsConfig:
+    section = root.sub("loads", ("contact", "support"))
+    values = {}
+    for key in ("contact", "support"):
+        raw = section.present(key)
+        values[key] = None if raw is MISSING else _vertex_ranges(section, key, raw, count)
+    named = [(f"{key}[{i}]", pair) for key in ("contact", "support")
+             if isinstance(values[key], tuple) for i, pair in enumerate(values[key])]
+    _check_overlaps(section, named, count)
+    return LoadsConfig(**values)
+
+
+def _parse_forces(root: Section, count: int | None) -> ForcesConfig:
+    section = root.sub("forces", ("regions",))
+    raw = section.present("regions")
+    if raw is MISSING:
+        return ForcesConfig()
+    material = root.raw.get("material") if isinstance(root.raw, Mapping) else None
+    if not isinstance(material, Mapping) or material.get("E") is None:
+        section.problem("regions", "forces need material.E (tractions, and so forces, scale with "
+                                   "Young's modulus); set material.E or remove forces.regions")
+    if isinstance(raw, Mapping):
+        names = [str(name) for name in raw]
+        items = list(raw.values())
+        keys = [f"regions.{name}" for name in names]
+    else:
+        if not isinstance(raw, (list, tuple)) or not raw:
+            section.problem("regions", "expected a list of [first, last] vertex-index ranges or a "
+                                       f"mapping name -> [first, last], got {show(raw)}")
+            return ForcesConfig(regions=INVALID)
+        if integer_pair(raw) is not None:
+            raw = [raw]
+        items = list(raw)
+        names = [f"region{i}" for i in range(len(items))]
+        keys = [f"regions[{i}]" for i in range(len(items))]
+    named, valid = [], True
+    for name, key, item in zip(names, keys, items):
+        pair = _one_range(section, key, item, count)
+        if pair is INVALID:
+            valid = False
+            continue
+        named.append((name, key, pair))
+    if not _check_overlaps(section, [(key, pair) for _, key, pair in named], count):
+        valid = False
+    return ForcesConfig(regions=tuple((name, pair) for name, _, pair in named) if valid else INVALID)

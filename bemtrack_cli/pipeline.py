@@ -22,7 +22,7 @@ import scipy
 
 from . import __version__, draw, files, readers
 from .config import SECTIONS, Config, config_digest, load_config
-from .core import bem
+from .core import bem, forces
 from .core import classifier as clf
 from .core.edges import EdgeMap, detect_edges
 from .core.error import ErrorMeasure
@@ -54,14 +54,19 @@ def material_from_config(config: Config) -> bem.Material:
 
 
 def model_digest(config: Config) -> str:
-    return config_digest(config, MODEL_SECTIONS)
+    # declared loads change the modes; undeclared, the digest stays that of earlier versions
+    return config_digest(config, MODEL_SECTIONS + (("loads",) if config.loads.declared else ()))
 
 
 def build_model_from_config(config: Config) -> Model:
-    """The full model (all 4N − 3 modes); tracking keeps the first optimizer.modes of them."""
-    return build_model(mesh_from_config(config), material_from_config(config),
+    """The full model (all its modes); tracking keeps the first optimizer.modes of them.
+
+    With ``loads.contact``/``loads.support`` the tractions are restricted to those ranges."""
+    mesh = mesh_from_config(config)
+    load_mask = forces.traction_dof_mask(mesh, config.loads.ranges) if config.loads.declared else None
+    return build_model(mesh, material_from_config(config),
                        equilibrium=config.material.equilibrium, spacing=config.template.spacing,
-                       match=config.template.match, fiducials=config.fiducials)
+                       match=config.template.match, fiducials=config.fiducials, load_mask=load_mask)
 
 
 def save_model(model: Model, config: Config, path: Path) -> None:

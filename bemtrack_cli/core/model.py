@@ -65,6 +65,40 @@ def deformation_modes(A: np.ndarray, Z: np.ndarray, mass: np.ndarray, rel_tol: f
     return Us @ rot, min_norm_traction @ rot, energy
 
 
+def continuous_traction_basis(mesh: Mesh, load_mask: np.ndarray) -> np.ndarray:
+    """C (6N, k): element-local traction DOFs from nodal tractions on the masked elements.
+
+    Inside a loaded region the traction is continuous (one value per node and component, shared
+    by the two elements meeting there) except at corners, where each element keeps its own. The
+    jumps at smooth nodes hardly move the boundary, so as free parameters they would be a
+    near-null space of A (the analogue of the full model's rank(A Z) = 4N − 3 < 6N − 3).
+    """
+    element_mask = np.asarray(load_mask, dtype=bool).reshape(-1, 6).any(axis=1)
+    keys: dict[tuple, int] = {}
+    rows, cols = [], []
+    for e in np.flatnonzero(element_mask):
+        for local in range(3):
+            node = int(mesh.elements[e, local])
+            for k in range(2):
+                key = (node, k) if not mesh.corner[node] else (node, int(e), k)
+                rows.append(6 * e + 2 * local + k)
+                cols.append(keys.setdefault(key, len(keys)))
+    C = np.zeros((6 * mesh.n_elements, len(keys)))
+    C[rows, cols] = 1.0
+    return C
+
+
+def _restricted_modes(A: np.ndarray, P: np.ndarray, mass: np.ndarray, mesh: Mesh, load_mask: np.ndarray):
+    """Modes from continuous tractions on the masked elements only (T and Z in 6N rows)."""
+    C = continuous_traction_basis(mesh, load_mask)
+    if C.shape[1] <= P.shape[1]:
+        raise GeometryError("loads.contact/support cover too little of the mesh to carry a "
+                            "self-balanced load; widen the ranges or use more mesh nodes")
+    Z_loaded = bem.equilibrium_basis(C.T @ P)
+    D, T_loaded, energy = deformation_modes(A @ C, Z_loaded, C.T @ mass)
+    return D, C @ T_loaded, energy, C @ Z_loaded
+
+
 def _boundary_polyline(mesh: Mesh, spacing: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     points, element, xi, _ = sample_boundary(mesh, spacing)
     return points, element, xi
@@ -96,11 +130,16 @@ def classify_fiducials(mesh: Mesh, fiducials: np.ndarray, tol: float = 1e-6):
 
 def build_model(mesh: Mesh, material: bem.Material, *, equilibrium: str = "full", spacing: float = 1.0,
                 match=None, fiducials: np.ndarray | None = None, n_modes: int | None = None,
-                solver: str = "lu") -> Model:
+                solver: str = "lu", load_mask: np.ndarray | None = None) -> Model:
     """Assemble, solve and reduce everything the tracker needs (the paper's off-line part).
 
     solver 'svd' is the paper's Neumann solve (Eq. 25); 'lu' gives the same A (to ~1e-14) from
     two LU factorisations using the known rigid null space, several times faster.
+
+    ``load_mask`` (6N,) bool: the traction DOFs where loads may act (``loads.contact`` and
+    ``loads.support``, core/forces.py ``traction_dof_mask``); the rest of the boundary is
+    traction-free. The modes are then built from the equilibrated tractions of those DOFs only
+    (P and Z restricted to them), so every deformation is one the declared loads can produce.
     """
     F, G = bem.assemble(mesh, material)
     if solver == "svd":
@@ -111,9 +150,12 @@ def build_model(mesh: Mesh, material: bem.Material, *, equilibrium: str = "full"
         raise ValueError(f"solver must be 'lu' or 'svd', got {solver!r}")
     rigid_residual = float(np.linalg.norm(F @ bem.rigid_modes(mesh.nodes)) / np.linalg.norm(F))
     P = bem.equilibrium_matrix(mesh, equilibrium)
-    Z = bem.equilibrium_basis(P)
     mass = bem.traction_displacement_mass(mesh)
-    D, T, energy = deformation_modes(A, Z, mass)
+    if load_mask is None:
+        Z = bem.equilibrium_basis(P)
+        D, T, energy = deformation_modes(A, Z, mass)
+    else:
+        D, T, energy, Z = _restricted_modes(A, P, mass, mesh, load_mask)
     energy = energy / material.E
     if n_modes is not None:
         D, T, energy = D[:, :n_modes], T[:, :n_modes], energy[:n_modes]
