@@ -138,6 +138,11 @@ class OptimizerConfig:
     tol: float = 1e-3
     regularization: float = 0.5
     modes: int | None = 40
+    # 'energy': α Σ λ_j c_j² on every mode (the strain energy); 'unobserved': the same energy on
+    # the directions the edges cannot see only (core/prior.py); 'auto': unobserved when
+    # loads.contact/support are declared, energy otherwise
+    prior: str = "auto"
+    prior_threshold: float = 1e-2
 
 
 @dataclass(frozen=True)
@@ -616,13 +621,20 @@ def _parse_classifier(root: Section, base_dir: Path) -> ClassifierConfig:
 
 
 def _parse_optimizer(root: Section) -> OptimizerConfig:
-    section = root.sub("optimizer", ("method", "max_iter", "tol", "regularization", "modes"))
+    section = root.sub("optimizer", ("method", "max_iter", "tol", "regularization", "modes", "prior",
+                                     "prior_threshold"))
+    loads = root.raw.get("loads") if isinstance(root.raw, Mapping) else None
+    declared = isinstance(loads, Mapping) and any(loads.get(k) is not None for k in ("contact", "support"))
+    # with declared loads the modes are few (the loaded elements' tractions): keep them all
+    default_modes = None if declared else 40
     return OptimizerConfig(
         method=section.choice("method", "gn", ("gn", "bfgs")),
         max_iter=section.integer("max_iter", 50, check=at_least(1)),
         tol=section.number("tol", 1e-3, check=greater(0)),
         regularization=section.number("regularization", 0.5, check=at_least(0)),
-        modes=section.integer("modes", 40, check=at_least(1), nullable=True),
+        modes=section.integer("modes", default_modes, check=at_least(1), nullable=True),
+        prior=section.choice("prior", "auto", ("auto", "energy", "unobserved")),
+        prior_threshold=section.number("prior_threshold", 1e-2, check=open_interval(0, 1)),
     )
 
 

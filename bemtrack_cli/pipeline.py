@@ -22,14 +22,15 @@ import scipy
 
 from . import __version__, draw, files, readers
 from .config import SECTIONS, Config, config_digest, load_config
-from .core import bem, forces
+from .core import bem, forces, prior
 from .core import classifier as clf
 from .core.edges import EdgeMap, detect_edges
 from .core.error import ErrorMeasure
 from .core.mesh import Mesh, boundary_from_nodes, build_mesh, node_normals
 from .core.model import MODEL_FORMAT_VERSION, Model, build_model, model_from_arrays, model_to_arrays
 from .core.optimize import Pose
-from .core.track import FrameResult, TrackSettings, calibrate_edge_offset, make_problem, track_one
+from .core.track import (FrameResult, TrackSettings, calibrate_edge_offset, make_problem,
+                         template_normals, track_one)
 from .errors import ArtifactError, BadFrameError, BemtrackError, InputError
 
 log = logging.getLogger(__name__)
@@ -123,9 +124,22 @@ def keep_modes(model: Model, n_modes: int | None) -> Model:
         else np.zeros((0, n_modes)))
 
 
+def prior_kind(config: Config) -> str:
+    """The deformation prior in effect: optimizer.prior, with 'auto' resolved."""
+    if config.optimizer.prior != "auto":
+        return config.optimizer.prior
+    return "unobserved" if config.loads.declared else "energy"
+
+
 def model_for_tracking(config: Config, model_path: Path | None) -> Model:
+    """The model as the tracker uses it: the kept modes, in the basis of the configured prior."""
     model = load_model(model_path, config) if model_path else build_model_from_config(config)
-    return keep_modes(model, config.optimizer.modes)
+    model = keep_modes(model, config.optimizer.modes)
+    if prior_kind(config) == "unobserved":
+        model, n_unobserved = prior.unobserved_prior(model, template_normals(model),
+                                                     config.optimizer.prior_threshold)
+        log.info("prior on %d poorly observed of %d modes", n_unobserved, model.n_modes)
+    return model
 
 
 def mesh_summary(mesh: Mesh) -> dict:
