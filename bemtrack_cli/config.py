@@ -149,6 +149,7 @@ class OptimizerConfig:
 class TrackConfig:
     quality_radius: float = 2.0
     min_quality: float = 0.5
+    min_fit: float = 0.9           # below this share of points on edges a frame is a poor fit
     on_bad_frame: str = "error"
 
 
@@ -639,10 +640,11 @@ def _parse_optimizer(root: Section) -> OptimizerConfig:
 
 
 def _parse_track(root: Section) -> TrackConfig:
-    section = root.sub("track", ("quality_radius", "min_quality", "on_bad_frame"))
+    section = root.sub("track", ("quality_radius", "min_quality", "min_fit", "on_bad_frame"))
     return TrackConfig(
         quality_radius=section.number("quality_radius", 2.0, check=greater(0)),
         min_quality=section.number("min_quality", 0.5, check=closed_interval(0, 1)),
+        min_fit=section.number("min_fit", 0.9, check=closed_interval(0, 1)),
         on_bad_frame=section.choice("on_bad_frame", "error", ("error", "skip")),
     )
 

@@ -32,16 +32,24 @@ from .core.optimize import Pose
 from .core.track import (FrameResult, TrackSettings, calibrate_edge_offset, make_problem,
                          template_normals, track_one)
 from .errors import ArtifactError, BadFrameError, BemtrackError, InputError
+from .forces_out import ForceWriter
 
 log = logging.getLogger(__name__)
 
 MODEL_SECTIONS = ("template", "mesh", "material", "fiducials")
 CLASSIFIER_FORMAT_VERSION = 1
-FRAME_CSVS = ("poses.csv", "nodes.csv", "tractions.csv", "fiducials.csv", "contour.csv")
-RUN_FILES = (*FRAME_CSVS, "run.json", "state.json", "overlays")
+FRAME_CSVS = ("poses.csv", "nodes.csv", "tractions.csv", "fiducials.csv", "contour.csv", "forces.csv")
+RUN_FILES = (*FRAME_CSVS, "forces.png", "run.json", "state.json", "overlays")
 
 POSE_COLUMNS = ["frame", "file", "x", "y", "rotation_deg", "scale", "cost", "iterations",
-                "converged", "seconds", "lost", "quality", "n_edges", "n_rejected", "message"]
+                "converged", "seconds", "lost", "quality", "n_edges", "n_rejected", "message",
+                "poor_fit"]
+
+
+def poor_fit(result: FrameResult, min_fit: float) -> bool:
+    """True when a tracked (not lost) frame leaves more than 1 − track.min_fit of the template
+    off its edges: the deformation is not followed (e.g. beyond what the mesh can represent)."""
+    return bool(not result.lost and result.quality < min_fit)
 
 
 # --- mesh and model ----------------------------------------------------------------------------
@@ -279,9 +287,11 @@ class RunWriter:
         self.fiducials = files.CsvWriter(run_dir / "fiducials.csv", ["frame", "id", "x", "y"], append=append)
         self.contour = files.CsvWriter(run_dir / "contour.csv", ["frame", "point", "x", "y"], append=append)
         self.traction_scale = config.overlay.traction_scale
+        self.forces = ForceWriter(run_dir, model, config, append=append)
+        self.min_fit = config.track.min_fit
 
     def close(self) -> None:
-        for writer in (self.poses, self.nodes, self.tractions, self.fiducials, self.contour):
+        for writer in (self.poses, self.nodes, self.tractions, self.fiducials, self.contour, self.forces):
             writer.close()
 
     def write(self, result: FrameResult, name: str, image: np.ndarray | None) -> None:
@@ -301,10 +311,12 @@ class RunWriter:
                     row += [tx * thickness_m, ty * thickness_m]   # Pa·m = N/m of boundary
                 rows.append(row)
         self.tractions.write_rows(rows)
+        self.forces.write(result)
         self.poses.write_row([label, name, result.pose.x, result.pose.y, np.degrees(result.pose.theta),
                               result.pose.scale, result.cost, result.iterations, result.converged,
                               result.timings.get("total", 0.0), result.lost, result.quality,
-                              result.n_edges, result.n_rejected, result.message])
+                              result.n_edges, result.n_rejected, result.message,
+                              poor_fit(result, self.min_fit)])
         if image is not None:
             files.write_png(self.run_dir / "overlays" / f"{label:03d}.png", self.overlay(result, image))
 
@@ -376,6 +388,9 @@ def run_track(seq: Path, config: Config, run_dir: Path, *, model_path: Path | No
         files.write_json(run_dir / "run.json", run_info)
     problem = make_problem(model, settings)
     writer = RunWriter(run_dir, model, config, append=append)
+    run_info["forces"] = writer.forces.describe()
+    run_info["prior"] = prior_kind(config)
+    files.write_json(run_dir / "run.json", run_info)
     summary = RunSummary(run_dir)
     todo = [p for p in positions if source.labels[p] not in done]
     # the frame the kept solution belongs to: the next frame's optical flow starts from it
@@ -404,7 +419,7 @@ def run_track(seq: Path, config: Config, run_dir: Path, *, model_path: Path | No
                 summary.skipped += 1
                 run_info["frames"].append({"frame": label, "file": name, "skipped": str(exc)})
                 writer.poses.write_row([label, name, "", "", "", "", "", 0, False, "", True, 0.0,
-                                        0, 0, f"skipped: {exc}"])
+                                        0, 0, f"skipped: {exc}", False])
                 previous_image, flow_from = None, None
                 save_state()
                 continue

@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from . import force_scoring
 from .core.evaluate import contour_metrics, fiducial_errors, self_crossing
 from .errors import InputError
 from .files import CsvWriter, read_csv_columns, read_json
@@ -111,6 +112,11 @@ def evaluate_run(run_dir: str | Path, truth_path: str | Path, *,
         _score_contours(run_dir, truth.contour, selected, rows, pixel_size)
         columns += _contour_columns(pixel_size)
         summary.update(_contour_summary(rows, pixel_size))
+    loads = force_scoring.truth_loads(Path(truth_path))
+    if loads is not None and (run_dir / "forces.csv").is_file():
+        force_columns, force_summary = force_scoring.score_forces(run_dir, loads, selected, rows)
+        columns += force_columns
+        summary.update(force_summary)
     return EvalResult(run_dir=run_dir, truth_files=truth_files, pixel_size=pixel_size,
                       columns=columns, rows=rows, summary=summary)
 

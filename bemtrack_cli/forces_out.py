@@ -1,0 +1,111 @@
+"""forces.csv and forces.png of a run: the resultant load on each named boundary region per frame.
+
+Regions come from ``forces.regions`` (vertex ranges of the template contour) or, by default, one
+per contour edge between corners (core/forces.py ``default_regions``). Per frame the tractions of
+the fit (reference axes, units of E) are integrated over each region with the element shape
+functions and Jacobians, then put in image axes and lengths (rotation θ, scale S):
+
+    F_image = S R(θ) ∫ t dΓ_ref,    M = S² ∫ (x t_y − y t_x) dΓ_ref   (about the pose point X)
+
+Units: N and N·m when ``material.thickness`` (mm) and ``material.pixel_size`` (mm/px) are both
+set, otherwise units of E·px (force per unit thickness) and E·px².
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+
+from . import files
+from .config import Config
+from .core import forces
+from .core.geometry import rotation
+from .core.model import Model
+
+log = logging.getLogger(__name__)
+
+FORCES_CSV = "forces.csv"
+FORCES_PNG = "forces.png"
+COLUMNS = ["frame", "region", "fx", "fy", "moment"]
+
+
+def regions_from_config(config: Config, model: Model) -> list[forces.Region]:
+    """Named regions: forces.regions, or one per edge between corners."""
+    if config.forces.regions:
+        return [(name, (pair,)) for name, pair in config.forces.regions]
+    return forces.default_regions(model.mesh, config.template.corner_angle_deg)
+
+
+def unit_factors(config: Config) -> tuple[float, float, str, str]:
+    """(force factor, moment factor, force unit, moment unit) from E·px to the reported units."""
+    thickness, pixel = config.material.thickness, config.material.pixel_size
+    if thickness and pixel:
+        metre_per_px, thickness_m = pixel * 1e-3, thickness * 1e-3
+        return metre_per_px * thickness_m, metre_per_px ** 2 * thickness_m, "N", "N*m"
+    return 1.0, 1.0, "E*px", "E*px^2"
+
+
+class ForceWriter:
+    """Writes forces.csv frame by frame and draws forces.png at the end."""
+
+    def __init__(self, run_dir: Path, model: Model, config: Config, append: bool):
+        self.run_dir = run_dir
+        self.model = model
+        self.regions = regions_from_config(config, model)
+        self.operators = forces.region_operators(model.mesh, self.regions)
+        self.force_factor, self.moment_factor, self.force_unit, self.moment_unit = unit_factors(config)
+        self.writer = files.CsvWriter(run_dir / FORCES_CSV, COLUMNS, append=append)
+
+    def describe(self) -> dict:
+        """For run.json: the regions (vertex ranges) and the units of forces.csv."""
+        return {"regions": {name: [list(r) for r in ranges] for name, ranges in self.regions},
+                "force_unit": self.force_unit, "moment_unit": self.moment_unit,
+                "force_per_E_px": self.force_factor, "moment_per_E_px2": self.moment_factor,
+                "moment_about": "the image point of the reference origin (pose x, y); M = x fy - y fx"}
+
+    def frame_rows(self, label: int, pose, coeffs: np.ndarray) -> list[list]:
+        traction_ref = self.model.mode_tractions @ coeffs
+        resultant = forces.resultants(self.operators, traction_ref)            # (R, 3)
+        force = pose.scale * resultant[:, :2] @ rotation(pose.theta).T * self.force_factor
+        moment = pose.scale ** 2 * resultant[:, 2] * self.moment_factor
+        return [[label, name, fx, fy, m] for (name, _), (fx, fy), m in zip(self.regions, force, moment)]
+
+    def write(self, result) -> None:
+        self.writer.write_rows(self.frame_rows(result.label, result.pose, result.coeffs))
+
+    def close(self) -> None:
+        self.writer.close()
+        plot_forces(self.run_dir / FORCES_CSV, self.run_dir / FORCES_PNG, self.force_unit)
+
+
+def plot_forces(csv_path: Path, png_path: Path, unit: str) -> Path | None:
+    """|F| and its components against frame, one line per region; None (logged) without
+    matplotlib (the ``plot`` extra)."""
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        log.info("forces.png skipped: matplotlib is not installed (pip install 'bemtrack[plot]')")
+        return None
+    table = files.read_csv_columns(csv_path, COLUMNS)
+    if not len(table["frame"]):
+        return None
+    frame = table["frame"].astype(float)
+    fx, fy = table["fx"].astype(float), table["fy"].astype(float)
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.5), constrained_layout=True)
+    for name in dict.fromkeys(table["region"]):
+        rows = table["region"] == name
+        axes[0].plot(frame[rows], np.hypot(fx[rows], fy[rows]), marker="o", label=name)
+        axes[1].plot(frame[rows], fx[rows], marker=".")
+        axes[2].plot(frame[rows], fy[rows], marker=".")
+    for ax, title in zip(axes, (f"|F| ({unit})", f"fx ({unit})", f"fy ({unit})")):
+        ax.set_xlabel("frame")
+        ax.set_title(title)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize="small")
+    fig.savefig(png_path, dpi=100)
+    plt.close(fig)
+    return png_path
