@@ -45,7 +45,8 @@ def _run_forces(run_dir: Path) -> tuple[dict[tuple[int, str], np.ndarray], dict[
     return values, described["regions"], factor
 
 
-def score_forces(run_dir: Path, loads: dict, selected, rows: list[dict[str, Any]]) -> tuple[list[str], dict]:
+def score_forces(run_dir: Path, loads: dict, selected,
+                 rows: list[dict[str, Any]]) -> tuple[list[str], dict]:
     """Add per-frame force columns to ``rows``; return (new columns, summary entries)."""
     values, regions, _ = _run_forces(run_dir)
     by_range = {tuple(ranges[0]): name for name, ranges in regions.items() if len(ranges) == 1}
@@ -53,7 +54,8 @@ def score_forces(run_dir: Path, loads: dict, selected, rows: list[dict[str, Any]
     matched = {name: by_range.get(tuple(pair)) for name, pair in loads["regions"].items()}
     unloaded = [name for name in regions if name not in matched.values()]
     peak = max(np.hypot(f["contact"]["fx"], f["contact"]["fy"]) for f in loads["frames"])
-    columns = [f"force_error_{name}" for name, run_name in matched.items() if run_name] + ["force_unloaded_frac"]
+    columns = [f"force_error_{name}" for name, run_name in matched.items() if run_name]
+    columns.append("force_unloaded_frac")
     for row in rows:
         truth = truth_by_frame.get(row["frame"])
         if truth is None:

@@ -59,6 +59,7 @@ class SuiteSet:
     name: str
     path: Path          # SEQ given to track_fn
     truth: Path         # folder holding fiducials.csv, or the file itself (default: path)
+    config: Path | None = None   # this set's own tracker config (default: the suite's)
 
     @property
     def fiducials(self) -> Path:
@@ -105,7 +106,7 @@ class Suite:
 
 
 _SUITE_KEYS = ("config", "sets", "training", "variants", "paper", "thresholds")
-_SET_KEYS = ("name", "path", "truth")
+_SET_KEYS = ("name", "path", "truth", "config")
 _TRAINING_KEYS = ("path", "solutions", "frames")
 _VARIANT_KEYS = ("name", "label", "set", "needs_classifier")
 
@@ -219,8 +220,10 @@ def _parse_sets(root: Section, base_dir: Path) -> list[SuiteSet]:
             section.problem(key, f"{truth}: no {FIDUCIALS_FILE} (the truth its runs are scored "
                                  f"against; give sets[{index}].truth)")
             truth = None
+        config = (_existing_path(section, "config", base_dir, required=None)
+                  if section.raw.get("config") is not None else None)
         if name and seq and truth:
-            sets.append(SuiteSet(name=name, path=seq, truth=truth))
+            sets.append(SuiteSet(name=name, path=seq, truth=truth, config=config))
     return sets
 
 
@@ -376,6 +379,15 @@ def _parse_thresholds(root: Section, set_names: list[str], variant_names: list[s
         for set_name, limit in limits.items():
             if set_name not in set_names:
                 section.problem(f"{key}.{set_name}", "not a set" + did_you_mean(set_name, set_names))
+            elif isinstance(limit, Mapping):     # metric -> limit (summary keys of evaluate)
+                metrics = {}
+                for metric, value in limit.items():
+                    if not _number_or_null(value) or value is None or value <= 0:
+                        section.problem(f"{key}.{set_name}.{metric}", f"expected a number > 0, "
+                                                                      f"got {show(value)}")
+                    else:
+                        metrics[str(metric)] = float(value)
+                entry[set_name] = metrics
             elif limit is None or not _number_or_null(limit) or limit <= 0:
                 section.problem(f"{key}.{set_name}", f"expected a number > 0 (px), got "
                                                      f"{show(limit)}")
@@ -498,9 +510,11 @@ def run_suite(suite: Suite, out_dir: str | Path, *, track_fn: TrackFn, train_fn:
             log.info("%s / %s: reusing the finished run in %s", variant.name, seq.name, run_dir)
         else:
             _clear_run(run_dir)
-            track_fn(seq.path, suite.config, list(variant.overrides), run_dir, used_classifier)
+            track_fn(seq.path, seq.config or suite.config, list(variant.overrides), run_dir,
+                     used_classifier)
             write_json(run_dir / RUN_RECORD_FILE, record)
-        result = evaluate_run(run_dir, seq.fiducials)
+        # a truth folder also scores contours (Hausdorff) and, with truth loads, forces
+        result = evaluate_run(run_dir, seq.truth if seq.truth.is_dir() else seq.fiducials)
         write_errors(result, run_dir / "errors.csv")
         entries.append(SuiteEntry(variant.name, seq.name, run_dir, result, reused))
     if progress is not None:
@@ -535,8 +549,9 @@ def _file_digest(path: Path) -> str:
 def _run_record(suite: Suite, variant: SuiteVariant, seq: SuiteSet,
                 classifier: Path | None) -> dict[str, Any]:
     """What a run is made from; a stored record equal to this one means 'reuse'."""
+    config = seq.config or suite.config
     return {"variant": variant.name, "set": seq.name, "seq": str(seq.path),
-            "config": str(suite.config), "config_sha256": _file_digest(suite.config),
+            "config": str(config), "config_sha256": _file_digest(config),
             "overrides": list(variant.overrides),
             "classifier_sha256": _file_digest(classifier) if classifier else None}
 
@@ -683,6 +698,9 @@ def check_thresholds(result: SuiteResult, suite: Suite | None = None) -> list[st
     failures = []
     for variant, limits in suite.thresholds.items():
         for set_name, limit in limits.items():
+            if isinstance(limit, Mapping):
+                failures += _metric_failures(result, variant, set_name, limit)
+                continue
             ours = result.ours(variant, set_name)
             if result.entry(variant, set_name) is None:
                 failures.append(f"{variant} on {set_name}: not run (limit {_fmt_px(limit)} px)")
@@ -691,4 +709,20 @@ def check_thresholds(result: SuiteResult, suite: Suite | None = None) -> list[st
                                 f"> {_fmt_px(limit)} px")
             elif ours > limit:
                 failures.append(f"{variant} on {set_name}: {_fmt_px(ours)} px > {_fmt_px(limit)} px")
+    return failures
+
+
+def _metric_failures(result: SuiteResult, variant: str, set_name: str,
+                     limits: Mapping[str, float]) -> list[str]:
+    """Failures of metric limits (evaluate summary keys, e.g. hausdorff_max_px) of one run."""
+    found = result.entry(variant, set_name)
+    if found is None:
+        return [f"{variant} on {set_name}: not run"]
+    failures = []
+    for metric, limit in limits.items():
+        value = found.result.summary.get(metric)
+        if not isinstance(value, (int, float)) or not math.isfinite(value):
+            failures.append(f"{variant} on {set_name}: no {metric} (limit {limit:g})")
+        elif value > limit:
+            failures.append(f"{variant} on {set_name}: {metric} {value:.4g} > {limit:g}")
     return failures

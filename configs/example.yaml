@@ -122,8 +122,15 @@ optimizer:
   # Without it the edges do not fix how template points slide along straight edges, and the
   # interior (fiducials) drifts. The fitted shape does not depend on E. Default 0.5.
   regularization: 0.5
-  # Number of lowest-energy deformation modes kept (integer >= 1); null = all 4N-3. Default 40.
+  # Number of lowest-energy deformation modes kept (integer >= 1); null = all 4N-3. Default 40
+  # (all when loads.contact/support are declared).
   modes: 40
+  # Deformation prior the regularization weight applies to: energy (strain energy on every mode)
+  # | unobserved (strain energy only on the directions the edges cannot see; no pull towards
+  # the undeformed shape elsewhere) | auto (unobserved when loads are declared, else energy).
+  prior: auto
+  # Relative observability (0..1) below which a direction counts as unobserved. Default 0.01.
+  prior_threshold: 0.01
 
 track:
   # A template point counts as supported if an edge lies within this distance, px (> 0). Default 2.
@@ -131,6 +138,9 @@ track:
   # A frame whose fraction of supported template points is below this (0..1) is flagged.
   # Default 0.5.
   min_quality: 0.5
+  # A tracked frame with fewer supported points than this (0..1) is marked poor_fit in
+  # poses.csv: much of the outline is off its edges (deformation not followed). Default 0.9.
+  min_fit: 0.9
   # What to do with a flagged frame: error (stop with a message) | skip (record and go on).
   # Default error.
   on_bad_frame: error
@@ -140,6 +150,18 @@ overlay:
   traction_scale: null
   # Draw the detected edge pixels under the contour. Default true.
   show_edges: true
+
+# Where loads may act: lists of [first, last] vertex-index ranges of the contour (first > last
+# wraps past vertex 0). The rest of the boundary is traction-free; the deformation modes come
+# from the tractions of these ranges only. Default null (anywhere).
+loads:
+  contact: null
+  support: null
+
+# Regions for forces.csv (resultant fx, fy, moment per frame): a list of [first, last] ranges or
+# a mapping name: [first, last]. Default null (one region per edge between corners).
+forces:
+  regions: null
 
 # Points followed through the sequence and written to fiducials.csv: a list of [x, y] in
 # reference coordinates (interior or boundary). Default [] (none).

@@ -32,21 +32,25 @@ def observability(template_map: np.ndarray, normals: np.ndarray) -> np.ndarray:
     return normal_rows.T @ normal_rows
 
 
-def unobserved_prior(model: Model, normals: np.ndarray, threshold: float = 1e-2) -> tuple[Model, int]:
+def unobserved_prior(model: Model, normals: np.ndarray, threshold: float = 1e-2,
+                     observed_weight: float = 0.0) -> tuple[Model, int]:
     """The model in a mode basis split into observed (prior weight 0) and unobserved directions
     (prior weight = strain-energy stiffness within that subspace); also the number unobserved.
 
     ``threshold`` τ: relative observability below which a direction counts as unobserved.
+    ``observed_weight`` ε: the observed directions keep ε times their strain energy (0 = none),
+    a hold for frames where occlusion hides part of the outline.
     """
-    O = observability(model.template_map, normals)
-    mu, V = np.linalg.eigh(0.5 * (O + O.T))
+    seen = observability(model.template_map, normals)
+    mu, V = np.linalg.eigh(0.5 * (seen + seen.T))
     unobserved = mu <= threshold * mu.max()
     K = np.diag(model.mode_energy)
     Vu = V[:, unobserved]
     ku, Ru = np.linalg.eigh(Vu.T @ K @ Vu)
     Vo = V[:, ~unobserved]
-    rotation = np.hstack([Vo, Vu @ Ru])
-    weights = np.concatenate([np.zeros(Vo.shape[1]), np.maximum(ku, 0.0)])
+    ko, Ro = np.linalg.eigh(Vo.T @ K @ Vo)
+    rotation = np.hstack([Vo @ Ro, Vu @ Ru])
+    weights = np.concatenate([observed_weight * np.maximum(ko, 0.0), np.maximum(ku, 0.0)])
     n_fid = len(model.fiducials)
     rotated = dataclasses.replace(
         model, modes=model.modes @ rotation, mode_tractions=model.mode_tractions @ rotation,
