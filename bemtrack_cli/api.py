@@ -199,13 +199,18 @@ def track(frames: FrameInput, config: Config | Mapping | str | os.PathLike,
 
 
 def new_tracker(config: Config, model: Model | str | os.PathLike | None = None,
-                classifier: MlpWeights | str | os.PathLike | None = None, **state) -> Tracker:
-    """A :class:`Tracker` set up from the config (model, settings, init pose, classifier hook);
-    ``state`` (``init``, ``coeffs``, ``previous_image``, ``frame_shape``) resumes one."""
+                classifier: MlpWeights | str | os.PathLike | None = None, *,
+                model_ready: bool = False, **state) -> Tracker:
+    """A :class:`Tracker` set up from the config (model, settings, init pose, classifier hook).
+
+    ``model``: a full model (as :func:`build_model` returns), a model.npz path, or None to build
+    one; ``model_ready``: it is already restricted to the kept modes in the prior's basis
+    (``build.model_for_tracking``). ``state`` (``init``, ``coeffs``, ``previous_image``,
+    ``frame_shape``) resumes a run."""
     if model is None or isinstance(model, (str, os.PathLike)):
         model = build.model_for_tracking(config, Path(model) if model is not None else None)
-    else:
-        model = build.keep_modes(model, config.optimizer.modes)
+    elif not model_ready:
+        model = build.prepare_for_tracking(model, config)
     edge_filter = build.edge_filter_from_config(config, classifier)
     init = state.pop("init", None) or build.init_pose(config)
     tracker = Tracker(model, build.settings_from_config(config), init, edge_filter, **state)

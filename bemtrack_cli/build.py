@@ -17,7 +17,7 @@ import scipy
 
 from . import __version__, draw, files
 from .config import Config, config_digest
-from .core import bem
+from .core import bem, forces, prior
 from .core import classifier as clf
 from .core.edges import EdgeMap, detect_edges
 from .core.error import ErrorMeasure
@@ -25,7 +25,7 @@ from .core.mesh import Mesh, build_mesh, node_normals
 from .core.polarity import PROFILE_KINDS, ProfileGate
 from .core.model import MODEL_FORMAT_VERSION, Model, build_model, model_from_arrays, model_to_arrays
 from .core.optimize import Pose
-from .core.track import TrackSettings
+from .core.track import TrackSettings, template_normals
 from .errors import ArtifactError, BemtrackError
 
 log = logging.getLogger(__name__)
@@ -45,14 +45,19 @@ def material_from_config(config: Config) -> bem.Material:
 
 
 def model_digest(config: Config) -> str:
-    return config_digest(config, MODEL_SECTIONS)
+    # declared loads change the modes; undeclared, the digest stays that of earlier versions
+    return config_digest(config, MODEL_SECTIONS + (("loads",) if config.loads.declared else ()))
 
 
 def build_model_from_config(config: Config) -> Model:
-    """The full model (all 4N − 3 modes); tracking keeps the first optimizer.modes of them."""
-    return build_model(mesh_from_config(config), material_from_config(config),
+    """The full model (all its modes); tracking keeps the first optimizer.modes of them.
+
+    With ``loads.contact``/``loads.support`` the tractions are restricted to those ranges."""
+    mesh = mesh_from_config(config)
+    load_mask = forces.traction_dof_mask(mesh, config.loads.ranges) if config.loads.declared else None
+    return build_model(mesh, material_from_config(config),
                        equilibrium=config.material.equilibrium, spacing=config.template.spacing,
-                       match=config.template.match, fiducials=config.fiducials)
+                       match=config.template.match, fiducials=config.fiducials, load_mask=load_mask)
 
 
 def save_model(model: Model, config: Config, path: Path) -> None:
@@ -109,9 +114,27 @@ def keep_modes(model: Model, n_modes: int | None) -> Model:
         else np.zeros((0, n_modes)))
 
 
+def prior_kind(config: Config) -> str:
+    """The deformation prior in effect: optimizer.prior, with 'auto' resolved."""
+    if config.optimizer.prior != "auto":
+        return config.optimizer.prior
+    return "unobserved" if config.loads.declared else "energy"
+
+
 def model_for_tracking(config: Config, model_path: Path | None) -> Model:
+    """The model as the tracker uses it: the kept modes, in the basis of the configured prior."""
     model = load_model(model_path, config) if model_path else build_model_from_config(config)
-    return keep_modes(model, config.optimizer.modes)
+    return prepare_for_tracking(model, config)
+
+
+def prepare_for_tracking(model: Model, config: Config) -> Model:
+    """A full model (built or loaded) restricted to the kept modes, in the prior's basis."""
+    model = keep_modes(model, config.optimizer.modes)
+    if prior_kind(config) == "unobserved":
+        model, n_unobserved = prior.unobserved_prior(model, template_normals(model),
+                                                     config.optimizer.prior_threshold)
+        log.info("prior on %d poorly observed of %d modes", n_unobserved, model.n_modes)
+    return model
 
 
 def mesh_summary(mesh: Mesh) -> dict:

@@ -48,12 +48,12 @@ from .validate import (
 __all__ = [
     "SECTIONS", "Config", "TemplateConfig", "MeshConfig", "MaterialConfig", "InitConfig",
     "EdgesConfig", "ErrorConfig", "ClassifierConfig", "OptimizerConfig", "TrackConfig",
-    "OverlayConfig", "load_config", "parse_config", "config_digest",
+    "OverlayConfig", "LoadsConfig", "ForcesConfig", "load_config", "parse_config", "config_digest",
 ]
 
 #: Top-level sections, in the order they are validated and written by ``Config.to_dict``.
 SECTIONS = ("template", "mesh", "material", "init", "edges", "error", "classifier", "optimizer",
-            "track", "overlay", "fiducials")
+            "track", "overlay", "fiducials", "loads", "forces")
 
 # Keys holding file paths: left out of digests so that moving a project folder (which changes
 # the resolved absolute paths) does not make its artifacts stale. The contour itself is digested
@@ -143,12 +143,18 @@ class OptimizerConfig:
     tol: float = _TRACK.tol
     regularization: float = _TRACK.regularization   # per template point
     modes: int | None = 40
+    # 'energy': α Σ λ_j c_j² on every mode (the strain energy); 'unobserved': the same energy on
+    # the directions the edges cannot see only (core/prior.py); 'auto': unobserved when
+    # loads.contact/support are declared, energy otherwise
+    prior: str = "auto"
+    prior_threshold: float = 1e-2
 
 
 @dataclass(frozen=True)
 class TrackConfig:
     quality_radius: float = _TRACK.quality_radius
     min_quality: float = _TRACK.min_quality
+    min_fit: float = 0.9           # below this share of points on edges a frame is a poor fit
     on_bad_frame: str = "error"
 
 
@@ -156,6 +162,27 @@ class TrackConfig:
 class OverlayConfig:
     traction_scale: float | None = None
     show_edges: bool = True
+
+
+@dataclass(frozen=True)
+class LoadsConfig:
+    """Where loads may act (inclusive vertex ranges of template.contour); None = anywhere."""
+    contact: tuple[tuple[int, int], ...] | None = None
+    support: tuple[tuple[int, int], ...] | None = None
+
+    @property
+    def declared(self) -> bool:
+        return self.contact is not None or self.support is not None
+
+    @property
+    def ranges(self) -> tuple[tuple[int, int], ...]:
+        return (self.contact or ()) + (self.support or ())
+
+
+@dataclass(frozen=True)
+class ForcesConfig:
+    """Named boundary regions for forces.csv; None = one region per edge between corners."""
+    regions: tuple[tuple[str, tuple[int, int]], ...] | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -171,6 +198,8 @@ class Config:
     track: TrackConfig
     overlay: OverlayConfig
     fiducials: np.ndarray                       # (k, 2) float64, reference px
+    loads: LoadsConfig = LoadsConfig()
+    forces: ForcesConfig = ForcesConfig()
     source: str = "<config>"
     base_dir: Path = Path(".")
 
@@ -245,6 +274,7 @@ def parse_config(data: Mapping, source: str = "<config>",
     problems: list[str] = []
     root = Section(problems, "", data, SECTIONS)
     template = _parse_template(root, base_dir)
+    contour_count = len(template.contour) if isinstance(template.contour, np.ndarray) else None
     config = Config(
         template=template,
         mesh=_parse_mesh(root),
@@ -257,6 +287,8 @@ def parse_config(data: Mapping, source: str = "<config>",
         track=_parse_track(root),
         overlay=_parse_overlay(root),
         fiducials=_parse_fiducials(root),
+        loads=_parse_loads(root, contour_count),
+        forces=_parse_forces(root, contour_count),
         source=source,
         base_dir=base_dir,
     )
@@ -613,21 +645,29 @@ def _parse_classifier(root: Section, base_dir: Path) -> ClassifierConfig:
 
 
 def _parse_optimizer(root: Section) -> OptimizerConfig:
-    section = root.sub("optimizer", ("method", "max_iter", "tol", "regularization", "modes"))
+    section = root.sub("optimizer", ("method", "max_iter", "tol", "regularization", "modes", "prior",
+                                     "prior_threshold"))
+    loads = root.raw.get("loads") if isinstance(root.raw, Mapping) else None
+    declared = isinstance(loads, Mapping) and any(loads.get(k) is not None for k in ("contact", "support"))
+    # with declared loads the modes are few (the loaded elements' tractions): keep them all
+    default_modes = None if declared else 40
     return OptimizerConfig(
         method=section.choice("method", OptimizerConfig.method, ("gn", "bfgs")),
         max_iter=section.integer("max_iter", OptimizerConfig.max_iter, check=at_least(1)),
         tol=section.number("tol", OptimizerConfig.tol, check=greater(0)),
         regularization=section.number("regularization", OptimizerConfig.regularization, check=at_least(0)),
-        modes=section.integer("modes", OptimizerConfig.modes, check=at_least(1), nullable=True),
+        modes=section.integer("modes", default_modes, check=at_least(1), nullable=True),
+        prior=section.choice("prior", OptimizerConfig.prior, ("auto", "energy", "unobserved")),
+        prior_threshold=section.number("prior_threshold", OptimizerConfig.prior_threshold, check=open_interval(0, 1)),
     )
 
 
 def _parse_track(root: Section) -> TrackConfig:
-    section = root.sub("track", ("quality_radius", "min_quality", "on_bad_frame"))
+    section = root.sub("track", ("quality_radius", "min_quality", "min_fit", "on_bad_frame"))
     return TrackConfig(
         quality_radius=section.number("quality_radius", TrackConfig.quality_radius, check=greater(0)),
         min_quality=section.number("min_quality", TrackConfig.min_quality, check=closed_interval(0, 1)),
+        min_fit=section.number("min_fit", TrackConfig.min_fit, check=closed_interval(0, 1)),
         on_bad_frame=section.choice("on_bad_frame", TrackConfig.on_bad_frame, ("error", "skip")),
     )
 
@@ -645,3 +685,103 @@ def _parse_fiducials(root: Section) -> Any:
     if raw is MISSING:
         return _read_only(np.zeros((0, 2), dtype=np.float64))
     return _point_list(root, "fiducials", raw)
+
+
+# --------------------------------------------------------------------------------------------
+# Loads and forces: vertex-index ranges of the template contour
+# --------------------------------------------------------------------------------------------
+
+def _range_edges(pair: tuple[int, int], count: int) -> set[int]:
+    """Contour edges (i → i+1) an inclusive vertex range covers; first > last wraps past 0."""
+    first, last = pair
+    return {(first + k) % count for k in range((last - first) % count)}
+
+
+def _vertex_ranges(section: Section, key: str, raw: Any, count: int | None) -> Any:
+    """A list of [first, last] vertex ranges (each covering at least one edge), or INVALID."""
+    if not isinstance(raw, (list, tuple)) or not raw:
+        section.problem(key, f"expected a list of [first, last] vertex-index ranges, got {show(raw)}")
+        return INVALID
+    if integer_pair(raw) is not None:         # a single range written without the outer list
+        raw = [raw]
+    ranges = [_one_range(section, f"{key}[{index}]", item, count) for index, item in enumerate(raw)]
+    return INVALID if any(r is INVALID for r in ranges) else tuple(ranges)
+
+
+def _one_range(section: Section, key: str, item: Any, count: int | None) -> Any:
+    pair = integer_pair(item)
+    if pair is None:
+        section.problem(key, f"expected [first, last] vertex indices, got {show(item)}")
+        return INVALID
+    if count is not None:
+        outside = [v for v in pair if not 0 <= v < count]
+        if outside:
+            section.problem(key, f"index {outside[0]} outside the contour (vertices 0..{count - 1})")
+            return INVALID
+    if pair[0] == pair[1]:
+        section.problem(key, f"[{pair[0]}, {pair[1]}] covers no edge; give [first, last] with "
+                             "first != last (first > last wraps past vertex 0)")
+        return INVALID
+    return pair
+
+
+def _check_overlaps(section: Section, named: list[tuple[str, tuple[int, int]]], count: int | None) -> bool:
+    """One problem per pair of ranges sharing an edge (touching at a vertex is fine)."""
+    if count is None:
+        return True
+    ok = True
+    covered = [(name, _range_edges(pair, count)) for name, pair in named]
+    for i in range(len(covered)):
+        for j in range(i + 1, len(covered)):
+            if covered[i][1] & covered[j][1]:
+                section.problem(covered[j][0], f"overlaps {section.key_path(covered[i][0])} "
+                                               f"(both cover edge {min(covered[i][1] & covered[j][1])})")
+                ok = False
+    return ok
+
+
+def _parse_loads(root: Section, count: int | None) -> LoadsConfig:
+    section = root.sub("loads", ("contact", "support"))
+    values = {}
+    for key in ("contact", "support"):
+        raw = section.present(key)
+        values[key] = None if raw is MISSING else _vertex_ranges(section, key, raw, count)
+    named = [(f"{key}[{i}]", pair) for key in ("contact", "support")
+             if isinstance(values[key], tuple) for i, pair in enumerate(values[key])]
+    _check_overlaps(section, named, count)
+    return LoadsConfig(**values)
+
+
+def _parse_forces(root: Section, count: int | None) -> ForcesConfig:
+    section = root.sub("forces", ("regions",))
+    raw = section.present("regions")
+    if raw is MISSING:
+        return ForcesConfig()
+    material = root.raw.get("material") if isinstance(root.raw, Mapping) else None
+    if not isinstance(material, Mapping) or material.get("E") is None:
+        section.problem("regions", "forces need material.E (tractions, and so forces, scale with "
+                                   "Young's modulus); set material.E or remove forces.regions")
+    if isinstance(raw, Mapping):
+        names = [str(name) for name in raw]
+        items = list(raw.values())
+        keys = [f"regions.{name}" for name in names]
+    else:
+        if not isinstance(raw, (list, tuple)) or not raw:
+            section.problem("regions", "expected a list of [first, last] vertex-index ranges or a "
+                                       f"mapping name -> [first, last], got {show(raw)}")
+            return ForcesConfig(regions=INVALID)
+        if integer_pair(raw) is not None:
+            raw = [raw]
+        items = list(raw)
+        names = [f"region{i}" for i in range(len(items))]
+        keys = [f"regions[{i}]" for i in range(len(items))]
+    named, valid = [], True
+    for name, key, item in zip(names, keys, items):
+        pair = _one_range(section, key, item, count)
+        if pair is INVALID:
+            valid = False
+            continue
+        named.append((name, key, pair))
+    if not _check_overlaps(section, [(key, pair) for _, key, pair in named], count):
+        valid = False
+    return ForcesConfig(regions=tuple((name, pair) for name, _, pair in named) if valid else INVALID)

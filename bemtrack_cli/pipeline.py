@@ -19,7 +19,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from . import api, draw, files, readers
+from . import api, build, draw, files, readers
 from .build import (
     CLASSIFIER_FORMAT_VERSION,
     init_pose,
@@ -35,14 +35,22 @@ from .core.model import Model
 from .core.optimize import Pose
 from .core.track import FrameResult, TrackSettings, template_xy
 from .errors import BadFrameError, BemtrackError, InputError
+from .forces_out import ForceWriter
 
 log = logging.getLogger(__name__)
 
-FRAME_CSVS = ("poses.csv", "nodes.csv", "tractions.csv", "fiducials.csv", "contour.csv")
-RUN_FILES = (*FRAME_CSVS, "run.json", "state.json", "overlays")
+FRAME_CSVS = ("poses.csv", "nodes.csv", "tractions.csv", "fiducials.csv", "contour.csv", "forces.csv")
+RUN_FILES = (*FRAME_CSVS, "forces.png", "run.json", "state.json", "overlays")
 
 POSE_COLUMNS = ["frame", "file", "x", "y", "rotation_deg", "scale", "cost", "iterations",
-                "converged", "seconds", "lost", "quality", "n_edges", "n_rejected", "message"]
+                "converged", "seconds", "lost", "quality", "n_edges", "n_rejected", "message",
+                "poor_fit"]
+
+
+def poor_fit(result: FrameResult, min_fit: float) -> bool:
+    """True when a tracked (not lost) frame leaves more than 1 − track.min_fit of the template
+    off its edges: the deformation is not followed (e.g. beyond what the mesh can represent)."""
+    return bool(not result.lost and result.quality < min_fit)
 
 
 # --- run directory -----------------------------------------------------------------------------
@@ -88,8 +96,6 @@ def prepare_run_dir(run_dir: Path, *, force: bool, resume: bool) -> None:
     (run_dir / "overlays").mkdir(parents=True, exist_ok=True)
 
 
-
-
 class RunWriter:
     """Writes a run's contract files frame by frame (flushed, so an interruption keeps rows)."""
 
@@ -107,18 +113,21 @@ class RunWriter:
         self.contour = files.CsvWriter(run_dir / "contour.csv", ["frame", "point", "x", "y"], append=append)
         self.traction_scale = config.overlay.traction_scale
         self.overlays = BackgroundWriter()   # PNG overlays off the tracking loop, in frame order
+        self.forces = ForceWriter(run_dir, model, config, append=append)
+        self.min_fit = config.track.min_fit
 
     def close(self) -> None:
         try:
             self.overlays.close()            # every queued overlay written (or its error raised)
         finally:
-            for writer in (self.poses, self.nodes, self.tractions, self.fiducials, self.contour):
+            for writer in (self.poses, self.nodes, self.tractions, self.fiducials, self.contour,
+                           self.forces):
                 writer.close()
 
     def write_skipped(self, result: FrameResult) -> None:
         """An unreadable frame: a poses.csv row saying why, no geometry."""
         self.poses.write_row([result.label, result.file, "", "", "", "", "", 0, False, "", True, 0.0,
-                              0, 0, result.message])
+                              0, 0, result.message, False])
 
     def write(self, result: FrameResult, name: str, image: np.ndarray | None) -> None:
         label = result.label
@@ -137,10 +146,12 @@ class RunWriter:
                     row += [tx * thickness_m, ty * thickness_m]   # Pa·m = N/m of boundary
                 rows.append(row)
         self.tractions.write_rows(rows)
+        self.forces.write(result)
         self.poses.write_row([label, name, result.pose.x, result.pose.y, np.degrees(result.pose.theta),
                               result.pose.scale, result.cost, result.iterations, result.converged,
                               result.timings.get("total", 0.0), result.lost, result.quality,
-                              result.n_edges, result.n_rejected, result.message])
+                              result.n_edges, result.n_rejected, result.message,
+                              poor_fit(result, self.min_fit)])
         if image is not None:
             self.overlays.submit(lambda: files.write_png(self.run_dir / "overlays" / f"{label:03d}.png",
                                                       self.overlay(result, image)))
@@ -184,7 +195,8 @@ def run_track(seq: Path, config: Config, run_dir: Path, *, model_path: Path | No
     identity = _run_identity(config, seq, source)
     state = _resume_state(run_dir, model, identity) if resume else None
     prepare_run_dir(run_dir, force=force, resume=resume)
-    tracker = api.new_tracker(config, model, classifier_path, **_resumed_tracker_state(state))
+    tracker = api.new_tracker(config, model, classifier_path, model_ready=True,
+                              **_resumed_tracker_state(state))
     if state is not None and "edge_offset" in state and not tracker.edge_offset_known:
         saved = state["edge_offset"]
         tracker.use_edge_offset(tuple(saved) if isinstance(saved, list) else float(saved))
@@ -215,6 +227,9 @@ def run_track(seq: Path, config: Config, run_dir: Path, *, model_path: Path | No
     files.write_json(run_dir / "run.json", run_info)
 
     writer = RunWriter(run_dir, model, config, append=append)
+    run_info["forces"] = writer.forces.describe()
+    run_info["prior"] = build.prior_kind(config)
+    files.write_json(run_dir / "run.json", run_info)
     summary = RunSummary(run_dir)
     todo = [p for p in positions if source.labels[p] not in done]
 
