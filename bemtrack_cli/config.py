@@ -16,15 +16,18 @@ import copy
 import hashlib
 import json
 import os
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, fields, is_dataclass
 from pathlib import Path
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 import yaml
 
+from .core.outline import mask_objects, simplify_outline
 from .errors import ConfigError, InputError
-from .files import read_points_file
+from .files import is_napari_shapes_csv, read_imagej_roi, read_napari_shapes, read_points_file
+from .readers import read_mask
 from .validate import (
     INVALID,
     MISSING,
@@ -57,7 +60,7 @@ SECTIONS = ("template", "mesh", "material", "init", "edges", "error", "classifie
 # Keys holding file paths: left out of digests so that moving a project folder (which changes
 # the resolved absolute paths) does not make its artifacts stale. The contour itself is digested
 # by value, so editing the contour file still does.
-_PATH_KEYS = {"template": ("contour_file",), "classifier": ("model",)}
+_PATH_KEYS = {"template": ("contour_file", "mask", "roi"), "classifier": ("model",)}
 
 # A list of thousands of bad points would bury the other problems; list the first few only.
 _MAX_ITEM_PROBLEMS = 10
@@ -74,6 +77,13 @@ class TemplateConfig:
     match: tuple[tuple[int, int], ...] | None = None   # inclusive vertex ranges; None = all
     corner_angle_deg: float = 30.0
     spacing: float = 1.0
+    mask: str | None = None                     # resolved mask / label image path
+    label: int | None = None                    # the label of template.mask to outline
+    roi: str | None = None                      # resolved ImageJ .roi / RoiSet.zip path
+    roi_index: int | str | None = None          # ROI (or napari shape) by 0-based index or name
+    simplify: bool | str = "auto"               # outline simplification of traced outlines
+    smoothing: float = 1.5                      # px, Gaussian smoothing of a traced outline
+    coordinates: str = "reference"              # 'image' for mask / ROI / napari templates
 
 
 @dataclass(frozen=True)
@@ -413,47 +423,177 @@ def _point_list(section: Section, key: str, raw: Any) -> Any:
 # Sections
 # --------------------------------------------------------------------------------------------
 
-_TEMPLATE_KEYS = ("contour", "contour_file", "match", "corner_angle_deg", "spacing")
+_TEMPLATE_KEYS = ("contour", "contour_file", "mask", "label", "roi", "roi_index", "simplify",
+                  "smoothing", "coordinates", "match", "corner_angle_deg", "spacing")
+_TEMPLATE_SOURCES = ("contour", "contour_file", "mask", "roi")
 
 
 def _parse_template(root: Section, base_dir: Path) -> TemplateConfig:
     section = root.sub("template", _TEMPLATE_KEYS)
-    contour, contour_file = _parse_contour(section, base_dir)
+    corner_angle = section.number("corner_angle_deg", 30.0, check=closed_interval(0, 180))
+    smoothing = section.number("smoothing", 1.5, check=closed_interval(0, 20))
+    label = section.integer("label", None, check=at_least(1), nullable=True)
+    roi_index = _parse_roi_index(section)
+    simplify = _parse_simplify(section)
+    outline = _TracingOptions(
+        corner_angle_deg=corner_angle if isinstance(corner_angle, float) else 30.0,
+        smoothing=smoothing if isinstance(smoothing, float) else 1.5,
+        label=label if isinstance(label, int) else None,
+        roi_index=roi_index if roi_index is not INVALID else None, simplify=simplify)
+    contour, paths, coordinates = _parse_contour(section, base_dir, outline)
+    coordinates = _parse_coordinates(section, coordinates)
     count = len(contour) if isinstance(contour, np.ndarray) else None
     return TemplateConfig(
         contour=contour,
-        contour_file=contour_file,
+        contour_file=paths.get("contour_file"),
         match=_parse_match(section, count),
-        corner_angle_deg=section.number("corner_angle_deg", 30.0, check=closed_interval(0, 180)),
+        corner_angle_deg=corner_angle,
         spacing=section.number("spacing", 1.0, check=closed_interval(0.05, 100)),
+        mask=paths.get("mask"),
+        label=label,
+        roi=paths.get("roi"),
+        roi_index=roi_index,
+        simplify=simplify,
+        smoothing=smoothing,
+        coordinates=coordinates,
     )
 
 
-def _parse_contour(section: Section, base_dir: Path) -> tuple[Any, Any]:
-    """The contour array (from the list or the file) and the resolved file path."""
+@dataclass(frozen=True)
+class _TracingOptions:
+    corner_angle_deg: float
+    smoothing: float
+    label: int | None
+    roi_index: int | str | None
+    simplify: Any
+
+
+def _parse_coordinates(section: Section, found: str) -> Any:
+    """template.coordinates: 'image' for a contour traced on the first frame (init then defaults
+    to the identity), 'reference' for one drawn around its own origin; masks, ROIs and napari
+    shapes are always 'image'."""
+    given = section.choice("coordinates", found, ("reference", "image"))
+    if given == "reference" and found == "image":
+        section.problem("coordinates", "masks, ImageJ ROIs and napari shapes are in image "
+                                       "coordinates; leave template.coordinates out")
+        return INVALID
+    return given
+
+
+def _parse_roi_index(section: Section) -> Any:
+    raw = section.present("roi_index")
+    if raw is MISSING:
+        return None
+    if isinstance(raw, str) and raw.strip():
+        return raw
+    return section.integer("roi_index", None, check=at_least(0))
+
+
+def _parse_simplify(section: Section) -> Any:
+    raw = section.raw.get("simplify", "auto")
+    if raw == "auto" or isinstance(raw, bool):
+        return raw
+    section.problem("simplify", f"must be true, false or 'auto', got {show(raw)}")
+    return INVALID
+
+
+def _parse_contour(section: Section, base_dir: Path,
+                   outline: _TracingOptions) -> tuple[Any, dict, str]:
+    """The contour array, the resolved file paths it came from, and its coordinate frame
+    ('reference': moved by init; 'image': traced on the first frame, init defaults to identity)."""
     if section.broken:
-        return INVALID, None
-    inline, file_value = section.present("contour"), section.present("contour_file")
-    if inline is MISSING and file_value is MISSING:
-        section.section_problem("give template.contour or template.contour_file")
-        return INVALID, None
-    if inline is not MISSING and file_value is not MISSING:
-        section.section_problem("give either contour or contour_file, not both")
-        return INVALID, None
-    if inline is not MISSING:
-        return _enough_points(section, "contour", _point_list(section, "contour", inline)), None
-    contour_file = section.path("contour_file", base_dir)
-    if contour_file is INVALID:
-        return INVALID, INVALID
+        return INVALID, {}, "reference"
+    given = [key for key in _TEMPLATE_SOURCES if section.present(key) is not MISSING]
+    if not given:
+        section.section_problem("give one of template.contour, contour_file, mask or roi")
+        return INVALID, {}, "reference"
+    if len(given) > 1:
+        section.section_problem(f"give only one of contour, contour_file, mask and roi "
+                                f"(got {', '.join(given)})")
+        return INVALID, {}, "reference"
+    key = given[0]
+    if outline.label is not None and key != "mask":
+        section.problem("label", "applies only to template.mask (a label image)")
+    if outline.roi_index is not None and key not in ("roi", "contour_file"):
+        section.problem("roi_index", "applies only to template.roi or a napari Shapes CSV")
+    if key == "contour":
+        points = _point_list(section, "contour", section.present("contour"))
+        return _simplified(section, key, points, outline, traced=False), {}, "reference"
+    path = section.path(key, base_dir)
+    if path is INVALID:
+        return INVALID, {key: INVALID}, "reference"
     try:
-        points = _read_only(read_points_file(contour_file))
-    except InputError as exc:
-        section.problem("contour_file", str(exc))
-        return INVALID, contour_file
+        points, traced, coordinates = _read_template_file(key, path, outline)
+    except (InputError, ValueError) as exc:
+        section.problem(key, str(exc))
+        return INVALID, {key: path}, "reference"
     if not np.isfinite(points).all():
-        section.problem("contour_file", f"{contour_file}: contains non-finite coordinates")
-        return INVALID, contour_file
-    return _enough_points(section, "contour_file", points), contour_file
+        section.problem(key, f"{path}: contains non-finite coordinates")
+        return INVALID, {key: path}, coordinates
+    return _simplified(section, key, points, outline, traced), {key: path}, coordinates
+
+
+def _read_template_file(key: str, path: str, outline: _TracingOptions):
+    """(points, traced, coordinates) from a contour file, mask or ImageJ ROI; a mask's outline
+    is already simplified (it needs the pixel count)."""
+    if key == "mask":
+        return _outline_of_mask_file(path, outline), False, "image"
+    if key == "roi":
+        points, kind = read_imagej_roi(path, outline.roi_index)
+        return points, kind != "polygon", "image"
+    if is_napari_shapes_csv(path):
+        index = outline.roi_index if not isinstance(outline.roi_index, str) else None
+        return read_napari_shapes(path, index), False, "image"
+    if outline.roi_index is not None:
+        raise InputError(f"{path}: template.roi_index applies only to a napari Shapes CSV "
+                         f"(this is a plain x,y point list)")
+    return read_points_file(path), False, "reference"
+
+
+def _outline_of_mask_file(path: str, outline: _TracingOptions) -> np.ndarray:
+    """The simplified outline of the object (or of label ``outline.label``) in a mask image."""
+    values = read_mask(path)
+    labels = np.unique(values[values != 0])
+    if not labels.size:
+        raise InputError(f"{path}: the mask is empty (no non-zero pixels); paint the object "
+                         f"non-zero on a zero background")
+    if outline.label is None and labels.size > 1:
+        shown = ", ".join(str(v) for v in labels[:10]) + (", ..." if labels.size > 10 else "")
+        raise InputError(f"{path}: a label image with {labels.size} labels ({shown}); set "
+                         f"template.label to the one to track")
+    if outline.label is not None and outline.label not in labels:
+        shown = ", ".join(str(v) for v in labels[:10]) + (", ..." if labels.size > 10 else "")
+        raise InputError(f"{path}: no pixel has label {outline.label} (labels present: {shown})")
+    chosen = values == (outline.label if outline.label is not None else labels[0])
+    objects = mask_objects(chosen)
+    if objects.count > 1:
+        what = f"label {outline.label}" if outline.label is not None else "the mask"
+        areas = ", ".join(str(int(a)) for a in objects.areas[:5])
+        raise InputError(f"{path}: {what} holds {objects.count} separate objects (areas {areas} "
+                         f"px); keep one object, or give each its own label and set "
+                         f"template.label")
+    if objects.areas[0] < 9:
+        raise InputError(f"{path}: the object has only {objects.areas[0]} pixels; a template "
+                         f"needs an outline of at least a few pixels across")
+    if outline.simplify is False:
+        return objects.outlines[0]
+    polygon, _ = simplify_outline(objects.outlines[0], corner_angle_deg=outline.corner_angle_deg,
+                                  smoothing=outline.smoothing, pixel_centres=True,
+                                  area=float(objects.areas[0]))
+    return polygon
+
+
+def _simplified(section: Section, key: str, points: Any, outline: _TracingOptions,
+                traced: bool) -> Any:
+    """Simplify traced outlines (simplify: auto) or any outline (simplify: true)."""
+    points = _enough_points(section, key, points)
+    if not isinstance(points, np.ndarray) or key == "mask":
+        return _read_only(points) if isinstance(points, np.ndarray) else points
+    wanted = outline.simplify is True or (outline.simplify == "auto" and traced)
+    if wanted:
+        points, _ = simplify_outline(points, corner_angle_deg=outline.corner_angle_deg,
+                                     smoothing=outline.smoothing)
+    return _read_only(np.ascontiguousarray(points, dtype=np.float64))
 
 
 def _enough_points(section: Section, key: str, contour: Any) -> Any:

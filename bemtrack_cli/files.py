@@ -450,3 +450,120 @@ def read_points_file(path: str | Path) -> np.ndarray:
             raise InputError(f"{path}: point {lineno} is not two numbers "
                              f"(expected 'x,y' or 'x y')") from None
     return np.asarray(points, dtype=np.float64).reshape(-1, 2)
+
+
+# --- template outlines from other tools ---------------------------------------------------------
+
+#: ImageJ puts integer coordinates on pixel corners (pixel (0, 0) spans 0..1, its centre at 0.5);
+#: bemtrack puts pixel centres at integers, so bemtrack = ImageJ - 0.5.
+IMAGEJ_PIXEL_OFFSET = 0.5
+
+#: ImageJ ROI types that are closed outlines: drawn polygons, and traced/freehand outlines.
+_IMAGEJ_OUTLINE_TYPES = ("POLYGON", "FREEHAND", "TRACED")
+
+_NAPARI_SHAPE_COLUMNS = ("index", "shape-type", "vertex-index")
+_NAPARI_OUTLINE_TYPES = ("polygon", "rectangle")
+
+
+def _pick(path: Path, items: list, names: list[str], index: int | str | None, what: str,
+          key: str):
+    """One of several ROIs/shapes by 0-based index or name; InputError listing them otherwise."""
+    listing = ", ".join(f"{i}: {n}" for i, n in enumerate(names[:12]))
+    more = f", ... ({len(names)} in all)" if len(names) > 12 else ""
+    if index is None:
+        if len(items) == 1:
+            return items[0]
+        raise InputError(f"{path}: holds {len(items)} {what}s ({listing}{more}); set {key} to the "
+                         f"index or name of the one to use")
+    if isinstance(index, str):
+        if index in names:
+            return items[names.index(index)]
+        raise InputError(f"{path}: no {what} named {index!r} (has {listing}{more})")
+    if not 0 <= index < len(items):
+        raise InputError(f"{path}: {key} {index} is out of range; it holds {len(items)} {what}(s), "
+                         f"valid: 0-{len(items) - 1}")
+    return items[index]
+
+
+def read_imagej_roi(path: str | Path, index: int | str | None = None) -> tuple[np.ndarray, str]:
+    """A closed outline from an ImageJ ``.roi`` file or ``RoiSet.zip`` (via ``roifile``).
+
+    Parameters
+    ----------
+    path : path
+        ``.roi`` or ``.zip``.
+    index : int or str, optional
+        Which ROI of a set (0-based position or ROI name); required when the set holds several.
+
+    Returns
+    -------
+    points : (n, 2) float64
+        (x, y) in bemtrack's pixel convention (centres at integers: ImageJ's value - 0.5).
+    kind : str
+        The ROI type, ``'polygon'``, ``'freehand'`` or ``'traced'``.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: ImageJ ROI file not found")
+    try:
+        import roifile
+    except ImportError:
+        raise InputError("ImageJ ROIs need roifile: pip install roifile") from None
+    try:
+        rois = roifile.roiread(str(path))
+    except Exception as exc:  # noqa: BLE001 - roifile raises ValueError/struct/zip errors
+        raise InputError(f"{path}: not a readable ImageJ ROI (.roi or RoiSet.zip): {exc}") from None
+    rois = rois if isinstance(rois, list) else [rois]
+    if not rois:
+        raise InputError(f"{path}: holds no ROIs")
+    names = [roi.name or f"roi {i}" for i, roi in enumerate(rois)]
+    roi = _pick(path, rois, names, index, "ROI", "template.roi_index")
+    kind = roi.roitype.name
+    if kind not in _IMAGEJ_OUTLINE_TYPES or roi.composite:
+        shown = "composite shape" if roi.composite else kind.lower()
+        raise InputError(f"{path}: ROI {roi.name or ''!r} is a {shown}, not a polygon; convert it "
+                         f"in Fiji (Edit > Selection > Interpolate, or draw it with the polygon, "
+                         f"freehand or wand tool) and save it again")
+    points = np.asarray(roi.coordinates(), dtype=np.float64).reshape(-1, 2) - IMAGEJ_PIXEL_OFFSET
+    return points, kind.lower()
+
+
+def is_napari_shapes_csv(path: str | Path) -> bool:
+    """Whether a CSV's header is napari's Shapes layout (index, shape-type, vertex-index, axis-*)."""
+    try:
+        with open(path, newline="", encoding="utf-8-sig") as fh:
+            header = [c.strip() for c in next(csv.reader(fh), [])]
+    except (OSError, UnicodeDecodeError, csv.Error):
+        return False
+    return all(c in header for c in _NAPARI_SHAPE_COLUMNS) and "axis-1" in header
+
+
+def read_napari_shapes(path: str | Path, index: int | None = None) -> np.ndarray:
+    """A polygon from a napari Shapes layer saved as CSV (``layer.save('shapes.csv')``).
+
+    napari stores vertices as (..., row, col) in ``axis-0``, ``axis-1``, ...; the last two axes
+    are y and x, with pixel centres at integers as in bemtrack. ``index`` picks the shape
+    (``index`` column) when the file holds several. Returns ``(n, 2)`` float64 (x, y).
+    """
+    path = Path(path)
+    table = read_csv_columns(path, [*_NAPARI_SHAPE_COLUMNS, "axis-0", "axis-1"])
+    axes = sorted((c for c in table if c.startswith("axis-")), key=lambda c: int(c.split("-")[1]))
+    try:
+        ids = table["index"].astype(np.int64)
+        coords = np.column_stack([table[c].astype(np.float64) for c in axes[-2:]])
+    except ValueError:
+        raise InputError(f"{path}: index and axis-* must be numbers in every row") from None
+    shape_ids = list(dict.fromkeys(ids.tolist()))
+    chosen = _pick(path, shape_ids, [f"shape {i}" for i in shape_ids],
+                   None if index is None else int(index), "shape", "template.roi_index")
+    rows = ids == chosen
+    kind = str(table["shape-type"][rows][0]).strip().lower()
+    if kind not in _NAPARI_OUTLINE_TYPES:
+        raise InputError(f"{path}: shape {chosen} is a napari {kind}, not a polygon; draw the "
+                         f"outline with the polygon tool (or convert the layer to polygons) and "
+                         f"save it again")
+    order = np.argsort(table["vertex-index"][rows], kind="stable")
+    yx = coords[rows][order]
+    if not np.isfinite(yx).all():
+        raise InputError(f"{path}: shape {chosen} has non-finite coordinates")
+    return yx[:, ::-1].copy()

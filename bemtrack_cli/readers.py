@@ -105,6 +105,29 @@ def read_image(path: str | Path) -> np.ndarray:
     return to_grey(image)
 
 
+def read_mask(path: str | Path) -> np.ndarray:
+    """Read a mask or label image as a 2-D integer array of its stored values (not rescaled).
+
+    Colour masks count a pixel as object where any colour channel is non-zero (label 1); an
+    alpha channel is ignored. InputError naming the file when it is missing or undecodable.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: mask image not found")
+    image = _decode_image_file(path)
+    if image is None:
+        raise InputError(f"{path}: cannot read mask image (not an image or corrupt)")
+    image = np.asarray(image)
+    if image.ndim == 3:
+        colour = image[:, :, :3] if image.shape[2] >= 3 else image[:, :, :1]
+        return (colour != 0).any(axis=2).astype(np.int64)
+    if image.dtype.kind == "f":
+        if not np.isfinite(image).all() or not np.array_equal(image, np.round(image)):
+            raise InputError(f"{path}: a float mask must hold whole numbers (0 = background, "
+                             f"labels 1, 2, ...)")
+    return image.astype(np.int64)
+
+
 @dataclass(frozen=True)
 class SliceInfo:
     """One slice location of a DICOM series: frames ordered by TriggerTime."""

@@ -4,14 +4,31 @@
 # Pose convention: r' = X + S * R(theta) * (r + u), where r is a reference point, u its elastic
 # displacement, theta = init.rotation_deg, S = init.scale and X = (init.x, init.y).
 # Any key can be overridden on the command line: --set material.E=1e6 --set error.measure=lse
-# Relative paths (template.contour_file, classifier.model) are resolved against this file's folder.
+# Relative paths (template.contour_file, template.mask, template.roi, classifier.model) are resolved against this file's folder.
 
 template:
   # The object's outline in reference coordinates (px): a list of [x, y] vertices, at least 3.
   # Either orientation is accepted (the mesher makes it counter-clockwise). REQUIRED: give
-  # exactly one of `contour` or `contour_file`.
+  # exactly one of `contour`, `contour_file`, `mask` or `roi`.
   contour: [[-60, -30], [60, -30], [60, 30], [-60, 30]]
-  # contour_file: outline.csv     # CSV `x,y` (optional header) or whitespace `x y` lines.
+  # contour_file: outline.csv     # CSV `x,y` (optional header) or whitespace `x y` lines,
+  #                               # or a napari Shapes CSV (layer.save; image coordinates).
+  # Or trace the template on the first frame, in image coordinates (then `init` defaults to the
+  # identity and fiducials are written where they are on that frame):
+  # mask: first.png               # mask / label image (PNG, TIFF): non-zero = object
+  # label: null                   # with a label image: the label to outline (integer >= 1)
+  # roi: RoiSet.zip               # ImageJ/Fiji .roi or RoiSet.zip (polygon, freehand, traced)
+  # roi_index: null               # which ROI of a RoiSet (0-based index or name), or which
+  #                               # shape of a napari Shapes CSV; needed when there are several
+  # Traced outlines (masks, freehand/traced ROIs) are pixel staircases: they are smoothed and
+  # reduced to true corners plus smooth arcs. auto = masks and traced/freehand ROIs only;
+  # true = also a contour / contour_file (a dense traced point list); false = never.
+  simplify: auto
+  # Gaussian smoothing of a traced outline along its length, px (0..20). Default 1.5.
+  smoothing: 1.5
+  # reference (drawn around its own origin, placed by init) | image (traced on the first frame).
+  # Default: image for mask, roi and napari shapes, reference otherwise.
+  coordinates: reference
   # Which parts of the contour are matched to image edges: a list of inclusive [first, last]
   # vertex-index ranges; first > last wraps past the last vertex back to vertex 0.
   # Default null = the whole contour. Example: [[0, 1], [3, 0]] skips the right-hand side.

@@ -120,10 +120,10 @@ BAD_KEYS = [
     ({"material.nu": DELETE}, "material.nu: required (Poisson's ratio, in (-1, 0.5))"),
     ({"mesh.nodes": DELETE},
      "mesh.nodes: required (even number of boundary nodes, 2 per quadratic element)"),
-    ({"template.contour": DELETE}, "template: give template.contour or template.contour_file"),
-    ({"template": DELETE}, "template: give template.contour or template.contour_file"),
+    ({"template.contour": DELETE}, "template: give one of template.contour, contour_file, mask or roi"),
+    ({"template": DELETE}, "template: give one of template.contour, contour_file, mask or roi"),
     ({"template.contour_file": "x.csv"},
-     "template: give either contour or contour_file, not both"),
+     "template: give only one of contour, contour_file, mask and roi (got contour, contour_file)"),
     # types
     ({"mesh.nodes": "ninety"}, "mesh.nodes: expected an integer, got 'ninety'"),
     ({"mesh.nodes": 90.5}, "mesh.nodes: expected an integer, got 90.5"),
@@ -426,7 +426,11 @@ def test_shipped_configs_exist():
 def test_example_documents_every_key():
     text = (CONFIGS_DIR / "example.yaml").read_text()
     assert "# contour_file:" in text            # shown commented out: contour and file exclude
-    raw = yaml.safe_load(text.replace("# contour_file:", "contour_file:"))
+    alternatives = ("contour_file", "mask", "label", "roi", "roi_index")   # exclude each other
+    for key in alternatives:
+        assert f"# {key}:" in text
+        text = text.replace(f"# {key}:", f"{key}:")
+    raw = yaml.safe_load(text)
     effective = load_config(CONFIGS_DIR / "example.yaml").to_dict()
     assert set(raw) == set(SECTIONS)
     for section, values in effective.items():
