@@ -173,6 +173,8 @@ class _Progress:
 @click.option("--frames", metavar="SPEC", help="Frames to track, in order: 0-7, 18,19,0-7, 7-0.")
 @click.option("--slice", "slice_index", type=int, help="DICOM: slice index (see the listing).")
 @click.option("--slice-location", type=FINITE, metavar="MM", help="DICOM: nearest slice location.")
+@click.option("--channel", type=click.IntRange(0), metavar="K",
+              help="Multi-channel TIFF (ImageJ hyperstack, OME): track channel K (0-based).")
 @click.option("--on-bad-frame", type=click.Choice(["error", "skip"]),
               help="Unreadable frame: stop (default, or track.on_bad_frame) or skip and record it.")
 @click.option("--force", is_flag=True, help="Overwrite a non-empty run folder.")
@@ -182,7 +184,7 @@ class _Progress:
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar and no summary line.")
 @user_errors
 def track(seq, config_path, overrides, run_dir, model_path, classifier_path, frames, slice_index,
-          slice_location, on_bad_frame, force, resume, no_overlays, video, quiet):
+          slice_location, channel, on_bad_frame, force, resume, no_overlays, video, quiet):
     """Track the object through SEQ (a folder of images, a multi-page TIFF, a video or a DICOM
     folder), frame to frame from the config's init pose. Writes poses.csv, nodes.csv,
     tractions.csv, fiducials.csv, contour.csv, overlays/ and run.json into the run folder."""
@@ -193,7 +195,8 @@ def track(seq, config_path, overrides, run_dir, model_path, classifier_path, fra
         classifier_path=Path(classifier_path) if classifier_path else None, frames=frames,
         force=force, resume=resume, on_bad_frame=on_bad_frame, slice_index=slice_index,
         slice_location=slice_location, overlays=not no_overlays,
-        video=Path(video) if video else None, overrides=overrides, progress=_Progress(not quiet))
+        video=Path(video) if video else None, overrides=overrides, progress=_Progress(not quiet),
+        channel=channel)
     if not quiet:
         click.echo(summary.line())
 
@@ -212,15 +215,17 @@ def track(seq, config_path, overrides, run_dir, model_path, classifier_path, fra
               help="Seed of the training split and weights.")
 @click.option("--slice", "slice_index", type=int, help="DICOM: slice index of --images.")
 @click.option("--slice-location", type=FINITE, metavar="MM", help="DICOM: nearest slice location.")
+@click.option("--channel", type=click.IntRange(0), metavar="K",
+              help="Multi-channel TIFF --images: use channel K (0-based).")
 @user_errors
 def train_classifier(config_path, overrides, images, solutions, output, frames, seed, slice_index,
-                     slice_location):
+                     slice_location, channel):
     """Train the neural-network edge classifier (paper Eq. 38) from tracked solutions: edge samples
     pointing into the object are positives, all others negatives."""
     config = _config(config_path, overrides)
     report = pipeline.run_train_classifier(config, Path(images), Path(solutions), Path(output),
                                            frames=frames, seed=seed, slice_index=slice_index,
-                                           slice_location=slice_location)
+                                           slice_location=slice_location, channel=channel)
     click.echo(f"{report['frames']} frames: {report['positives']} positive and {report['negatives']} "
                f"negative samples; held-out accuracy {report['accuracy']:.3f}, precision "
                f"{report['precision']:.3f}, recall {report['recall']:.3f} -> {output}")

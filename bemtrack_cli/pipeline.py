@@ -159,6 +159,17 @@ def settings_from_config(config: Config, n_template_points: int) -> TrackSetting
         quality_radius=config.track.quality_radius, min_quality=config.track.min_quality)
 
 
+def with_sequence_pixel_size(config: Config, source: readers.FrameSource) -> Config:
+    """The config with ``material.pixel_size`` from the sequence (TIFF tags, DICOM PixelSpacing)
+    when the config leaves it unset; run.json then records it in its config."""
+    if config.material.pixel_size is not None or source.pixel_spacing_mm is None:
+        return config
+    log.info("%s: pixel size %g mm from the file (material.pixel_size not set)", source.path,
+             source.pixel_spacing_mm)
+    material = dataclasses.replace(config.material, pixel_size=float(source.pixel_spacing_mm))
+    return dataclasses.replace(config, material=material)
+
+
 def init_pose(config: Config) -> Pose:
     return Pose(config.init.x, config.init.y, np.radians(config.init.rotation_deg), config.init.scale)
 
@@ -320,11 +331,14 @@ def run_track(seq: Path, config: Config, run_dir: Path, *, model_path: Path | No
               resume: bool = False, on_bad_frame: str | None = None, slice_index: int | None = None,
               slice_location: float | None = None, overlays: bool = True,
               video: Path | None = None, overrides: Sequence[str] = (),
-              progress: Callable[[int, int, FrameResult | None], None] | None = None) -> RunSummary:
+              progress: Callable[[int, int, FrameResult | None], None] | None = None,
+              channel: int | None = None) -> RunSummary:
     """`bemtrack track`: the whole job for one sequence."""
-    source = readers.open_sequence(seq, slice_index=slice_index, slice_location=slice_location)
+    source = readers.open_sequence(seq, slice_index=slice_index, slice_location=slice_location,
+                                   channel=channel)
     positions = readers.parse_frame_spec(frames, source.labels)
     model = model_for_tracking(config, model_path)
+    config = with_sequence_pixel_size(config, source)   # after the model: its digest is the config's
     edge_filter = edge_filter_from_config(config, classifier_path)
     settings = settings_from_config(config, len(model.template_points))
     policy = on_bad_frame or config.track.on_bad_frame
@@ -570,9 +584,10 @@ def _polygons_from_nodes(path: Path) -> dict[int, np.ndarray]:
 
 def run_train_classifier(config: Config, images: Path, solutions: Path, out_path: Path, *,
                          frames: str | None = None, seed: int = 0, slice_index: int | None = None,
-                         slice_location: float | None = None) -> dict:
+                         slice_location: float | None = None, channel: int | None = None) -> dict:
     """`bemtrack train-classifier`: training pairs from tracked solutions, an MLP, clf.npz."""
-    source = readers.open_sequence(images, slice_index=slice_index, slice_location=slice_location)
+    source = readers.open_sequence(images, slice_index=slice_index, slice_location=slice_location,
+                                   channel=channel)
     positions = readers.parse_frame_spec(frames, source.labels)
     polygons = boundary_polygons(solutions)
     missing = [source.labels[p] for p in positions if source.labels[p] not in polygons]

@@ -79,19 +79,12 @@ def _decode_image_file(path: Path) -> np.ndarray | None:
         return None
     image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
     if image is None and path.suffix.lower() in TIFF_SUFFIXES:
-        try:  # some TIFF variants (exotic compressions) only imageio's tifffile decodes
-            return _imageio_grey(path)
+        try:  # TIFF variants OpenCV cannot decode (exotic compressions, float, OME): tifffile
+            import tifffile
+            return np.asarray(tifffile.imread(path, key=0))
         except Exception:  # noqa: BLE001 - any decoder failure means "not readable"
             return None
     return image
-
-
-def _imageio_grey(path: Path, index: int = 0) -> np.ndarray:
-    import imageio.v3 as iio
-    with warnings.catch_warnings():  # imageio's vendored tifffile warns it is deprecated
-        warnings.simplefilter("ignore", DeprecationWarning)
-        image = iio.imread(path, index=index, plugin="tifffile")
-    return to_grey(np.asarray(image), channel_order="rgb")
 
 
 def read_image(path: str | Path) -> np.ndarray:
@@ -155,6 +148,8 @@ class FrameSource:
     _reader: Callable[[int], np.ndarray] = field(repr=False)
     pixel_spacing_mm: float | None = None
     slice_info: SliceInfo | None = None         # DICOM only: the selected slice
+    tiff_layout: TiffLayout | None = None       # TIFF only: axes, frame axis, channels
+    channel: int | None = None                  # TIFF only: the channel read (multi-channel files)
 
     def __len__(self) -> int:
         return len(self.names)
@@ -179,6 +174,10 @@ class FrameSource:
         if self.slice_info is not None:
             info["slice_index"] = self.slice_info.index
             info["slice_location_mm"] = self.slice_info.location
+        if self.tiff_layout is not None:
+            info["tiff_axes"] = self.tiff_layout.axes
+            info["channels"] = self.tiff_layout.n_channels
+            info["channel"] = self.channel
         return info
 
 
@@ -187,18 +186,22 @@ def _bad_frame(file: Path | str, i: int, detail: str = "not an image or corrupt"
 
 
 def open_sequence(path: str | Path, *, slice_index: int | None = None,
-                  slice_location: float | None = None) -> FrameSource:
+                  slice_location: float | None = None, channel: int | None = None) -> FrameSource:
     """Open a folder of images, a multi-page TIFF, a video file or a DICOM folder.
 
     ``slice_index`` / ``slice_location`` (mm, nearest wins) pick one slice of a multi-slice
-    DICOM series; they are refused for other inputs.  Frames are read lazily by ``read(i)``
-    (video frames are decoded once, on open, because codecs seek unreliably).
+    DICOM series; they are refused for other inputs. ``channel`` picks one channel of a
+    multi-channel TIFF (ImageJ hyperstack, OME-TIFF); it is refused for other inputs.  Frames
+    are read lazily by ``read(i)`` (video frames are decoded once, on open, because codecs seek unreliably).
     """
     path = Path(path)
     if not path.exists():
         raise InputError(f"{path}: no such file or folder")
     if slice_index is not None and slice_location is not None:
         raise InputError(f"{path}: pass either --slice or --slice-location, not both")
+    if channel is not None and not (path.is_file() and path.suffix.lower() in TIFF_SUFFIXES):
+        raise InputError(f"{path}: --channel applies only to TIFF input (ImageJ hyperstacks, "
+                         f"OME-TIFF); leave it out for this input")
     if path.is_dir():
         images, dicoms = _scan_folder(path)
         if images and dicoms:
@@ -217,7 +220,7 @@ def open_sequence(path: str | Path, *, slice_index: int | None = None,
         return _open_dicom(path, [path], slice_index, slice_location)
     _refuse_slice_selection(path, slice_index, slice_location)
     if suffix in TIFF_SUFFIXES:
-        return _open_tiff(path)
+        return _open_tiff(path, channel)
     if suffix in VIDEO_SUFFIXES:
         return _open_video(path)
     if suffix in IMAGE_SUFFIXES:
@@ -267,35 +270,172 @@ def _open_folder(folder: Path, files: list[Path], display_path: Path | None = No
                        labels=list(range(len(files))), _reader=read_file)
 
 
-def _open_tiff(path: Path) -> FrameSource:
-    n_pages = cv2.imcount(str(path), cv2.IMREAD_UNCHANGED)
-    if n_pages <= 0:
-        n_pages = _imageio_page_count(path)
-    if n_pages <= 0:
-        raise InputError(f"{path}: cannot read TIFF (not an image or corrupt)")
-
-    def read_page(i: int) -> np.ndarray:
-        ok, pages = cv2.imreadmulti(str(path), start=i, count=1, flags=cv2.IMREAD_UNCHANGED)
-        if ok and pages:
-            return to_grey(pages[0])
-        try:
-            return _imageio_grey(path, index=i)
-        except Exception as exc:  # noqa: BLE001
-            raise _bad_frame(path, i, f"page {i} undecodable: {exc}") from None
-
-    return FrameSource(path=path, kind="tiff", names=[f"page {i}" for i in range(n_pages)],
-                       labels=list(range(n_pages)), _reader=read_page)
+# tifffile axis letters: frames run along T (time), else Z (a focus or depth series), else the
+# generic page axes I / Q; C is the channel; S holds RGB samples; Y, X the plane.
+_TIFF_FRAME_AXES = ("T", "Z", "I", "Q")
+_TIFF_UNIT_MM = {"mm": 1.0, "millimeter": 1.0, "um": 1e-3, "\u00b5m": 1e-3, "\u03bcm": 1e-3,
+                 "micron": 1e-3, "microns": 1e-3, "micrometer": 1e-3, "nm": 1e-6,
+                 "nanometer": 1e-6, "cm": 10.0, "centimeter": 10.0, "m": 1e3, "meter": 1e3}
 
 
-def _imageio_page_count(path: Path) -> int:
-    try:
-        import imageio.v3 as iio
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", DeprecationWarning)
-            props = iio.improps(path, index=None, plugin="tifffile")
-        return int(props.shape[0]) if props.is_batch or len(props.shape) >= 3 else 1
-    except Exception:  # noqa: BLE001
+@dataclass(frozen=True)
+class TiffLayout:
+    """How the planes of a TIFF series map to frames: its axes, which one the frames run along,
+    and the channel count (``C``; 1 when the file has no channel axis)."""
+
+    axes: str
+    shape: tuple[int, ...]
+    frame_axis: str | None
+    n_frames: int
+    n_channels: int
+
+
+def _tiff_layout(path: Path, series) -> TiffLayout:
+    axes, shape = series.axes.upper(), tuple(series.shape)
+    sizes = dict(zip(axes, shape))
+    frame_axes = [a for a in _TIFF_FRAME_AXES if sizes.get(a, 1) > 1]
+    if len(frame_axes) > 1:
+        listing = ", ".join(f"{a}={sizes[a]}" for a in frame_axes)
+        raise InputError(f"{path}: has more than one stack axis ({listing}, axes {axes}); save "
+                         f"one time series (e.g. in Fiji: Image > Hyperstacks > Reduce Dimensionality)")
+    extra = [a for a in axes if a not in "YXSC" and a not in _TIFF_FRAME_AXES and sizes[a] > 1]
+    if extra:
+        raise InputError(f"{path}: has axes {axes} ({', '.join(f'{a}={sizes[a]}' for a in extra)} "
+                         f"not supported); save a T(C)YX time series")
+    frame_axis = frame_axes[0] if frame_axes else None
+    return TiffLayout(axes=axes, shape=shape, frame_axis=frame_axis,
+                      n_frames=sizes[frame_axis] if frame_axis else 1,
+                      n_channels=sizes.get("C", 1))
+
+
+def _check_channel(path: Path, layout: TiffLayout, channel: int | None) -> int:
+    if channel is None:
+        if layout.n_channels > 1:
+            raise InputError(f"{path}: has {layout.n_channels} channels (axes {layout.axes}); pass "
+                             f"--channel K to pick one (0-{layout.n_channels - 1})")
         return 0
+    if not 0 <= channel < layout.n_channels:
+        valid = f"valid: 0-{layout.n_channels - 1}" if layout.n_channels > 1 else "valid: 0"
+        raise InputError(f"{path}: --channel {channel} is out of range; this TIFF has "
+                         f"{layout.n_channels} channel(s), {valid}")
+    return channel
+
+
+def _plane_index(layout: TiffLayout, frame: int, channel: int) -> tuple:
+    """Index into the series array (all axes) of one frame of one channel (Y, X, S kept)."""
+    index = []
+    for axis in layout.axes:
+        if axis == layout.frame_axis:
+            index.append(frame)
+        elif axis == "C":
+            index.append(channel)
+        elif axis in "YXS":
+            index.append(slice(None))
+        else:
+            index.append(0)
+    return tuple(index)
+
+
+def _cv2_page(path: Path, page: int | None) -> np.ndarray | None:
+    """One TIFF page decoded by OpenCV (it has LZW and JPEG built in, tifffile needs imagecodecs)."""
+    if page is None:
+        return None
+    ok, pages = cv2.imreadmulti(str(path), start=page, count=1, flags=cv2.IMREAD_UNCHANGED)
+    return pages[0] if ok and pages else None
+
+
+def tiff_pixel_size_mm(tif) -> float | None:
+    """Pixel size in mm from OME metadata (PhysicalSizeX), ImageJ's unit + XResolution, or the
+    TIFF resolution tags (inch / cm); None when the file does not say."""
+    ome = tif.ome_metadata
+    if ome:
+        match = re.search(r'PhysicalSizeX="([0-9.eE+-]+)"', ome)
+        unit = re.search(r'PhysicalSizeXUnit="([^"]+)"', ome)
+        if match:
+            scale = _TIFF_UNIT_MM.get((unit.group(1) if unit else "\u00b5m").lower())
+            if scale is not None:
+                return float(match.group(1)) * scale
+    page = tif.pages.first
+    tag = page.tags.get("XResolution")
+    if tag is None:
+        return None
+    numerator, denominator = tag.value
+    if not numerator or not denominator:
+        return None
+    per_pixel = denominator / numerator            # units per pixel
+    imagej = tif.imagej_metadata or {}
+    if imagej.get("unit"):
+        scale = _TIFF_UNIT_MM.get(str(imagej["unit"]).strip().lower())
+        return per_pixel * scale if scale is not None else None
+    unit_tag = page.tags.get("ResolutionUnit")
+    unit = int(unit_tag.value) if unit_tag is not None else 2
+    # resolution tags without a unit (1) say nothing about size; 2 = inch, 3 = cm. A default
+    # 72 dpi from an image editor is not a microscope calibration either.
+    if unit == 3:
+        return per_pixel * 10.0
+    if unit == 2 and numerator / denominator not in (72, 96, 300):
+        return per_pixel * 25.4
+    return None
+
+
+def _open_tiff(path: Path, channel: int | None = None) -> FrameSource:
+    """A TIFF through tifffile: multi-page, ImageJ hyperstacks and OME-TIFF (frames along T, Z or
+    the pages, one channel of C), memory-mapped when the data is contiguous and uncompressed,
+    else read plane by plane; pixel size from the tags."""
+    import tifffile
+    try:
+        tif = tifffile.TiffFile(path)
+        series = tif.series[0]
+    except Exception as exc:  # noqa: BLE001 - tifffile raises TiffFileError, struct.error, ...
+        raise InputError(f"{path}: cannot read TIFF ({exc})") from None
+    layout = _tiff_layout(path, series)
+    channel = _check_channel(path, layout, channel)
+    pixel_size = tiff_pixel_size_mm(tif)
+    try:
+        data = tifffile.memmap(path, series=0, mode="r") if series.dataoffset is not None else None
+    except Exception:  # noqa: BLE001 - not mappable after all: fall back to per-plane reads
+        data = None
+    if data is not None:
+        tif.close()
+    planar_samples = "S" in layout.axes and layout.axes.index("S") < layout.axes.index("Y")
+    planes = {}                      # frame -> page index, for per-plane reads
+    if data is None:
+        leading = tuple(n for a, n in zip(layout.axes, layout.shape) if a not in "YXS")
+        pages = series.pages
+        if len(pages) != int(np.prod(leading, dtype=np.int64)):
+            leading = None           # one page holds several planes: read the series whole
+        for frame in range(layout.n_frames):
+            index = _plane_index(layout, frame, channel)
+            if leading is not None:
+                lead = tuple(i for i, a in zip(index, layout.axes) if a not in "YXS")
+                planes[frame] = int(np.ravel_multi_index(lead, leading)) if lead else 0
+
+    def read_plane(i: int) -> np.ndarray:
+        try:
+            if data is not None:
+                plane = np.asarray(data[_plane_index(layout, i, channel)])
+            elif planes:
+                plane = series.pages[planes[i]].asarray()
+                if "C" in layout.axes[-3:] and plane.ndim == 3 and plane.shape[0] == layout.n_channels:
+                    plane = plane[channel]    # planar channels stored in one page
+            else:
+                plane = series.asarray()[_plane_index(layout, i, channel)]
+        except Exception as exc:  # noqa: BLE001
+            plane = _cv2_page(path, planes.get(i)) if layout.n_channels == 1 else None
+            if plane is None:
+                raise _bad_frame(path, i, f"plane {i} undecodable: {exc}; for compressed TIFFs "
+                                 f"pip install imagecodecs") from None
+        if planar_samples and plane.ndim == 3:
+            plane = np.moveaxis(plane, 0, -1)     # RGB stored as separate planes (S before Y)
+        return to_grey(plane, channel_order="rgb")
+
+    channel_note = f" channel {channel}" if layout.n_channels > 1 else ""
+    axis_name = "page" if layout.frame_axis in (None, "I", "Q") else layout.frame_axis.lower()
+    return FrameSource(path=path, kind="tiff",
+                       names=[f"{axis_name} {i}{channel_note}" for i in range(layout.n_frames)],
+                       labels=list(range(layout.n_frames)), _reader=read_plane,
+                       pixel_spacing_mm=pixel_size,
+                       tiff_layout=layout, channel=channel if layout.n_channels > 1 else None)
 
 
 def module_available(name: str) -> bool:
@@ -349,7 +489,7 @@ def _open_video(path: Path) -> FrameSource:
 
 _DICOM_HEADER_TAGS = ["SeriesInstanceUID", "SeriesNumber", "SeriesDescription", "SliceLocation",
                       "ImagePositionPatient", "ImageOrientationPatient", "InstanceNumber",
-                      "TriggerTime", "PixelSpacing"]
+                      "TriggerTime", "PixelSpacing", "NumberOfFrames"]
 
 
 @dataclass(frozen=True)
@@ -361,6 +501,7 @@ class _DicomHeader:
     instance: int | None
     trigger_time: float | None
     pixel_spacing: tuple[float, float] | None
+    n_frames: int = 1                   # NumberOfFrames of a multi-frame file
 
 
 def _import_pydicom():
@@ -429,6 +570,7 @@ def _read_dicom_header(pydicom, file: Path) -> _DicomHeader:
         trigger_time=_optional_float(ds.get("TriggerTime")),
         pixel_spacing=(float(spacing[0]), float(spacing[1]))
         if spacing is not None and len(spacing) == 2 else None,
+        n_frames=max(int(_optional_float(ds.get("NumberOfFrames")) or 1), 1),
     )
 
 
@@ -562,6 +704,8 @@ def _open_dicom(path: Path, files: list[Path], slice_index: int | None,
     chosen = _select_slice(path, slices, slice_index, slice_location)
     header_of = {str(h.file): h for h in headers}
     chosen_files = [Path(f) for f in chosen.files]
+    if len(chosen_files) == 1 and header_of[chosen.files[0]].n_frames > 1:
+        return _open_multiframe_dicom(pydicom, header_of[chosen.files[0]])
     if len(slices) > 1:
         log.info("%s: using slice %d at %s (%d frames)", path, chosen.index,
                  _format_location(chosen.location), chosen.n_frames)
@@ -570,6 +714,34 @@ def _open_dicom(path: Path, files: list[Path], slice_index: int | None,
                        _reader=lambda i: _read_dicom_pixels(pydicom, chosen_files[i], i),
                        pixel_spacing_mm=_pixel_spacing_mm(header_of[chosen.files[0]]),
                        slice_info=chosen)
+
+
+def _open_multiframe_dicom(pydicom, header: _DicomHeader) -> FrameSource:
+    """One multi-frame DICOM file (cine, ultrasound, enhanced MR): its frames are the sequence,
+    each decoded on its own (pydicom.pixels.pixel_array with index)."""
+    from pydicom.pixels import pixel_array
+    file, count = header.file, header.n_frames
+    with _lenient_dicom_reading(pydicom):
+        meta = pydicom.dcmread(file, stop_before_pixels=True,
+                               force=file.suffix.lower() in DICOM_SUFFIXES)
+    slope = _optional_float(meta.get("RescaleSlope"))
+    intercept = _optional_float(meta.get("RescaleIntercept"))
+
+    def read_frame(i: int) -> np.ndarray:
+        try:
+            with _lenient_dicom_reading(pydicom):
+                pixels = np.asarray(pixel_array(str(file), index=i))
+        except Exception as exc:  # noqa: BLE001 - e.g. a compressed syntax without its decoder
+            raise _bad_frame(file, i, f"cannot decode DICOM frame {i}: {exc}; for compressed "
+                             f"files pip install 'bemtrack[dicom]'") from None
+        image = to_grey(pixels, channel_order="rgb")
+        if slope is not None and slope != 1.0:
+            image = image * slope
+        return image + intercept if intercept else image
+
+    return FrameSource(path=file, kind="dicom", names=[f"{file.name} frame {i}" for i in range(count)],
+                       labels=list(range(count)), _reader=read_frame,
+                       pixel_spacing_mm=_pixel_spacing_mm(header))
 
 
 def _describe_labels(labels: Sequence[int]) -> str:
