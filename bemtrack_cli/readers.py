@@ -285,6 +285,7 @@ class TiffLayout:
 
     axes: str
     shape: tuple[int, ...]
+    dtype: str
     frame_axis: str | None
     n_frames: int
     n_channels: int
@@ -303,7 +304,7 @@ def _tiff_layout(path: Path, series) -> TiffLayout:
         raise InputError(f"{path}: has axes {axes} ({', '.join(f'{a}={sizes[a]}' for a in extra)} "
                          f"not supported); save a T(C)YX time series")
     frame_axis = frame_axes[0] if frame_axes else None
-    return TiffLayout(axes=axes, shape=shape, frame_axis=frame_axis,
+    return TiffLayout(axes=axes, shape=shape, dtype=str(series.dtype), frame_axis=frame_axis,
                       n_frames=sizes[frame_axis] if frame_axis else 1,
                       n_channels=sizes.get("C", 1))
 
@@ -791,3 +792,62 @@ def parse_frame_spec(spec: str | None, labels: Sequence[int]) -> list[int]:
             seen.add(label)
             positions.append(position_of[label])
     return positions
+
+
+def _stored_dtype(source: FrameSource) -> str | None:
+    """The dtype the frames are stored in (frames are read as float64 grey)."""
+    if source.tiff_layout is not None:
+        return source.tiff_layout.dtype
+    if source.kind == "video":
+        return "uint8"
+    if source.kind == "folder":
+        folder = source.path if source.path.is_dir() else source.path.parent
+        image = _decode_image_file(folder / source.names[0])
+        return None if image is None else str(image.dtype)
+    return None
+
+
+def describe_sequence(path: str | Path, *, slice_index: int | None = None,
+                      channel: int | None = None) -> dict[str, Any]:
+    """What ``bemtrack info`` reports about SEQ: kind, frames and labels, frame size (rows,
+    cols), stored dtype, pixel size (mm), TIFF axes/channels, DICOM slices and phases.
+
+    A multi-slice DICOM series without ``slice_index`` lists its slices and describes slice 0.
+    """
+    path = Path(path)
+    slices = None
+    if path.exists() and path.is_dir() and _scan_folder(path)[1] or (
+            path.is_file() and (path.suffix.lower() in DICOM_SUFFIXES or _has_dicom_magic(path))):
+        slices = dicom_slices(path)
+        if slice_index is None and len(slices) > 1:
+            slice_index = 0
+    source = open_sequence(path, slice_index=slice_index, channel=channel)
+    first = source.read(0)
+    info = {**source.describe(), "frame_labels": [source.labels[0], source.labels[-1]],
+            "frame_size_rows_cols": list(first.shape), "dtype": _stored_dtype(source),
+            "first_frame_range": [float(first.min()), float(first.max())]}
+    if slices is not None:
+        info["dicom_slices"] = [{"slice": s.index, "location_mm": s.location, "phases": s.n_frames}
+                                for s in slices]
+    return info
+
+
+def format_description(info: dict[str, Any]) -> str:
+    """``describe_sequence`` as the lines ``bemtrack info`` prints."""
+    rows, cols = info["frame_size_rows_cols"]
+    lines = [f"{info['path']}: {info['kind']}, {info['n_frames']} frames "
+             f"(labels {info['frame_labels'][0]}-{info['frame_labels'][1]}), {cols}x{rows} px, "
+             f"stored as {info['dtype'] or 'unknown dtype'}, first frame values "
+             f"{info['first_frame_range'][0]:g}..{info['first_frame_range'][1]:g}"]
+    size = info.get("pixel_spacing_mm")
+    lines.append(f"pixel size: {size:g} mm (used as material.pixel_size when the config has none)"
+                 if size else "pixel size: not in the file (set material.pixel_size for mm and N)")
+    if "tiff_axes" in info:
+        lines.append(f"TIFF axes {info['tiff_axes']}, {info['channels']} channel(s)"
+                     + (f", reading channel {info['channel']}" if info.get("channel") is not None
+                        else ""))
+    for entry in info.get("dicom_slices", []):
+        location = "no location" if entry["location_mm"] is None else f"{entry['location_mm']:g} mm"
+        chosen = " (described)" if entry["slice"] == info.get("slice_index") else ""
+        lines.append(f"  slice {entry['slice']}: {location}, {entry['phases']} phases{chosen}")
+    return "\n".join(lines)

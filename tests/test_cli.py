@@ -104,7 +104,7 @@ def test_track_writes_every_contract_file(control_run):
 
 def test_tracked_control_set_matches_the_fem_truth(control_run):
     result = run("evaluate", control_run, "--truth", CONTROL, "--json")
-    summary = json.loads(result.output)["summary"]
+    summary = json.loads(result.stdout)["summary"]
     assert summary["fiducial_mean_px"] < 0.2          # deformed frames, fiducials inside the body
     assert summary["fiducial_max_px"] < 0.5
 
@@ -280,7 +280,7 @@ def test_cell_config_tracks_a_synthetic_cell_pushed_by_a_pipette(tmp_path):
     run("synth", "cell", "control", "-o", tmp_path / "cell")
     run("track", tmp_path / "cell", "--config", REPO / "configs" / "cell.yaml", "-o", tmp_path / "run", "-q")
     result = run("evaluate", tmp_path / "run", "--truth", tmp_path / "cell" / "contour.csv", "--json")
-    scores = json.loads(result.output)
+    scores = json.loads(result.stdout)
     assert scores["summary"]["contour_mean_px"] < 0.3 and scores["summary"]["dice_mean"] > 0.99
 
 
@@ -359,9 +359,10 @@ def test_synth_refuses_a_non_empty_folder_without_force(control_run, tmp_path):
                                   ["synth", "jaw", "control", "-o", "x"], ["nosuch"],
                                   ["synth", "cell", "control", "-o", "x", "--seed", "-1"]],
                          ids=["missing-seq", "config-is-a-folder", "bad-body", "bad-command", "seed"])
-def test_bad_usage_exits_1_like_every_bad_input(args, tmp_path):
+def test_bad_usage_exits_2(args, tmp_path):
+    """Usage errors exit 2 (click's and DESIGN.md's convention), bad input 1."""
     result = CliRunner().invoke(main, [str(a) for a in args])
-    assert result.exit_code == 1 and "Error" in result.output and "Traceback" not in result.output
+    assert result.exit_code == 2 and "Error" in result.output and "Traceback" not in result.output
 
 
 def test_mesh_output_must_not_be_the_png_preview(tmp_path):
@@ -432,7 +433,7 @@ def test_a_model_that_is_not_an_npz_gets_no_advice_to_overwrite_it(tmp_path):
 
 def test_slice_location_must_be_finite(tmp_path):
     result = run("track", CONTROL, "--config", GRIPPER_CFG, "--slice-location", "nan",
-                 "-o", tmp_path / "r", expect=1)
+                 "-o", tmp_path / "r", expect=2)      # a bad option value is a usage error
     assert "not a finite number" in result.output
 
 

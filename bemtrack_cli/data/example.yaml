@@ -1,0 +1,163 @@
+# bemtrack example configuration: every key, with its meaning, units and default.
+#
+# Coordinates: points are (x, y) in pixels, x to the right, y down (image convention).
+# Pose convention: r' = X + S * R(theta) * (r + u), where r is a reference point, u its elastic
+# displacement, theta = init.rotation_deg, S = init.scale and X = (init.x, init.y).
+# Any key can be overridden on the command line: --set material.E=1e6 --set error.measure=lse
+# Relative paths (template.contour_file, template.mask, template.roi, classifier.model) are resolved against this file's folder.
+
+template:
+  # The object's outline in reference coordinates (px): a list of [x, y] vertices, at least 3.
+  # Either orientation is accepted (the mesher makes it counter-clockwise). REQUIRED: give
+  # exactly one of `contour`, `contour_file`, `mask` or `roi`.
+  contour: [[-60, -30], [60, -30], [60, 30], [-60, 30]]
+  # contour_file: outline.csv     # CSV `x,y` (optional header) or whitespace `x y` lines,
+  #                               # or a napari Shapes CSV (layer.save; image coordinates).
+  # Or trace the template on the first frame, in image coordinates (then `init` defaults to the
+  # identity and fiducials are written where they are on that frame):
+  # mask: first.png               # mask / label image (PNG, TIFF): non-zero = object
+  # label: null                   # with a label image: the label to outline (integer >= 1)
+  # roi: RoiSet.zip               # ImageJ/Fiji .roi or RoiSet.zip (polygon, freehand, traced)
+  # roi_index: null               # which ROI of a RoiSet (0-based index or name), or which
+  #                               # shape of a napari Shapes CSV; needed when there are several
+  # Traced outlines (masks, freehand/traced ROIs) are pixel staircases: they are smoothed and
+  # reduced to true corners plus smooth arcs. auto = masks and traced/freehand ROIs only;
+  # true = also a contour / contour_file (a dense traced point list); false = never.
+  simplify: auto
+  # Gaussian smoothing of a traced outline along its length, px (0..20). Default 1.5.
+  smoothing: 1.5
+  # reference (drawn around its own origin, placed by init) | image (traced on the first frame).
+  # Default: image for mask, roi and napari shapes, reference otherwise.
+  coordinates: reference
+  # Which parts of the contour are matched to image edges: a list of inclusive [first, last]
+  # vertex-index ranges; first > last wraps past the last vertex back to vertex 0.
+  # Default null = the whole contour. Example: [[0, 1], [3, 0]] skips the right-hand side.
+  match: null
+  # A vertex whose turning angle exceeds this (degrees, 0..180) is a corner. Default 30.
+  corner_angle_deg: 30
+  # Distance between template points along the matched contour, px (0.05..100). Default 1.
+  spacing: 1.0
+
+mesh:
+  # Number of boundary nodes, 2 per quadratic boundary element (even, 6..1024). REQUIRED.
+  nodes: 40
+
+material:
+  # Young's modulus, Pa (1e-12..1e15). REQUIRED. Tractions are reported in the same units as E.
+  E: 1.0e6
+  # Poisson's ratio, strictly inside (-1, 0.5). REQUIRED.
+  nu: 0.45
+  # Plane elasticity model: stress (thin plate) | strain (long prism). Default stress.
+  plane: stress
+  # Out-of-plane thickness, mm (> 0), used to turn tractions into forces. Default null (unknown).
+  thickness: null
+  # Image scale, mm per pixel (> 0), used to report physical forces. Default null (unknown).
+  pixel_size: null
+  # Equilibrium constraints on the tractions: full (both forces and the moment) | force (the
+  # paper's two force constraints only). Default full.
+  equilibrium: full
+
+init:
+  # Pose of the template on the first tracked frame.
+  x: 0.0              # translation X, px (|x| <= 1e6). Default 0.
+  y: 0.0              # translation Y, px (|y| <= 1e6). Default 0.
+  rotation_deg: 0.0   # rotation theta, degrees (|theta| <= 3600). Default 0.
+  scale: 1.0          # scale S (0 < S <= 100). Default 1.
+
+edges:
+  # Canny edge detector.
+  low: 50             # lower hysteresis threshold on gradient magnitude (>= 0). Default 50.
+  high: 150           # upper hysteresis threshold (> low). Default 150.
+  sigma: 1.0          # Gaussian pre-blur, px (0..20; 0 = none). Default 1.
+  subpixel: true      # refine edge positions to sub-pixel accuracy. Default true.
+  # Nearest-edge search: grid (one distance-transform label map per frame, then O(1) lookups;
+  # fastest) | kdtree (exact Euclidean nearest edge point). Default grid.
+  nearest: grid
+  # Template points closer than this to a contour corner are not fitted, px (>= 0; 0 = fit all):
+  # blur rounds an imaged corner off, and those edge points would bias scale and shape. Default 1.
+  corner_clearance: 1.0
+  # Where the tracked boundary lies relative to the detected edge, px outward (a number), or auto:
+  # measured on the first frame as the median offset between the fitted edge and the init template
+  # (for a template drawn on that frame, e.g. expert contours drawn outside the bright edge), or
+  # auto-points: one offset per template point (clipped to -1..4 px, smoothed over 9 points), for
+  # drawings on the edge in one place and outside it in another. Default 0.
+  offset: 0
+
+error:
+  # Error measure between template points and their nearest edges: lse (least squares) |
+  # cauchy (robust to occlusion and spurious edges). Default cauchy.
+  measure: cauchy
+  # Residual scale of the Cauchy measure rho(r) = log(1 + (r/scale)^2 / 2), px (0 < scale <= 1000).
+  # Default 1.
+  scale: 1.0
+  # Distance from a template point to its nearest edge: line (to the edge's tangent line at the
+  # nearest edge point; converges in a few iterations) | point (to the edge pixel, the paper's
+  # Eq. 2). Default line.
+  distance: line
+  # With distance: line, a point whose nearest edge point lies more than this far along the edge
+  # (px, 0 < gate <= 1000) is beyond the end of that edge (occluded or missing) and is left unmatched at a
+  # constant cost instead of dragging the template along the edge. Default 3.
+  gate: 3.0
+  # Orientation gate, degrees in [0, 90]: a point whose nearest edge runs across it (normals more
+  # than this apart) is left unmatched; null = off (the paper). Default 45.
+  max_angle_deg: 45
+  # Optical-flow motion targets (beyond the paper): each frame, the dense Farneback flow from the
+  # previous frame moves the previous solution's points, and the fit pulls every point towards
+  # where the flow took it with this weight (>= 0, dimensionless, per point; the edge term of a
+  # point weighs about 0.5 for small distances). Helps where edges do not say which boundary
+  # point is which (a turning round body) or where the edge and the boundary drift apart; 0 = off
+  # (the paper). In [0, 1e6]. Default 0. poses.csv's cost then includes this term.
+  flow_weight: 0.0
+  # Averaging window of that flow, px (integer 3..255). Default 5.
+  flow_window: 5
+
+classifier:
+  # Edge classifier rejecting spurious edges: none | intensity | nn (neural network). Default none.
+  kind: none
+  # Intensity samples per side along the edge normal (integer 1..50). Default 5.
+  samples: 5
+  # Intensity classifier: the object's expected intensity C (gray level). Default null;
+  # required when kind is intensity.
+  intensity: null
+  # Intensity classifier: tolerance H on |intensity - C| (> 0). Default null; required when
+  # kind is intensity.
+  threshold: null
+  # NN classifier: path of the trained classifier (clf.npz), written by `bemtrack
+  # train-classifier`. Default null.
+  model: null
+  # NN classifier: number of hidden units (integer 1..1000). Default 10.
+  hidden: 10
+
+optimizer:
+  # Minimiser: gn (Gauss-Newton) | bfgs. Default gn.
+  method: gn
+  # Maximum iterations per frame (integer >= 1). Default 50.
+  max_iter: 50
+  # Convergence tolerance on the step, px (> 0). Default 0.001.
+  tol: 1.0e-3
+  # Weight of the elastic strain-energy penalty per template point (>= 0; 0 = none, the paper).
+  # Without it the edges do not fix how template points slide along straight edges, and the
+  # interior (fiducials) drifts. The fitted shape does not depend on E. Default 0.5.
+  regularization: 0.5
+  # Number of lowest-energy deformation modes kept (integer >= 1); null = all 4N-3. Default 40.
+  modes: 40
+
+track:
+  # A template point counts as supported if an edge lies within this distance, px (> 0). Default 2.
+  quality_radius: 2.0
+  # A frame whose fraction of supported template points is below this (0..1) is flagged.
+  # Default 0.5.
+  min_quality: 0.5
+  # What to do with a flagged frame: error (stop with a message) | skip (record and go on).
+  # Default error.
+  on_bad_frame: error
+
+overlay:
+  # Length of drawn traction arrows, px per unit of E (> 0); null = automatic. Default null.
+  traction_scale: null
+  # Draw the detected edge pixels under the contour. Default true.
+  show_edges: true
+
+# Points followed through the sequence and written to fiducials.csv: a list of [x, y] in
+# reference coordinates (interior or boundary). Default [] (none).
+fiducials: [[0, 0], [-40, 0], [40, 0]]
