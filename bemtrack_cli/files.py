@@ -368,18 +368,28 @@ def write_png(path: str | Path, image: np.ndarray) -> None:
 def write_video(path: str | Path, frames: Iterable[np.ndarray], fps: float = 5) -> None:
     """Write BGR (or grey) uint8 frames as a video (.mp4/.avi/.mov/.mkv) or animated .gif.
 
-    Uses imageio (pyav or ffmpeg plugin; pillow for .gif), falling back to OpenCV's bundled
-    FFmpeg; InputError when no backend can write the format.
+    Video is encoded frame by frame (OpenCV's bundled FFmpeg: mp4v, MJPG for .avi), so memory
+    does not grow with the number of frames; only when OpenCV cannot write the format are the
+    frames collected for imageio (pyav/ffmpeg plugins). A .gif is collected for pillow.
+    InputError when no backend can write the format.
     """
     path = Path(path)
-    bgr = [to_display(f) for f in frames]
-    if not bgr:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    suffix = path.suffix.lower()
+    frames = iter(frames)
+    first = next(frames, None)
+    if first is None:
         raise ValueError("write_video needs at least one frame")
+    first = to_display(first)
+    if suffix != ".gif":
+        streamed = _write_video_cv2(path, first, frames, fps)
+        if streamed is True:
+            return
+        frames = streamed               # OpenCV could not open a writer: frames not consumed
+    bgr = [first] + [to_display(f) for f in frames]
     if any(f.shape != bgr[0].shape for f in bgr):
         raise ValueError("write_video frames must all have the same size")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    rgb = np.stack([f[:, :, ::-1] for f in bgr])
-    suffix = path.suffix.lower()
+    rgb = np.stack([_as_colour(f)[:, :, ::-1] for f in bgr])
     import imageio.v3 as iio
     if suffix == ".gif":
         iio.imwrite(path, rgb, plugin="pillow", duration=1000.0 / fps, loop=0)
@@ -395,24 +405,32 @@ def write_video(path: str | Path, frames: Iterable[np.ndarray], fps: float = 5) 
                 return
             except Exception as exc:  # noqa: BLE001 - try the next backend
                 log.debug("imageio %s could not write %s: %s", plugin, path, exc)
-    if _write_video_cv2(path, bgr, fps):
-        return
     raise InputError(f"{path}: no video backend can write {suffix or 'this format'}; "
                      f"pip install 'bemtrack[video]', or write a .gif")
 
 
-def _write_video_cv2(path: Path, bgr: list[np.ndarray], fps: float) -> bool:
+def _as_colour(frame: np.ndarray) -> np.ndarray:
+    return cv2.cvtColor(frame, cv2.COLOR_GRAY2BGR) if frame.ndim == 2 else frame
+
+
+def _write_video_cv2(path: Path, first: np.ndarray, rest: Iterator[np.ndarray], fps: float):
+    """Encode ``first`` then every frame of ``rest`` as they come; True when written, else the
+    untouched ``rest`` (the writer did not open)."""
     fourcc = cv2.VideoWriter_fourcc(*("MJPG" if path.suffix.lower() == ".avi" else "mp4v"))
-    height, width = bgr[0].shape[:2]
+    height, width = first.shape[:2]
     writer = cv2.VideoWriter(str(path), fourcc, float(fps), (width, height))
     if not writer.isOpened():
-        return False
+        return rest
     try:
-        for frame in bgr:
+        writer.write(_as_colour(first))
+        for frame in rest:
+            frame = _as_colour(to_display(frame))
+            if frame.shape[:2] != (height, width):
+                raise ValueError("write_video frames must all have the same size")
             writer.write(frame)
     finally:
         writer.release()
-    return path.is_file() and path.stat().st_size > 0
+    return True
 
 
 def read_points_file(path: str | Path) -> np.ndarray:

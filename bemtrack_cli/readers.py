@@ -192,7 +192,7 @@ def open_sequence(path: str | Path, *, slice_index: int | None = None,
     ``slice_index`` / ``slice_location`` (mm, nearest wins) pick one slice of a multi-slice
     DICOM series; they are refused for other inputs. ``channel`` picks one channel of a
     multi-channel TIFF (ImageJ hyperstack, OME-TIFF); it is refused for other inputs.  Frames
-    are read lazily by ``read(i)`` (video frames are decoded once, on open, because codecs seek unreliably).
+    are read lazily by ``read(i)`` (videos are decoded frame by frame, see ``_VideoFrames``).
     """
     path = Path(path)
     if not path.exists():
@@ -444,48 +444,61 @@ def module_available(name: str) -> bool:
     return importlib.util.find_spec(name) is not None
 
 
-def _decode_video_imageio(path: Path) -> list[np.ndarray] | None:
-    import imageio.v3 as iio
-    for plugin, module in (("pyav", "av"), ("FFMPEG", "imageio_ffmpeg")):
-        if not module_available(module):
-            continue
+class _VideoFrames:
+    """Frames of a video decoded one at a time with OpenCV's bundled FFmpeg: memory stays flat in
+    the number of frames. Forward reads continue the open decoder; a read behind it (a backwards
+    frame spec such as 7-0) re-opens the file and skips forward, because codecs seek unreliably.
+
+    ``n_frames`` is the number of frames a full decode pass delivered on open (not the container's
+    CAP_PROP_FRAME_COUNT, which can be wrong); a frame that cannot be decoded later is a bad frame.
+    """
+
+    def __init__(self, path: Path):
+        self.path = path
+        self._capture = None
+        self._next = 0                  # index of the frame the open decoder delivers next
+        self.n_frames = self._count()
+
+    def _open(self):
+        capture = cv2.VideoCapture(str(self.path))
+        if not capture.isOpened():
+            raise InputError(f"{self.path}: cannot decode this video (OpenCV has no working "
+                             f"backend for it); convert it to a folder of PNGs or a TIFF")
+        return capture
+
+    def _count(self) -> int:
+        capture = self._open()
         try:
-            return [to_grey(np.asarray(f), channel_order="rgb").astype(np.float32)
-                    for f in iio.imiter(path, plugin=plugin)]
-        except Exception as exc:  # noqa: BLE001 - try the next backend
-            log.debug("imageio plugin %s failed on %s: %s", plugin, path, exc)
-    return None
+            count = 0
+            while capture.grab():       # decodes without converting colour: the cheap pass
+                count += 1
+        finally:
+            capture.release()
+        return count
 
-
-def _decode_video_cv2(path: Path) -> list[np.ndarray] | None:
-    # opencv-python wheels bundle FFmpeg, so this works without the [video] extra.
-    capture = cv2.VideoCapture(str(path))
-    if not capture.isOpened():
-        return None
-    frames = []
-    try:
-        while True:
-            ok, frame = capture.read()
-            if not ok:
-                break
-            frames.append(to_grey(frame).astype(np.float32))
-    finally:
-        capture.release()
-    return frames or None
+    def read(self, i: int) -> np.ndarray:
+        if self._capture is None or i < self._next:
+            if self._capture is not None:
+                self._capture.release()
+            self._capture, self._next = self._open(), 0
+        while self._next < i:           # skip forward to frame i
+            if not self._capture.grab():
+                raise _bad_frame(self.path, i, "the video ends before this frame")
+            self._next += 1
+        ok, frame = self._capture.read()
+        self._next += 1
+        if not ok or frame is None:
+            raise _bad_frame(self.path, i, "the decoder returned no image")
+        return to_grey(frame)
 
 
 def _open_video(path: Path) -> FrameSource:
-    # Frames are decoded once and kept as float32 grey (1.2 MB per 640x480 frame): codecs
-    # seek unreliably and backwards frame specs (7-0) would otherwise re-decode each time.
-    frames = _decode_video_imageio(path)
-    if frames is None:
-        frames = _decode_video_cv2(path)
-    if frames is None:
-        raise InputError(f"{path}: cannot decode this video (no working backend); "
-                         f"pip install 'bemtrack[video]', or convert it to a folder of PNGs")
-    return FrameSource(path=path, kind="video", names=[f"frame {i}" for i in range(len(frames))],
-                       labels=list(range(len(frames))),
-                       _reader=lambda i: frames[i].astype(np.float64))
+    frames = _VideoFrames(path)
+    if frames.n_frames == 0:
+        raise InputError(f"{path}: cannot decode this video (no frames decoded); convert it to a "
+                         f"folder of PNGs or a TIFF")
+    return FrameSource(path=path, kind="video", names=[f"frame {i}" for i in range(frames.n_frames)],
+                       labels=list(range(frames.n_frames)), _reader=frames.read)
 
 
 _DICOM_HEADER_TAGS = ["SeriesInstanceUID", "SeriesNumber", "SeriesDescription", "SliceLocation",
