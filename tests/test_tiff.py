@@ -170,3 +170,28 @@ def test_planar_rgb_tiff_is_grey(tmp_path):
     source = readers.open_sequence(tmp_path / "planar.tif")
     assert len(source) == 1
     np.testing.assert_allclose(source.read(0), 58.7)
+
+
+def test_video_frames_are_decoded_one_at_a_time_in_any_order(tmp_path):
+    import cv2
+    path = tmp_path / "clip.avi"
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 5, (32, 24))
+    if not writer.isOpened():
+        pytest.skip("no OpenCV video writer on this machine")
+    for k in range(6):
+        writer.write(np.full((24, 32, 3), 30 * k + 20, np.uint8))
+    writer.release()
+    capture = cv2.VideoCapture(str(path))
+    decoded = []
+    while True:
+        ok, frame = capture.read()
+        if not ok:
+            break
+        decoded.append(readers.to_grey(frame))
+    source = readers.open_sequence(path)
+    assert len(source) == len(decoded) == 6
+    for i in (5, 1, 3, 0, 4):                                  # backwards and forwards
+        np.testing.assert_array_equal(source.read(i), decoded[i])
+    from bemtrack_cli import files
+    files.write_video(tmp_path / "out.avi", (np.full((24, 32), 50 * k, np.uint8) for k in range(4)))
+    assert len(readers.open_sequence(tmp_path / "out.avi")) == 4
