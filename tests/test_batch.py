@@ -287,7 +287,7 @@ def test_unreachable_scheduler_is_a_clear_error_within_10_s(manifest6, tmp_path)
 
 def test_jobs_and_scheduler_together_is_a_usage_error(manifest6, tmp_path):
     result = run("batch", manifest6, "-o", tmp_path / "out", "--jobs", "2", "--scheduler",
-                 "tcp://127.0.0.1:1", expect=1)
+                 "tcp://127.0.0.1:1", expect=2)
     assert "not both" in result.output
 
 

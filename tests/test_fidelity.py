@@ -127,7 +127,7 @@ def _track(folder: Path, out: Path, *overrides: str) -> dict:
     assert result.exit_code == 0, result.output
     result = CliRunner().invoke(main, ["evaluate", str(out), "--truth", str(folder), "--json"])
     assert result.exit_code == 0, result.output
-    return json.loads(result.output)
+    return json.loads(result.stdout)
 
 
 def _dent_error(out: Path, folder: Path) -> float:

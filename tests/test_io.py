@@ -1,4 +1,4 @@
-"""Tests for bemtrack_cli.io: frame sources, frame specs, CSV, artifacts, overlays, DICOM."""
+"""Tests for readers, files and draw: frame sources, frame specs, CSV, artifacts, overlays, DICOM."""
 
 from __future__ import annotations
 
