@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import errno
 import hashlib
 import json
 import logging
@@ -24,10 +25,38 @@ import numpy as np
 
 from . import __version__
 from .draw import to_display
-from .errors import ArtifactError, BemtrackError, InputError
+from .errors import ArtifactError, BemtrackError, InputError, OutputError
 from .readers import module_available
 
 log = logging.getLogger(__name__)
+
+
+# What an OSError on output means for the user, in words (strerror alone says "Errno 28").
+_ERRNO_MEANING = {
+    errno.ENOSPC: "the disk is full",
+    errno.EDQUOT: "the disk quota is exceeded",
+    errno.EROFS: "the file system is read-only",
+    errno.EACCES: "permission denied",
+    errno.EPERM: "operation not permitted",
+    errno.ENOENT: "no such file or folder",
+    errno.ENOTDIR: "a part of the path is not a folder",
+    errno.EISDIR: "is a folder",
+    errno.EIO: "input/output error (failing disk or lost network share)",
+    errno.ENAMETOOLONG: "the name is too long",
+    errno.EMFILE: "too many open files",
+}
+
+
+def describe_os_error(exc: OSError, path: str | Path | None = None, action: str = "cannot write") -> str:
+    """One line for an OSError on a file: the path, what failed and what the errno means.
+
+    >>> describe_os_error(OSError(errno.ENOSPC, "No space left on device"), "run/poses.csv")
+    'run/poses.csv: cannot write (the disk is full; ENOSPC)'
+    """
+    where = path if path is not None else (exc.filename or "<unknown file>")
+    meaning = _ERRNO_MEANING.get(exc.errno) or exc.strerror or str(exc) or type(exc).__name__
+    code = errno.errorcode.get(exc.errno) if exc.errno is not None else None
+    return f"{where}: {action} ({meaning}{'; ' + code if code else ''})"
 
 
 def fmt(value: Any) -> str:
@@ -58,15 +87,14 @@ class CsvWriter:
         has_content = append and self.path.is_file() and self.path.stat().st_size > 0
         if has_content:
             self._check_existing_header()
-        self.path.parent.mkdir(parents=True, exist_ok=True)
         try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
             self._file = open(self.path, "a" if append else "w", newline="", encoding="utf-8")
         except OSError as exc:
-            raise BemtrackError(f"{self.path}: cannot write CSV ({exc.strerror or exc})") from None
+            raise OutputError(describe_os_error(exc, self.path, "cannot write CSV")) from None
         self._writer = csv.writer(self._file, lineterminator="\n")
         if not has_content:
-            self._writer.writerow(self.columns)
-            self._sync()
+            self._guarded(lambda: self._writer.writerow(self.columns))
 
     def _check_existing_header(self) -> None:
         with open(self.path, newline="", encoding="utf-8") as fh:
@@ -87,8 +115,18 @@ class CsvWriter:
         return [fmt(v) for v in row]
 
     def write_rows(self, rows: Iterable[Sequence[Any] | Mapping[str, Any]]) -> None:
-        self._writer.writerows([self._cells(r) for r in rows])
-        self._sync()
+        cells = [self._cells(r) for r in rows]
+        self._guarded(lambda: self._writer.writerows(cells))
+
+    def _guarded(self, write: Any) -> None:
+        """Write and make it durable; an OSError (disk full, read-only, I/O) becomes one
+        BemtrackError naming the file. A partly written row may remain: readers that resume
+        (``pipeline._trim_to_frames``) keep complete rows only."""
+        try:
+            write()
+            self._sync()
+        except OSError as exc:
+            raise OutputError(describe_os_error(exc, self.path, "cannot write CSV")) from None
 
     def write_row(self, row: Sequence[Any] | Mapping[str, Any]) -> None:
         self.write_rows([row])
@@ -98,9 +136,15 @@ class CsvWriter:
         os.fsync(self._file.fileno())
 
     def close(self) -> None:
-        if not self._file.closed:
+        if self._file.closed:
+            return
+        try:
             self._sync()
-            self._file.close()
+        except OSError as exc:
+            raise OutputError(describe_os_error(exc, self.path, "cannot write CSV")) from None
+        finally:
+            with contextlib.suppress(OSError):   # the data error above is the one to report
+                self._file.close()
 
     def __enter__(self) -> CsvWriter:
         return self
@@ -156,18 +200,25 @@ def read_csv_columns(path: str | Path, required: Sequence[str]) -> dict[str, np.
 @contextlib.contextmanager
 def _atomic_target(path: Path) -> Iterator[Any]:
     """Yield a binary file in ``path``'s folder; on success it replaces ``path`` in one step,
-    on failure it is removed, so a crash never leaves a half-written artifact."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    on failure it is removed, so a crash never leaves a half-written file (the old one, if any,
+    stays whole). An OSError (disk full, read-only folder, a missing folder) becomes one
+    BemtrackError naming ``path`` and what the error means."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp_name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    except OSError as exc:
+        raise OutputError(describe_os_error(exc, path)) from None
     try:
         with os.fdopen(fd, "wb") as fh:
             yield fh
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp_name, path)
-    except BaseException:
+    except BaseException as exc:
         with contextlib.suppress(OSError):
             os.unlink(tmp_name)
+        if isinstance(exc, OSError):
+            raise OutputError(describe_os_error(exc, path)) from None
         raise
 
 
@@ -357,21 +408,30 @@ def write_png(path: str | Path, image: np.ndarray) -> None:
     ok, encoded = cv2.imencode(".png", arr)
     if not ok:
         raise BemtrackError(f"{path}: cannot encode PNG (image shape {arr.shape})")
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        encoded.tofile(str(path))
-    except OSError as exc:
-        raise BemtrackError(f"{path}: cannot write PNG ({exc.strerror or exc}); check the "
-                            f"folder is writable") from None
+    with _atomic_target(path) as fh:       # a full disk leaves the old PNG or none, never half
+        fh.write(encoded.tobytes())
 
 
 def write_video(path: str | Path, frames: Iterable[np.ndarray], fps: float = 5) -> None:
     """Write BGR (or grey) uint8 frames as a video (.mp4/.avi/.mov/.mkv) or animated .gif.
 
     Uses imageio (pyav or ffmpeg plugin; pillow for .gif), falling back to OpenCV's bundled
-    FFmpeg; InputError when no backend can write the format.
+    FFmpeg; InputError when no backend can write the format. Written to a temporary file beside
+    ``path`` and renamed, so an interrupted write never leaves a truncated video.
     """
     path = Path(path)
+    partial = path.with_name(f".{path.stem}.partial{path.suffix}")
+    try:
+        _write_video_to(partial, frames, fps, shown=path)
+        os.replace(partial, path)
+    except OSError as exc:
+        raise OutputError(describe_os_error(exc, path)) from None
+    finally:
+        with contextlib.suppress(OSError):
+            partial.unlink()
+
+
+def _write_video_to(path: Path, frames: Iterable[np.ndarray], fps: float, shown: Path) -> None:
     bgr = [to_display(f) for f in frames]
     if not bgr:
         raise ValueError("write_video needs at least one frame")
@@ -397,7 +457,7 @@ def write_video(path: str | Path, frames: Iterable[np.ndarray], fps: float = 5) 
                 log.debug("imageio %s could not write %s: %s", plugin, path, exc)
     if _write_video_cv2(path, bgr, fps):
         return
-    raise InputError(f"{path}: no video backend can write {suffix or 'this format'}; "
+    raise InputError(f"{shown}: no video backend can write {suffix or 'this format'}; "
                      f"pip install 'bemtrack[video]', or write a .gif")
 
 

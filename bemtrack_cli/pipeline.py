@@ -9,17 +9,18 @@ call these directly.
 
 from __future__ import annotations
 
+import csv
 import dataclasses
+import functools
 import logging
-import shutil
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Sequence
 
 import numpy as np
 
-from . import api, draw, files, readers
+from . import api, draw, files, readers, rundir
 from .build import (
     CLASSIFIER_FORMAT_VERSION,
     model_for_tracking,
@@ -32,7 +33,7 @@ from .core.mesh import boundary_from_nodes
 from .core.model import Model
 from .core.optimize import Pose
 from .core.track import FrameResult, TrackSettings
-from .errors import BadFrameError, BemtrackError, InputError
+from .errors import BadFrameError, BemtrackError, InputError, OutputError
 
 log = logging.getLogger(__name__)
 
@@ -69,21 +70,39 @@ class RunSummary:
 
 
 def prepare_run_dir(run_dir: Path, *, force: bool, resume: bool) -> None:
-    """Refuse to overwrite a non-empty RUN_DIR unless --force (or --resume to continue it)."""
+    """Refuse to overwrite a non-empty RUN_DIR unless --force (or --resume to continue it);
+    --force deletes only the files bemtrack recorded writing there (:mod:`bemtrack_cli.rundir`)."""
     if run_dir.exists() and not run_dir.is_dir():
         raise InputError(f"{run_dir}: exists and is not a folder; choose another -o")
-    existing = [p for p in run_dir.iterdir()] if run_dir.exists() else []
+    rundir.refuse_symlinks(run_dir, RUN_FILES)
+    existing = [p for p in run_dir.iterdir() if p.name not in rundir.BOOKKEEPING] if run_dir.exists() else []
     if existing and not (force or resume):
         raise BemtrackError(f"{run_dir}: not empty; pass --force to overwrite it or --resume to "
                             "continue an interrupted run")
     if force and not resume:
-        for name in RUN_FILES:       # remove only what bemtrack writes; leave anything else alone
-            target = run_dir / name
-            if target.is_dir():
-                shutil.rmtree(target)
-            elif target.exists():
-                target.unlink()
-    (run_dir / "overlays").mkdir(parents=True, exist_ok=True)
+        rundir.clear_run_files(run_dir, RUN_FILES)
+    try:
+        (run_dir / "overlays").mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise OutputError(files.describe_os_error(exc, run_dir / "overlays", "cannot create")) from None
+
+
+def _owning_run_dir(track):
+    """Run ``track(seq, config, run_dir, ...)`` as the only owner of RUN_DIR: refused when RUN_DIR
+    is (inside) the sequence or another live run holds it (:class:`bemtrack_cli.rundir.RunLock`),
+    and an output error (disk full, read-only) says that ``--resume`` continues once it is fixed."""
+    @functools.wraps(track)
+    def owned(seq, config, run_dir, **options):
+        run_dir = Path(run_dir)
+        rundir.refuse_input_folder(run_dir, Path(seq))
+        with rundir.RunLock(run_dir):
+            try:
+                return track(seq, config, run_dir, **options)
+            except OutputError as exc:
+                resumable = (run_dir / "state.json").is_file()
+                raise OutputError(f"{exc}; fix that, then run the same command with --resume"
+                                  if resumable else str(exc)) from None
+    return owned
 
 
 
@@ -91,10 +110,12 @@ def prepare_run_dir(run_dir: Path, *, force: bool, resume: bool) -> None:
 class RunWriter:
     """Writes a run's contract files frame by frame (flushed, so an interruption keeps rows)."""
 
-    def __init__(self, run_dir: Path, model: Model, config: Config, append: bool):
+    def __init__(self, run_dir: Path, model: Model, config: Config, append: bool,
+                 manifest: rundir.Manifest | None = None):
         self.run_dir = run_dir
         self.model = model
         self.config = config
+        self.manifest = manifest
         force_cols = ["qx", "qy"] if config.material.thickness else []
         self.poses = files.CsvWriter(run_dir / "poses.csv", POSE_COLUMNS, append=append)
         self.nodes = files.CsvWriter(run_dir / "nodes.csv", ["frame", "node", "x", "y"], append=append)
@@ -136,7 +157,10 @@ class RunWriter:
                               result.timings.get("total", 0.0), result.lost, result.quality,
                               result.n_edges, result.n_rejected, result.message])
         if image is not None:
-            files.write_png(self.run_dir / "overlays" / f"{label:03d}.png", self.overlay(result, image))
+            name = f"{label:03d}.png"
+            if self.manifest is not None:
+                self.manifest.record([f"overlays/{name}"])     # listed before it exists
+            files.write_png(self.run_dir / "overlays" / name, self.overlay(result, image))
 
     def overlay(self, result: FrameResult, image: np.ndarray) -> np.ndarray:
         tractions = result.tractions.reshape(-1, 2)
@@ -164,6 +188,7 @@ def _read_state(run_dir: Path) -> dict | None:
     return files.read_json(path) if path.exists() else None
 
 
+@_owning_run_dir
 def run_track(seq: Path, config: Config, run_dir: Path, *, model_path: Path | None = None,
               classifier_path: Path | None = None, frames: str | None = None, force: bool = False,
               resume: bool = False, on_bad_frame: str | None = None, slice_index: int | None = None,
@@ -177,6 +202,8 @@ def run_track(seq: Path, config: Config, run_dir: Path, *, model_path: Path | No
     identity = _run_identity(config, seq, source)
     state = _resume_state(run_dir, model, identity) if resume else None
     prepare_run_dir(run_dir, force=force, resume=resume)
+    manifest = rundir.Manifest(run_dir)
+    manifest.record([*FRAME_CSVS, "run.json", "state.json"])
     tracker = api.new_tracker(config, model, classifier_path, **_resumed_tracker_state(state))
     if state is not None and "edge_offset" in state and not tracker.edge_offset_known:
         saved = state["edge_offset"]
@@ -194,15 +221,15 @@ def run_track(seq: Path, config: Config, run_dir: Path, *, model_path: Path | No
                 "n_template_points": len(model.template_points), "frames": []}
     if append:
         # rows of frames state.json does not record (a kill between the two writes, a torn last
-        # line) are dropped, so that every frame appears once
+        # line) are dropped, so that every frame appears once; a recorded frame whose rows were
+        # damaged since is tracked again
+        done &= _complete_frames(run_dir, done, _rows_per_frame(model, config))
         _trim_to_frames(run_dir, done)
-        if (run_dir / "run.json").exists():
-            previous = files.read_json(run_dir / "run.json")
-            run_info["frames"] = [f for f in previous.get("frames", []) if f.get("frame") in done]
+        run_info["frames"] = _resumed_records(run_dir, done)
     _record_edge_offset(run_info, tracker, config)
     files.write_json(run_dir / "run.json", run_info)
 
-    writer = RunWriter(run_dir, model, config, append=append)
+    writer = RunWriter(run_dir, model, config, append=append, manifest=manifest)
     summary = RunSummary(run_dir)
     todo = [p for p in positions if source.labels[p] not in done]
 
@@ -235,23 +262,49 @@ def run_track(seq: Path, config: Config, run_dir: Path, *, model_path: Path | No
             save_state()
 
     started = time.perf_counter()
+
+    def finish(failing: bool) -> None:
+        """Close the CSVs and write run.json; while another error is on its way out, a second
+        one here (the same full disk) must not hide it."""
+        with _unless(failing):
+            writer.close()
+        run_info["status"] = "complete" if len(done) + summary.skipped >= len(positions) else "interrupted"
+        run_info["wall_seconds"] = time.perf_counter() - started
+        run_info["summary"] = {"frames": summary.frames, "lost": summary.lost,
+                               "not_converged": summary.not_converged, "skipped": summary.skipped,
+                               "median_ms_per_frame": summary.median_ms}
+        with _unless(failing):
+            files.write_json(run_dir / "run.json", run_info)
+
     try:
         frames_iter = api.track_iter(source.subset(todo), config, on_bad_frame=on_bad_frame,
                                      tracker=tracker, output=RunFolder())
         for count, result in enumerate(frames_iter, start=1):
             if progress:
                 progress(count, len(todo), result)
-    finally:
-        writer.close()
-        run_info["status"] = "complete" if len(done) + summary.skipped >= len(positions) else "interrupted"
-        run_info["wall_seconds"] = time.perf_counter() - started
-        run_info["summary"] = {"frames": summary.frames, "lost": summary.lost,
-                               "not_converged": summary.not_converged, "skipped": summary.skipped,
-                               "median_ms_per_frame": summary.median_ms}
-        files.write_json(run_dir / "run.json", run_info)
+    except BaseException:
+        finish(failing=True)
+        raise
+    finish(failing=False)
     if video is not None and overlays:
         files.write_video(video, (files.read_colour(p) for p in sorted((run_dir / "overlays").glob("*.png"))))
     return summary
+
+
+class _unless:
+    """Suppress bemtrack and OS errors while ``failing`` (an earlier error is the one to report)."""
+
+    def __init__(self, failing: bool):
+        self.failing = failing
+
+    def __enter__(self) -> None:
+        return None
+
+    def __exit__(self, kind, exc, tb) -> bool:
+        if self.failing and exc is not None and isinstance(exc, (BemtrackError, OSError)):
+            log.debug("while stopping: %s", exc)
+            return True
+        return False
 
 
 def _resumed_tracker_state(state: dict | None) -> dict:
@@ -283,6 +336,54 @@ def _run_identity(config: Config, seq: Path, source) -> dict:
     return {"config_digest": config_digest(config, sections), "sequence": sequence}
 
 
+def _rows_per_frame(model: Model, config: Config) -> dict[str, int]:
+    """How many rows each per-frame CSV holds for one tracked frame."""
+    return {"poses.csv": 1, "nodes.csv": len(model.mesh.nodes),
+            "tractions.csv": 3 * len(model.mesh.elements), "fiducials.csv": len(config.fiducials),
+            "contour.csv": len(model.template_points)}
+
+
+def _complete_rows(path: Path) -> tuple[list[str], list[tuple[int, str]]]:
+    """The header line and the (frame, line) pairs of a per-frame CSV's complete rows: ended by a
+    newline, exactly the header's number of cells, an integer frame. A torn last line (a kill or
+    a full disk in the middle of a write) or a damaged row is not complete."""
+    try:
+        lines = path.read_text(encoding="utf-8").splitlines(keepends=True)
+    except UnicodeDecodeError:
+        raise InputError(f"{path}: damaged (not UTF-8 text); use --force to start the run "
+                         "again") from None
+    if not lines:
+        return [], []
+    width = len(next(csv.reader([lines[0]])))
+    rows = []
+    for line in lines[1:]:
+        if not line.endswith("\n"):
+            continue
+        cells = next(csv.reader([line]), [])
+        frame = _frame_of(cells[0]) if cells else None
+        if len(cells) == width and frame is not None:
+            rows.append((frame, line))
+    return lines[:1], rows
+
+
+def _complete_frames(run_dir: Path, done: set, rows_per_frame: dict[str, int]) -> set:
+    """The frames of ``done`` that have all their rows, complete, in every per-frame CSV."""
+    complete = set(done)
+    for name, expected in rows_per_frame.items():
+        path = run_dir / name
+        if not path.is_file():
+            return set()
+        counts: dict[int, int] = {}
+        for frame, _ in _complete_rows(path)[1]:
+            counts[frame] = counts.get(frame, 0) + 1
+        complete = {frame for frame in complete if counts.get(frame, 0) == expected}
+    damaged = sorted(set(done) - complete)
+    if damaged:
+        log.warning("%s: rows of frame(s) %s are missing or damaged; tracking them again",
+                    run_dir, ", ".join(map(str, damaged[:10])))
+    return complete
+
+
 def _trim_to_frames(run_dir: Path, done: set) -> None:
     """Keep, in every per-frame CSV of RUN_DIR, the header and the complete rows of the frames in
     ``done`` (atomically rewritten)."""
@@ -290,23 +391,55 @@ def _trim_to_frames(run_dir: Path, done: set) -> None:
         path = run_dir / name
         if not path.is_file():
             continue
-        lines = path.read_text(encoding="utf-8").splitlines(keepends=True)
-        if not lines:
-            continue
-        width = lines[0].count(",")
-        kept = [lines[0]] + [line for line in lines[1:]
-                             if line.endswith("\n") and _frame_of(line) in done
-                             and line.count(",") >= width]
-        if len(kept) != len(lines):
-            files.write_text(path, "".join(kept))
+        original = path.read_bytes()
+        header, rows = _complete_rows(path)
+        kept = "".join(header + [line for frame, line in rows if frame in done])
+        if kept.encode("utf-8") != original:
+            files.write_text(path, kept)
 
 
-def _frame_of(line: str):
-    head = line.split(",", 1)[0]
+def _frame_of(cell: str):
     try:
-        return int(head)
+        return int(cell)
     except ValueError:
         return None
+
+
+def _resumed_records(run_dir: Path, done: set) -> list[dict]:
+    """run.json's per-frame records of the frames a resumed run keeps, in tracking order.
+
+    A run killed outright (SIGKILL, power loss) never rewrote run.json after its start, so its
+    records of finished frames are rebuilt from their poses.csv rows (everything but the
+    per-stage timings, marked ``"restored": "poses.csv"``)."""
+    previous = {}
+    if (run_dir / "run.json").exists():
+        try:
+            info = files.read_json(run_dir / "run.json")
+        except InputError:
+            info = {}                    # a damaged run.json is rewritten below
+        previous = {f.get("frame"): f for f in (info.get("frames", []) if isinstance(info, dict) else [])
+                    if isinstance(f, dict)}
+    records = []
+    for row in files.read_csv(run_dir / "poses.csv") if (run_dir / "poses.csv").is_file() else []:
+        frame = _frame_of(row.get("frame", ""))
+        if frame not in done:
+            continue
+        records.append(previous.get(frame) or _record_from_pose_row(frame, row))
+    return records
+
+
+def _record_from_pose_row(frame: int, row: dict) -> dict:
+    def number(key, kind=float):
+        try:
+            return kind(row.get(key, ""))
+        except ValueError:
+            return None
+    return {"frame": frame, "file": row.get("file"), "lost": row.get("lost") == "true",
+            "converged": row.get("converged") == "true", "quality": number("quality"),
+            "cost": number("cost"), "iterations": number("iterations", int),
+            "edges": number("n_edges", int), "rejected_edges": number("n_rejected", int),
+            "message": row.get("message", ""),
+            "timings_ms": {"total": (number("seconds") or 0.0) * 1e3}, "restored": "poses.csv"}
 
 
 def _resumed_previous_image(source, flow_from, settings: TrackSettings):
@@ -325,7 +458,10 @@ def _resume_state(run_dir: Path, model: Model, identity: dict) -> dict | None:
     None for a new (empty) run folder."""
     state = _read_state(run_dir)
     if state is None:
-        if run_dir.is_dir() and any(p.name != "overlays" for p in run_dir.iterdir()):
+        if _stopped_before_first_frame(run_dir):
+            return None                  # e.g. the disk was full at the start: begin again
+        if run_dir.is_dir() and any(p.name not in ("overlays", *rundir.BOOKKEEPING)
+                                    for p in run_dir.iterdir()):
             raise BemtrackError(f"{run_dir}: nothing to resume (no state.json from an interrupted "
                                 "run); use --force to start again or choose another -o")
         return None
@@ -341,6 +477,17 @@ def _resume_state(run_dir: Path, model: Model, identity: dict) -> dict | None:
         raise BemtrackError(f"{run_dir}: cannot resume: it was tracked with {len(state['coeffs'])} "
                             f"modes, the config now keeps {model.n_modes}; use --force to start again")
     return state
+
+
+def _stopped_before_first_frame(run_dir: Path) -> bool:
+    """A run folder bemtrack started (it has the manifest) that holds no tracked row yet."""
+    if rundir.read_manifest(run_dir) is None:
+        return False
+    for name in FRAME_CSVS:
+        path = run_dir / name
+        if path.is_file() and _complete_rows(path)[1]:
+            return False
+    return True
 
 
 def _write_state(run_dir: Path, done: set, pose: Pose, coeffs: np.ndarray, edge_offset,

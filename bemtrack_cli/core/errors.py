@@ -27,6 +27,11 @@ class InputError(BemtrackError):
     """An unreadable, missing or unsuitable input file or frame."""
 
 
+class OutputError(BemtrackError):
+    """A result file could not be written (disk full, read-only or missing folder, I/O error);
+    the message names the file and what the system error means."""
+
+
 class BadFrameError(InputError):
     """One frame of a sequence cannot be used. ``reason`` says why, ``fix`` what to do about the
     file; the message adds that `track` can skip it (commands without that option use
