@@ -6,11 +6,14 @@ traceback; usage errors exit 2 (click's convention).
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import logging
 import math
+import signal
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -23,14 +26,44 @@ from .errors import BemtrackError
 log = logging.getLogger("bemtrack_cli")
 
 
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where the process is, so the same clean-up runs as for Ctrl-C."""
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt():
+    """While a command runs, SIGTERM unwinds like SIGINT (state saved, lock released)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def terminate(signum, frame):
+        raise _Terminated()
+    previous = signal.signal(signal.SIGTERM, terminate)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 def user_errors(func):
-    """Turn BemtrackError into click's `Error: …` + exit 1."""
+    """Turn BemtrackError (and any OSError no module named) into click's `Error: …` + exit 1;
+    SIGINT exits 130 and SIGTERM 143 (128 + the signal, as shells report it), after the command
+    has saved what it finished (`track --resume` continues)."""
     @functools.wraps(func)
     def wrapper(*args, **kwargs):
         try:
-            return func(*args, **kwargs)
+            with _sigterm_as_interrupt():
+                return func(*args, **kwargs)
         except BemtrackError as exc:
             raise click.ClickException(str(exc)) from None
+        except OSError as exc:
+            raise click.ClickException(files.describe_os_error(exc, action="failed")) from None
+        except KeyboardInterrupt as exc:
+            name, code = ("SIGTERM", 143) if isinstance(exc, _Terminated) else ("SIGINT", 130)
+            click.echo(f"Interrupted by {name}; finished work is saved (an interrupted "
+                       "`bemtrack track` continues with --resume)", err=True)
+            raise click.exceptions.Exit(code) from None
     return wrapper
 
 
@@ -174,7 +207,8 @@ class _Progress:
 @click.option("--slice", "slice_index", type=int, help="DICOM: slice index (see the listing).")
 @click.option("--slice-location", type=FINITE, metavar="MM", help="DICOM: nearest slice location.")
 @click.option("--on-bad-frame", type=click.Choice(["error", "skip"]),
-              help="Unreadable frame: stop (default, or track.on_bad_frame) or skip and record it.")
+              help="Unreadable frame (corrupt file, truncated video, another size): stop (default, "
+                   "or track.on_bad_frame) or skip and record it. Lost frames: track.on_lost.")
 @click.option("--force", is_flag=True, help="Overwrite a non-empty run folder.")
 @click.option("--resume", is_flag=True, help="Continue an interrupted run in the same folder.")
 @click.option("--no-overlays", is_flag=True, help="Do not write overlays/NNN.png.")

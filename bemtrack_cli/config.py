@@ -149,7 +149,8 @@ class OptimizerConfig:
 class TrackConfig:
     quality_radius: float = _TRACK.quality_radius
     min_quality: float = _TRACK.min_quality
-    on_bad_frame: str = "error"
+    on_bad_frame: str = "error"     # an unreadable frame: 'error' (stop) | 'skip' (record, go on)
+    on_lost: str = "continue"       # a lost frame: 'continue' (record, go on) | 'error' (stop)
 
 
 @dataclass(frozen=True)
@@ -610,11 +611,12 @@ def _parse_optimizer(root: Section) -> OptimizerConfig:
 
 
 def _parse_track(root: Section) -> TrackConfig:
-    section = root.sub("track", ("quality_radius", "min_quality", "on_bad_frame"))
+    section = root.sub("track", ("quality_radius", "min_quality", "on_bad_frame", "on_lost"))
     return TrackConfig(
         quality_radius=section.number("quality_radius", TrackConfig.quality_radius, check=greater(0)),
         min_quality=section.number("min_quality", TrackConfig.min_quality, check=closed_interval(0, 1)),
         on_bad_frame=section.choice("on_bad_frame", TrackConfig.on_bad_frame, ("error", "skip")),
+        on_lost=section.choice("on_lost", TrackConfig.on_lost, ("continue", "error")),
     )
 
 

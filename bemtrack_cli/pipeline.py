@@ -99,7 +99,7 @@ def _owning_run_dir(track):
             try:
                 return track(seq, config, run_dir, **options)
             except OutputError as exc:
-                resumable = (run_dir / "state.json").is_file()
+                resumable = rundir.read_manifest(run_dir) is not None
                 raise OutputError(f"{exc}; fix that, then run the same command with --resume"
                                   if resumable else str(exc)) from None
     return owned
@@ -194,8 +194,15 @@ def run_track(seq: Path, config: Config, run_dir: Path, *, model_path: Path | No
               resume: bool = False, on_bad_frame: str | None = None, slice_index: int | None = None,
               slice_location: float | None = None, overlays: bool = True,
               video: Path | None = None, overrides: Sequence[str] = (),
-              progress: Callable[[int, int, FrameResult | None], None] | None = None) -> RunSummary:
-    """`bemtrack track`: :func:`bemtrack_cli.api.track_iter` over one sequence, into RUN_DIR."""
+              progress: Callable[[int, int, FrameResult | None], None] | None = None,
+              fail_if_all_lost: bool = True) -> RunSummary:
+    """`bemtrack track`: :func:`bemtrack_cli.api.track_iter` over one sequence, into RUN_DIR.
+
+    Stops with a BemtrackError at the first lost frame when ``track.on_lost`` is ``error`` (its
+    rows are written first, so --resume continues after it), and after the run when no frame of
+    it was tracked (every one lost or skipped) unless ``fail_if_all_lost`` is False (a suite
+    expects some variants to fail). The lock, the manifest and the sequence guard are
+    :func:`_owning_run_dir`'s."""
     source = readers.open_sequence(seq, slice_index=slice_index, slice_location=slice_location)
     positions = readers.parse_frame_spec(frames, source.labels)
     model = model_for_tracking(config, model_path)
@@ -282,13 +289,33 @@ def run_track(seq: Path, config: Config, run_dir: Path, *, model_path: Path | No
         for count, result in enumerate(frames_iter, start=1):
             if progress:
                 progress(count, len(todo), result)
+            if result.lost and not result.skipped and config.track.on_lost == "error":
+                raise BemtrackError(f"{run_dir}: frame {result.label} ({result.file}) is lost "
+                                    f"({result.message.removeprefix('lost: ')}) and track.on_lost "
+                                    "is 'error'; its rows are written. Check the frame and init, or "
+                                    "--set track.on_lost=continue, then run again with --resume")
     except BaseException:
         finish(failing=True)
         raise
     finish(failing=False)
     if video is not None and overlays:
         files.write_video(video, (files.read_colour(p) for p in sorted((run_dir / "overlays").glob("*.png"))))
+    if fail_if_all_lost:
+        _refuse_all_lost(run_dir, run_info["frames"])
     return summary
+
+
+def _refuse_all_lost(run_dir: Path, records: list[dict]) -> None:
+    """A run in which no frame was tracked is a failure, not exit 0 with a summary line."""
+    if not records or any(not r.get("lost", True) and "skipped" not in r for r in records):
+        return
+    lost = sum(1 for r in records if "skipped" not in r)
+    skipped = len(records) - lost
+    what = ", ".join(part for part in (f"{lost} lost" if lost else "",
+                                       f"{skipped} skipped" if skipped else "") if part)
+    raise BemtrackError(f"{run_dir}: no frame was tracked ({what} of {len(records)}); the rows "
+                        "are written. Check init (the pose on the first frame), edges.low/high "
+                        "and track.min_quality against the overlays")
 
 
 class _unless:
@@ -330,6 +357,10 @@ def _run_identity(config: Config, seq: Path, source) -> dict:
     """What a --resume must match: every config section that changes the track (not the overlay
     style) and the sequence (resolved path, kind, frame count, slice)."""
     sections = [name for name in SECTIONS if name != "overlay"]
+    # what to do with bad or lost frames is not how frames are tracked: a run stopped by
+    # on_lost: error may be resumed with on_lost: continue
+    config = dataclasses.replace(config, track=dataclasses.replace(
+        config.track, on_bad_frame="error", on_lost="continue"))
     described = source.describe()
     sequence = {"path": str(Path(seq).resolve()), "kind": described["kind"],
                 "n_frames": described["n_frames"], "slice_index": described.get("slice_index")}
@@ -480,14 +511,16 @@ def _resume_state(run_dir: Path, model: Model, identity: dict) -> dict | None:
 
 
 def _stopped_before_first_frame(run_dir: Path) -> bool:
-    """A run folder bemtrack started (it has the manifest) that holds no tracked row yet."""
-    if rundir.read_manifest(run_dir) is None:
+    """A run bemtrack started here (the manifest says so) that stopped before state.json recorded
+    its first frame, e.g. on a full disk: --resume starts it again from the beginning. A
+    complete run whose state.json was removed is not one (its run.json says complete)."""
+    if rundir.read_manifest(run_dir) is None or (run_dir / "state.json").exists():
         return False
-    for name in FRAME_CSVS:
-        path = run_dir / name
-        if path.is_file() and _complete_rows(path)[1]:
-            return False
-    return True
+    try:
+        info = files.read_json(run_dir / "run.json") if (run_dir / "run.json").exists() else {}
+    except InputError:
+        info = {}
+    return not (isinstance(info, dict) and info.get("status") == "complete")
 
 
 def _write_state(run_dir: Path, done: set, pose: Pose, coeffs: np.ndarray, edge_offset,
@@ -588,7 +621,7 @@ def suite_track_fn(quiet: bool = True):
                  classifier: Path | None):
         config = load_config(config_path, overrides)
         return run_track(Path(seq_path), config, Path(out_dir), classifier_path=classifier,
-                         force=True, overrides=overrides)
+                         force=True, overrides=overrides, fail_if_all_lost=False)
     return track_fn
 
 

@@ -131,9 +131,15 @@ track:
   # A frame whose fraction of supported template points is below this (0..1) is flagged.
   # Default 0.5.
   min_quality: 0.5
-  # What to do with a flagged frame: error (stop with a message) | skip (record and go on).
-  # Default error.
+  # What to do with an unreadable frame (a corrupt or missing image, a truncated video, a frame
+  # of another size): error (stop with a message, exit 1) | skip (record it in poses.csv with
+  # the reason and go on). --on-bad-frame overrides it. Default error.
   on_bad_frame: error
+  # What to do with a lost frame (flagged by min_quality above, or with no edges near the
+  # template): continue (record it, lost = true in poses.csv, and track the next frame from the
+  # last good solution) | error (stop after writing its rows, exit 1; --resume continues).
+  # A run in which no frame is tracked at all exits 1 either way. Default continue.
+  on_lost: continue
 
 overlay:
   # Length of drawn traction arrows, px per unit of E (> 0); null = automatic. Default null.
