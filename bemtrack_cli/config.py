@@ -466,9 +466,18 @@ def _parse_contour(section: Section, base_dir: Path) -> tuple[Any, Any]:
     return _enough_points(section, "contour_file", points), contour_file
 
 
+#: Most contour vertices accepted: a traced outline of a 1000x1000 px object has ~4000; the
+#: mesh resamples any contour to mesh.nodes (<= 1024) nodes anyway.
+MAX_CONTOUR_VERTICES = 100_000
+
+
 def _enough_points(section: Section, key: str, contour: Any) -> Any:
     if isinstance(contour, np.ndarray) and len(contour) < 3:
         section.problem(key, f"needs at least 3 points, got {len(contour)}")
+        return INVALID
+    if isinstance(contour, np.ndarray) and len(contour) > MAX_CONTOUR_VERTICES:
+        section.problem(key, f"has {len(contour):,} points, more than {MAX_CONTOUR_VERTICES:,}; "
+                             "simplify the outline (e.g. one vertex per pixel of boundary)")
         return INVALID
     return contour
 

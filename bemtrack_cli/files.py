@@ -16,6 +16,7 @@ import logging
 import math
 import os
 import tempfile
+import zipfile
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -156,6 +157,8 @@ class CsvWriter:
 def read_csv(path: str | Path) -> list[dict[str, str]]:
     """Rows of a CSV with a header line, as dicts of strings."""
     path = Path(path)
+    if path.exists() and not path.is_file() and not path.is_dir():   # /dev/zero would never end
+        raise InputError(f"{path}: not a regular file (a device or a pipe); give a CSV file")
     try:
         with open(path, newline="", encoding="utf-8-sig") as fh:  # -sig: Excel's BOM
             return [dict(row) for row in csv.DictReader(fh)]
@@ -345,6 +348,50 @@ def _content_hash(arrays: Mapping[str, np.ndarray]) -> str:
     return digest.hexdigest()
 
 
+#: Most bytes an artifact may hold once decompressed (a 512-element model is ~200 MB).
+MAX_ARTIFACT_BYTES = 512 * 2**20
+
+
+def _oversized_members(path: Path, limit: int = MAX_ARTIFACT_BYTES) -> str | None:
+    """Why an .npz is too large to load, judged from its zip directory and each member's .npy
+    header (declared sizes, read without decompressing the data), or None when it is fine.
+
+    A zip bomb declares its true size (zipfile never inflates a member past its declared
+    size), and numpy allocates a member's array from its header's shape, so both are checked
+    before ``np.load`` touches the data."""
+    try:
+        with zipfile.ZipFile(path) as archive:
+            members = archive.infolist()
+            declared = sum(member.file_size for member in members)
+            if declared > limit:
+                return (f"its members unpack to {declared / 2**20:,.0f} MB, more than the "
+                        f"{limit // 2**20} MB an artifact may hold")
+            for member in members:
+                if not member.filename.endswith(".npy"):
+                    continue
+                with archive.open(member) as stream:
+                    array_bytes = _npy_declared_bytes(stream)
+                if array_bytes is not None and array_bytes > limit:
+                    return (f"member {member.filename} declares a {array_bytes / 2**20:,.0f} MB "
+                            f"array, more than the {limit // 2**20} MB an artifact may hold")
+    except (zipfile.BadZipFile, OSError, ValueError, EOFError) as exc:
+        return f"corrupt or not an .npz: {type(exc).__name__}"
+    return None
+
+
+def _npy_declared_bytes(stream) -> int | None:
+    """Bytes of the array an .npy stream's header declares (shape x itemsize), None if unreadable
+    (np.load then reports it)."""
+    try:
+        version = np.lib.format.read_magic(stream)
+        reader = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                  else np.lib.format.read_array_header_2_0)
+        shape, _, dtype = reader(stream)
+    except (ValueError, OSError, EOFError):
+        return None
+    return int(np.prod(shape, dtype=object)) * dtype.itemsize
+
+
 def _read_npz(path: Path, rerun: str) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     def foreign(reason: str) -> ArtifactError:
         if path.suffix.lower() != ".npz":        # e.g. an image given by mistake: do not advise
@@ -360,6 +407,10 @@ def _read_npz(path: Path, rerun: str) -> tuple[dict[str, np.ndarray], dict[str, 
         raise foreign(f"unreadable: {exc.strerror or exc}") from None
     if not magic.startswith(b"PK") and not magic.startswith(b"\x93NUMPY"):
         raise foreign("holds pickled data" if magic[:1] == b"\x80" else "not an .npz archive")
+    if magic.startswith(b"PK"):
+        too_large = _oversized_members(path)
+        if too_large:
+            raise foreign(too_large)
     try:
         loaded = np.load(path, allow_pickle=False)
     except ValueError as exc:  # a plain pickle file is refused here, before any unpickling
@@ -475,6 +526,39 @@ def _write_video_cv2(path: Path, bgr: list[np.ndarray], fps: float) -> bool:
     return path.is_file() and path.stat().st_size > 0
 
 
+#: Largest point-list file read (a 100 000-vertex contour is about 3 MB of text).
+MAX_POINT_FILE_BYTES = 50 * 2**20
+
+
+def read_bounded_text(path: Path, limit: int, what: str) -> str:
+    """The UTF-8 text of a regular file of at most ``limit`` bytes, read with a bounded read.
+
+    Devices and pipes (``/dev/zero``, ``/dev/stdin``) are refused before reading, a larger file
+    after reading ``limit + 1`` bytes at most, binary or non-UTF-8 content with the byte where it
+    stops being text; each as one InputError naming the file.
+    """
+    try:
+        if path.exists() and not path.is_file() and not path.is_dir():
+            raise InputError(f"{path}: not a regular file (a device or a pipe); give a {what} on disk")
+        with open(path, "rb") as fh:
+            data = fh.read(limit + 1)
+    except InputError:
+        raise
+    except OSError as exc:
+        raise InputError(describe_os_error(exc, path, f"cannot read {what}")) from None
+    if len(data) > limit:
+        raise InputError(f"{path}: larger than {limit // 2**20} MB; not a {what} (or far more "
+                         "points than a template can use)")
+    zero = data.find(b"\0")
+    try:
+        if zero >= 0:
+            raise UnicodeDecodeError("utf-8", data, zero, zero + 1, "NUL byte")
+        return data.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise InputError(f"{path}: not a text {what} (binary data at byte {exc.start}); expected "
+                         "lines of 'x,y' or 'x y'") from None
+
+
 def read_points_file(path: str | Path) -> np.ndarray:
     """Read a point list as an ``(n, 2)`` float array of ``(x, y)``.
 
@@ -482,10 +566,7 @@ def read_points_file(path: str | Path) -> np.ndarray:
     ``x`` and ``y``) and whitespace-separated ``x y`` lines (the Sunnybrook expert contours).
     """
     path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise InputError(f"{path}: cannot read point file ({exc.strerror or exc})") from None
+    text = read_bounded_text(path, MAX_POINT_FILE_BYTES, "point file")
     lines = [ln.strip() for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
     if not lines:
         raise InputError(f"{path}: no points in file (expected lines of 'x,y' or 'x y')")

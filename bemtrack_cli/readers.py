@@ -147,6 +147,7 @@ class FrameSource:
             raise InputError(f"{self.path}: no frame at position {i} "
                              f"(the sequence has {len(self)} frames, 0-{len(self) - 1})")
         image = self._reader(i)
+        check_frame_size(image.shape, self.names[i])
         if image.ndim != 2:
             image = to_grey(image)
         return image
@@ -173,6 +174,42 @@ class FrameSource:
             info["slice_index"] = self.slice_info.index
             info["slice_location_mm"] = self.slice_info.location
         return info
+
+
+#: Largest frame tracked, pixels (10 000 x 10 000).
+MAX_FRAME_PIXELS = 100_000_000
+#: Peak memory of tracking one frame per pixel, bytes: 22 measured on a 4000x4000 frame (467 MB
+#: peak RSS, 110 MB of it the interpreter), ~40 with flow or the NN classifier on.
+WORKING_BYTES_PER_PIXEL = 40
+
+
+def available_memory() -> int | None:
+    """Bytes of memory available to this process now (Linux MemAvailable), or None if unknown."""
+    try:
+        with open("/proc/meminfo", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
+def check_frame_size(shape: tuple, name: str) -> None:
+    """Refuse, before tracking allocates its working set, a frame larger than
+    :data:`MAX_FRAME_PIXELS` or one whose working set (:data:`WORKING_BYTES_PER_PIXEL` per
+    pixel) exceeds the memory available now; a BadFrameError naming the frame and its size."""
+    rows, cols = int(shape[0]), int(shape[1])
+    pixels = rows * cols
+    if pixels > MAX_FRAME_PIXELS:
+        raise BadFrameError(f"{name}: a {cols}x{rows} px frame ({pixels / 1e6:.0f} Mpx) is larger "
+                            f"than the {MAX_FRAME_PIXELS / 1e6:.0f} Mpx bemtrack tracks",
+                            "crop or downsample the sequence (and scale the template with init.scale)")
+    needed, free = pixels * WORKING_BYTES_PER_PIXEL, available_memory()
+    if free is not None and needed > 0.8 * free:
+        raise BadFrameError(f"{name}: tracking a {cols}x{rows} px frame needs about "
+                            f"{needed / 2**30:.1f} GB, {free / 2**30:.1f} GB of memory is available",
+                            "crop or downsample the sequence, or free memory")
 
 
 def source_from_arrays(frames: Iterable) -> FrameSource:
@@ -282,8 +319,15 @@ def _open_tiff(path: Path) -> FrameSource:
         n_pages = _imageio_page_count(path)
     if n_pages <= 0:
         raise InputError(f"{path}: cannot read TIFF (not an image or corrupt)")
+    damage = _tiff_damage(path)
+    if damage.truncated_after is not None and damage.truncated_after >= n_pages - 1:
+        # the page chain breaks after the last page a decoder found: one more page, flagged bad,
+        # so that a cut file is never a shorter good sequence
+        n_pages = damage.truncated_after + 2
 
     def read_page(i: int) -> np.ndarray:
+        if i in damage.bad_pages or (damage.truncated_after is not None and i > damage.truncated_after):
+            raise _bad_frame(path, i, damage.reason(i))
         ok, pages = cv2.imreadmulti(str(path), start=i, count=1, flags=cv2.IMREAD_UNCHANGED)
         if ok and pages:
             return to_grey(pages[0])
@@ -294,6 +338,76 @@ def _open_tiff(path: Path) -> FrameSource:
 
     return FrameSource(path=path, kind="tiff", names=[f"page {i}" for i in range(n_pages)],
                        labels=list(range(n_pages)), _reader=read_page)
+
+
+@dataclass(frozen=True)
+class _TiffDamage:
+    """What the TIFF's own structure says is missing: pages whose image data runs past the end
+    of the file, and the last page after which the page chain points past the end."""
+
+    file_size: int = 0
+    bad_pages: frozenset = frozenset()
+    truncated_after: int | None = None
+
+    def reason(self, page: int) -> str:
+        if page in self.bad_pages:
+            return f"page {page}'s image data runs past the end of the file ({self.file_size} bytes): truncated"
+        return f"the file ends before page {page} (truncated after page {self.truncated_after})"
+
+
+_TIFF_DATA_TAGS = {273: 279, 324: 325}     # StripOffsets -> StripByteCounts, TileOffsets -> TileByteCounts
+
+
+def _tiff_damage(path: Path, max_pages: int = 100_000) -> _TiffDamage:
+    """Walk a classic TIFF's page (IFD) chain and each page's strip/tile table, and report data or
+    pages beyond the end of the file (a cut download or copy); decoders silently return the
+    pages before the cut. BigTIFF and unreadable headers report no damage (the decoders judge)."""
+    import struct
+    try:
+        data = path.read_bytes()
+    except OSError:
+        return _TiffDamage()
+    size = len(data)
+    if data[:4] not in (b"II*\0", b"MM\0*"):
+        return _TiffDamage(size)
+    order = "<" if data[:2] == b"II" else ">"
+    type_sizes = {3: 2, 4: 4, 16: 8}
+    offset, page, bad = struct.unpack_from(order + "I", data, 4)[0], 0, set()
+
+    def values(kind: int, count: int, field: int, entry_pos: int) -> list[int] | None:
+        if kind not in type_sizes or kind == 16:
+            return None
+        width = type_sizes[kind]
+        start = field if count * width > 4 else None
+        fmt = order + ("H" if width == 2 else "I") * count
+        if start is None:
+            return list(struct.unpack_from(fmt, data[entry_pos + 8: entry_pos + 12].ljust(4, b"\0")))
+        if start + count * width > size:
+            return [size + 1]            # the table itself is past the end
+        return list(struct.unpack_from(fmt, data, start))
+
+    while offset and page < max_pages:
+        if offset + 2 > size:
+            return _TiffDamage(size, frozenset(bad), page - 1)
+        n_entries = struct.unpack_from(order + "H", data, offset)[0]
+        if offset + 2 + 12 * n_entries + 4 > size:
+            return _TiffDamage(size, frozenset(bad), page - 1)
+        tags = {}
+        for k in range(n_entries):
+            entry_pos = offset + 2 + 12 * k
+            tag, kind, count, field = struct.unpack_from(order + "HHII", data, entry_pos)
+            if tag in _TIFF_DATA_TAGS or tag in _TIFF_DATA_TAGS.values():
+                tags[tag] = values(kind, count, field, entry_pos)
+        for offsets_tag, counts_tag in _TIFF_DATA_TAGS.items():
+            starts, lengths = tags.get(offsets_tag), tags.get(counts_tag)
+            if starts and lengths and len(starts) == len(lengths):
+                if max(a + b for a, b in zip(starts, lengths)) > size:
+                    bad.add(page)
+            elif starts and max(starts) > size:
+                bad.add(page)
+        offset = struct.unpack_from(order + "I", data, offset + 2 + 12 * n_entries)[0]
+        page += 1
+    return _TiffDamage(size, frozenset(bad), None)
 
 
 def _imageio_page_count(path: Path) -> int:
@@ -325,35 +439,144 @@ def _decode_video_imageio(path: Path) -> list[np.ndarray] | None:
     return None
 
 
-def _decode_video_cv2(path: Path) -> list[np.ndarray] | None:
-    # opencv-python wheels bundle FFmpeg, so this works without the [video] extra.
+def _decode_video_cv2(path: Path) -> tuple[list[np.ndarray], list[str | None]] | None:
+    """Every frame of a video (OpenCV's bundled FFmpeg: works without the [video] extra) and, per
+    frame, what is wrong with it (None when nothing is): a decoder message while decoding it, or
+    a size unlike the first frame's. None when OpenCV cannot open the file at all."""
     capture = cv2.VideoCapture(str(path))
     if not capture.isOpened():
         return None
-    frames = []
+    frames, problems, first_shape = [], [], None
     try:
-        while True:
-            ok, frame = capture.read()
-            if not ok:
-                break
-            frames.append(to_grey(frame).astype(np.float32))
+        with _native_stderr() as decoder_messages:
+            while True:
+                ok, frame = capture.read()
+                if not ok:
+                    break
+                first_shape = first_shape or frame.shape
+                problems.append(_check_video_frame(len(frames), frame, first_shape, decoder_messages()))
+                frames.append(to_grey(frame).astype(np.float32))
     finally:
         capture.release()
-    return frames or None
+    return (frames, problems) if frames else None
+
+
+# What FFmpeg writes to stderr when decoding goes wrong ("[mjpeg @ 0x55d...] overread 8",
+# "[h264 @ 0x...] concealing 120 DC errors", "... Invalid data found ..."); OpenCV sets its log
+# level to errors, so any such line is a decoding problem of the frame being read.
+_FFMPEG_MESSAGE = re.compile(r"^\[[\w:-]+ @ 0x[0-9a-fA-F]+\]\s*(.+)$", re.MULTILINE)
+
+
+def _check_video_frame(index: int, frame: np.ndarray, first_shape: tuple, messages: str) -> str | None:
+    """Why decoded video frame ``index`` cannot be trusted, or None: a decoder message printed
+    while it was decoded (a half-decoded frame looks like an image), or another size than the
+    first frame (a short read)."""
+    found = _FFMPEG_MESSAGE.findall(messages)
+    if found:
+        return f"the decoder reported '{found[0].strip()}' on frame {index}: damaged or truncated data"
+    if frame.shape != first_shape:
+        return (f"frame {index} decoded as {frame.shape[1]}x{frame.shape[0]} px, the first frame "
+                f"is {first_shape[1]}x{first_shape[0]}: a short read")
+    return None
+
+
+def _expected_frame_count(path: Path) -> int | None:
+    """The frame count the container declares (AVI header, MP4/MOV sample table), or None for
+    containers whose count is only estimated from the duration (MKV) or when unknown."""
+    if path.suffix.lower() not in (".avi", ".mp4", ".mov"):
+        return None
+    capture = cv2.VideoCapture(str(path))
+    try:
+        count = capture.get(cv2.CAP_PROP_FRAME_COUNT) if capture.isOpened() else 0
+    finally:
+        capture.release()
+    return int(count) if count and count > 0 else None
+
+
+def _truncation_problems(path: Path, problems: list[str | None], expected: int | None) -> list[str | None]:
+    """Per-frame problems extended for a video that decodes fewer frames than its container
+    declares: the last decoded frame may be cut short and the rest are missing, so all of them
+    are bad frames (never a shorter sequence of good ones)."""
+    decoded = len(problems)
+    if expected is None or expected <= decoded:
+        return problems
+    cut = f"the video is truncated: its container declares {expected} frames, {decoded} decode"
+    return ([*problems[:-1], problems[-1] or f"{cut}; frame {decoded - 1}, the last, may be cut short"]
+            + [f"{cut}; frame {k} is missing" for k in range(decoded, expected)])
+
+
+@contextlib.contextmanager
+def _native_stderr():
+    """Capture what C libraries (FFmpeg, libjpeg) write to file descriptor 2 while the block
+    runs; yields a function returning the text written since its last call. The text is
+    passed on to the real stderr at the end, so nothing is hidden from the user."""
+    import os
+    import tempfile
+    try:
+        saved = os.dup(2)
+    except OSError:                       # no stderr at all: nothing to capture
+        yield lambda: ""
+        return
+    with tempfile.TemporaryFile() as sink:
+        os.dup2(sink.fileno(), 2)
+        position = 0
+
+        def new_text() -> str:
+            nonlocal position
+            sink.seek(position)
+            chunk = sink.read()
+            position += len(chunk)
+            return chunk.decode("utf-8", "replace")
+        try:
+            yield new_text
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            sink.seek(0)
+            captured = sink.read()
+            if captured:
+                log.debug("decoder messages: %s", captured.decode("utf-8", "replace").strip())
+
+
+_VIDEO_MAGIC = ((0, b"RIFF"), (4, b"ftyp"), (0, b"\x1a\x45\xdf\xa3"), (4, b"moov"), (4, b"mdat"),
+                (4, b"free"), (4, b"wide"))
+
+
+def _looks_like_video(path: Path) -> bool:
+    """Whether the file starts like an AVI (RIFF), MP4/MOV (an ftyp/moov/mdat box) or MKV/WebM."""
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(12)
+    except OSError:
+        return False
+    return any(head[at:at + len(magic)] == magic for at, magic in _VIDEO_MAGIC)
 
 
 def _open_video(path: Path) -> FrameSource:
     # Frames are decoded once and kept as float32 grey (1.2 MB per 640x480 frame): codecs
     # seek unreliably and backwards frame specs (7-0) would otherwise re-decode each time.
+    if not _looks_like_video(path):
+        raise InputError(f"{path}: not a video (no AVI, MP4/MOV or MKV header); check the file, "
+                         "or convert it to a folder of PNGs")
     frames = _decode_video_imageio(path)
+    problems: list[str | None] = [None] * len(frames) if frames is not None else []
     if frames is None:
-        frames = _decode_video_cv2(path)
+        decoded = _decode_video_cv2(path)
+        if decoded is not None:
+            frames, problems = decoded
     if frames is None:
-        raise InputError(f"{path}: cannot decode this video (no working backend); "
-                         f"pip install 'bemtrack[video]', or convert it to a folder of PNGs")
-    return FrameSource(path=path, kind="video", names=[f"frame {i}" for i in range(len(frames))],
-                       labels=list(range(len(frames))),
-                       _reader=lambda i: frames[i].astype(np.float64))
+        raise InputError(f"{path}: cannot decode this video (damaged or truncated, e.g. an MP4 "
+                         "cut before its index, or a codec no installed backend has: pip install "
+                         "'bemtrack[video]'); or convert it to a folder of PNGs")
+    problems = _truncation_problems(path, problems, _expected_frame_count(path))
+
+    def read_frame(i: int) -> np.ndarray:
+        if problems[i] is not None:
+            raise _bad_frame(path, i, problems[i])
+        return frames[i].astype(np.float64)
+
+    return FrameSource(path=path, kind="video", names=[f"frame {i}" for i in range(len(problems))],
+                       labels=list(range(len(problems))), _reader=read_frame)
 
 
 _DICOM_HEADER_TAGS = ["SeriesInstanceUID", "SeriesNumber", "SeriesDescription", "SliceLocation",

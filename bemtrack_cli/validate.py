@@ -18,13 +18,30 @@ import yaml
 
 from .errors import ConfigError
 
+#: Values a config document may expand to through YAML aliases (a "billion laughs" document is
+#: small on disk and astronomically large once expanded).
+MAX_YAML_VALUES = 1_000_000
+
+#: Largest config or suite file read, bytes (a config is a few kB; this also bounds /dev/zero).
+MAX_YAML_BYTES = 10 * 2**20
+
 
 class Loader(yaml.SafeLoader):
-    """SafeLoader that reads ``1e6`` as a float (YAML 1.2) and refuses duplicate keys.
+    """SafeLoader that reads ``1e6`` as a float (YAML 1.2), refuses duplicate keys and documents
+    that expand to more than :data:`MAX_YAML_VALUES` values through aliases.
 
     PyYAML follows YAML 1.1, where ``1e6`` (no dot) is a *string*; users write it for E.
     Duplicate keys would otherwise silently keep the last value.
     """
+
+    def compose_document(self):
+        node = super().compose_document()
+        if _expanded_size(node, MAX_YAML_VALUES) > MAX_YAML_VALUES:
+            raise _TooManyValues(
+                None, None, f"the document expands to more than {MAX_YAML_VALUES:,} values through "
+                "aliases (&anchor / *alias); write the values out or use fewer nested aliases",
+                node.start_mark)
+        return node
 
     def construct_mapping(self, node, deep=False):
         seen = set()
@@ -40,6 +57,29 @@ class Loader(yaml.SafeLoader):
         return super().construct_mapping(node, deep=deep)
 
 
+class _TooManyValues(yaml.composer.ComposerError):
+    """A document refused for its expanded size, not for its syntax."""
+
+
+def _expanded_size(root: yaml.Node, limit: int) -> int:
+    """How many nodes ``root`` stands for with every alias expanded, counted over the distinct
+    nodes only (memoised), and stopping once past ``limit``."""
+    sizes: dict[int, int] = {}
+    stack = [(root, False)]
+    while stack:
+        node, children_done = stack.pop()
+        if id(node) in sizes:
+            continue
+        children = ([child for pair in node.value for child in pair] if isinstance(node, yaml.MappingNode)
+                    else node.value if isinstance(node, yaml.SequenceNode) else [])
+        if children_done or not children:
+            sizes[id(node)] = min(limit + 1, 1 + sum(sizes.get(id(c), 0) for c in children))
+            continue
+        stack.append((node, True))
+        stack.extend((child, False) for child in children if id(child) not in sizes)
+    return sizes[id(root)]
+
+
 Loader.add_implicit_resolver(
     "tag:yaml.org,2002:float",
     re.compile(r"^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9_]+)[eE][-+]?[0-9]+$"),
@@ -48,7 +88,14 @@ Loader.add_implicit_resolver(
 
 def read_yaml(path: Path, source: str) -> Any:
     try:
-        text = path.read_text(encoding="utf-8")
+        if path.exists() and not path.is_dir() and not path.is_file():
+            raise ConfigError(source, ["not a regular file (a device or a pipe); give a YAML file"])
+        with open(path, "rb") as fh:
+            data = fh.read(MAX_YAML_BYTES + 1)
+        if len(data) > MAX_YAML_BYTES:
+            raise ConfigError(source, [f"larger than {MAX_YAML_BYTES // 2**20} MB; a config is a few "
+                                       "kB of YAML (put long point lists in template.contour_file)"])
+        text = data.decode("utf-8")
     except FileNotFoundError:
         raise ConfigError(source, ["config file not found"]) from None
     except IsADirectoryError:
@@ -59,6 +106,8 @@ def read_yaml(path: Path, source: str) -> Any:
         raise ConfigError(source, [f"cannot read config file ({exc.strerror or exc})"]) from None
     try:
         return yaml.load(text, Loader=Loader)
+    except _TooManyValues as exc:
+        raise ConfigError(source, [str(exc.problem)]) from None
     except yaml.MarkedYAMLError as exc:
         mark = exc.problem_mark or exc.context_mark
         where = f"{source}:{mark.line + 1}:{mark.column + 1}" if mark else source
@@ -98,7 +147,7 @@ class Section:
         self.problems.append(f"{self.name}: expected a mapping of keys, got {show(raw)}")
         return {}
 
-    def sub(self, name: str, known: Sequence[str]) -> "Section":
+    def sub(self, name: str, known: Sequence[str]) -> Section:
         return Section(self.problems, self.key_path(name), self.raw.get(name), known)
 
     def key_path(self, key: Any) -> str:
@@ -228,8 +277,41 @@ def show(value: Any) -> str:
     elif isinstance(value, float) and value.is_integer() and abs(value) < 1e15:
         text = str(int(value))
     else:
-        text = repr(value)
+        text = short_repr(value, 61)
     return text if len(text) <= 60 else text[:57] + "..."
+
+
+def short_repr(value: Any, limit: int) -> str:
+    """``repr(value)``, or its first ``limit``-odd characters, built piece by piece: never the
+    whole text of a huge nested value (a YAML alias bomb is billions of items once expanded)."""
+    pieces: list[str] = []
+    size = 0
+
+    def emit(text: str) -> bool:
+        nonlocal size
+        pieces.append(text)
+        size += len(text)
+        return size < limit
+
+    def walk(item: Any) -> bool:
+        if isinstance(item, (list, tuple, Mapping)):
+            opening, closing = ("{", "}") if isinstance(item, Mapping) else \
+                ("[", "]") if isinstance(item, list) else ("(", ")")
+            if not emit(opening):
+                return False
+            for k, element in enumerate(item.items() if isinstance(item, Mapping) else item):
+                if k and not emit(", "):
+                    return False
+                if isinstance(item, Mapping):
+                    if not (walk(element[0]) and emit(": ") and walk(element[1])):
+                        return False
+                elif not walk(element):
+                    return False
+            return emit(closing)
+        return emit(repr(item) if not isinstance(item, str) or len(item) <= limit
+                    else repr(item[:limit]))
+    walk(value)
+    return "".join(pieces)
 
 
 def type_name(value: Any) -> str:

@@ -53,6 +53,13 @@ def frames_of(run_dir) -> list[int]:
     return [int(r["frame"]) for r in rows(run_dir / "poses.csv")]
 
 
+def bemtrack_process(*args, **popen) -> subprocess.Popen:
+    """`bemtrack ARGS` as a child process running this worktree's code."""
+    code = "import sys; from bemtrack_cli.cli import main; main(sys.argv[1:])"
+    return subprocess.Popen([sys.executable, "-c", code, *map(str, args)],
+                            env={**os.environ, "PYTHONPATH": str(REPO)}, **popen)
+
+
 def track(seq, out, *extra, expect=0):
     return run("track", seq, "--config", GRIPPER_CFG, "-o", out, "-q", *extra, expect=expect)
 
@@ -91,10 +98,9 @@ def test_a_second_run_into_a_held_folder_is_refused_and_the_folder_is_left_alone
 def test_two_concurrent_processes_the_second_is_refused_the_first_completes(reference, tmp_path):
     """Issue case 2 with real processes: bfgs is slow enough to still run when gn starts."""
     out = tmp_path / "run"
-    code = ("from bemtrack_cli.cli import main; main(['track', %r, '--config', %r, '-o', %r, "
-            "'--frames', '0-3', '-q', '--set', 'optimizer.method=bfgs'])") % (str(CONTROL), str(GRIPPER_CFG), str(out))
-    first = subprocess.Popen([sys.executable, "-c", code], env={**os.environ, "PYTHONPATH": str(REPO)},
-                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    first = bemtrack_process("track", CONTROL, "--config", GRIPPER_CFG, "-o", out, "--frames", "0-3", "-q",
+                             "--set", "optimizer.method=bfgs", stdout=subprocess.PIPE,
+                             stderr=subprocess.STDOUT)
     try:
         deadline = time.time() + 60
         while not (out / "state.json").exists() and time.time() < deadline and first.poll() is None:
@@ -278,9 +284,8 @@ def test_a_really_full_disk_then_a_read_only_one_then_resume(reference, small_tm
 def _kill_during_run(out: Path, frames_done: int, *extra: str) -> None:
     """Start `bemtrack track` in a subprocess and SIGKILL it once ``frames_done`` frames are in
     state.json (nothing of Python's clean-up runs: as kill -9 or a power cut)."""
-    code = ("from bemtrack_cli.cli import main; main(['track', %r, '--config', %r, '-o', %r, "
-            "'-q', '--frames', '0-3', *%r])") % (str(CONTROL), str(GRIPPER_CFG), str(out), list(extra))
-    child = subprocess.Popen([sys.executable, "-c", code], env={**os.environ, "PYTHONPATH": str(REPO)})
+    child = bemtrack_process("track", CONTROL, "--config", GRIPPER_CFG, "-o", out, "-q", "--frames", "0-3",
+                             *extra)
     try:
         deadline = time.time() + 60
         while time.time() < deadline and child.poll() is None:
@@ -398,10 +403,8 @@ def test_sigint_exits_130_after_saving_the_state(reference, tmp_path, monkeypatc
 @pytest.mark.slow
 def test_sigterm_exits_143_and_releases_the_folder(tmp_path):
     out = tmp_path / "run"
-    code = ("from bemtrack_cli.cli import main; main(['track', %r, '--config', %r, '-o', %r, '-q', "
-            "'--set', 'optimizer.method=bfgs'])") % (str(CONTROL), str(GRIPPER_CFG), str(out))
-    child = subprocess.Popen([sys.executable, "-c", code], env={**os.environ, "PYTHONPATH": str(REPO)},
-                             stderr=subprocess.PIPE)
+    child = bemtrack_process("track", CONTROL, "--config", GRIPPER_CFG, "-o", out, "-q",
+                             "--set", "optimizer.method=bfgs", stderr=subprocess.PIPE)
     deadline = time.time() + 60
     while not (out / "state.json").exists() and time.time() < deadline and child.poll() is None:
         time.sleep(0.02)

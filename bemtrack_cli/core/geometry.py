@@ -56,21 +56,70 @@ def _segments_meet(a, b, c, d, scale: float) -> np.ndarray:
 
 
 def self_intersections(polygon: np.ndarray, chunk: int = 1_000_000) -> list[tuple[int, int]]:
-    """Pairs (i, j) of non-adjacent edges that cross; edge i joins vertex i to vertex i+1.
+    """Pairs (i, j), i < j, of non-adjacent edges that cross or touch, sorted; edge i joins
+    vertex i to vertex i+1.
 
-    All n²/2 edge pairs are tested, ``chunk`` pairs at a time (memory stays bounded for long
-    traced outlines)."""
+    Only edges whose bounding boxes share a cell of a uniform grid are tested (two edges that
+    meet share the meeting point, hence its cell), so a contour of n roughly evenly spaced
+    vertices costs O(n) candidate pairs instead of n²/2: 20 000 vertices take a fraction of a
+    second. ``chunk`` bounds the pairs tested at once."""
+    polygon = np.asarray(polygon, dtype=np.float64)
     n = len(polygon)
-    start = polygon
-    end = np.roll(polygon, -1, axis=0)
-    i, j = np.triu_indices(n, k=2)
-    keep = ~((i == 0) & (j == n - 1))  # first and last edges share vertex 0
-    i, j = i[keep], j[keep]
-    scale = max(float(np.ptp(polygon)), 1.0) if n else 1.0
+    if n < 4:
+        return []
+    start, end = polygon, np.roll(polygon, -1, axis=0)
+    scale = max(float(np.ptp(polygon)), 1.0)
+    i, j = _grid_candidate_pairs(start, end, scale)
+    adjacent = (j - i == 1) | ((i == 0) & (j == n - 1))
+    i, j = i[~adjacent], j[~adjacent]
     hits = np.concatenate([np.zeros(0, bool)] + [
         _segments_meet(start[i[k:k + chunk]], end[i[k:k + chunk]], start[j[k:k + chunk]],
                        end[j[k:k + chunk]], scale) for k in range(0, len(i), chunk)])
     return [(int(p), int(q)) for p, q in zip(i[hits], j[hits])]
+
+
+def _grid_candidate_pairs(start: np.ndarray, end: np.ndarray, scale: float) -> tuple[np.ndarray, np.ndarray]:
+    """Unique pairs (i < j, sorted) of segments whose padded bounding boxes share a grid cell.
+
+    The cell starts at twice the median segment length and doubles until the boxes cover at
+    most 8 cells per segment on average (a few long edges among many short ones must not
+    cover millions of cells); each segment is entered in every cell its box covers, and pairs
+    are formed within each cell."""
+    n = len(start)
+    lo = np.minimum(start, end) - 1e-9 * scale      # padding: touching edges share a cell
+    hi = np.maximum(start, end) + 1e-9 * scale
+    size = hi - lo
+    extent = float(np.max(hi.max(axis=0) - lo.min(axis=0)))
+    cell = max(2.0 * float(np.median(np.linalg.norm(end - start, axis=1))), 1e-9 * scale)
+    while cell < extent and np.sum((size[:, 0] // cell + 2) * (size[:, 1] // cell + 2)) > 8 * n:
+        cell *= 2.0
+    origin = lo.min(axis=0)
+    first = np.floor((lo - origin) / cell).astype(np.int64)
+    last = np.floor((hi - origin) / cell).astype(np.int64)
+    span = last - first + 1
+    counts = span[:, 0] * span[:, 1]
+    segment = np.repeat(np.arange(n), counts)
+    offset = np.arange(len(segment)) - np.repeat(np.cumsum(counts) - counts, counts)
+    width = np.repeat(span[:, 0], counts)
+    cx = np.repeat(first[:, 0], counts) + offset % width
+    cy = np.repeat(first[:, 1], counts) + offset // width
+    key = cx * (int(last[:, 1].max()) + 2) + cy
+    order = np.lexsort((segment, key))
+    key, segment = key[order], segment[order]
+    pairs_i, pairs_j = [], []
+    lag = 1
+    while lag < len(key):                           # entry k with entry k + lag of the same cell
+        same = key[lag:] == key[:-lag]
+        if not same.any():
+            break
+        pairs_i.append(segment[:-lag][same])
+        pairs_j.append(segment[lag:][same])
+        lag += 1
+    if not pairs_i:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    a, b = np.concatenate(pairs_i), np.concatenate(pairs_j)
+    unique = np.unique(np.minimum(a, b) * n + np.maximum(a, b))
+    return unique // n, unique % n
 
 
 def describe_crossing(crossings: list[tuple[int, int]], n: int, labels=None) -> str:
@@ -83,12 +132,16 @@ def describe_crossing(crossings: list[tuple[int, int]], n: int, labels=None) -> 
 
 
 def loops_meet(first: np.ndarray, second: np.ndarray) -> bool:
-    """Whether any edge of one closed polygon crosses or touches an edge of another."""
-    i, j = (idx.ravel() for idx in np.meshgrid(np.arange(len(first)), np.arange(len(second)),
-                                                 indexing="ij"))
-    scale = max(float(np.ptp(np.vstack([first, second]))), 1.0)
-    return bool(_segments_meet(first[i], np.roll(first, -1, axis=0)[i], second[j],
-                               np.roll(second, -1, axis=0)[j], scale).any())
+    """Whether any edge of one closed polygon crosses or touches an edge of another (candidate
+    pairs from the same grid as :func:`self_intersections`)."""
+    first, second = np.asarray(first, dtype=np.float64), np.asarray(second, dtype=np.float64)
+    start = np.vstack([first, second])
+    end = np.vstack([np.roll(first, -1, axis=0), np.roll(second, -1, axis=0)])
+    scale = max(float(np.ptp(start)), 1.0)
+    i, j = _grid_candidate_pairs(start, end, scale)
+    across = (i < len(first)) & (j >= len(first))
+    i, j = i[across], j[across]
+    return bool(_segments_meet(start[i], end[i], start[j], end[j], scale).any())
 
 
 def points_in_polygon(points: np.ndarray, polygon: np.ndarray) -> np.ndarray:
