@@ -163,6 +163,7 @@ def track_iter(frames: FrameInput, config: Config | Mapping | str | os.PathLike,
     policy = on_bad_frame or config.track.on_bad_frame
     if tracker is None:
         tracker = new_tracker(config, model, classifier)
+    edges_checked = False
     for position in range(len(source)):
         label, name = source.labels[position], source.names[position]
         image = None
@@ -182,6 +183,9 @@ def track_iter(frames: FrameInput, config: Config | Mapping | str | os.PathLike,
                     raise BadFrameError(f"{name}: {exc.reason}", exc.fix) from None
                 image, result = None, _skipped(tracker, label, f"{name}: {exc.reason}")
         result = dataclasses.replace(result, file=name)
+        if not edges_checked and image is not None:
+            edges_checked = True
+            _warn_on_edge_flood(result, len(tracker.model.template_points), image, config)
         if output is not None:
             output.put(result, image)
         yield result
@@ -209,6 +213,24 @@ def new_tracker(config: Config, model: Model | str | os.PathLike | None = None,
     # edges.offset auto / auto-points: measured on the first frame track_iter reads
     tracker.edge_offset_known = not isinstance(config.edges.offset, str)
     return tracker
+
+
+#: Edge pixels per template point on the first frame beyond which the thresholds look wrong.
+EDGE_FLOOD_RATIO = 10
+
+
+def _warn_on_edge_flood(result: FrameResult, n_points: int, image: np.ndarray, config: Config) -> None:
+    """edges.low/high are in Sobel-gradient units of the frame's raw grey levels, so the same
+    picture stored in 16 bits has 256x the gradient of its 8-bit version and floods with edges
+    at 8-bit thresholds; say so once, on the first frame, for frames beyond the 8-bit range."""
+    if float(np.max(image)) <= 255 or result.n_edges < EDGE_FLOOD_RATIO * max(n_points, 1):
+        return
+    log.warning("frame %s: %d edge pixels for %d template points with edges.low/high = %g/%g; the "
+                "thresholds are in raw grey-level units and this frame's values reach %.0f (16-bit?): "
+                "scale them with the grey range (x257 for 8-bit data stored in 16 bits: --set "
+                "edges.low=%g --set edges.high=%g)", result.label, result.n_edges, n_points,
+                config.edges.low, config.edges.high, float(np.max(image)), config.edges.low * 257,
+                config.edges.high * 257)
 
 
 def _skipped(tracker: Tracker, label: int, reason: str) -> FrameResult:

@@ -347,6 +347,20 @@ def _require_simple_truth(truth_path: Path, truth: dict, selected: Sequence[int]
             raise InputError(f"{truth_path}: frame {frame}: truth contour intersects itself: "
                              f"{problem}, by point id; fix the contour (points in order around a "
                              "simple outline)")
+        _require_area(truth_path, frame, np.asarray(points, dtype=np.float64))
+
+
+def _require_area(truth_path: Path, frame: int, points: np.ndarray) -> None:
+    """A truth contour must enclose an area: Dice and the inside/outside distances of collinear
+    or repeated points are meaningless numbers, not a score."""
+    if len(points) >= 3:
+        x, y = points[:, 0], points[:, 1]
+        area = 0.5 * abs(float(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y)))
+        extent = float(np.ptp(points, axis=0).max())
+        if area > 1e-9 * max(extent, 1.0) ** 2:
+            return
+    raise InputError(f"{truth_path}: frame {frame}: truth contour encloses no area ({len(points)} "
+                     "points, all on one line or repeated); give at least 3 points around the outline")
 
 
 def _contour_summary(rows: list[dict], pixel_size: float | None) -> dict[str, Any]:

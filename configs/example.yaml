@@ -49,6 +49,9 @@ init:
 
 edges:
   # Canny edge detector.
+  # Thresholds are in Sobel-gradient units of the frame's raw grey levels: a 16-bit frame has
+  # 256x the gradient of the same picture in 8 bits, so scale them with it (a warning says so
+  # when the first frame has >= 10x more edge pixels than template points).
   low: 50             # lower hysteresis threshold on gradient magnitude (>= 0). Default 50.
   high: 150           # upper hysteresis threshold (> low). Default 150.
   sigma: 1.0          # Gaussian pre-blur, px (0..20; 0 = none). Default 1.

@@ -17,7 +17,7 @@ import numpy as np
 
 from .edges import EdgeMap, NearestEdge, NearestEdgeGrid, detect_edges
 from .error import ErrorMeasure
-from .errors import BadFrameError
+from .errors import BadFrameError, BemtrackError
 from .flow import flow_at
 from .geometry import rotation
 from .mesh import element_geometry
@@ -270,11 +270,28 @@ class Tracker:
     def _check_size(self, image: np.ndarray, label: int) -> None:
         shape = tuple(np.shape(image)[:2])
         if self.frame_shape is None:
+            check_template_fits(template_xy(self.model, self.pose, self.coeffs), shape)
             self.frame_shape = shape
         elif shape != self.frame_shape:
             rows, cols = shape
             raise BadFrameError(f"frame {label} is {cols}x{rows} px, the sequence's frames are "
                                 f"{self.frame_shape[1]}x{self.frame_shape[0]}", "resize it or remove it")
+
+
+#: How many frame widths (heights) the template may span at the start pose: beyond that the
+#: init pose is a mistake (init.scale: 100 made a 4.9 GB, 16 s/frame working set).
+MAX_TEMPLATE_SPAN = 4.0
+
+
+def check_template_fits(template: np.ndarray, shape: tuple) -> None:
+    """Refuse a start pose whose template spans more than :data:`MAX_TEMPLATE_SPAN` times the
+    frame (BemtrackError naming the sizes), before any per-frame array is sized by it."""
+    rows, cols = shape
+    width, height = np.ptp(template, axis=0) if len(template) else (0.0, 0.0)
+    if width > MAX_TEMPLATE_SPAN * cols or height > MAX_TEMPLATE_SPAN * rows:
+        raise BemtrackError(f"the template at the start pose spans {width:.0f}x{height:.0f} px, more "
+                            f"than {MAX_TEMPLATE_SPAN:g} times the {cols}x{rows} px frame; check "
+                            "init.scale (and init.x, init.y)")
 
 
 def track_one(image: np.ndarray, label: int, model: Model, problem: TemplateProblem,
