@@ -225,6 +225,13 @@ def _atomic_target(path: Path) -> Iterator[Any]:
         raise
 
 
+def atomic_file(path: str | Path):
+    """A binary file object that replaces ``path`` in one step when the ``with`` block ends
+    without an error (temporary file in the same folder, fsync, os.replace); OutputError on
+    a write failure. For writers that stream, e.g. rewriting a long CSV."""
+    return _atomic_target(Path(path))
+
+
 def _json_default(obj: Any) -> Any:
     if isinstance(obj, np.ndarray):
         return obj.tolist()

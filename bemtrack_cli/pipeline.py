@@ -14,7 +14,7 @@ import dataclasses
 import functools
 import logging
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -81,6 +81,7 @@ def prepare_run_dir(run_dir: Path, *, force: bool, resume: bool) -> None:
                             "continue an interrupted run")
     if force and not resume:
         rundir.clear_run_files(run_dir, RUN_FILES)
+    rundir.remove_stale_temporaries(run_dir, RUN_FILES)
     try:
         (run_dir / "overlays").mkdir(parents=True, exist_ok=True)
     except OSError as exc:
@@ -374,27 +375,25 @@ def _rows_per_frame(model: Model, config: Config) -> dict[str, int]:
             "contour.csv": len(model.template_points)}
 
 
-def _complete_rows(path: Path) -> tuple[list[str], list[tuple[int, str]]]:
-    """The header line and the (frame, line) pairs of a per-frame CSV's complete rows: ended by a
-    newline, exactly the header's number of cells, an integer frame. A torn last line (a kill or
-    a full disk in the middle of a write) or a damaged row is not complete."""
+def _complete_rows(path: Path) -> Iterator[tuple[int | None, str]]:
+    """Stream a per-frame CSV as (frame, line) pairs, the header first with frame None; the frame
+    is None too for a row that is not complete: not ended by a newline, not exactly the
+    header's number of cells, or no integer frame (a torn last line after a kill or a full
+    disk, or a damaged row). Streamed, so resuming a long run needs no memory per row."""
     try:
-        lines = path.read_text(encoding="utf-8").splitlines(keepends=True)
+        with open(path, encoding="utf-8", newline="") as fh:
+            header = fh.readline()
+            if not header:
+                return
+            width = len(next(csv.reader([header])))
+            yield None, header
+            for line in fh:
+                cells = next(csv.reader([line]), []) if line.endswith("\n") else []
+                frame = _frame_of(cells[0]) if len(cells) == width else None
+                yield frame, line
     except UnicodeDecodeError:
         raise InputError(f"{path}: damaged (not UTF-8 text); use --force to start the run "
                          "again") from None
-    if not lines:
-        return [], []
-    width = len(next(csv.reader([lines[0]])))
-    rows = []
-    for line in lines[1:]:
-        if not line.endswith("\n"):
-            continue
-        cells = next(csv.reader([line]), [])
-        frame = _frame_of(cells[0]) if cells else None
-        if len(cells) == width and frame is not None:
-            rows.append((frame, line))
-    return lines[:1], rows
 
 
 def _complete_frames(run_dir: Path, done: set, rows_per_frame: dict[str, int]) -> set:
@@ -405,8 +404,9 @@ def _complete_frames(run_dir: Path, done: set, rows_per_frame: dict[str, int]) -
         if not path.is_file():
             return set()
         counts: dict[int, int] = {}
-        for frame, _ in _complete_rows(path)[1]:
-            counts[frame] = counts.get(frame, 0) + 1
+        for frame, _ in _complete_rows(path):
+            if frame is not None:
+                counts[frame] = counts.get(frame, 0) + 1
         complete = {frame for frame in complete if counts.get(frame, 0) == expected}
     damaged = sorted(set(done) - complete)
     if damaged:
@@ -417,16 +417,18 @@ def _complete_frames(run_dir: Path, done: set, rows_per_frame: dict[str, int]) -
 
 def _trim_to_frames(run_dir: Path, done: set) -> None:
     """Keep, in every per-frame CSV of RUN_DIR, the header and the complete rows of the frames in
-    ``done`` (atomically rewritten)."""
+    ``done`` (atomically rewritten, streaming, and only when a row goes)."""
     for name in FRAME_CSVS:
         path = run_dir / name
         if not path.is_file():
             continue
-        original = path.read_bytes()
-        header, rows = _complete_rows(path)
-        kept = "".join(header + [line for frame, line in rows if frame in done])
-        if kept.encode("utf-8") != original:
-            files.write_text(path, kept)
+        keep = lambda frame, index: index == 0 or frame in done  # noqa: E731
+        if all(keep(frame, k) for k, (frame, _) in enumerate(_complete_rows(path))):
+            continue
+        with files.atomic_file(path) as out:
+            for k, (frame, line) in enumerate(_complete_rows(path)):
+                if keep(frame, k):
+                    out.write(line.encode("utf-8"))
 
 
 def _frame_of(cell: str):
@@ -451,11 +453,13 @@ def _resumed_records(run_dir: Path, done: set) -> list[dict]:
         previous = {f.get("frame"): f for f in (info.get("frames", []) if isinstance(info, dict) else [])
                     if isinstance(f, dict)}
     records = []
-    for row in files.read_csv(run_dir / "poses.csv") if (run_dir / "poses.csv").is_file() else []:
-        frame = _frame_of(row.get("frame", ""))
-        if frame not in done:
-            continue
-        records.append(previous.get(frame) or _record_from_pose_row(frame, row))
+    if not (run_dir / "poses.csv").is_file():
+        return records
+    with open(run_dir / "poses.csv", encoding="utf-8", newline="") as fh:
+        for row in csv.DictReader(fh):
+            frame = _frame_of(row.get("frame") or "")
+            if frame in done:
+                records.append(previous.get(frame) or _record_from_pose_row(frame, row))
     return records
 
 

@@ -324,6 +324,21 @@ def clear_run_files(run_dir: Path, result_names) -> None:
     _unlink(run_dir / MANIFEST_NAME)
 
 
+def remove_stale_temporaries(run_dir: Path, result_names) -> None:
+    """Delete the temporary files of atomic writes (``.NAME.*.tmp``) that a killed run left
+    beside ``result_names`` and the overlays. Only called while holding the lock, so no live
+    writer owns them."""
+    run_dir = Path(run_dir)
+    candidates = [p for name in result_names for p in run_dir.glob(f".{glob_escape(name)}.*.tmp")]
+    overlays = run_dir / "overlays"
+    if overlays.is_dir() and not overlays.is_symlink():
+        temporary = re.compile(r"^\.\d{3,}\.png\..*\.tmp$")       # .NNN.png.<random>.tmp of write_png
+        candidates += [p for p in overlays.iterdir() if temporary.match(p.name)]
+    for path in candidates:
+        if path.is_file() and not path.is_symlink():
+            _unlink(path)
+
+
 def glob_escape(name: str) -> str:
     return re.sub(r"([*?\[])", r"[\1]", name)
 

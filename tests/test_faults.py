@@ -424,3 +424,274 @@ def test_an_interrupted_python_run_releases_the_lock(tmp_path):
     with pytest.raises(KeyboardInterrupt):
         pipeline.run_track(CONTROL, config, tmp_path / "run", progress=stop, overlays=False, frames="0-1")
     assert not (tmp_path / "run" / rundir.LOCK_NAME).exists()
+
+
+# --- 1. truncated videos and TIFFs are bad frames, never good ones -----------------------------
+
+@pytest.fixture(scope="module")
+def truncated_avi(tmp_path_factory):
+    """The issue's case: an 8-frame MJPG AVI of the control set cut to 55 % of its bytes (frame
+    4 then decodes half, rows >= 208 grey)."""
+    folder = tmp_path_factory.mktemp("video")
+    writer = cv2.VideoWriter(str(folder / "full.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 5.0, (640, 480))
+    for k in range(8):
+        writer.write(cv2.imread(str(CONTROL / f"{k:03d}.png")))
+    writer.release()
+    data = (folder / "full.avi").read_bytes()
+    (folder / "cut.avi").write_bytes(data[: int(len(data) * 0.55)])
+    return folder
+
+
+def test_a_truncated_video_flags_its_half_decoded_frame_and_the_missing_ones(truncated_avi):
+    from bemtrack_cli import readers
+    from bemtrack_cli.errors import BadFrameError
+    full, cut = readers.open_sequence(truncated_avi / "full.avi"), readers.open_sequence(truncated_avi / "cut.avi")
+    assert len(full) == len(cut) == 8
+    for k in range(4):
+        assert np.array_equal(cut.read(k), full.read(k))
+    for k in range(4, 8):
+        with pytest.raises(BadFrameError) as caught:
+            cut.read(k)
+        assert "frame" in caught.value.reason and ("truncated" in caught.value.reason
+                                                   or "decoder reported" in caught.value.reason)
+
+
+@pytest.mark.slow
+def test_tracking_a_truncated_video_stops_or_skips_by_the_bad_frame_policy(truncated_avi, tmp_path):
+    result = track(truncated_avi / "cut.avi", tmp_path / "stop", expect=1)
+    assert len(error_lines(result)) == 1 and "frame 4" in result.output
+    assert frames_of(tmp_path / "stop") == [0, 1, 2, 3]
+    result = track(truncated_avi / "cut.avi", tmp_path / "skip", "--on-bad-frame", "skip")
+    poses = rows(tmp_path / "skip" / "poses.csv")
+    assert [p["message"].startswith("skipped") for p in poses] == [False] * 4 + [True] * 4
+
+
+def test_a_truncated_tiff_flags_the_page_where_it_ends(tmp_path):
+    from bemtrack_cli import readers
+    from bemtrack_cli.errors import BadFrameError
+    pages = [cv2.imread(str(CONTROL / f"{k:03d}.png"), cv2.IMREAD_GRAYSCALE) for k in range(4)]
+    assert cv2.imwritemulti(str(tmp_path / "full.tif"), pages)
+    data = (tmp_path / "full.tif").read_bytes()
+    (tmp_path / "cut.tif").write_bytes(data[: int(len(data) * 0.6)])
+    source = readers.open_sequence(tmp_path / "cut.tif")
+    good = [k for k in range(len(source)) if not _raises(source.read, k, BadFrameError)]
+    assert good == list(range(len(source) - 1)) and len(source) < 4   # the cut page is flagged
+    with pytest.raises(BadFrameError, match="truncated"):
+        source.read(len(source) - 1)
+    assert len(readers.open_sequence(tmp_path / "full.tif")) == 4
+
+
+def _raises(function, argument, kind) -> bool:
+    try:
+        function(argument)
+    except kind:
+        return True
+    return False
+
+
+def test_random_bytes_named_avi_are_not_a_video(tmp_path):
+    (tmp_path / "noise.avi").write_bytes(np.random.default_rng(0).bytes(50_000))
+    result = track(tmp_path / "noise.avi", tmp_path / "run", expect=1)
+    assert "not a video" in result.output and "pip install" not in result.output
+
+
+# --- 5. unbounded inputs are refused quickly, in bounded memory ---------------------------------
+
+@contextlib.contextmanager
+def budget(seconds: float, megabytes: float):
+    """Assert the block takes less than ``seconds`` and allocates (tracemalloc peak, which numpy
+    and zlib buffers report to) less than ``megabytes``."""
+    import tracemalloc
+    tracemalloc.start()
+    started = time.perf_counter()
+    try:
+        yield
+    finally:
+        elapsed = time.perf_counter() - started
+        peak = tracemalloc.get_traced_memory()[1] / 2**20
+        tracemalloc.stop()
+    assert elapsed < seconds, f"{elapsed:.2f} s"
+    assert peak < megabytes, f"{peak:.0f} MB"
+
+
+def contour_file_config(tmp_path, contour_file, nodes=40):
+    path = tmp_path / "c.yaml"
+    path.write_text(f"template:\n  contour_file: {contour_file}\nmesh: {{nodes: {nodes}}}\n"
+                    "material: {E: 1.0e4, nu: 0.3}\n")
+    return path
+
+
+@pytest.mark.skipif(not Path("/dev/zero").exists(), reason="no /dev/zero")
+def test_a_dev_zero_contour_file_is_refused_at_once(tmp_path):
+    from bemtrack_cli.errors import ConfigError
+    with budget(1.0, 100), pytest.raises(ConfigError, match="not a regular file"):
+        load_config(contour_file_config(tmp_path, "/dev/zero"))
+
+
+def test_huge_and_binary_contour_files_are_refused_with_a_message(tmp_path):
+    from bemtrack_cli.errors import ConfigError
+    (tmp_path / "noise.csv").write_bytes(np.random.default_rng(1).bytes(4000))
+    with pytest.raises(ConfigError, match="not a text point file"):
+        load_config(contour_file_config(tmp_path, tmp_path / "noise.csv"))
+    with open(tmp_path / "big.csv", "wb") as fh:
+        fh.truncate(files.MAX_POINT_FILE_BYTES + 10)           # sparse: no disk used
+    with budget(1.0, 100), pytest.raises(ConfigError, match="larger than 50 MB"):
+        load_config(contour_file_config(tmp_path, tmp_path / "big.csv"))
+
+
+def _wavy_circle(n: int) -> np.ndarray:
+    t = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    return np.column_stack([100 * np.cos(t) + 3 * np.cos(37 * t), 100 * np.sin(t)])
+
+
+def test_a_20000_vertex_contour_is_meshed_in_well_under_2_s(tmp_path):
+    from bemtrack_cli import build
+    np.savetxt(tmp_path / "c.csv", _wavy_circle(20_000), delimiter=",", header="x,y", comments="")
+    started = time.perf_counter()
+    mesh = build.mesh_from_config(load_config(contour_file_config(tmp_path, tmp_path / "c.csv", nodes=90)))
+    assert time.perf_counter() - started < 2.0
+    assert len(mesh.nodes) == 90
+
+
+def test_a_self_crossing_20000_vertex_contour_is_refused_fast_naming_the_edges(tmp_path):
+    contour = _wavy_circle(20_000)
+    contour[[5000, 15000]] = contour[[15000, 5000]]
+    np.savetxt(tmp_path / "c.csv", contour, delimiter=",", header="x,y", comments="")
+    started = time.perf_counter()
+    result = run("mesh", "--config", contour_file_config(tmp_path, tmp_path / "c.csv"), "-o",
+                 tmp_path / "m.json", expect=1)
+    assert time.perf_counter() - started < 2.0
+    assert "edge 4999-5000 crosses edge 15000-15001" in result.output
+
+
+def test_more_than_100000_vertices_are_refused(tmp_path):
+    from bemtrack_cli.errors import ConfigError
+    np.savetxt(tmp_path / "c.csv", _wavy_circle(100_001), delimiter=",", header="x,y", comments="")
+    with pytest.raises(ConfigError, match="100,001 points, more than 100,000"):
+        load_config(contour_file_config(tmp_path, tmp_path / "c.csv"))
+
+
+def test_the_grid_crossing_test_agrees_with_testing_every_pair():
+    from bemtrack_cli.core import geometry
+
+    def every_pair(polygon):
+        n = len(polygon)
+        i, j = np.triu_indices(n, k=2)
+        keep = ~((i == 0) & (j == n - 1))
+        i, j = i[keep], j[keep]
+        hits = geometry._segments_meet(polygon[i], np.roll(polygon, -1, axis=0)[i], polygon[j],
+                                       np.roll(polygon, -1, axis=0)[j], max(float(np.ptp(polygon)), 1.0))
+        return [(int(p), int(q)) for p, q in zip(i[hits], j[hits])]
+    rng = np.random.default_rng(0)
+    found = 0
+    for trial in range(200):
+        n = int(rng.integers(4, 50))
+        # random points cross a lot; grid points touch and overlap collinearly
+        polygon = (rng.uniform(0, 10, (n, 2)) if trial % 2 else rng.integers(0, 5, (n, 2)).astype(float))
+        assert geometry.self_intersections(polygon) == every_pair(polygon), trial
+        found += bool(every_pair(polygon))
+    assert found > 150
+
+
+def test_a_yaml_alias_bomb_is_refused_in_under_a_second(tmp_path):
+    from bemtrack_cli.errors import ConfigError
+    lines = ["anchors:", '  a: &a ["x", "x", "x", "x", "x", "x", "x", "x", "x"]']
+    for previous, name in zip("abcdefgh", "bcdefghi"):
+        lines.append(f"  {name}: &{name} [" + ", ".join([f"*{previous}"] * 9) + "]")
+    lines += ["template:", "  contour: *i", "mesh: {nodes: 20}", "material: {E: 1.0e4, nu: 0.3}"]
+    (tmp_path / "bomb.yaml").write_text("\n".join(lines) + "\n")
+    with budget(1.0, 100), pytest.raises(ConfigError, match="expands to more than"):
+        load_config(tmp_path / "bomb.yaml")
+
+
+def test_a_config_error_on_a_huge_aliased_value_is_short_and_fast(tmp_path):
+    from bemtrack_cli.errors import ConfigError
+    lines = ['a: &a [[1, "x"], [2, "y"]]', "b: &b [" + ", ".join(["*a"] * 30) + "]",
+             "c: &c [" + ", ".join(["*b"] * 30) + "]", "template:", "  contour: [*c, *c, *c]",
+             "mesh: {nodes: 20}", "material: {E: 1.0e4, nu: 0.3}"]
+    (tmp_path / "wide.yaml").write_text("\n".join(lines) + "\n")
+    with budget(1.0, 100), pytest.raises(ConfigError) as caught:
+        load_config(tmp_path / "wide.yaml")
+    assert "template.contour[0]: expected [x, y] numbers, got [[[[1, 'x'], [2, 'y']], [[1," in str(caught.value)
+    assert max(len(line) for line in str(caught.value).splitlines()) < 200
+
+
+def test_a_zip_bomb_artifact_is_refused_before_decompressing(tmp_path):
+    import zipfile
+
+    from bemtrack_cli.errors import ArtifactError
+    path = tmp_path / "model.npz"
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED, compresslevel=9) as archive:
+        with archive.open("A.npy", "w", force_zip64=True) as member:
+            np.lib.format.write_array_header_1_0(member, {"descr": "<f8", "fortran_order": False,
+                                                          "shape": (2**28,)})
+            zeros = bytes(2**24)
+            for _ in range(128):                            # 2 GB of zeros, ~2 MB on disk
+                member.write(zeros)
+    assert path.stat().st_size < 10 * 2**20
+    with budget(1.0, 100), pytest.raises(ArtifactError, match="unpack to 2,048 MB"):
+        files.load_artifact(path, "model", rerun="bemtrack precompute")
+
+
+def test_an_npy_header_declaring_a_huge_array_is_refused(tmp_path):
+    import zipfile
+
+    from bemtrack_cli.errors import ArtifactError
+    path = tmp_path / "model.npz"
+    with zipfile.ZipFile(path, "w") as archive:
+        with archive.open("A.npy", "w") as member:             # claims 8 GB, holds 8 bytes
+            np.lib.format.write_array_header_1_0(member, {"descr": "<f8", "fortran_order": False,
+                                                          "shape": (2**30,)})
+            member.write(bytes(8))
+    with budget(1.0, 100), pytest.raises(ArtifactError, match="declares a 8,192 MB array"):
+        files.load_artifact(path, "model", rerun="bemtrack precompute")
+
+
+def test_frames_too_large_for_the_machine_are_refused_before_tracking(monkeypatch, tmp_path):
+    from bemtrack_cli import readers
+    from bemtrack_cli.errors import BadFrameError
+    with pytest.raises(BadFrameError, match="larger than the 100 Mpx"):
+        readers.check_frame_size((12_000, 9_000), "frame 0")
+    monkeypatch.setattr(readers, "available_memory", lambda: 2**20)
+    result = track(CONTROL, tmp_path / "run", "--frames", "0", expect=1)
+    assert "needs about" in result.output and "of memory is available" in result.output
+
+
+def test_an_absurd_init_scale_is_refused_at_once(tmp_path):
+    started = time.perf_counter()
+    result = track(CONTROL, tmp_path / "run", "--frames", "0", "--set", "init.scale=100", expect=1)
+    assert "check init.scale" in result.output and time.perf_counter() - started < 10
+
+
+# --- 9. minor ones --------------------------------------------------------------------------------
+
+def test_16_bit_frames_at_8_bit_thresholds_get_a_warning_8_bit_ones_do_not(tmp_path, caplog):
+    import bemtrack_cli as bt
+    grey = cv2.imread(str(CONTROL / "000.png"), cv2.IMREAD_GRAYSCALE)
+    config = load_config(GRIPPER_CFG)
+    with caplog.at_level("WARNING", logger="bemtrack_cli.api"):
+        list(bt.track_iter([grey.astype(np.float64)], config))
+    assert "raw grey-level units" not in caplog.text
+    with caplog.at_level("WARNING", logger="bemtrack_cli.api"):
+        list(bt.track_iter([grey.astype(np.float64) * 257], config))
+    assert "raw grey-level units" in caplog.text and "edges.low=10280" in caplog.text
+
+
+def test_a_truth_contour_of_collinear_points_is_refused(reference, tmp_path):
+    truth = tmp_path / "contour.csv"
+    truth.write_text("frame,point,x,y\n" + "".join(f"{f},{k},{10 + k},{20 + 2 * k}\n"
+                                                    for f in range(4) for k in range(3)))
+    result = run("evaluate", reference, "--truth", truth, expect=1)
+    assert "encloses no area" in result.output
+
+
+def test_temporary_files_of_a_killed_atomic_write_are_removed_on_resume(reference, tmp_path):
+    """A SIGKILL between mkstemp and os.replace leaves .state.json.XXXX.tmp (found by the soak
+    benchmark); the next run owning the folder removes such files, and only those."""
+    out = tmp_path / "run"
+    shutil.copytree(reference, out)
+    (out / ".state.json.k1ll3d.tmp").write_text("{")
+    (out / "overlays" / ".003.png.k1ll3d.tmp").write_bytes(b"\x89PNG")
+    (out / "overlays" / ".notes.tmp").write_text("mine")
+    track(CONTROL, out, "--frames", "0-3", "--resume")
+    assert sorted(p.name for p in out.rglob("*.tmp")) == [".notes.tmp"]
