@@ -616,6 +616,7 @@ def test_a_config_error_on_a_huge_aliased_value_is_short_and_fast(tmp_path):
     assert max(len(line) for line in str(caught.value).splitlines()) < 200
 
 
+@pytest.mark.slow
 def test_a_zip_bomb_artifact_is_refused_before_decompressing(tmp_path):
     import zipfile
 
@@ -665,6 +666,7 @@ def test_an_absurd_init_scale_is_refused_at_once(tmp_path):
 
 # --- 9. minor ones --------------------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_16_bit_frames_at_8_bit_thresholds_get_a_warning_8_bit_ones_do_not(tmp_path, caplog):
     import bemtrack_cli as bt
     grey = cv2.imread(str(CONTROL / "000.png"), cv2.IMREAD_GRAYSCALE)
