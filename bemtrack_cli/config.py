@@ -165,7 +165,8 @@ class TrackConfig:
     quality_radius: float = _TRACK.quality_radius
     min_quality: float = _TRACK.min_quality
     min_fit: float = 0.9           # below this share of points on edges a frame is a poor fit
-    on_bad_frame: str = "error"
+    on_bad_frame: str = "error"     # an unreadable frame: 'error' (stop) | 'skip' (record, go on)
+    on_lost: str = "continue"       # a lost frame: 'continue' (record, go on) | 'error' (stop)
 
 
 @dataclass(frozen=True)
@@ -648,9 +649,18 @@ def _simplified(section: Section, key: str, points: Any, outline: _TracingOption
     return _read_only(np.ascontiguousarray(points, dtype=np.float64))
 
 
+#: Most contour vertices accepted: a traced outline of a 1000x1000 px object has ~4000; the
+#: mesh resamples any contour to mesh.nodes (<= 1024) nodes anyway.
+MAX_CONTOUR_VERTICES = 100_000
+
+
 def _enough_points(section: Section, key: str, contour: Any) -> Any:
     if isinstance(contour, np.ndarray) and len(contour) < 3:
         section.problem(key, f"needs at least 3 points, got {len(contour)}")
+        return INVALID
+    if isinstance(contour, np.ndarray) and len(contour) > MAX_CONTOUR_VERTICES:
+        section.problem(key, f"has {len(contour):,} points, more than {MAX_CONTOUR_VERTICES:,}; "
+                             "simplify the outline (e.g. one vertex per pixel of boundary)")
         return INVALID
     return contour
 
@@ -803,12 +813,13 @@ def _parse_optimizer(root: Section) -> OptimizerConfig:
 
 
 def _parse_track(root: Section) -> TrackConfig:
-    section = root.sub("track", ("quality_radius", "min_quality", "min_fit", "on_bad_frame"))
+    section = root.sub("track", ("quality_radius", "min_quality", "min_fit", "on_bad_frame", "on_lost"))
     return TrackConfig(
         quality_radius=section.number("quality_radius", TrackConfig.quality_radius, check=greater(0)),
         min_quality=section.number("min_quality", TrackConfig.min_quality, check=closed_interval(0, 1)),
         min_fit=section.number("min_fit", TrackConfig.min_fit, check=closed_interval(0, 1)),
         on_bad_frame=section.choice("on_bad_frame", TrackConfig.on_bad_frame, ("error", "skip")),
+        on_lost=section.choice("on_lost", TrackConfig.on_lost, ("continue", "error")),
     )
 
 

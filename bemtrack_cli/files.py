@@ -9,12 +9,14 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import errno
 import hashlib
 import json
 import logging
 import math
 import os
 import tempfile
+import zipfile
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -24,10 +26,38 @@ import numpy as np
 
 from . import __version__
 from .draw import to_display
-from .errors import ArtifactError, BemtrackError, InputError
+from .errors import ArtifactError, BemtrackError, InputError, OutputError
 from .readers import module_available
 
 log = logging.getLogger(__name__)
+
+
+# What an OSError on output means for the user, in words (strerror alone says "Errno 28").
+_ERRNO_MEANING = {
+    errno.ENOSPC: "the disk is full",
+    errno.EDQUOT: "the disk quota is exceeded",
+    errno.EROFS: "the file system is read-only",
+    errno.EACCES: "permission denied",
+    errno.EPERM: "operation not permitted",
+    errno.ENOENT: "no such file or folder",
+    errno.ENOTDIR: "a part of the path is not a folder",
+    errno.EISDIR: "is a folder",
+    errno.EIO: "input/output error (failing disk or lost network share)",
+    errno.ENAMETOOLONG: "the name is too long",
+    errno.EMFILE: "too many open files",
+}
+
+
+def describe_os_error(exc: OSError, path: str | Path | None = None, action: str = "cannot write") -> str:
+    """One line for an OSError on a file: the path, what failed and what the errno means.
+
+    >>> describe_os_error(OSError(errno.ENOSPC, "No space left on device"), "run/poses.csv")
+    'run/poses.csv: cannot write (the disk is full; ENOSPC)'
+    """
+    where = path if path is not None else (exc.filename or "<unknown file>")
+    meaning = _ERRNO_MEANING.get(exc.errno) or exc.strerror or str(exc) or type(exc).__name__
+    code = errno.errorcode.get(exc.errno) if exc.errno is not None else None
+    return f"{where}: {action} ({meaning}{'; ' + code if code else ''})"
 
 
 def fmt(value: Any) -> str:
@@ -58,15 +88,14 @@ class CsvWriter:
         has_content = append and self.path.is_file() and self.path.stat().st_size > 0
         if has_content:
             self._check_existing_header()
-        self.path.parent.mkdir(parents=True, exist_ok=True)
         try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
             self._file = open(self.path, "a" if append else "w", newline="", encoding="utf-8")
         except OSError as exc:
-            raise BemtrackError(f"{self.path}: cannot write CSV ({exc.strerror or exc})") from None
+            raise OutputError(describe_os_error(exc, self.path, "cannot write CSV")) from None
         self._writer = csv.writer(self._file, lineterminator="\n")
         if not has_content:
-            self._writer.writerow(self.columns)
-            self._sync()
+            self._guarded(lambda: self._writer.writerow(self.columns))
 
     def _check_existing_header(self) -> None:
         with open(self.path, newline="", encoding="utf-8") as fh:
@@ -87,8 +116,18 @@ class CsvWriter:
         return [fmt(v) for v in row]
 
     def write_rows(self, rows: Iterable[Sequence[Any] | Mapping[str, Any]]) -> None:
-        self._writer.writerows([self._cells(r) for r in rows])
-        self._sync()
+        cells = [self._cells(r) for r in rows]
+        self._guarded(lambda: self._writer.writerows(cells))
+
+    def _guarded(self, write: Any) -> None:
+        """Write and make it durable; an OSError (disk full, read-only, I/O) becomes one
+        BemtrackError naming the file. A partly written row may remain: readers that resume
+        (``pipeline._trim_to_frames``) keep complete rows only."""
+        try:
+            write()
+            self._sync()
+        except OSError as exc:
+            raise OutputError(describe_os_error(exc, self.path, "cannot write CSV")) from None
 
     def write_row(self, row: Sequence[Any] | Mapping[str, Any]) -> None:
         self.write_rows([row])
@@ -98,9 +137,15 @@ class CsvWriter:
         os.fsync(self._file.fileno())
 
     def close(self) -> None:
-        if not self._file.closed:
+        if self._file.closed:
+            return
+        try:
             self._sync()
-            self._file.close()
+        except OSError as exc:
+            raise OutputError(describe_os_error(exc, self.path, "cannot write CSV")) from None
+        finally:
+            with contextlib.suppress(OSError):   # the data error above is the one to report
+                self._file.close()
 
     def __enter__(self) -> CsvWriter:
         return self
@@ -112,6 +157,8 @@ class CsvWriter:
 def read_csv(path: str | Path) -> list[dict[str, str]]:
     """Rows of a CSV with a header line, as dicts of strings."""
     path = Path(path)
+    if path.exists() and not path.is_file() and not path.is_dir():   # /dev/zero would never end
+        raise InputError(f"{path}: not a regular file (a device or a pipe); give a CSV file")
     try:
         with open(path, newline="", encoding="utf-8-sig") as fh:  # -sig: Excel's BOM
             return [dict(row) for row in csv.DictReader(fh)]
@@ -156,19 +203,33 @@ def read_csv_columns(path: str | Path, required: Sequence[str]) -> dict[str, np.
 @contextlib.contextmanager
 def _atomic_target(path: Path) -> Iterator[Any]:
     """Yield a binary file in ``path``'s folder; on success it replaces ``path`` in one step,
-    on failure it is removed, so a crash never leaves a half-written artifact."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    on failure it is removed, so a crash never leaves a half-written file (the old one, if any,
+    stays whole). An OSError (disk full, read-only folder, a missing folder) becomes one
+    BemtrackError naming ``path`` and what the error means."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp_name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    except OSError as exc:
+        raise OutputError(describe_os_error(exc, path)) from None
     try:
         with os.fdopen(fd, "wb") as fh:
             yield fh
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp_name, path)
-    except BaseException:
+    except BaseException as exc:
         with contextlib.suppress(OSError):
             os.unlink(tmp_name)
+        if isinstance(exc, OSError):
+            raise OutputError(describe_os_error(exc, path)) from None
         raise
+
+
+def atomic_file(path: str | Path):
+    """A binary file object that replaces ``path`` in one step when the ``with`` block ends
+    without an error (temporary file in the same folder, fsync, os.replace); OutputError on
+    a write failure. For writers that stream, e.g. rewriting a long CSV."""
+    return _atomic_target(Path(path))
 
 
 def _json_default(obj: Any) -> Any:
@@ -294,6 +355,50 @@ def _content_hash(arrays: Mapping[str, np.ndarray]) -> str:
     return digest.hexdigest()
 
 
+#: Most bytes an artifact may hold once decompressed (a 512-element model is ~200 MB).
+MAX_ARTIFACT_BYTES = 512 * 2**20
+
+
+def _oversized_members(path: Path, limit: int = MAX_ARTIFACT_BYTES) -> str | None:
+    """Why an .npz is too large to load, judged from its zip directory and each member's .npy
+    header (declared sizes, read without decompressing the data), or None when it is fine.
+
+    A zip bomb declares its true size (zipfile never inflates a member past its declared
+    size), and numpy allocates a member's array from its header's shape, so both are checked
+    before ``np.load`` touches the data."""
+    try:
+        with zipfile.ZipFile(path) as archive:
+            members = archive.infolist()
+            declared = sum(member.file_size for member in members)
+            if declared > limit:
+                return (f"its members unpack to {declared / 2**20:,.0f} MB, more than the "
+                        f"{limit // 2**20} MB an artifact may hold")
+            for member in members:
+                if not member.filename.endswith(".npy"):
+                    continue
+                with archive.open(member) as stream:
+                    array_bytes = _npy_declared_bytes(stream)
+                if array_bytes is not None and array_bytes > limit:
+                    return (f"member {member.filename} declares a {array_bytes / 2**20:,.0f} MB "
+                            f"array, more than the {limit // 2**20} MB an artifact may hold")
+    except (zipfile.BadZipFile, OSError, ValueError, EOFError) as exc:
+        return f"corrupt or not an .npz: {type(exc).__name__}"
+    return None
+
+
+def _npy_declared_bytes(stream) -> int | None:
+    """Bytes of the array an .npy stream's header declares (shape x itemsize), None if unreadable
+    (np.load then reports it)."""
+    try:
+        version = np.lib.format.read_magic(stream)
+        reader = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                  else np.lib.format.read_array_header_2_0)
+        shape, _, dtype = reader(stream)
+    except (ValueError, OSError, EOFError):
+        return None
+    return int(np.prod(shape, dtype=object)) * dtype.itemsize
+
+
 def _read_npz(path: Path, rerun: str) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     def foreign(reason: str) -> ArtifactError:
         if path.suffix.lower() != ".npz":        # e.g. an image given by mistake: do not advise
@@ -309,6 +414,10 @@ def _read_npz(path: Path, rerun: str) -> tuple[dict[str, np.ndarray], dict[str, 
         raise foreign(f"unreadable: {exc.strerror or exc}") from None
     if not magic.startswith(b"PK") and not magic.startswith(b"\x93NUMPY"):
         raise foreign("holds pickled data" if magic[:1] == b"\x80" else "not an .npz archive")
+    if magic.startswith(b"PK"):
+        too_large = _oversized_members(path)
+        if too_large:
+            raise foreign(too_large)
     try:
         loaded = np.load(path, allow_pickle=False)
     except ValueError as exc:  # a plain pickle file is refused here, before any unpickling
@@ -357,12 +466,8 @@ def write_png(path: str | Path, image: np.ndarray) -> None:
     ok, encoded = cv2.imencode(".png", arr)
     if not ok:
         raise BemtrackError(f"{path}: cannot encode PNG (image shape {arr.shape})")
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        encoded.tofile(str(path))
-    except OSError as exc:
-        raise BemtrackError(f"{path}: cannot write PNG ({exc.strerror or exc}); check the "
-                            f"folder is writable") from None
+    with _atomic_target(path) as fh:       # a full disk leaves the old PNG or none, never half
+        fh.write(encoded.tobytes())
 
 
 def write_video(path: str | Path, frames: Iterable[np.ndarray], fps: float = 5) -> None:
@@ -371,9 +476,22 @@ def write_video(path: str | Path, frames: Iterable[np.ndarray], fps: float = 5) 
     Video is encoded frame by frame (OpenCV's bundled FFmpeg: mp4v, MJPG for .avi), so memory
     does not grow with the number of frames; only when OpenCV cannot write the format are the
     frames collected for imageio (pyav/ffmpeg plugins). A .gif is collected for pillow.
-    InputError when no backend can write the format.
+    InputError when no backend can write the format. Written to a temporary file beside
+    ``path`` and renamed, so an interrupted write never leaves a truncated video.
     """
     path = Path(path)
+    partial = path.with_name(f".{path.stem}.partial{path.suffix}")
+    try:
+        _write_video_to(partial, frames, fps, shown=path)
+        os.replace(partial, path)
+    except OSError as exc:
+        raise OutputError(describe_os_error(exc, path)) from None
+    finally:
+        with contextlib.suppress(OSError):
+            partial.unlink()
+
+
+def _write_video_to(path: Path, frames: Iterable[np.ndarray], fps: float, shown: Path) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     suffix = path.suffix.lower()
     frames = iter(frames)
@@ -405,7 +523,7 @@ def write_video(path: str | Path, frames: Iterable[np.ndarray], fps: float = 5) 
                 return
             except Exception as exc:  # noqa: BLE001 - try the next backend
                 log.debug("imageio %s could not write %s: %s", plugin, path, exc)
-    raise InputError(f"{path}: no video backend can write {suffix or 'this format'}; "
+    raise InputError(f"{shown}: no video backend can write {suffix or 'this format'}; "
                      f"pip install 'bemtrack[video]', or write a .gif")
 
 
@@ -433,6 +551,39 @@ def _write_video_cv2(path: Path, first: np.ndarray, rest: Iterator[np.ndarray], 
     return True
 
 
+#: Largest point-list file read (a 100 000-vertex contour is about 3 MB of text).
+MAX_POINT_FILE_BYTES = 50 * 2**20
+
+
+def read_bounded_text(path: Path, limit: int, what: str) -> str:
+    """The UTF-8 text of a regular file of at most ``limit`` bytes, read with a bounded read.
+
+    Devices and pipes (``/dev/zero``, ``/dev/stdin``) are refused before reading, a larger file
+    after reading ``limit + 1`` bytes at most, binary or non-UTF-8 content with the byte where it
+    stops being text; each as one InputError naming the file.
+    """
+    try:
+        if path.exists() and not path.is_file() and not path.is_dir():
+            raise InputError(f"{path}: not a regular file (a device or a pipe); give a {what} on disk")
+        with open(path, "rb") as fh:
+            data = fh.read(limit + 1)
+    except InputError:
+        raise
+    except OSError as exc:
+        raise InputError(describe_os_error(exc, path, f"cannot read {what}")) from None
+    if len(data) > limit:
+        raise InputError(f"{path}: larger than {limit // 2**20} MB; not a {what} (or far more "
+                         "points than a template can use)")
+    zero = data.find(b"\0")
+    try:
+        if zero >= 0:
+            raise UnicodeDecodeError("utf-8", data, zero, zero + 1, "NUL byte")
+        return data.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise InputError(f"{path}: not a text {what} (binary data at byte {exc.start}); expected "
+                         "lines of 'x,y' or 'x y'") from None
+
+
 def read_points_file(path: str | Path) -> np.ndarray:
     """Read a point list as an ``(n, 2)`` float array of ``(x, y)``.
 
@@ -440,10 +591,7 @@ def read_points_file(path: str | Path) -> np.ndarray:
     ``x`` and ``y``) and whitespace-separated ``x y`` lines (the Sunnybrook expert contours).
     """
     path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise InputError(f"{path}: cannot read point file ({exc.strerror or exc})") from None
+    text = read_bounded_text(path, MAX_POINT_FILE_BYTES, "point file")
     lines = [ln.strip() for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
     if not lines:
         raise InputError(f"{path}: no points in file (expected lines of 'x,y' or 'x y')")
@@ -548,10 +696,15 @@ def read_imagej_roi(path: str | Path, index: int | str | None = None) -> tuple[n
 
 def is_napari_shapes_csv(path: str | Path) -> bool:
     """Whether a CSV's header is napari's Shapes layout (index, shape-type, vertex-index, axis-*)."""
+    path = Path(path)
     try:
-        with open(path, newline="", encoding="utf-8-sig") as fh:
-            header = [c.strip() for c in next(csv.reader(fh), [])]
-    except (OSError, UnicodeDecodeError, csv.Error):
+        if not path.is_file():           # a device or pipe (/dev/zero) has no header to read
+            return False
+        with open(path, "rb") as fh:
+            head = fh.read(65536)        # a header line, bounded: never the whole file
+        first_line = head.decode("utf-8-sig", errors="replace").splitlines()[0] if head else ""
+        header = [c.strip() for c in next(csv.reader([first_line]), [])]
+    except (OSError, UnicodeDecodeError, csv.Error, IndexError):
         return False
     return all(c in header for c in _NAPARI_SHAPE_COLUMNS) and "axis-1" in header
 

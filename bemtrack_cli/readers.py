@@ -166,6 +166,7 @@ class FrameSource:
             raise InputError(f"{self.path}: no frame at position {i} "
                              f"(the sequence has {len(self)} frames, 0-{len(self) - 1})")
         image = self._reader(i)
+        check_frame_size(image.shape, self.names[i])
         if image.ndim != 2:
             image = to_grey(image)
         return image
@@ -196,6 +197,42 @@ class FrameSource:
             info["channels"] = self.tiff_layout.n_channels
             info["channel"] = self.channel
         return info
+
+
+#: Largest frame tracked, pixels (10 000 x 10 000).
+MAX_FRAME_PIXELS = 100_000_000
+#: Peak memory of tracking one frame per pixel, bytes: 22 measured on a 4000x4000 frame (467 MB
+#: peak RSS, 110 MB of it the interpreter), ~40 with flow or the NN classifier on.
+WORKING_BYTES_PER_PIXEL = 40
+
+
+def available_memory() -> int | None:
+    """Bytes of memory available to this process now (Linux MemAvailable), or None if unknown."""
+    try:
+        with open("/proc/meminfo", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
+def check_frame_size(shape: tuple, name: str) -> None:
+    """Refuse, before tracking allocates its working set, a frame larger than
+    :data:`MAX_FRAME_PIXELS` or one whose working set (:data:`WORKING_BYTES_PER_PIXEL` per
+    pixel) exceeds the memory available now; a BadFrameError naming the frame and its size."""
+    rows, cols = int(shape[0]), int(shape[1])
+    pixels = rows * cols
+    if pixels > MAX_FRAME_PIXELS:
+        raise BadFrameError(f"{name}: a {cols}x{rows} px frame ({pixels / 1e6:.0f} Mpx) is larger "
+                            f"than the {MAX_FRAME_PIXELS / 1e6:.0f} Mpx bemtrack tracks",
+                            "crop or downsample the sequence (and scale the template with init.scale)")
+    needed, free = pixels * WORKING_BYTES_PER_PIXEL, available_memory()
+    if free is not None and needed > 0.8 * free:
+        raise BadFrameError(f"{name}: tracking a {cols}x{rows} px frame needs about "
+                            f"{needed / 2**30:.1f} GB, {free / 2**30:.1f} GB of memory is available",
+                            "crop or downsample the sequence, or free memory")
 
 
 def source_from_arrays(frames: Iterable) -> FrameSource:
@@ -355,6 +392,76 @@ def _check_channel(path: Path, layout: TiffLayout, channel: int | None) -> int:
     return channel
 
 
+@dataclass(frozen=True)
+class _TiffDamage:
+    """What the TIFF's own structure says is missing: pages whose image data runs past the end
+    of the file, and the last page after which the page chain points past the end."""
+
+    file_size: int = 0
+    bad_pages: frozenset = frozenset()
+    truncated_after: int | None = None
+
+    def reason(self, page: int) -> str:
+        if page in self.bad_pages:
+            return f"page {page}'s image data runs past the end of the file ({self.file_size} bytes): truncated"
+        return f"the file ends before page {page} (truncated after page {self.truncated_after})"
+
+
+_TIFF_DATA_TAGS = {273: 279, 324: 325}     # StripOffsets -> StripByteCounts, TileOffsets -> TileByteCounts
+
+
+def _tiff_damage(path: Path, max_pages: int = 100_000) -> _TiffDamage:
+    """Walk a classic TIFF's page (IFD) chain and each page's strip/tile table, and report data or
+    pages beyond the end of the file (a cut download or copy); decoders silently return the
+    pages before the cut. BigTIFF and unreadable headers report no damage (the decoders judge)."""
+    import struct
+    try:
+        data = path.read_bytes()
+    except OSError:
+        return _TiffDamage()
+    size = len(data)
+    if data[:4] not in (b"II*\0", b"MM\0*"):
+        return _TiffDamage(size)
+    order = "<" if data[:2] == b"II" else ">"
+    type_sizes = {3: 2, 4: 4, 16: 8}
+    offset, page, bad = struct.unpack_from(order + "I", data, 4)[0], 0, set()
+
+    def values(kind: int, count: int, field: int, entry_pos: int) -> list[int] | None:
+        if kind not in type_sizes or kind == 16:
+            return None
+        width = type_sizes[kind]
+        start = field if count * width > 4 else None
+        fmt = order + ("H" if width == 2 else "I") * count
+        if start is None:
+            return list(struct.unpack_from(fmt, data[entry_pos + 8: entry_pos + 12].ljust(4, b"\0")))
+        if start + count * width > size:
+            return [size + 1]            # the table itself is past the end
+        return list(struct.unpack_from(fmt, data, start))
+
+    while offset and page < max_pages:
+        if offset + 2 > size:
+            return _TiffDamage(size, frozenset(bad), page - 1)
+        n_entries = struct.unpack_from(order + "H", data, offset)[0]
+        if offset + 2 + 12 * n_entries + 4 > size:
+            return _TiffDamage(size, frozenset(bad), page - 1)
+        tags = {}
+        for k in range(n_entries):
+            entry_pos = offset + 2 + 12 * k
+            tag, kind, count, field = struct.unpack_from(order + "HHII", data, entry_pos)
+            if tag in _TIFF_DATA_TAGS or tag in _TIFF_DATA_TAGS.values():
+                tags[tag] = values(kind, count, field, entry_pos)
+        for offsets_tag, counts_tag in _TIFF_DATA_TAGS.items():
+            starts, lengths = tags.get(offsets_tag), tags.get(counts_tag)
+            if starts and lengths and len(starts) == len(lengths):
+                if max(a + b for a, b in zip(starts, lengths)) > size:
+                    bad.add(page)
+            elif starts and max(starts) > size:
+                bad.add(page)
+        offset = struct.unpack_from(order + "I", data, offset + 2 + 12 * n_entries)[0]
+        page += 1
+    return _TiffDamage(size, frozenset(bad), None)
+
+
 def _plane_index(layout: TiffLayout, frame: int, channel: int) -> tuple:
     """Index into the series array (all axes) of one frame of one channel (Y, X, S kept)."""
     index = []
@@ -424,6 +531,11 @@ def _open_tiff(path: Path, channel: int | None = None) -> FrameSource:
         raise InputError(f"{path}: cannot read TIFF ({exc})") from None
     layout = _tiff_layout(path, series)
     channel = _check_channel(path, layout, channel)
+    # a cut file: decoders return the pages before the cut; its page chain says what is missing
+    damage = _tiff_damage(path) if layout.n_channels == 1 else _TiffDamage()
+    n_frames = layout.n_frames
+    if damage.truncated_after is not None and damage.truncated_after >= n_frames - 1:
+        n_frames = damage.truncated_after + 2      # the cut page, flagged bad, never a shorter sequence
     pixel_size = tiff_pixel_size_mm(tif)
     try:
         data = tifffile.memmap(path, series=0, mode="r") if series.dataoffset is not None else None
@@ -445,6 +557,8 @@ def _open_tiff(path: Path, channel: int | None = None) -> FrameSource:
                 planes[frame] = int(np.ravel_multi_index(lead, leading)) if lead else 0
 
     def read_plane(i: int) -> np.ndarray:
+        if i in damage.bad_pages or (damage.truncated_after is not None and i > damage.truncated_after):
+            raise _bad_frame(path, i, damage.reason(i))
         try:
             if data is not None:
                 plane = np.asarray(data[_plane_index(layout, i, channel)])
@@ -466,8 +580,8 @@ def _open_tiff(path: Path, channel: int | None = None) -> FrameSource:
     channel_note = f" channel {channel}" if layout.n_channels > 1 else ""
     axis_name = "page" if layout.frame_axis in (None, "I", "Q") else layout.frame_axis.lower()
     return FrameSource(path=path, kind="tiff",
-                       names=[f"{axis_name} {i}{channel_note}" for i in range(layout.n_frames)],
-                       labels=list(range(layout.n_frames)), _reader=read_plane,
+                       names=[f"{axis_name} {i}{channel_note}" for i in range(n_frames)],
+                       labels=list(range(n_frames)), _reader=read_plane,
                        pixel_spacing_mm=pixel_size,
                        tiff_layout=layout, channel=channel if layout.n_channels > 1 else None)
 
@@ -490,7 +604,9 @@ class _VideoFrames:
         self.path = path
         self._capture = None
         self._next = 0                  # index of the frame the open decoder delivers next
-        self.n_frames = self._count()
+        self.shape: tuple[int, int] | None = None
+        self.problems = self._scan()
+        self.n_frames = len(self.problems)
 
     def _open(self):
         capture = cv2.VideoCapture(str(self.path))
@@ -499,17 +615,28 @@ class _VideoFrames:
                              f"backend for it); convert it to a folder of PNGs or a TIFF")
         return capture
 
-    def _count(self) -> int:
+    def _scan(self) -> list[str | None]:
+        """One decode pass on open: per frame, what the decoder reported while decoding it (None
+        when nothing), extended by the frames a truncated container declares but lacks."""
         capture = self._open()
+        problems: list[str | None] = []
         try:
-            count = 0
-            while capture.grab():       # decodes without converting colour: the cheap pass
-                count += 1
+            height = int(capture.get(cv2.CAP_PROP_FRAME_HEIGHT))
+            width = int(capture.get(cv2.CAP_PROP_FRAME_WIDTH))
+            self.shape = (height, width) if height > 0 and width > 0 else None
+            with _native_stderr() as decoder_messages:
+                while capture.grab():       # decodes without converting colour: the cheap pass
+                    found = _FFMPEG_MESSAGE.findall(decoder_messages())
+                    problems.append(f"the decoder reported '{found[0].strip()}' on frame "
+                                    f"{len(problems)}: damaged or truncated data" if found else None)
         finally:
             capture.release()
-        return count
+        return _truncation_problems(self.path, problems, _expected_frame_count(self.path)) \
+            if problems else problems
 
     def read(self, i: int) -> np.ndarray:
+        if self.problems[i] is not None:
+            raise _bad_frame(self.path, i, self.problems[i])
         if self._capture is None or i < self._next:
             if self._capture is not None:
                 self._capture.release()
@@ -522,14 +649,112 @@ class _VideoFrames:
         self._next += 1
         if not ok or frame is None:
             raise _bad_frame(self.path, i, "the decoder returned no image")
+        if self.shape and frame.shape[:2] != self.shape:
+            raise _bad_frame(self.path, i, f"frame {i} decoded as {frame.shape[1]}x{frame.shape[0]} "
+                             f"px, the video is {self.shape[1]}x{self.shape[0]}: a short read")
         return to_grey(frame)
 
 
+# What FFmpeg writes to stderr when decoding goes wrong ("[mjpeg @ 0x55d...] overread 8",
+# "[h264 @ 0x...] concealing 120 DC errors", "... Invalid data found ..."); OpenCV sets its log
+# level to errors, so any such line is a decoding problem of the frame being read.
+_FFMPEG_MESSAGE = re.compile(r"^\[[\w:-]+ @ 0x[0-9a-fA-F]+\]\s*(.+)$", re.MULTILINE)
+
+
+def _check_video_frame(index: int, frame: np.ndarray, first_shape: tuple, messages: str) -> str | None:
+    """Why decoded video frame ``index`` cannot be trusted, or None: a decoder message printed
+    while it was decoded (a half-decoded frame looks like an image), or another size than the
+    first frame (a short read)."""
+    found = _FFMPEG_MESSAGE.findall(messages)
+    if found:
+        return f"the decoder reported '{found[0].strip()}' on frame {index}: damaged or truncated data"
+    if frame.shape != first_shape:
+        return (f"frame {index} decoded as {frame.shape[1]}x{frame.shape[0]} px, the first frame "
+                f"is {first_shape[1]}x{first_shape[0]}: a short read")
+    return None
+
+
+def _expected_frame_count(path: Path) -> int | None:
+    """The frame count the container declares (AVI header, MP4/MOV sample table), or None for
+    containers whose count is only estimated from the duration (MKV) or when unknown."""
+    if path.suffix.lower() not in (".avi", ".mp4", ".mov"):
+        return None
+    capture = cv2.VideoCapture(str(path))
+    try:
+        count = capture.get(cv2.CAP_PROP_FRAME_COUNT) if capture.isOpened() else 0
+    finally:
+        capture.release()
+    return int(count) if count and count > 0 else None
+
+
+def _truncation_problems(path: Path, problems: list[str | None], expected: int | None) -> list[str | None]:
+    """Per-frame problems extended for a video that decodes fewer frames than its container
+    declares: the last decoded frame may be cut short and the rest are missing, so all of them
+    are bad frames (never a shorter sequence of good ones)."""
+    decoded = len(problems)
+    if expected is None or expected <= decoded:
+        return problems
+    cut = f"the video is truncated: its container declares {expected} frames, {decoded} decode"
+    return ([*problems[:-1], problems[-1] or f"{cut}; frame {decoded - 1}, the last, may be cut short"]
+            + [f"{cut}; frame {k} is missing" for k in range(decoded, expected)])
+
+
+@contextlib.contextmanager
+def _native_stderr():
+    """Capture what C libraries (FFmpeg, libjpeg) write to file descriptor 2 while the block
+    runs; yields a function returning the text written since its last call. The text is
+    passed on to the real stderr at the end, so nothing is hidden from the user."""
+    import os
+    import tempfile
+    try:
+        saved = os.dup(2)
+    except OSError:                       # no stderr at all: nothing to capture
+        yield lambda: ""
+        return
+    with tempfile.TemporaryFile() as sink:
+        os.dup2(sink.fileno(), 2)
+        position = 0
+
+        def new_text() -> str:
+            nonlocal position
+            sink.seek(position)
+            chunk = sink.read()
+            position += len(chunk)
+            return chunk.decode("utf-8", "replace")
+        try:
+            yield new_text
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            sink.seek(0)
+            captured = sink.read()
+            if captured:
+                log.debug("decoder messages: %s", captured.decode("utf-8", "replace").strip())
+
+
+_VIDEO_MAGIC = ((0, b"RIFF"), (4, b"ftyp"), (0, b"\x1a\x45\xdf\xa3"), (4, b"moov"), (4, b"mdat"),
+                (4, b"free"), (4, b"wide"))
+
+
+def _looks_like_video(path: Path) -> bool:
+    """Whether the file starts like an AVI (RIFF), MP4/MOV (an ftyp/moov/mdat box) or MKV/WebM."""
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(12)
+    except OSError:
+        return False
+    return any(head[at:at + len(magic)] == magic for at, magic in _VIDEO_MAGIC)
+
+
 def _open_video(path: Path) -> FrameSource:
+    if not _looks_like_video(path):
+        raise InputError(f"{path}: not a video (no AVI, MP4/MOV or MKV header); check the file, "
+                         "or convert it to a folder of PNGs")
     frames = _VideoFrames(path)
     if frames.n_frames == 0:
-        raise InputError(f"{path}: cannot decode this video (no frames decoded); convert it to a "
-                         f"folder of PNGs or a TIFF")
+        raise InputError(f"{path}: cannot decode this video (damaged or truncated, e.g. an MP4 "
+                         "cut before its index, or a codec OpenCV lacks); convert it to a folder "
+                         "of PNGs or a TIFF")
     return FrameSource(path=path, kind="video", names=[f"frame {i}" for i in range(frames.n_frames)],
                        labels=list(range(frames.n_frames)), _reader=frames.read)
 

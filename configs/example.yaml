@@ -66,6 +66,9 @@ init:
 
 edges:
   # Canny edge detector.
+  # Thresholds are in Sobel-gradient units of the frame's raw grey levels: a 16-bit frame has
+  # 256x the gradient of the same picture in 8 bits, so scale them with it (a warning says so
+  # when the first frame has >= 10x more edge pixels than template points).
   low: 50             # lower hysteresis threshold on gradient magnitude (>= 0). Default 50.
   high: 150           # upper hysteresis threshold (> low). Default 150.
   sigma: 1.0          # Gaussian pre-blur, px (0..20; 0 = none). Default 1.
@@ -158,9 +161,15 @@ track:
   # A tracked frame with fewer supported points than this (0..1) is marked poor_fit in
   # poses.csv: much of the outline is off its edges (deformation not followed). Default 0.9.
   min_fit: 0.9
-  # What to do with a flagged frame: error (stop with a message) | skip (record and go on).
-  # Default error.
+  # What to do with an unreadable frame (a corrupt or missing image, a truncated video, a frame
+  # of another size): error (stop with a message, exit 1) | skip (record it in poses.csv with
+  # the reason and go on). --on-bad-frame overrides it. Default error.
   on_bad_frame: error
+  # What to do with a lost frame (flagged by min_quality above, or with no edges near the
+  # template): continue (record it, lost = true in poses.csv, and track the next frame from the
+  # last good solution) | error (stop after writing its rows, exit 1; --resume continues).
+  # A run in which no frame is tracked at all exits 1 either way. Default continue.
+  on_lost: continue
 
 overlay:
   # Length of drawn traction arrows, px per unit of E (> 0); null = automatic. Default null.
