@@ -12,6 +12,10 @@ existing cluster, warmed up once).
 Then the per-task overhead of the Dask path: a 1-frame row submitted alone and waited for,
 minus the same row run in this process (median of --tasks). Targets on a 2-core machine:
 speed-up ≥ 1.7× (--jobs 2), ≥ 1.6× (Dask), overhead ≤ 100 ms per task.
+
+The batch folders go to TMPDIR: each frame fsyncs ~7 files (so --resume continues exactly), and
+on a slow virtual disk two processes then wait on each other's journal commits; compare with
+``TMPDIR=/dev/shm`` (tmpfs, fsync is free) to see the CPU-bound speed-up.
 """
 
 from __future__ import annotations
@@ -118,7 +122,7 @@ def main() -> None:
 
     rows = bench_rows(args.rows)
     print(f"{time.strftime('%Y-%m-%d %H:%M')}: {len(rows)} rows x 8 frames, {os.cpu_count()} "
-          f"cores, load average {os.getloadavg()[0]:.2f} at start")
+          f"cores, out in {tempfile.gettempdir()}, load average {os.getloadavg()[0]:.2f} at start")
     one, results = best_wall(rows, lambda: batch.make_executor(1), args.repeat)
     frame_ms = statistics.median(r["median_ms"] for r in results)
     print(f"--jobs 1          {one:6.2f} s   (median {frame_ms:.1f} ms/frame, "
@@ -131,7 +135,7 @@ def main() -> None:
     print(f"--jobs 2          {two:6.2f} s   speed-up {one / two:.2f}x (target >= 1.7x); "
           f"{start:.2f} s of it starting 2 spawned workers, {one / (two - start):.2f}x without")
     with distributed.LocalCluster(processes=True, n_workers=2, threads_per_worker=1,
-                                  dashboard_address=None, silence_logs=logging.ERROR) as cluster:
+                                  dashboard_address=":0", silence_logs=logging.ERROR) as cluster:
         dask_executor = batch.DaskExecutor(cluster.scheduler_address)
         best_wall(rows[:2], lambda: _Existing(dask_executor), 1)          # warm the workers
         on_dask, _ = best_wall(rows, lambda: _Existing(dask_executor), args.repeat)

@@ -299,7 +299,7 @@ def cluster():
     os.environ["PYTHONPATH"] = os.pathsep.join([str(REPO), str(REPO / "tests")] + ([saved] if saved else []))
     try:
         with distributed.LocalCluster(processes=True, n_workers=2, threads_per_worker=1,
-                                      dashboard_address=None, silence_logs=logging.ERROR) as local, \
+                                      dashboard_address=":0", silence_logs=logging.ERROR) as local, \
                 distributed.Client(local, set_as_default=False) as client:   # as the CLI's
             imported = client.run(lambda: __import__("bemtrack_cli").__file__)
             assert all(Path(f).is_relative_to(REPO) for f in imported.values()), imported
