@@ -647,12 +647,15 @@ def _probe_scheduler(address: str, timeout: float) -> None:
 
     hint = "start one with `dask scheduler` and pass its address, e.g. tcp://10.0.0.5:8786"
     try:
-        asyncio.run(asyncio.wait_for(handshake(), timeout))
+        asyncio.run(asyncio.wait_for(handshake(), timeout + 1.0))   # connect's own timeout first
     except (asyncio.TimeoutError, TimeoutError):
         raise BemtrackError(f"{address}: no Dask scheduler answered within {timeout:g} s; "
                             f"{hint}") from None
-    except (OSError, ValueError) as exc:
-        raise BemtrackError(f"{address}: no Dask scheduler there ({exc}); {hint}") from None
+    except ValueError as exc:
+        raise BemtrackError(f"{address}: not a scheduler address ({exc}); expected e.g. "
+                            "tcp://10.0.0.5:8786") from None
+    except OSError as exc:
+        raise BemtrackError(f"{address}: no Dask scheduler answered ({exc}); {hint}") from None
     except Exception as exc:  # noqa: BLE001 -- something answered that does not speak Dask
         raise BemtrackError(f"{address}: something answered, but not a Dask scheduler "
                             f"({type(exc).__name__}); check the address and port") from None
