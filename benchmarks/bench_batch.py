@@ -13,9 +13,9 @@ Then the per-task overhead of the Dask path: a 1-frame row submitted alone and w
 minus the same row run in this process (median of --tasks). Targets on a 2-core machine:
 speed-up ≥ 1.7× (--jobs 2), ≥ 1.6× (Dask), overhead ≤ 100 ms per task.
 
-The batch folders go to TMPDIR: each frame fsyncs ~7 files (so --resume continues exactly), and
-on a slow virtual disk two processes then wait on each other's journal commits; compare with
-``TMPDIR=/dev/shm`` (tmpfs, fsync is free) to see the CPU-bound speed-up.
+The batch folders go to TMPDIR; each frame fsyncs ~7 files (so --resume continues exactly):
+``TMPDIR=/dev/shm`` (tmpfs) takes the disk out of the measurement. On shared cores, measure when
+the load average is below 1: a busy machine has no second core to give.
 """
 
 from __future__ import annotations
