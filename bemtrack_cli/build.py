@@ -22,9 +22,9 @@ from .core import classifier as clf
 from .core.edges import EdgeMap, detect_edges
 from .core.error import ErrorMeasure
 from .core.mesh import Mesh, build_mesh, node_normals
-from .core.polarity import PROFILE_KINDS, ProfileGate
 from .core.model import MODEL_FORMAT_VERSION, Model, build_model, model_from_arrays, model_to_arrays
 from .core.optimize import Pose
+from .core.polarity import PROFILE_KINDS, ProfileGate
 from .core.track import TrackSettings, template_normals
 from .errors import ArtifactError, BemtrackError
 

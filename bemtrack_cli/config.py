@@ -24,8 +24,8 @@ from typing import Any
 import numpy as np
 import yaml
 
-from .core.track import TrackSettings
 from .core.outline import mask_objects, simplify_outline
+from .core.track import TrackSettings
 from .errors import ConfigError, InputError
 from .files import is_napari_shapes_csv, read_imagej_roi, read_napari_shapes, read_points_file
 from .readers import read_mask

@@ -21,13 +21,13 @@ from pathlib import Path
 import numpy as np
 
 from . import api, build, draw, files, readers, rundir
+from .background import BackgroundWriter
 from .build import (
     CLASSIFIER_FORMAT_VERSION,
     init_pose,
     model_for_tracking,
     versions,
 )
-from .background import BackgroundWriter
 from .config import SECTIONS, Config, config_digest, load_config
 from .core import classifier as clf
 from .core.edges import detect_edges

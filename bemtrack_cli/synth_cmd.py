@@ -37,8 +37,8 @@ def write_synthetic_set(body: str, set_name: str, folder: Path, seed: int = 0) -
             raise BemtrackError(f"{path}: could not write frame")
     with files.CsvWriter(folder / "poses.csv", ["frame", "x", "y", "rotation_deg", "scale", "load"]) as out:
         out.write_rows([[k, COORD_FORMAT.format(f.pose.x), COORD_FORMAT.format(f.pose.y),
-                         "{:.6f}".format(f.pose.rotation_deg), "{:.8f}".format(f.pose.scale),
-                         "{:.6f}".format(f.load)] for k, f in enumerate(frames)])
+                         f"{f.pose.rotation_deg:.6f}", f"{f.pose.scale:.8f}",
+                         f"{f.load:.6f}"] for k, f in enumerate(frames)])
     with files.CsvWriter(folder / "fiducials.csv", ["frame", "id", "x", "y"]) as out:
         out.write_rows([row for k, f in enumerate(frames) for row in _point_rows(k, f.fiducials_xy)])
     with files.CsvWriter(folder / "contour.csv", ["frame", "point", "x", "y"]) as out:

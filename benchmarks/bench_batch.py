@@ -34,7 +34,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 os.environ["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")]))
 
-from bemtrack_cli import batch
+from bemtrack_cli import batch  # noqa: E402 - after PYTHONPATH is set for the spawned workers
 
 CONFIG = REPO / "configs" / "gripper.yaml"
 SETS = ("control", "occlusion", "spurious", "training")

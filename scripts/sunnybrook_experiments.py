@@ -11,7 +11,8 @@ Hausdorff, Dice and the hold-still floor per slice, like `bemtrack cardiac eval`
 * ring: the myocardium as a body with a hole -- the expert ED epicardium as the outer loop
   (counter-clockwise), the endocardium as the hole (clockwise), meshed by
   ``core.mesh.build_mesh_with_holes``. The per-point edge offsets are smoothed along the template
-  points of both loops as one sequence (a prototype shortcut: 4 points mix at each junction). Slice 2 is skipped (its expert endocardium touches the epicardium).
+  points of both loops as one sequence (a prototype shortcut: 4 points mix at each junction).
+  Slice 2 is skipped (its expert endocardium touches the epicardium).
 * learned-offset: the experts' drawing offset per point and frame = the ED offset + the change a
   regressor (trained leave-one-slice-out on the other slices' ED and ES expert contours) predicts
   from the intensity profile across the edge; the frame is refitted once with it.

@@ -133,7 +133,8 @@ def test_relative_paths_and_yaml_manifest(reference, tmp_path):
     (--no-overlays leaves overlays/ empty)."""
     manifest = tmp_path / "study" / "runs.yaml"
     manifest.parent.mkdir()
-    relative = lambda path: os.path.relpath(path, manifest.parent)
+    def relative(path):
+        return os.path.relpath(path, manifest.parent)
     manifest.write_text(f"- {{name: control-ce, sequence: {relative(GRIPPER / 'control')},\n"
                         f"   config: {relative(GRIPPER_CFG)}, frames: 0-2}}\n")
     run("batch", manifest, "-o", tmp_path / "out", "-q", "--no-overlays")

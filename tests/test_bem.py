@@ -45,9 +45,9 @@ def test_displacement_kernel_satisfies_navier(material):
         offsets = [np.array([h, 0]), np.array([0, h])]
         lap = sum((u(q + o) - 2 * u(q) + u(q - o)) / h**2 for o in offsets)
         # grad(div u): d/dx_i of (du_x/dx + du_y/dy)
-        def div(point):
-            return ((u(point + offsets[0]) - u(point - offsets[0]))[:, 0]
-                    + (u(point + offsets[1]) - u(point - offsets[1]))[:, 1]) / (2 * h)
+        def div(point, u=u):
+            return ((u(point + offsets[0]) - u(point - offsets[0]))[:, 0]  # noqa: B023
+                    + (u(point + offsets[1]) - u(point - offsets[1]))[:, 1]) / (2 * h)  # noqa: B023
         grad_div = np.stack([(div(q + o) - div(q - o)) / (2 * h) for o in offsets], axis=1)
         residual = mu * lap + (lam + mu) * grad_div
         assert np.abs(residual).max() < 1e-5 * np.abs(mu * lap).max()

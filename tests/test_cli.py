@@ -246,7 +246,8 @@ def test_track_without_fiducials(tmp_path):
 def test_bad_offset_value_is_a_config_error(tmp_path):
     result = run("track", CONTROL, "--config", GRIPPER_CFG, "--set", "edges.offset=autto",
                  "-o", tmp_path / "r", expect=1)
-    assert "edges.offset: must be a number of px, 'auto' or 'auto-points', got 'autto' (did you mean 'auto'?)" in result.output
+    assert ("edges.offset: must be a number of px, 'auto' or 'auto-points', got 'autto' "
+            "(did you mean 'auto'?)") in result.output
 
 
 @pytest.mark.parametrize("extra, stop_after", [([], 2), (["track.min_quality=0.998"], 6)],

@@ -76,13 +76,16 @@ def test_fem_reproduces_exact_homogeneous_fields(case):
     mu = E_STEEL / (2 * (1 + NU_STEEL))
     if case == "uniaxial":
         stress = np.array([[load, 0.0], [0.0, 0.0]])
-        exact = lambda p: np.column_stack([load * p[:, 0] / E_STEEL, -NU_STEEL * load * p[:, 1] / E_STEEL])
+        def exact(p):
+            return np.column_stack([load * p[:, 0] / E_STEEL, -NU_STEEL * load * p[:, 1] / E_STEEL])
     else:
         stress = np.array([[0.0, load], [load, 0.0]])
-        exact = lambda p: np.column_stack([load * p[:, 1], load * p[:, 0]]) / (2 * mu)
+        def exact(p):
+            return np.column_stack([load * p[:, 1], load * p[:, 0]]) / (2 * mu)
     polygon = rectangle(width, height)
     points, triangles = fem.mesh_polygon(polygon, 15.0)
-    traction = lambda x, n: np.einsum("ij,j...->i...", stress, n)  # t = σ·n with the facet normal
+    def traction(x, n):
+        return np.einsum("ij,j...->i...", stress, n)  # t = σ·n with the facet normal
     field = fem.solve_plane_stress(points, triangles, E_STEEL, NU_STEEL, clamped_edges=(),
                                    traction_edges=[fem.TractionEdge(a, b, traction) for a, b in edges_of(polygon)])
     query = np.random.default_rng(1).uniform([0, 0], [width, height], (60, 2))

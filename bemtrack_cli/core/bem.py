@@ -90,7 +90,9 @@ def _adaptive_pieces(points: np.ndarray, element_nodes: np.ndarray, ratio: float
         length = np.sum(np.linalg.norm(np.diff(x, axis=1), axis=2), axis=1)
         dist = np.min(np.linalg.norm(x - points[pair][:, None, :], axis=2), axis=1)
         ok = (length <= ratio * dist) | (depth == max_depth - 1)
-        done_pair.append(pair[ok]); done_a.append(a[ok]); done_b.append(b[ok])
+        done_pair.append(pair[ok])
+        done_a.append(a[ok])
+        done_b.append(b[ok])
         if ok.all():
             break
         pair, a, b = pair[~ok], a[~ok], b[~ok]
@@ -207,8 +209,8 @@ def _scatter_f(F: np.ndarray, rows: np.ndarray, elem_nodes: np.ndarray, t_int: n
     """Add per-pair ∫T N_b blocks (p, 2, 3, 2) into F (rows, 2, 2N, 2) at (row, element node b)."""
     n_nodes = F.shape[2]
     flat = F.reshape(-1)
-    l, b, k = np.meshgrid(np.arange(2), np.arange(3), np.arange(2), indexing="ij")
-    idx = ((rows[:, None, None, None] * 2 + l[None]) * n_nodes + elem_nodes[:, None, :, None]) * 2 + k[None]
+    load, b, k = np.meshgrid(np.arange(2), np.arange(3), np.arange(2), indexing="ij")
+    idx = ((rows[:, None, None, None] * 2 + load[None]) * n_nodes + elem_nodes[:, None, :, None]) * 2 + k[None]
     flat += np.bincount(idx.ravel(), weights=t_int.ravel(), minlength=flat.size)
 
 

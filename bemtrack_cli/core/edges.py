@@ -27,7 +27,7 @@ class EdgeMap:
     def __len__(self) -> int:
         return len(self.points)
 
-    def subset(self, keep: np.ndarray) -> "EdgeMap":
+    def subset(self, keep: np.ndarray) -> EdgeMap:
         return EdgeMap(self.pixels[keep], self.points[keep], self.normals[keep],
                        self.magnitude[keep], self.shape)
 
@@ -179,7 +179,7 @@ class NearestEdge:
         self.token = next(_FIELD_IDS)
 
     @classmethod
-    def from_edges(cls, edges: EdgeMap, keep: np.ndarray | None = None) -> "NearestEdge":
+    def from_edges(cls, edges: EdgeMap, keep: np.ndarray | None = None) -> NearestEdge:
         if keep is None:
             return cls(edges.points, edges.normals)
         return cls(edges.points[keep], edges.normals[keep])

@@ -6,7 +6,7 @@ x = 0.5 is wrong; the right one is x = 0.25, w = 1).
 
 from __future__ import annotations
 
-from functools import lru_cache
+from functools import cache
 
 import numpy as np
 
@@ -21,7 +21,7 @@ _LOG_RULES = {
 }
 
 
-@lru_cache(maxsize=None)
+@cache
 def gauss_legendre(n: int) -> tuple[np.ndarray, np.ndarray]:
     """n-point Gauss–Legendre nodes and weights on [-1, 1] (full double precision)."""
     x, w = np.polynomial.legendre.leggauss(n)

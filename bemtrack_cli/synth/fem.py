@@ -14,8 +14,8 @@ the problem is linear, so solve once per unit load and scale with ``FemField.sca
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Callable, Sequence, Union
 
 import numpy as np
 from scipy.spatial import Delaunay, cKDTree
@@ -35,7 +35,7 @@ __all__ = [
 
 # A traction is a constant (tx, ty) or a function of the facet quadrature points and their outward
 # unit normals, both shaped (2, ...), returning (2, ...) — the latter lets tests apply t = σ·n.
-Traction = Union[Sequence[float], np.ndarray, Callable[[np.ndarray, np.ndarray], np.ndarray]]
+Traction = Sequence[float] | np.ndarray | Callable[[np.ndarray, np.ndarray], np.ndarray]
 Segment = Sequence[Sequence[float]]  # ((x0, y0), (x1, y1))
 
 _CONFORMING_PASSES = 12  # boundary-segment splits tried before giving up on a polygon
@@ -208,7 +208,7 @@ def solve_plane_stress(
     nu: float,
     clamped_edges: Sequence[Segment] = (),
     traction_edges: Sequence[TractionEdge] = (),
-) -> "FemField":
+) -> FemField:
     """Solve plane-stress linear elasticity with P2 triangles (unit thickness).
 
     ``clamped_edges``: segments ``((x0, y0), (x1, y1))`` whose boundary facets get u = 0.
@@ -290,7 +290,7 @@ class FemField:
     def triangles(self) -> np.ndarray:
         return self.basis.mesh.t.T
 
-    def scaled(self, factor: float) -> "FemField":
+    def scaled(self, factor: float) -> FemField:
         """The field of the load times ``factor`` (linear elasticity)."""
         factor = float(factor)
         return FemField(self.basis, self.u * factor, self.E, self.nu,

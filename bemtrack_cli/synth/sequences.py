@@ -17,8 +17,8 @@ spawned from ``SeedSequence([seed, body, set])``. Coordinates: (x, y) = (col, ro
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Callable, Sequence
 
 import cv2
 import numpy as np
@@ -366,7 +366,8 @@ def _drifting_poses(rng: np.random.Generator, n_frames: int) -> list[Pose]:
     dx, dy = _drift(rng, MAX_SHIFT_PX, t), _drift(rng, MAX_SHIFT_PX, t)
     rotation, scale = _drift(rng, MAX_ROTATION_DEG, t), 1.0 + _drift(rng, MAX_SCALE_CHANGE, t)
     x0, y0 = INIT_POSE_XY
-    return [Pose.from_degrees(float(x0 + dx[k]), float(y0 + dy[k]), float(rotation[k]), float(scale[k])) for k in range(n_frames)]
+    return [Pose.from_degrees(float(x0 + dx[k]), float(y0 + dy[k]), float(rotation[k]), float(scale[k]))
+            for k in range(n_frames)]
 
 
 def _random_poses(rng: np.random.Generator, n_frames: int) -> list[Pose]:
@@ -375,8 +376,9 @@ def _random_poses(rng: np.random.Generator, n_frames: int) -> list[Pose]:
     poses = [Pose(x0, y0, 0.0, 1.0)]
     for _ in range(n_frames - 1):
         dx, dy = rng.uniform(-MAX_SHIFT_PX, MAX_SHIFT_PX, 2)
-        poses.append(Pose.from_degrees(float(x0 + dx), float(y0 + dy), float(rng.uniform(-MAX_ROTATION_DEG, MAX_ROTATION_DEG)),
-                          float(1.0 + rng.uniform(-MAX_SCALE_CHANGE, MAX_SCALE_CHANGE))))
+        rotation = float(rng.uniform(-MAX_ROTATION_DEG, MAX_ROTATION_DEG))
+        scale = float(1.0 + rng.uniform(-MAX_SCALE_CHANGE, MAX_SCALE_CHANGE))
+        poses.append(Pose.from_degrees(float(x0 + dx), float(y0 + dy), rotation, scale))
     return poses
 
 
