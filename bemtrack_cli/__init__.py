@@ -7,7 +7,8 @@ The public API, by stage (see ``docs/architecture.md``)::
     frames = bt.open_sequence("sample_data/gripper/control")  # 2. frames, read lazily
     model = bt.build_model(config)                            # 3. the BEM model (or bt.load_model)
     results = bt.track(frames, config, model)                 # 4. track (bt.track_iter: one by one)
-    scores = bt.evaluate_run("runs/demo", "sample_data/gripper/control")  # 5. score a run folder
+    tables = bt.load_run("runs/demo")                         # 5. a run folder's tables
+    scores = bt.evaluate_run("runs/demo", "sample_data/gripper/control")  # and its errors
 
 Points are ``(n, 2)`` arrays of ``(x, y)`` pixels (x = column, y = row, pixel centres at
 integers); images are ``frame[row, col]``; rotations are radians inside (``Pose.theta``) and
@@ -32,6 +33,7 @@ from .api import (  # noqa: E402
 )
 from .core.geometry import Pose  # noqa: E402
 from .errors import BemtrackError, ConfigError, InputError  # noqa: E402
+from .runs import load_run  # noqa: E402
 
 __all__ = [
     "__version__",
@@ -43,8 +45,8 @@ __all__ = [
     "build_model", "load_model", "Model",
     # 4. tracking
     "track", "track_iter", "FrameResult", "Pose",
-    # 5. evaluation
-    "evaluate_run",
+    # 5. results and evaluation
+    "load_run", "evaluate_run",
     # errors
     "BemtrackError", "ConfigError", "InputError",
 ]
