@@ -17,7 +17,7 @@ from .errors import InputError
 
 __all__ = ["RUN_TABLES", "load_run", "read_run_table"]
 
-#: The per-frame tables of a RUN_DIR and the columns each must have (DESIGN.md contracts).
+#: The per-frame tables of a RUN_DIR and the columns each must have (the README's RUN_DIR contract).
 RUN_TABLES = {
     "poses": ("frame", "x", "y", "rotation_deg", "scale"),
     "nodes": ("frame", "node", "x", "y"),

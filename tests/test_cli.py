@@ -380,7 +380,7 @@ def test_synth_refuses_a_non_empty_folder_without_force(control_run, tmp_path):
                                   ["synth", "cell", "control", "-o", "x", "--seed", "-1"]],
                          ids=["missing-seq", "config-is-a-folder", "bad-body", "bad-command", "seed"])
 def test_bad_usage_exits_2(args, tmp_path):
-    """Usage errors exit 2 (click's and DESIGN.md's convention), bad input 1."""
+    """Usage errors exit 2 (click's convention and the README's exit codes), bad input 1."""
     result = CliRunner().invoke(main, [str(a) for a in args])
     assert result.exit_code == 2 and "Error" in result.output and "Traceback" not in result.output
 

@@ -1,4 +1,4 @@
-"""Boundary element method for 2-D linear elasticity (paper Sect. 3, corrected per NUMERICS.md).
+"""Boundary element method for 2-D linear elasticity (paper Sect. 3, corrected as in docs/numerics.md §2).
 
 Kelvin kernels with P = source (collocation) point, Q = field point, r_,i = (x_i(Q) − x_i(P))/r.
 F′ u = G t with u (4N,) ordered node by node and t (6N,) ordered element by element, local node by
@@ -338,7 +338,7 @@ def somigliana_operators(points: np.ndarray, mesh: Mesh, material: Material,
 
     Near the boundary the subdivision is graded toward the nearest point, and the nearest node's
     displacement is subtracted (∮T = −I), which keeps the identity accurate to ~1e-13 even at a
-    hundredth of an element length from the boundary (NUMERICS §5).
+    hundredth of an element length from the boundary (docs/numerics.md §7).
     """
     n_pts, n_el, n_nodes = len(points), mesh.n_elements, len(mesh.nodes)
     p_idx, e_idx = np.meshgrid(np.arange(n_pts), np.arange(n_el), indexing="ij")

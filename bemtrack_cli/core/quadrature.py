@@ -1,6 +1,6 @@
 """Quadrature rules: Gauss–Legendre and the log-weighted Gauss rule ∫₀¹ f(x) ln(1/x) dx ≈ Σ wᵢ f(xᵢ).
 
-The log-weighted nodes/weights are those of NUMERICS.md §2 (the widely copied 1-point table with
+The log-weighted nodes/weights are those of docs/numerics.md §3 (the widely copied 1-point table with
 x = 0.5 is wrong; the right one is x = 0.25, w = 1).
 """
 
