@@ -104,6 +104,14 @@ class Suite:
     def variant_names(self) -> list[str]:
         return [v.name for v in self.variants]
 
+    @property
+    def scores_beyond_fiducials(self) -> bool:
+        """Whether a threshold names a metric (Hausdorff, forces, ...) beyond the mean fiducial
+        error; only then are contours and loads scored too (dense contour metrics cost far more
+        than the tracking of a Table 1 run)."""
+        return any(isinstance(limit, Mapping) for by_set in self.thresholds.values()
+                   for limit in by_set.values())
+
 
 _SUITE_KEYS = ("config", "sets", "training", "variants", "paper", "thresholds")
 _SET_KEYS = ("name", "path", "truth", "config")
@@ -526,8 +534,10 @@ def run_suite(suite: Suite, out_dir: str | Path, *, track_fn: TrackFn, train_fn:
         _run_deferred(suite, deferred, executor, progress, len(jobs) - len(deferred), len(jobs))
     entries = []
     for variant, seq, run_dir, reused in planned:
-        # a truth folder also scores contours (Hausdorff) and, with truth loads, forces
-        result = evaluate_run(run_dir, seq.truth if seq.truth.is_dir() else seq.fiducials)
+        # a truth folder also scores contours (Hausdorff) and, with truth loads, forces, when a
+        # threshold asks for them
+        truth = seq.truth if suite.scores_beyond_fiducials and seq.truth.is_dir() else seq.fiducials
+        result = evaluate_run(run_dir, truth)
         write_errors(result, run_dir / "errors.csv")
         entries.append(SuiteEntry(variant.name, seq.name, run_dir, result, reused))
     if progress is not None:
