@@ -75,9 +75,11 @@ def fmt(value: Any) -> str:
 
 
 class CsvWriter:
-    """Append rows to a CSV and make each call durable (flush + fsync), so an interrupted
-    run keeps every finished frame.  The header is written when the file is new or empty,
-    or when not appending; appending to a file with a different header is refused.
+    """Append rows to a CSV, durably: by default each call is flushed and fsynced, so an
+    interrupted run keeps every finished row.  A writer of several files per step (a run's
+    frame) passes ``sync=False`` and makes the step durable at once with :func:`sync_all`.
+    The header is written (and synced) when the file is new or empty, or when not appending;
+    appending to a file with a different header is refused.
 
     Rows are sequences in column order or mappings keyed by column name.
     """
@@ -85,6 +87,7 @@ class CsvWriter:
     def __init__(self, path: str | Path, columns: Sequence[str], append: bool = False):
         self.path = Path(path)
         self.columns = list(columns)
+        self._unsynced = False   # rows written since the last fsync
         has_content = append and self.path.is_file() and self.path.stat().st_size > 0
         if has_content:
             self._check_existing_header()
@@ -95,7 +98,8 @@ class CsvWriter:
             raise OutputError(describe_os_error(exc, self.path, "cannot write CSV")) from None
         self._writer = csv.writer(self._file, lineterminator="\n")
         if not has_content:
-            self._guarded(lambda: self._writer.writerow(self.columns))
+            self._unsynced = True
+            self._guarded(lambda: self._writer.writerow(self.columns), sync=True)
 
     def _check_existing_header(self) -> None:
         with open(self.path, newline="", encoding="utf-8") as fh:
@@ -115,26 +119,52 @@ class CsvWriter:
                              f"{len(self.columns)} ({','.join(self.columns)})")
         return [fmt(v) for v in row]
 
-    def write_rows(self, rows: Iterable[Sequence[Any] | Mapping[str, Any]]) -> None:
-        cells = [self._cells(r) for r in rows]
-        self._guarded(lambda: self._writer.writerows(cells))
+    def write_rows(self, rows: Iterable[Sequence[Any] | Mapping[str, Any]], sync: bool = True) -> None:
+        """Append ``rows``.
 
-    def _guarded(self, write: Any) -> None:
-        """Write and make it durable; an OSError (disk full, read-only, I/O) becomes one
-        BemtrackError naming the file. A partly written row may remain: readers that resume
-        (``pipeline._trim_to_frames``) keep complete rows only."""
+        Parameters
+        ----------
+        rows : iterable of sequences or mappings
+            In column order, or keyed by column name.
+        sync : bool
+            Flush and fsync before returning (the default). With False the rows may sit in the
+            file's buffer, or be partly written, until :meth:`sync`: the caller owns durability.
+        """
+        cells = [self._cells(r) for r in rows]
+        if cells:
+            self._unsynced = True
+        self._guarded(lambda: self._writer.writerows(cells), sync=sync)
+
+    def write_row(self, row: Sequence[Any] | Mapping[str, Any], sync: bool = True) -> None:
+        """Append one row; ``sync`` as in :meth:`write_rows`."""
+        self.write_rows([row], sync=sync)
+
+    def flush(self) -> None:
+        """Hand the buffered rows to the operating system (they survive the process, not a
+        power cut); an OSError becomes an OutputError naming the file."""
+        self._guarded(self._file.flush, sync=False)
+
+    def sync(self) -> None:
+        """Flush and fsync: every row written so far is on disk. No fsync when nothing was
+        written since the last one (an empty fiducials.csv costs nothing per frame)."""
+        self._guarded(lambda: None, sync=True)
+
+    def _guarded(self, write: Any, sync: bool) -> None:
+        """Write and, with ``sync``, make it durable; an OSError (disk full, read-only, I/O)
+        becomes one BemtrackError naming the file. A partly written row may remain: readers
+        that resume (``pipeline._trim_to_frames``) keep complete rows only."""
         try:
             write()
-            self._sync()
+            if sync:
+                self._sync()
         except OSError as exc:
             raise OutputError(describe_os_error(exc, self.path, "cannot write CSV")) from None
 
-    def write_row(self, row: Sequence[Any] | Mapping[str, Any]) -> None:
-        self.write_rows([row])
-
     def _sync(self) -> None:
         self._file.flush()
-        os.fsync(self._file.fileno())
+        if self._unsynced:
+            os.fsync(self._file.fileno())
+            self._unsynced = False
 
     def close(self) -> None:
         if self._file.closed:
@@ -152,6 +182,23 @@ class CsvWriter:
 
     def __exit__(self, *exc_info) -> None:
         self.close()
+
+
+def sync_all(writers: Iterable[CsvWriter]) -> None:
+    """Make every row written so far to ``writers`` durable: all are flushed first, then each
+    is fsynced, so the kernel can write them out together. Call it before recording the step
+    elsewhere (a run's state.json): a kill or power cut after it loses none of these rows.
+
+    Raises
+    ------
+    OutputError
+        Naming the first file that could not be written (disk full, read-only, I/O).
+    """
+    writers = list(writers)
+    for writer in writers:
+        writer.flush()
+    for writer in writers:
+        writer.sync()
 
 
 def read_csv(path: str | Path) -> list[dict[str, str]]:

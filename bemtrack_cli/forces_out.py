@@ -72,8 +72,10 @@ class ForceWriter:
         moment = pose.scale ** 2 * resultant[:, 2] * self.moment_factor
         return [[label, name, fx, fy, m] for (name, _), (fx, fy), m in zip(self.regions, force, moment)]
 
-    def write(self, result) -> None:
-        self.writer.write_rows(self.frame_rows(result.label, result.pose, result.coeffs))
+    def write(self, result, sync: bool = True) -> None:
+        """forces.csv rows of one frame; ``sync=False`` leaves the fsync to the caller
+        (:meth:`bemtrack_cli.pipeline.RunWriter.sync`, once per frame for all files)."""
+        self.writer.write_rows(self.frame_rows(result.label, result.pose, result.coeffs), sync=sync)
 
     def close(self) -> None:
         self.writer.close()

@@ -128,7 +128,10 @@ def _owning_run_dir(track):
 
 
 class RunWriter:
-    """Writes a run's contract files frame by frame (flushed, so an interruption keeps rows)."""
+    """Writes a run's contract files frame by frame. Each frame is durable as a whole: its rows
+    go to every CSV unsynced, then :meth:`sync` flushes and fsyncs them all once, before
+    :meth:`write` returns, so state.json (written after) never records a frame whose rows a
+    kill or a power cut could lose."""
 
     def __init__(self, run_dir: Path, model: Model, config: Config, append: bool,
                  manifest: rundir.Manifest | None = None):
@@ -162,16 +165,25 @@ class RunWriter:
         if first_error is not None:
             raise first_error
 
+    def sync(self) -> None:
+        """Every row written so far on disk (flush + fsync of each CSV, in one pass)."""
+        files.sync_all((self.poses, self.nodes, self.tractions, self.fiducials, self.contour,
+                        self.forces.writer))
+
     def write_skipped(self, result: FrameResult) -> None:
-        """An unreadable frame: a poses.csv row saying why, no geometry."""
+        """An unreadable frame: a poses.csv row saying why, no geometry (durable on return)."""
         self.poses.write_row([result.label, result.file, "", "", "", "", "", 0, False, "", True, 0.0,
                               0, 0, result.message, False])
 
     def write(self, result: FrameResult, name: str, image: np.ndarray | None) -> None:
+        """One tracked frame's rows in every CSV, durable when this returns (one fsync per file
+        per frame, not per write), then its overlay queued."""
         label = result.label
-        self.nodes.write_rows([[label, i, x, y] for i, (x, y) in enumerate(result.nodes_xy)])
-        self.fiducials.write_rows([[label, i, x, y] for i, (x, y) in enumerate(result.fiducials_xy)])
-        self.contour.write_rows([[label, i, x, y] for i, (x, y) in enumerate(result.template_xy)])
+        self.nodes.write_rows([[label, i, x, y] for i, (x, y) in enumerate(result.nodes_xy)], sync=False)
+        self.fiducials.write_rows([[label, i, x, y] for i, (x, y) in enumerate(result.fiducials_xy)],
+                                  sync=False)
+        self.contour.write_rows([[label, i, x, y] for i, (x, y) in enumerate(result.template_xy)],
+                                sync=False)
         element_nodes = self.model.mesh.elements
         rows = []
         thickness_m = self.config.material.thickness * 1e-3 if self.config.material.thickness else None
@@ -183,13 +195,15 @@ class RunWriter:
                 if thickness_m:
                     row += [tx * thickness_m, ty * thickness_m]   # Pa·m = N/m of boundary
                 rows.append(row)
-        self.tractions.write_rows(rows)
-        self.forces.write(result)
+        self.tractions.write_rows(rows, sync=False)
+        self.forces.write(result, sync=False)
         self.poses.write_row([label, name, result.pose.x, result.pose.y, np.degrees(result.pose.theta),
                               result.pose.scale, result.cost, result.iterations, result.converged,
                               result.timings.get("total", 0.0), result.lost, result.quality,
                               result.n_edges, result.n_rejected, result.message,
-                              poor_fit(result, self.min_fit)])
+                              poor_fit(result, self.min_fit)], sync=False)
+        # the resume guarantee: this frame's rows are on disk before state.json records it
+        self.sync()
         if image is not None:
             name = f"{label:03d}.png"
             if self.manifest is not None:

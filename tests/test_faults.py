@@ -310,6 +310,33 @@ def test_resume_after_a_kill_keeps_every_frames_run_json_record(reference, tmp_p
     assert info["status"] == "complete" and not (out / rundir.LOCK_NAME).exists()
 
 
+def test_state_json_records_a_frame_only_once_its_rows_are_fsynced(tmp_path, monkeypatch):
+    """The resume guarantee with one fsync per file per frame: whenever state.json is written,
+    every per-frame CSV holds rows of each frame it records and was fsynced at its current size."""
+    out = tmp_path / "run"
+    synced: dict[tuple[int, int], int] = {}          # (device, inode) -> size when last fsynced
+    real_fsync, real_write_state = os.fsync, pipeline._write_state
+    checked = []
+
+    def fsync(fd):
+        real_fsync(fd)
+        info = os.fstat(fd)
+        synced[info.st_dev, info.st_ino] = info.st_size
+
+    def write_state(run_dir, done, *args, **kwargs):
+        for name in pipeline.FRAME_CSVS:
+            info = os.stat(run_dir / name)
+            assert synced.get((info.st_dev, info.st_ino)) == info.st_size, name
+            assert set(done) <= {int(r["frame"]) for r in rows(run_dir / name)}, name
+        checked.append(sorted(done))
+        real_write_state(run_dir, done, *args, **kwargs)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    monkeypatch.setattr(pipeline, "_write_state", write_state)
+    track(CONTROL, out, "--frames", "0-2", "--no-overlays")
+    assert checked == [[0], [0, 1], [0, 1, 2]]
+
+
 def test_resume_rebuilds_the_records_of_frames_run_json_never_saw(reference, tmp_path):
     """A SIGKILL leaves run.json as written at the start (no frame records)."""
     out = tmp_path / "run"

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import errno
 import json
+import os
 import pickle
 from pathlib import Path
 
@@ -182,6 +184,69 @@ def test_csv_writer_header_flush_and_append(tmp_path):
     np.testing.assert_array_equal(columns["frame"], [0, 1, 2])
     assert columns["x"][2] == 1 / 3  # repr precision round-trips exactly
     assert columns["converged"].dtype == bool
+
+
+class _FsyncSpy:
+    """os.fsync that counts its calls (and still syncs)."""
+
+    def __init__(self):
+        self.calls, self._fsync = 0, os.fsync
+
+    def __call__(self, fd):
+        self.calls += 1
+        return self._fsync(fd)
+
+
+def test_csv_writer_unsynced_rows_wait_for_sync(tmp_path, monkeypatch):
+    path = tmp_path / "nodes.csv"
+    spy = _FsyncSpy()
+    monkeypatch.setattr(os, "fsync", spy)
+    writer = files.CsvWriter(path, ["frame", "x"])
+    assert spy.calls == 1 and path.read_text() == "frame,x\n"     # the header: synced at once
+    writer.write_rows([(0, 1.5), (0, 2.5)], sync=False)
+    writer.write_row((1, 3.5), sync=False)
+    assert spy.calls == 1 and path.read_text() == "frame,x\n"     # buffered, not even flushed
+    writer.flush()
+    assert spy.calls == 1 and path.read_text() == "frame,x\n0,1.5\n0,2.5\n1,3.5\n"
+    writer.sync()
+    assert spy.calls == 2
+    writer.sync()                                                   # nothing new: no fsync
+    writer.write_rows([], sync=True)
+    assert spy.calls == 2
+    writer.write_rows([(2, 4.5)])                                   # the default: durable per call
+    assert spy.calls == 3 and path.read_text().endswith("2,4.5\n")
+    writer.close()
+    assert spy.calls == 3
+
+
+def test_sync_all_flushes_every_writer_then_fsyncs_each_once(tmp_path, monkeypatch):
+    writers = [files.CsvWriter(tmp_path / f"{name}.csv", ["frame"]) for name in ("a", "b", "c")]
+    for k, writer in enumerate(writers[:2]):
+        writer.write_row((k,), sync=False)
+    spy = _FsyncSpy()
+    monkeypatch.setattr(os, "fsync", spy)
+    files.sync_all(writers)
+    assert spy.calls == 2                                           # c had nothing to sync
+    assert [(tmp_path / f"{n}.csv").read_text() for n in "abc"] == ["frame\n0\n", "frame\n1\n", "frame\n"]
+    for writer in writers:
+        writer.close()
+
+
+def test_a_failing_sync_names_the_file_and_is_retried(tmp_path, monkeypatch):
+    writer = files.CsvWriter(tmp_path / "poses.csv", ["frame"])
+    writer.write_row((0,), sync=False)
+
+    def full(fd):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+    monkeypatch.setattr(os, "fsync", full)
+    with pytest.raises(BemtrackError, match=r"poses\.csv: cannot write CSV \(the disk is full"):
+        files.sync_all([writer])
+    monkeypatch.undo()
+    spy = _FsyncSpy()
+    monkeypatch.setattr(os, "fsync", spy)
+    writer.sync()                                                   # still owed: synced now
+    assert spy.calls == 1
+    writer.close()
 
 
 def test_csv_writer_append_to_new_file_writes_header(tmp_path):
