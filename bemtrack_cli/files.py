@@ -16,6 +16,7 @@ import logging
 import math
 import os
 import tempfile
+import threading
 import zipfile
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
@@ -149,6 +150,11 @@ class CsvWriter:
         written since the last one (an empty fiducials.csv costs nothing per frame)."""
         self._guarded(lambda: None, sync=True)
 
+    @property
+    def unsynced(self) -> bool:
+        """Rows were written since the last fsync."""
+        return self._unsynced
+
     def _guarded(self, write: Any, sync: bool) -> None:
         """Write and, with ``sync``, make it durable; an OSError (disk full, read-only, I/O)
         becomes one BemtrackError naming the file. A partly written row may remain: readers
@@ -185,20 +191,44 @@ class CsvWriter:
 
 
 def sync_all(writers: Iterable[CsvWriter]) -> None:
-    """Make every row written so far to ``writers`` durable: all are flushed first, then each
-    is fsynced, so the kernel can write them out together. Call it before recording the step
-    elsewhere (a run's state.json): a kill or power cut after it loses none of these rows.
+    """Make every row written so far to ``writers`` durable: all are flushed, then the files
+    that have new rows are fsynced concurrently, one short-lived thread each. Call it before
+    recording the step elsewhere (a run's state.json): once it returns, a kill or a power cut
+    loses none of these rows.
+
+    Concurrent, because on a busy disk one fsync after another costs a journal commit each
+    (about 20 ms per frame for six CSVs measured under I/O load), while fsyncs issued together
+    share commits. Threads made per call, not a pool: a pool's idle workers do not survive a
+    fork, and batch and suite runs fork workers.
 
     Raises
     ------
     OutputError
-        Naming the first file that could not be written (disk full, read-only, I/O).
+        Naming a file that could not be written (disk full, read-only, I/O), the first in
+        ``writers`` order; every fsync has ended by then.
     """
     writers = list(writers)
     for writer in writers:
         writer.flush()
-    for writer in writers:
-        writer.sync()
+    owed = [writer for writer in writers if writer.unsynced]
+    errors: list[BaseException | None] = [None] * len(owed)
+
+    def sync(k: int) -> None:
+        try:
+            owed[k].sync()
+        except BaseException as exc:  # noqa: BLE001 - raised again in the caller's thread
+            errors[k] = exc
+
+    threads = [threading.Thread(target=sync, args=(k,), name="bemtrack-fsync") for k in range(1, len(owed))]
+    for thread in threads:
+        thread.start()
+    if owed:
+        sync(0)
+    for thread in threads:
+        thread.join()
+    first = next((exc for exc in errors if exc is not None), None)
+    if first is not None:
+        raise first
 
 
 def read_csv(path: str | Path) -> list[dict[str, str]]:

@@ -249,6 +249,28 @@ def test_a_failing_sync_names_the_file_and_is_retried(tmp_path, monkeypatch):
     writer.close()
 
 
+def test_sync_all_reports_the_failing_file_after_syncing_the_others(tmp_path, monkeypatch):
+    writers = [files.CsvWriter(tmp_path / f"{name}.csv", ["frame"]) for name in ("a", "b", "c")]
+    for writer in writers:
+        writer.write_row((1,), sync=False)
+    failing_inode = os.stat(tmp_path / "b.csv").st_ino
+    real_fsync, synced = os.fsync, []
+
+    def fsync(fd):
+        if os.fstat(fd).st_ino == failing_inode:
+            raise OSError(errno.EIO, os.strerror(errno.EIO))
+        real_fsync(fd)
+        synced.append(os.fstat(fd).st_ino)
+    monkeypatch.setattr(os, "fsync", fsync)
+    with pytest.raises(BemtrackError, match=r"b\.csv: cannot write CSV"):
+        files.sync_all(writers)
+    assert sorted(synced) == sorted(os.stat(tmp_path / f"{n}.csv").st_ino for n in "ac")
+    assert [w.unsynced for w in writers] == [False, True, False]
+    monkeypatch.undo()
+    for writer in writers:
+        writer.close()
+
+
 def test_csv_writer_append_to_new_file_writes_header(tmp_path):
     path = tmp_path / "new.csv"
     with files.CsvWriter(path, ["a"], append=True) as writer:
