@@ -16,6 +16,7 @@ import logging
 import math
 import os
 import tempfile
+import threading
 import zipfile
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
@@ -75,9 +76,11 @@ def fmt(value: Any) -> str:
 
 
 class CsvWriter:
-    """Append rows to a CSV and make each call durable (flush + fsync), so an interrupted
-    run keeps every finished frame.  The header is written when the file is new or empty,
-    or when not appending; appending to a file with a different header is refused.
+    """Append rows to a CSV, durably: by default each call is flushed and fsynced, so an
+    interrupted run keeps every finished row.  A writer of several files per step (a run's
+    frame) passes ``sync=False`` and makes the step durable at once with :func:`sync_all`.
+    The header is written (and synced) when the file is new or empty, or when not appending;
+    appending to a file with a different header is refused.
 
     Rows are sequences in column order or mappings keyed by column name.
     """
@@ -85,6 +88,7 @@ class CsvWriter:
     def __init__(self, path: str | Path, columns: Sequence[str], append: bool = False):
         self.path = Path(path)
         self.columns = list(columns)
+        self._unsynced = False   # rows written since the last fsync
         has_content = append and self.path.is_file() and self.path.stat().st_size > 0
         if has_content:
             self._check_existing_header()
@@ -95,7 +99,8 @@ class CsvWriter:
             raise OutputError(describe_os_error(exc, self.path, "cannot write CSV")) from None
         self._writer = csv.writer(self._file, lineterminator="\n")
         if not has_content:
-            self._guarded(lambda: self._writer.writerow(self.columns))
+            self._unsynced = True
+            self._guarded(lambda: self._writer.writerow(self.columns), sync=True)
 
     def _check_existing_header(self) -> None:
         with open(self.path, newline="", encoding="utf-8") as fh:
@@ -115,26 +120,57 @@ class CsvWriter:
                              f"{len(self.columns)} ({','.join(self.columns)})")
         return [fmt(v) for v in row]
 
-    def write_rows(self, rows: Iterable[Sequence[Any] | Mapping[str, Any]]) -> None:
-        cells = [self._cells(r) for r in rows]
-        self._guarded(lambda: self._writer.writerows(cells))
+    def write_rows(self, rows: Iterable[Sequence[Any] | Mapping[str, Any]], sync: bool = True) -> None:
+        """Append ``rows``.
 
-    def _guarded(self, write: Any) -> None:
-        """Write and make it durable; an OSError (disk full, read-only, I/O) becomes one
-        BemtrackError naming the file. A partly written row may remain: readers that resume
-        (``pipeline._trim_to_frames``) keep complete rows only."""
+        Parameters
+        ----------
+        rows : iterable of sequences or mappings
+            In column order, or keyed by column name.
+        sync : bool
+            Flush and fsync before returning (the default). With False the rows may sit in the
+            file's buffer, or be partly written, until :meth:`sync`: the caller owns durability.
+        """
+        cells = [self._cells(r) for r in rows]
+        if cells:
+            self._unsynced = True
+        self._guarded(lambda: self._writer.writerows(cells), sync=sync)
+
+    def write_row(self, row: Sequence[Any] | Mapping[str, Any], sync: bool = True) -> None:
+        """Append one row; ``sync`` as in :meth:`write_rows`."""
+        self.write_rows([row], sync=sync)
+
+    def flush(self) -> None:
+        """Hand the buffered rows to the operating system (they survive the process, not a
+        power cut); an OSError becomes an OutputError naming the file."""
+        self._guarded(self._file.flush, sync=False)
+
+    def sync(self) -> None:
+        """Flush and fsync: every row written so far is on disk. No fsync when nothing was
+        written since the last one (an empty fiducials.csv costs nothing per frame)."""
+        self._guarded(lambda: None, sync=True)
+
+    @property
+    def unsynced(self) -> bool:
+        """Rows were written since the last fsync."""
+        return self._unsynced
+
+    def _guarded(self, write: Any, sync: bool) -> None:
+        """Write and, with ``sync``, make it durable; an OSError (disk full, read-only, I/O)
+        becomes one BemtrackError naming the file. A partly written row may remain: readers
+        that resume (``pipeline._trim_to_frames``) keep complete rows only."""
         try:
             write()
-            self._sync()
+            if sync:
+                self._sync()
         except OSError as exc:
             raise OutputError(describe_os_error(exc, self.path, "cannot write CSV")) from None
 
-    def write_row(self, row: Sequence[Any] | Mapping[str, Any]) -> None:
-        self.write_rows([row])
-
     def _sync(self) -> None:
         self._file.flush()
-        os.fsync(self._file.fileno())
+        if self._unsynced:
+            os.fsync(self._file.fileno())
+            self._unsynced = False
 
     def close(self) -> None:
         if self._file.closed:
@@ -152,6 +188,47 @@ class CsvWriter:
 
     def __exit__(self, *exc_info) -> None:
         self.close()
+
+
+def sync_all(writers: Iterable[CsvWriter]) -> None:
+    """Make every row written so far to ``writers`` durable: all are flushed, then the files
+    that have new rows are fsynced concurrently, one short-lived thread each. Call it before
+    recording the step elsewhere (a run's state.json): once it returns, a kill or a power cut
+    loses none of these rows.
+
+    Concurrent, because on a busy disk one fsync after another costs a journal commit each
+    (about 20 ms per frame for six CSVs measured under I/O load), while fsyncs issued together
+    share commits. Threads made per call, not a pool: a pool's idle workers do not survive a
+    fork, and batch and suite runs fork workers.
+
+    Raises
+    ------
+    OutputError
+        Naming a file that could not be written (disk full, read-only, I/O), the first in
+        ``writers`` order; every fsync has ended by then.
+    """
+    writers = list(writers)
+    for writer in writers:
+        writer.flush()
+    owed = [writer for writer in writers if writer.unsynced]
+    errors: list[BaseException | None] = [None] * len(owed)
+
+    def sync(k: int) -> None:
+        try:
+            owed[k].sync()
+        except BaseException as exc:  # noqa: BLE001 - raised again in the caller's thread
+            errors[k] = exc
+
+    threads = [threading.Thread(target=sync, args=(k,), name="bemtrack-fsync") for k in range(1, len(owed))]
+    for thread in threads:
+        thread.start()
+    if owed:
+        sync(0)
+    for thread in threads:
+        thread.join()
+    first = next((exc for exc in errors if exc is not None), None)
+    if first is not None:
+        raise first
 
 
 def read_csv(path: str | Path) -> list[dict[str, str]]:
