@@ -107,6 +107,7 @@ def names_of(manifest):
 
 # ----------------------------------------------------------------------------- outputs
 
+@pytest.mark.slow
 def test_batch_row_is_the_track_run_dir(reference, tmp_path):
     track_dir = tmp_path / "track"
     with batch_mod.one_blas_thread():     # as batch runs rows (the last bits depend on it)
@@ -149,12 +150,14 @@ def test_bundled_example_manifest_is_valid():
     assert manifest.rows[4].overrides == ("error.measure=lse", "error.distance=point")
 
 
+@pytest.mark.slow
 def test_jobs_2_equals_jobs_1(manifest6, reference, tmp_path):
     run("batch", manifest6, "-o", tmp_path / "out", "--jobs", "2", "-q")
     assert_batches_equal(reference, tmp_path / "out", names_of(manifest6))
     assert batch_mod.files.read_json(tmp_path / "out" / "batch.json")["executor"]["workers"] == 2
 
 
+@pytest.mark.slow
 def test_corrupt_frame_fails_alone(tmp_path):
     broken = tmp_path / "broken"
     shutil.copytree(GRIPPER / "control", broken)
@@ -181,6 +184,7 @@ class KillOnceTask(batch_mod.RowTask):
         return super().run()
 
 
+@pytest.mark.slow
 def test_process_pool_worker_killed_is_retried_or_failed(tmp_path):
     """A killed local worker: its row is retried alone; dying twice is recorded failed; the
     other rows finish."""
@@ -201,6 +205,7 @@ def test_process_pool_worker_killed_is_retried_or_failed(tmp_path):
 
 # ----------------------------------------------------------------------------- --resume
 
+@pytest.mark.slow
 def test_resume_after_a_killed_batch_equals_an_uninterrupted_one(manifest6, reference, tmp_path):
     out = tmp_path / "out"
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
@@ -274,6 +279,7 @@ def test_bad_manifest_files(tmp_path, name, text, message):
     assert result.output.startswith("Error: ") and message in result.output
 
 
+@pytest.mark.slow
 def test_unreachable_scheduler_is_a_clear_error_within_10_s(manifest6, tmp_path):
     pytest.importorskip("distributed")
     with socket.socket() as probe:           # a port nobody listens on
@@ -375,6 +381,7 @@ def test_scheduler_worker_killed_mid_run_is_rescheduled(cluster, tmp_path):
 
 # ----------------------------------------------------------------------------- evaluate --suite
 
+@pytest.mark.slow
 def test_suite_runs_through_the_executor(tmp_path):
     """`evaluate --suite --jobs 2` tabulates what the sequential suite does (to 1e-12)."""
     suite = tmp_path / "suite.yaml"

@@ -120,6 +120,7 @@ def _rect_cases():
     }
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", ["uniaxial", "shear", "bending"])
 @pytest.mark.parametrize("n_nodes", [16, 32, 64])
 def test_rectangle_exact_fields(case, n_nodes):

@@ -278,6 +278,7 @@ def test_mlp_predict_equals_sklearn_predict_proba(trained):
     np.testing.assert_allclose(mlp_predict(weights, X), expected, rtol=0, atol=1e-12)
 
 
+@pytest.mark.slow
 def test_nn_keep_is_eq38_over_mlp_predict(trained):
     weights, _, _, _ = trained
     image, _, pixels, normals = scene_edges(TEST_SEED)

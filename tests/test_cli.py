@@ -133,6 +133,7 @@ def test_frames_spec_orders_frames_and_set_overrides_config(tmp_path):
     assert info["config"]["init"]["x"] == 321
 
 
+@pytest.mark.slow
 def test_stale_model_is_refused(tmp_path):
     run("precompute", "--config", GRIPPER_CFG, "-o", tmp_path / "model.npz")
     result = run("track", CONTROL, "--config", GRIPPER_CFG, "--set", "material.nu=0.25",
@@ -272,6 +273,7 @@ def test_resume_with_flow_targets_tracks_as_the_uninterrupted_run(tmp_path, extr
     assert [ms > 1.0 for ms in flow_ms] == [False] + [not was_lost for was_lost in lost[:-1]]
 
 
+@pytest.mark.slow
 def test_resume_without_state_is_refused_and_keeps_the_files(control_run, tmp_path):
     out = tmp_path / "foreign"
     shutil.copytree(control_run, out)
@@ -324,6 +326,7 @@ def test_resume_refuses_another_config_or_sequence(tmp_path, change, what):
     assert (out / "poses.csv").read_text() == before
 
 
+@pytest.mark.slow
 def test_resume_of_a_finished_run_changes_nothing(control_run, tmp_path):
     out = tmp_path / "done"
     shutil.copytree(control_run, out)
@@ -419,6 +422,7 @@ def test_suite_output_must_be_a_folder(tmp_path):
     assert "is not a folder" in result.output and afile.read_text() == "keep me"
 
 
+@pytest.mark.slow
 def test_an_edited_or_inconsistent_model_file_is_refused(tmp_path):
     run("precompute", "--config", GRIPPER_CFG, "-o", tmp_path / "model.npz")
     arrays = dict(np.load(tmp_path / "model.npz", allow_pickle=False))

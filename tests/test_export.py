@@ -39,6 +39,7 @@ def table(path: Path) -> dict[str, np.ndarray]:
     return files.read_csv_columns(path, [])
 
 
+@pytest.mark.slow
 def test_napari_tracks_and_shapes_are_t_y_x(run_dir, tmp_path):
     result = invoke("export", run_dir, "--to", "napari", "-o", tmp_path / "napari", "--json")
     report = json.loads(result.stdout)
@@ -179,6 +180,7 @@ def test_info_describes_a_sequence(tmp_path):
     assert "8 frames" in text and "640x480 px" in text and "uint8" in text
 
 
+@pytest.mark.slow
 def test_progress_shows_rate_and_eta_when_asked(tmp_path):
     result = invoke("track", CONTROL, "-c", GRIPPER, "-o", tmp_path / "r", "--frames", "0-1",
                     "--no-overlays", "--progress")

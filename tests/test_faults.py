@@ -81,6 +81,7 @@ def same_track(ours, reference, frames=(0, 1, 2, 3)):
 
 # --- 2. RUN_DIR ownership: one run at a time ---------------------------------------------------
 
+@pytest.mark.slow
 def test_a_second_run_into_a_held_folder_is_refused_and_the_folder_is_left_alone(reference, tmp_path):
     out = tmp_path / "run"
     shutil.copytree(reference, out)
@@ -168,6 +169,7 @@ def test_output_beside_a_video_with_its_truth_is_refused(tmp_path):
     assert "holds its truth (contour.csv)" in result.output
 
 
+@pytest.mark.slow
 def test_force_deletes_only_what_bemtrack_wrote(reference, tmp_path):
     out = tmp_path / "run"
     shutil.copytree(reference, out)
@@ -310,6 +312,7 @@ def test_resume_after_a_kill_keeps_every_frames_run_json_record(reference, tmp_p
     assert info["status"] == "complete" and not (out / rundir.LOCK_NAME).exists()
 
 
+@pytest.mark.slow
 def test_state_json_records_a_frame_only_once_its_rows_are_fsynced(tmp_path, monkeypatch):
     """The resume guarantee with one fsync per file per frame: whenever state.json is written,
     every per-frame CSV holds rows of each frame it records and was fsynced at its current size."""
@@ -337,6 +340,7 @@ def test_state_json_records_a_frame_only_once_its_rows_are_fsynced(tmp_path, mon
     assert checked == [[0], [0, 1], [0, 1, 2]]
 
 
+@pytest.mark.slow
 def test_resume_rebuilds_the_records_of_frames_run_json_never_saw(reference, tmp_path):
     """A SIGKILL leaves run.json as written at the start (no frame records)."""
     out = tmp_path / "run"
@@ -352,6 +356,7 @@ def test_resume_rebuilds_the_records_of_frames_run_json_never_saw(reference, tmp
     assert all(r["restored"] == "poses.csv" for r in records)
 
 
+@pytest.mark.slow
 def test_a_row_damaged_after_its_frame_was_recorded_is_tracked_again(reference, tmp_path):
     out = tmp_path / "run"
     shutil.copytree(reference, out)
@@ -390,6 +395,7 @@ def test_on_lost_error_stops_at_the_first_lost_frame_and_resume_continues(sequen
     assert frames_of(out) == [0, 1, 2]
 
 
+@pytest.mark.slow
 def test_a_run_where_every_frame_is_lost_exits_1(tmp_path):
     seq = tmp_path / "blank"
     seq.mkdir()
@@ -409,6 +415,7 @@ def test_the_docs_say_what_on_bad_frame_and_on_lost_are_about():
 
 # --- 9. signals mean something -------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_sigint_exits_130_after_saving_the_state(reference, tmp_path, monkeypatch):
     from bemtrack_cli import cli
 
@@ -443,6 +450,7 @@ def test_sigterm_exits_143_and_releases_the_folder(tmp_path):
     assert json.loads((out / "run.json").read_text())["status"] == "interrupted"
 
 
+@pytest.mark.slow
 def test_an_interrupted_python_run_releases_the_lock(tmp_path):
     config = load_config(GRIPPER_CFG)
 
@@ -675,6 +683,7 @@ def test_an_npy_header_declaring_a_huge_array_is_refused(tmp_path):
         files.load_artifact(path, "model", rerun="bemtrack precompute")
 
 
+@pytest.mark.slow
 def test_frames_too_large_for_the_machine_are_refused_before_tracking(monkeypatch, tmp_path):
     from bemtrack_cli import readers
     from bemtrack_cli.errors import BadFrameError
@@ -685,6 +694,7 @@ def test_frames_too_large_for_the_machine_are_refused_before_tracking(monkeypatc
     assert "needs about" in result.output and "of memory is available" in result.output
 
 
+@pytest.mark.slow
 def test_an_absurd_init_scale_is_refused_at_once(tmp_path):
     started = time.perf_counter()
     result = track(CONTROL, tmp_path / "run", "--frames", "0", "--set", "init.scale=100", expect=1)
@@ -714,6 +724,7 @@ def test_a_truth_contour_of_collinear_points_is_refused(reference, tmp_path):
     assert "encloses no area" in result.output
 
 
+@pytest.mark.slow
 def test_temporary_files_of_a_killed_atomic_write_are_removed_on_resume(reference, tmp_path):
     """A SIGKILL between mkstemp and os.replace leaves .state.json.XXXX.tmp (found by the soak
     benchmark); the next run owning the folder removes such files, and only those."""

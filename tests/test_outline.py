@@ -112,6 +112,7 @@ def test_staircase_is_not_a_corner_list_and_meshes():
     assert mesh.corner.sum() == 0
 
 
+@pytest.mark.slow
 def test_gripper_mask_gives_the_six_corners_of_the_jaw():
     truth = truth_contour(0)
     polygon, corner = outline.outline_of_mask(gripper_mask())
@@ -123,6 +124,7 @@ def test_gripper_mask_gives_the_six_corners_of_the_jaw():
     assert outline_error(polygon, truth)[0] < 0.03
 
 
+@pytest.mark.slow
 def test_pixel_centre_correction_moves_the_outline_onto_the_edge():
     truth = truth_contour(0)
     objects = outline.mask_objects(gripper_mask())

@@ -85,6 +85,7 @@ def test_submit_after_close_is_refused():
         writer.submit(lambda: None)
 
 
+@pytest.mark.slow
 def test_run_writer_writes_every_overlay_by_the_end_of_the_run(tmp_path):
     from pathlib import Path
 

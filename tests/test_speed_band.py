@@ -49,6 +49,7 @@ def test_window_box_is_clipped_to_the_image_and_none_outside_it():
     assert window_box([500, 10], [600, 20], (100, 200)) is None
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("kind", "samples"), [("none", 5), ("intensity", 5), ("intensity", 30)])
 def test_band_tracking_matches_whole_frame_tracking(kind, samples):
     config = load_config(REPO / "configs" / "gripper.yaml",
@@ -69,6 +70,7 @@ def test_band_tracking_matches_whole_frame_tracking(kind, samples):
     np.testing.assert_allclose(results[True], results[False], atol=1e-9)
 
 
+@pytest.mark.slow
 def test_a_window_that_loses_the_object_falls_back_to_the_whole_frame():
     config = load_config(REPO / "configs" / "gripper.yaml")
     model = build.model_for_tracking(config, None)
@@ -99,6 +101,7 @@ def _far_contrast_filter(samples):
     return keep
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("pad", "same"), [(None, True), (16.0, False)])
 def test_classifier_on_the_window_sees_what_it_sees_on_the_whole_frame(pad, same):
     """Edges next to the ROI's border on a textured frame: the window is padded by the classifier's

@@ -128,6 +128,7 @@ def test_expert_contour_has_bright_pool_inside_dark_wall_outside(slice_index, wh
     assert inside > 1.2 * outside, (inside, outside)
 
 
+@pytest.mark.slow
 def test_expert_coordinate_convention_is_pixel_corner(patient):
     """Averaged over all 18 contours, the intensity edge is translated by about -0.5 px in x and
     y from the file's points (measured (-0.55, -0.42)); EXPERT_OFFSET reduces the translation."""
@@ -158,6 +159,7 @@ def test_truth_file_labels_frames_by_phase(tmp_path, patient):
 
 # --- real tracks through the CLI -----------------------------------------------------------------
 
+@pytest.mark.slow
 def test_short_track_of_slice_5_runs_through_the_cli(tmp_path, patient):
     out = tmp_path / "run"
     result = run_cli("track", DICOM, "--config", CONFIG, "-o", out, "--slice", 5,
@@ -176,6 +178,7 @@ def test_short_track_of_slice_5_runs_through_the_cli(tmp_path, patient):
     assert '"dice"' in scored.output
 
 
+@pytest.mark.slow
 def test_auto_edge_offset_is_recorded_and_keeps_the_ed_fit_on_the_expert_contour(tmp_path, patient):
     """The config's edges.offset: auto-points measures the experts' drawing offset on frame 18 (run.json
     edge_offset_px, ~1 px outside the edge on slice 5) and the ED fit stays on their contour."""

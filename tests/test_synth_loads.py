@@ -62,6 +62,7 @@ def test_applied_load_matches_an_independent_integral_of_the_profile(name):
     assert abs(got[2] - expected[2]) <= QUADRATURE_RTOL * size * extent
 
 
+@pytest.mark.slow
 def test_block_dent_and_reaction_converge_on_refinement():
     """Peak dent per unit traction and the support reaction: successive differences shrink."""
     dents, reactions = [], []
@@ -77,6 +78,7 @@ def test_block_dent_and_reaction_converge_on_refinement():
     np.testing.assert_allclose(reactions, reactions[0], rtol=1e-6)
 
 
+@pytest.mark.slow
 def test_block_is_dented_at_least_ten_percent_of_its_height():
     model = synthetic.body_model("block")
     dent = model.displacement(np.array([[0.0, -55.0]]), 1.0)[0]

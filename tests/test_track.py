@@ -66,6 +66,7 @@ def test_analytic_gradient_matches_finite_differences(model, measure, distance):
             assert numeric == pytest.approx(grad[i], rel=1e-5, abs=1e-6 * (1 + abs(grad[i]))), name
 
 
+@pytest.mark.slow
 def test_gauss_newton_residual_jacobian_matches_finite_differences(model):
     edges = detect_edges(_frame(), 40, 120)
     field = NearestEdge(edges.points, edges.normals)
