@@ -22,7 +22,7 @@ from pathlib import Path
 import click
 import numpy as np
 
-from . import __version__, build, draw, files, pipeline, readers, scoring
+from . import __version__, build, draw, files, pipeline, plots, readers, scoring
 from .config import load_config
 from .errors import BemtrackError
 
@@ -385,8 +385,11 @@ def train_classifier(config_path, overrides, images, solutions, output, frames, 
 @click.option("--jobs", "-j", type=click.IntRange(min=0), default=None,
               help="--suite: run the variant x set runs in N local processes (0 = all cores).")
 @click.option("--scheduler", metavar="ADDRESS", help="--suite: run them on a Dask cluster.")
+@click.option("--no-compare", is_flag=True,
+              help="Do not draw compare/NNN.png (truth and track over each frame).")
 @user_errors
-def evaluate(run_dir, truth, frames, suite, output, force, check, as_json, jobs, scheduler):
+def evaluate(run_dir, truth, frames, suite, output, force, check, as_json, jobs, scheduler,
+             no_compare):
     """Score a run against truth (fiducial error px/mm; contour distance, Hausdorff, Dice), or run
     a suite of image sets x variants and write a table like the paper's Table 1."""
     from . import suite as suite_mod
@@ -413,7 +416,8 @@ def evaluate(run_dir, truth, frames, suite, output, force, check, as_json, jobs,
     if jobs is not None or scheduler:
         raise click.UsageError("--jobs and --scheduler apply to --suite runs")
     result = scoring.evaluate_run(run_dir, truth, frames=frames)
-    scoring.write_errors(result, Path(output) if output else Path(run_dir) / "errors.csv")
+    errors_csv = scoring.write_errors(result, Path(output) if output else Path(run_dir) / "errors.csv")
+    plots.write_evaluation_pictures(result, errors_csv, compare=not no_compare)
     if as_json:
         click.echo(scoring.format_table(result), err=True)
     click.echo(result.to_json() if as_json else scoring.format_table(result))

@@ -173,6 +173,7 @@ class TrackConfig:
 class OverlayConfig:
     traction_scale: float | None = None
     show_edges: bool = True
+    legend: bool = True          # colour legend box, bottom-right corner of each overlay
 
 
 @dataclass(frozen=True)
@@ -824,10 +825,11 @@ def _parse_track(root: Section) -> TrackConfig:
 
 
 def _parse_overlay(root: Section) -> OverlayConfig:
-    section = root.sub("overlay", ("traction_scale", "show_edges"))
+    section = root.sub("overlay", ("traction_scale", "show_edges", "legend"))
     return OverlayConfig(
         traction_scale=section.number("traction_scale", None, check=greater(0), nullable=True),
         show_edges=section.boolean("show_edges", OverlayConfig.show_edges),
+        legend=section.boolean("legend", OverlayConfig.legend),
     )
 
 

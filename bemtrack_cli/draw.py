@@ -97,7 +97,7 @@ def _draw_tag(canvas, text: str, corner: str, box_colour, font_scale: float) -> 
 def render_overlay(image: np.ndarray, *, contour_xy=None, nodes_xy=None, element_ends=None,
                    fiducials_xy=None, truth_xy=None, arrows_from=None, arrows_vec=None,
                    edges_xy=None, rejected_xy=None, label: str = "", lost: bool = False,
-                   scale: int = 1) -> np.ndarray:
+                   scale: int = 1, truth_contour_xy=None, legend: bool = False) -> np.ndarray:
     """Draw a tracking result on a frame; returns a BGR uint8 image (shape × ``scale``).
 
     Colours (BGR, see ``COLOURS``): kept edges azure and rejected edges light red (single
@@ -106,6 +106,9 @@ def render_overlay(image: np.ndarray, *, contour_xy=None, nodes_xy=None, element
     crosses; truth cyan circles; arrows (``arrows_from`` + ``arrows_vec``, in px) orange;
     ``label`` white on a dark box top-left; ``lost`` adds a white-on-red "LOST" tag top-right.
     ``scale`` > 1 enlarges small frames (nearest neighbour) so marks stay legible.
+    ``truth_contour_xy`` is drawn as a closed cyan line (under the tracked contour).
+    ``legend`` adds a box in the bottom-right corner naming the colour of each kind of mark
+    that was given (:func:`draw_legend`); nothing outside that box changes.
     Points are ``(x, y)`` with (0, 0) at the centre of the top-left pixel; NaN points are
     skipped.
     """
@@ -117,6 +120,10 @@ def render_overlay(image: np.ndarray, *, contour_xy=None, nodes_xy=None, element
         canvas = cv2.resize(canvas, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
     mark = max(2, round(min(canvas.shape[:2]) / 200))  # marker size grows with the image
 
+    truth_contour = _finite_points(truth_contour_xy)
+    if len(truth_contour) >= 2:
+        cv2.polylines(canvas, [_fixed(truth_contour, scale)], True, COLOURS["truth"], 1,
+                      cv2.LINE_AA, _SHIFT)
     contour = _finite_points(contour_xy)
     if len(contour) >= 2:
         cv2.polylines(canvas, [_fixed(contour, scale)], True, COLOURS["contour"], 1,
@@ -148,7 +155,41 @@ def render_overlay(image: np.ndarray, *, contour_xy=None, nodes_xy=None, element
         _draw_tag(canvas, label, "left", COLOURS["label_box"], font_scale)
     if lost:
         _draw_tag(canvas, "LOST", "right", COLOURS["lost"], font_scale)
+    if legend:
+        given = {"edge": edges_xy, "rejected": rejected_xy, "contour": contour_xy,
+                 "node": nodes_xy, "fiducial": fiducials_xy, "arrow": arrows_vec,
+                 "truth": truth_xy if truth_xy is not None else truth_contour_xy}
+        draw_legend(canvas, [kind for kind in LEGEND_NAMES if given[kind] is not None], font_scale)
     return canvas
+
+
+#: The legend's wording for each kind of mark, in the order it lists them.
+LEGEND_NAMES = {"contour": "contour", "node": "nodes", "fiducial": "fiducials",
+                "arrow": "traction arrows", "edge": "kept edges", "rejected": "rejected edges",
+                "truth": "truth"}
+
+
+def draw_legend(canvas: np.ndarray, kinds, font_scale: float) -> None:
+    """A dark box in the bottom-right corner of ``canvas`` (in place): one line per kind of
+    mark (keys of ``LEGEND_NAMES``), a colour swatch and its name in white."""
+    kinds = list(kinds)
+    if not kinds:
+        return
+    font, pad = cv2.FONT_HERSHEY_SIMPLEX, 3
+    sizes = [cv2.getTextSize(LEGEND_NAMES[k], font, font_scale, 1)[0] for k in kinds]
+    line = max(h for _, h in sizes) + 2 * pad
+    swatch = line - 2 * pad
+    width = swatch + 3 * pad + max(w for w, _ in sizes)
+    height = line * len(kinds) + pad
+    x0, y0 = max(canvas.shape[1] - width, 0), max(canvas.shape[0] - height, 0)
+    cv2.rectangle(canvas, (x0, y0), (canvas.shape[1] - 1, canvas.shape[0] - 1),
+                  COLOURS["label_box"], -1)
+    for row, kind in enumerate(kinds):
+        top = y0 + pad + row * line
+        cv2.rectangle(canvas, (x0 + pad, top + pad), (x0 + pad + swatch - 1, top + pad + swatch - 1),
+                      COLOURS[kind], -1)
+        cv2.putText(canvas, LEGEND_NAMES[kind], (x0 + 2 * pad + swatch, top + pad + swatch),
+                    font, font_scale, (255, 255, 255), 1, cv2.LINE_AA)
 
 
 def _fixed_or_none(points: np.ndarray, scale: float) -> list[np.ndarray | None]:

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import api, build, draw, files, readers, rundir
+from . import api, build, draw, files, plots, readers, rundir
 from .build import (
     CLASSIFIER_FORMAT_VERSION,
     init_pose,
@@ -41,7 +41,7 @@ from .forces_out import ForceWriter
 log = logging.getLogger(__name__)
 
 FRAME_CSVS = ("poses.csv", "nodes.csv", "tractions.csv", "fiducials.csv", "contour.csv", "forces.csv")
-RUN_FILES = (*FRAME_CSVS, "forces.png", "run.json", "state.json", "overlays")
+RUN_FILES = (*FRAME_CSVS, "forces.png", "summary.png", "run.json", "state.json", "overlays")
 
 POSE_COLUMNS = ["frame", "file", "x", "y", "rotation_deg", "scale", "cost", "iterations",
                 "converged", "seconds", "lost", "quality", "n_edges", "n_rejected", "message",
@@ -215,7 +215,8 @@ class RunWriter:
             element_ends=np.arange(len(result.nodes_xy)) % 2 == 0, fiducials_xy=result.fiducials_xy,
             arrows_from=origins, arrows_vec=tractions * scale,
             edges_xy=result.kept_edges if show else None,
-            rejected_xy=result.rejected_edges if show else None, label=label, lost=result.lost)
+            rejected_xy=result.rejected_edges if show else None, label=label, lost=result.lost,
+            legend=self.config.overlay.legend)
 
 
 def _read_state(run_dir: Path) -> dict | None:
@@ -247,7 +248,7 @@ def run_track(seq: Path, config: Config, run_dir: Path, *, model_path: Path | No
     state = _resume_state(run_dir, model, identity) if resume else None
     prepare_run_dir(run_dir, force=force, resume=resume)
     manifest = rundir.Manifest(run_dir)
-    manifest.record([*FRAME_CSVS, "forces.png", "run.json", "state.json"])
+    manifest.record([*FRAME_CSVS, "forces.png", plots.SUMMARY_PNG, "run.json", "state.json"])
     tracker = api.new_tracker(config, model, classifier_path, model_ready=True,
                               **_resumed_tracker_state(state))
     if state is not None and "edge_offset" in state and not tracker.edge_offset_known:
@@ -344,6 +345,8 @@ def run_track(seq: Path, config: Config, run_dir: Path, *, model_path: Path | No
         finish(failing=True)
         raise
     finish(failing=False)
+    # from the CSVs, so that a resumed run draws every frame, not only this session's
+    plots.write_run_summary(run_dir, read_frame=plots.source_reader(source))
     if video is not None and overlays:
         files.write_video(video, (files.read_colour(p) for p in sorted((run_dir / "overlays").glob("*.png"))))
     if fail_if_all_lost:

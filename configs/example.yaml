@@ -176,6 +176,9 @@ overlay:
   traction_scale: null
   # Draw the detected edge pixels under the contour. Default true.
   show_edges: true
+  # A box in the bottom-right corner naming the colour of each mark (contour, nodes,
+  # fiducials, traction arrows, kept/rejected edges). Default true.
+  legend: true
 
 # Where loads may act: lists of [first, last] vertex-index ranges of the contour (first > last
 # wraps past vertex 0). The rest of the boundary is traction-free; the deformation modes come
