@@ -163,8 +163,10 @@ def write_run_summary(run_dir: str | Path, *, read_frame: FrameReader | None = N
         read_frame = run_frame_reader(run_dir)
     image = _first_image(read_frame, first)
 
-    fig = plt.figure(figsize=(15, 8.5), layout="constrained")
-    grid = fig.add_gridspec(3, 5)
+    # fixed margins: constrained layout would double the drawing time (~1 s, paid by every run)
+    fig = plt.figure(figsize=(15, 8.5))
+    grid = fig.add_gridspec(3, 5, left=0.05, right=0.99, bottom=0.06, top=0.92, wspace=0.35,
+                            hspace=0.45)
     lost = _flag(poses, "lost")
     series = [("quality", "fit quality", grid[0, 0]), ("cost", "cost", grid[0, 1]),
               ("iterations", "iterations", grid[0, 2]), ("x", "x (px)", grid[1, 0]),
@@ -175,7 +177,9 @@ def write_run_summary(run_dir: str | Path, *, read_frame: FrameReader | None = N
     force_ax = fig.add_subplot(grid[2, 1:3])
     _force_panel(force_ax, forces, _force_unit(run_dir))
     _trajectory_panel(fig.add_subplot(grid[:, 3:]), image, first, fiducials, contour)
-    fig.suptitle(f"{run_dir.name}: {int(tracked.sum())} frames tracked, {int(lost.sum())} lost")
+    skipped = int((~tracked).sum())
+    fig.suptitle(f"{run_dir.name}: {len(frame)} frames, {int(lost.sum())} lost"
+                 + (f", {skipped} skipped (unreadable)" if skipped else ""))
     try:
         return _save(fig, out_path)
     finally:
