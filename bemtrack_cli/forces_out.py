@@ -77,9 +77,10 @@ class ForceWriter:
         (:meth:`bemtrack_cli.pipeline.RunWriter.sync`, once per frame for all files)."""
         self.writer.write_rows(self.frame_rows(result.label, result.pose, result.coeffs), sync=sync)
 
-    def close(self) -> None:
+    def close(self, plot: bool = True) -> None:
         self.writer.close()
-        plot_forces(self.run_dir / FORCES_CSV, self.run_dir / FORCES_PNG, self.force_unit)
+        if plot:
+            plot_forces(self.run_dir / FORCES_CSV, self.run_dir / FORCES_PNG, self.force_unit)
 
 
 def plot_forces(csv_path: Path, png_path: Path, unit: str) -> Path | None:

@@ -134,8 +134,9 @@ class RunWriter:
     kill or a power cut could lose."""
 
     def __init__(self, run_dir: Path, model: Model, config: Config, append: bool,
-                 manifest: rundir.Manifest | None = None):
+                 manifest: rundir.Manifest | None = None, pictures: bool = True):
         self.run_dir = run_dir
+        self.pictures = pictures        # forces.png at close (off with --no-overlays)
         self.model = model
         self.config = config
         self.manifest = manifest
@@ -156,10 +157,12 @@ class RunWriter:
         """Drain the overlays and close every file, all of them even when one fails (a full disk
         fails the first flush); the first error is raised after."""
         first_error = None
-        for closer in (self.overlays, self.poses, self.nodes, self.tractions, self.fiducials,
-                       self.contour, self.forces):
+        closers = [writer.close for writer in (self.overlays, self.poses, self.nodes, self.tractions,
+                                               self.fiducials, self.contour)]
+        closers.append(lambda: self.forces.close(plot=self.pictures))
+        for close in closers:
             try:
-                closer.close()
+                close()
             except Exception as exc:  # noqa: BLE001 - re-raised below, after the other files
                 first_error = first_error or exc
         if first_error is not None:
@@ -294,7 +297,7 @@ def run_track(seq: Path, config: Config, run_dir: Path, *, model_path: Path | No
     _record_edge_offset(run_info, tracker, config)
     files.write_json(run_dir / "run.json", run_info)
 
-    writer = RunWriter(run_dir, model, config, append=append, manifest=manifest)
+    writer = RunWriter(run_dir, model, config, append=append, manifest=manifest, pictures=overlays)
     run_info["forces"] = writer.forces.describe()
     run_info["prior"] = build.prior_kind(config)
     files.write_json(run_dir / "run.json", run_info)

@@ -110,7 +110,9 @@ def measure(frames, labels, truth, overrides, repeat, write=None, finite_differe
     passes = []
     for _ in range(repeat):
         with tempfile.TemporaryDirectory() as tmp:
-            writer = None if write is None else pipeline.RunWriter(Path(tmp), model, config, append=False)
+            # forces.png, drawn once per run at close, is not per-frame writing
+            writer = None if write is None else pipeline.RunWriter(Path(tmp), model, config, append=False,
+                                                                   pictures=False)
             rows, results = track_pass(frames, labels, model, settings, config, writer, write == "overlays",
                                        finite_difference)
         ms = np.median(rows, axis=0) * 1e3
