@@ -494,7 +494,7 @@ class InProcessExecutor:
 
 
 class ProcessExecutor:
-    """Run the tasks in ``jobs`` local worker processes (spawn context).
+    """Run the tasks in ``jobs`` local worker processes (forkserver context, else spawn).
 
     At most ``jobs`` tasks are in flight, so when a worker dies (BrokenProcessPool) the rows
     that were running are known; each is retried alone in a fresh one-process pool, and recorded
@@ -505,10 +505,16 @@ class ProcessExecutor:
 
     def __init__(self, jobs: int):
         self.jobs = max(1, jobs)
-        self.context = multiprocessing.get_context("spawn")
+        # forkserver: workers fork from a clean server that has imported the tracker once, so a
+        # pool starts in a fraction of spawn's time; where it does not exist (Windows), spawn
+        method = "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
+        self.context = multiprocessing.get_context(method)
+        if method == "forkserver":
+            self.context.set_forkserver_preload(["bemtrack_cli.pipeline", "bemtrack_cli.batch"])
+        self.start_method = method
 
     def describe(self) -> dict:
-        return {"kind": self.kind, "workers": self.jobs, "start_method": "spawn"}
+        return {"kind": self.kind, "workers": self.jobs, "start_method": self.start_method}
 
     def run(self, tasks: Sequence[RowTask], on_result: ResultFn) -> None:
         pending = collections.deque(tasks)

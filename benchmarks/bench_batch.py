@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
-import multiprocessing
 import os
 import statistics
 import tempfile
@@ -86,9 +85,9 @@ def _import_bemtrack(_) -> str:
 
 
 def pool_start_s(workers: int = 2) -> float:
-    """Wall time to start ``workers`` spawned processes that import bemtrack (what --jobs N pays
-    once per batch before its first row)."""
-    context = multiprocessing.get_context("spawn")
+    """Wall time to start ``workers`` processes that import bemtrack, with the start method
+    --jobs N uses (what it pays once per batch before its first row)."""
+    context = batch.ProcessExecutor(workers).context
     started = time.perf_counter()
     with ProcessPoolExecutor(workers, mp_context=context) as pool:
         list(pool.map(_import_bemtrack, range(workers)))
@@ -133,7 +132,7 @@ def main() -> None:
     two, _ = best_wall(rows, lambda: batch.make_executor(2), args.repeat)
     start = min(pool_start_s() for _ in range(args.repeat))
     print(f"--jobs 2          {two:6.2f} s   speed-up {one / two:.2f}x (target >= 1.7x); "
-          f"{start:.2f} s of it starting 2 spawned workers, {one / (two - start):.2f}x without")
+          f"{start:.2f} s of it starting 2 workers, {one / (two - start):.2f}x without")
     with distributed.LocalCluster(processes=True, n_workers=2, threads_per_worker=1,
                                   dashboard_address=":0", silence_logs=logging.ERROR) as cluster:
         dask_executor = batch.DaskExecutor(cluster.scheduler_address)
