@@ -67,7 +67,7 @@ def load_config(path_or_dict: str | os.PathLike | Mapping, overrides: Sequence[s
 
 
 def open_sequence(path: str | os.PathLike, frames: str | None = None, slice: int | None = None,
-                  slice_location: float | None = None) -> FrameSource:
+                  slice_location: float | None = None, channel: int | None = None) -> FrameSource:
     """Open a folder of images, a multi-page TIFF, a video or a DICOM cine folder, lazily.
 
     Parameters
@@ -79,6 +79,8 @@ def open_sequence(path: str | os.PathLike, frames: str | None = None, slice: int
         outputs; for DICOM the cardiac phase).
     slice, slice_location : int or float, optional
         DICOM: the slice by index, or the one nearest this SliceLocation (mm).
+    channel : int, optional
+        Multi-channel TIFF (ImageJ hyperstack, OME): the channel to track (``--channel``).
 
     Returns
     -------
@@ -93,7 +95,8 @@ def open_sequence(path: str | os.PathLike, frames: str | None = None, slice: int
     >>> source.labels, source.read(0).shape
     ([2, 1, 0], (480, 640))
     """
-    source = readers.open_sequence(path, slice_index=slice, slice_location=slice_location)
+    source = readers.open_sequence(path, slice_index=slice, slice_location=slice_location,
+                                   channel=channel)
     if frames is None:
         return source
     return source.subset(readers.parse_frame_spec(frames, source.labels))

@@ -801,7 +801,7 @@ def _parse_optimizer(root: Section) -> OptimizerConfig:
     loads = root.raw.get("loads") if isinstance(root.raw, Mapping) else None
     declared = isinstance(loads, Mapping) and any(loads.get(k) is not None for k in ("contact", "support"))
     # with declared loads the modes are few (the loaded elements' tractions): keep them all
-    default_modes = None if declared else 40
+    default_modes = None if declared else OptimizerConfig.modes
     return OptimizerConfig(
         method=section.choice("method", OptimizerConfig.method, ("gn", "bfgs")),
         max_iter=section.integer("max_iter", OptimizerConfig.max_iter, check=at_least(1)),

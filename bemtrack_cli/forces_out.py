@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import files
+from . import files, plots
 from .config import Config
 from .core import forces
 from .core.geometry import rotation
@@ -80,35 +80,4 @@ class ForceWriter:
     def close(self, plot: bool = True) -> None:
         self.writer.close()
         if plot:
-            plot_forces(self.run_dir / FORCES_CSV, self.run_dir / FORCES_PNG, self.force_unit)
-
-
-def plot_forces(csv_path: Path, png_path: Path, unit: str) -> Path | None:
-    """|F| and its components against frame, one line per region; None (logged) without
-    matplotlib (the ``plot`` extra)."""
-    try:
-        import matplotlib
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        log.info("forces.png skipped: matplotlib is not installed (pip install 'bemtrack[plot]')")
-        return None
-    table = files.read_csv_columns(csv_path, COLUMNS)
-    if not len(table["frame"]):
-        return None
-    frame = table["frame"].astype(float)
-    fx, fy = table["fx"].astype(float), table["fy"].astype(float)
-    fig, axes = plt.subplots(1, 3, figsize=(12, 3.5), constrained_layout=True)
-    for name in dict.fromkeys(table["region"]):
-        rows = table["region"] == name
-        axes[0].plot(frame[rows], np.hypot(fx[rows], fy[rows]), marker="o", label=name)
-        axes[1].plot(frame[rows], fx[rows], marker=".")
-        axes[2].plot(frame[rows], fy[rows], marker=".")
-    for ax, title in zip(axes, (f"|F| ({unit})", f"fx ({unit})", f"fy ({unit})")):
-        ax.set_xlabel("frame")
-        ax.set_title(title)
-        ax.grid(alpha=0.3)
-    axes[0].legend(fontsize="small")
-    fig.savefig(png_path, dpi=100)
-    plt.close(fig)
-    return png_path
+            plots.write_force_plot(self.run_dir / FORCES_CSV, self.run_dir / FORCES_PNG, self.force_unit)

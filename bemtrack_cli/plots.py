@@ -24,7 +24,7 @@ from .runs import read_run_table
 log = logging.getLogger(__name__)
 
 __all__ = ["SUMMARY_PNG", "ERRORS_PNG", "COMPARE_DIR", "write_run_summary", "write_error_plot",
-           "write_compare_frames", "run_frame_reader"]
+           "write_compare_frames", "run_frame_reader", "write_force_plot"]
 
 SUMMARY_PNG = "summary.png"
 ERRORS_PNG = "errors.png"
@@ -407,3 +407,32 @@ def _run_legend(run_dir: Path) -> bool:
     except (BemtrackError, KeyError, TypeError):
         return True
     return value if isinstance(value, bool) else True
+
+
+def write_force_plot(csv_path: Path, png_path: Path, unit: str) -> Path | None:
+    """forces.png: |F| and its components against frame, one line per region, from forces.csv;
+    None (logged) without matplotlib (the ``plot`` extra)."""
+    plt = _pyplot()
+    if plt is None:
+        log.info("%s skipped: matplotlib is not installed (pip install 'bemtrack[plot]')", png_path.name)
+        return None
+    table = files.read_csv_columns(csv_path, ["frame", "region", "fx", "fy"])
+    if not len(table["frame"]):
+        return None
+    frame = table["frame"].astype(float)
+    fx, fy = table["fx"].astype(float), table["fy"].astype(float)
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.5), constrained_layout=True)
+    for name in dict.fromkeys(table["region"]):
+        rows = table["region"] == name
+        axes[0].plot(frame[rows], np.hypot(fx[rows], fy[rows]), marker="o", label=name)
+        axes[1].plot(frame[rows], fx[rows], marker=".")
+        axes[2].plot(frame[rows], fy[rows], marker=".")
+    for ax, title in zip(axes, (f"|F| ({unit})", f"fx ({unit})", f"fy ({unit})")):
+        ax.set_xlabel("frame")
+        ax.set_title(title)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize="small")
+    try:
+        return _save(fig, png_path)
+    finally:
+        plt.close(fig)

@@ -88,15 +88,19 @@ def _decode_image_file(path: Path) -> np.ndarray | None:
     return image
 
 
-def read_image(path: str | Path) -> np.ndarray:
-    """Read one image file as 2-D float64 grey (16-bit values kept, not rescaled)."""
-    path = Path(path)
+def _decoded(path: Path, what: str) -> np.ndarray:
+    """The stored pixels of an image file; InputError naming it when missing or undecodable."""
     if not path.is_file():
-        raise InputError(f"{path}: image not found")
+        raise InputError(f"{path}: {what} not found")
     image = _decode_image_file(path)
     if image is None:
-        raise InputError(f"{path}: cannot read image (not an image or corrupt)")
-    return to_grey(image)
+        raise InputError(f"{path}: cannot read {what} (not an image or corrupt)")
+    return image
+
+
+def read_image(path: str | Path) -> np.ndarray:
+    """Read one image file as 2-D float64 grey (16-bit values kept, not rescaled)."""
+    return to_grey(_decoded(Path(path), "image"))
 
 
 def read_mask(path: str | Path) -> np.ndarray:
@@ -106,12 +110,7 @@ def read_mask(path: str | Path) -> np.ndarray:
     alpha channel is ignored. InputError naming the file when it is missing or undecodable.
     """
     path = Path(path)
-    if not path.is_file():
-        raise InputError(f"{path}: mask image not found")
-    image = _decode_image_file(path)
-    if image is None:
-        raise InputError(f"{path}: cannot read mask image (not an image or corrupt)")
-    image = np.asarray(image)
+    image = np.asarray(_decoded(path, "mask image"))
     if image.ndim == 3:
         colour = image[:, :, :3] if image.shape[2] >= 3 else image[:, :, :1]
         return (colour != 0).any(axis=2).astype(np.int64)

@@ -183,30 +183,26 @@ class Section:
 
     def number(self, key: str, default: Any = MISSING, *, required: str | None = None,
                check: Check | None = None, nullable: bool = False) -> Any:
-        raw = self._lookup(key, required)
-        if raw is MISSING or raw is INVALID:
-            return default if raw is MISSING else raw
-        if raw is None and nullable:
-            return None
-        value = as_number(raw)
-        if value is None:
-            self.problem(key, f"expected a number, got {show(raw)}")
-            return INVALID
-        if not math.isfinite(value):
-            self.problem(key, f"expected a finite number, got {show(raw)}")
-            return INVALID
-        return self._checked(key, value, raw, check)
+        return self._scalar(key, default, required, check, nullable, as_number, "a number")
 
     def integer(self, key: str, default: Any = MISSING, *, required: str | None = None,
                 check: Check | None = None, nullable: bool = False) -> Any:
+        return self._scalar(key, default, required, check, nullable, as_integer, "an integer")
+
+    def _scalar(self, key: str, default: Any, required: str | None, check: Check | None,
+                nullable: bool, convert: Callable[[Any], Any], expected: str) -> Any:
+        """A number read with ``convert`` (None when the raw value is not one), finite, checked."""
         raw = self._lookup(key, required)
         if raw is MISSING or raw is INVALID:
             return default if raw is MISSING else raw
         if raw is None and nullable:
             return None
-        value = as_integer(raw)
+        value = convert(raw)
         if value is None:
-            self.problem(key, f"expected an integer, got {show(raw)}")
+            self.problem(key, f"expected {expected}, got {show(raw)}")
+            return INVALID
+        if not math.isfinite(value):
+            self.problem(key, f"expected a finite number, got {show(raw)}")
             return INVALID
         return self._checked(key, value, raw, check)
 

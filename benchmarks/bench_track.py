@@ -32,7 +32,7 @@ import numpy as np
 
 from bemtrack_cli import build, files, pipeline, readers
 from bemtrack_cli.config import load_config
-from bemtrack_cli.core.track import make_problem, track_one
+from bemtrack_cli.core.track import Tracker
 
 REPO = Path(__file__).resolve().parents[1]
 CONFIG = REPO / "configs" / "gripper.yaml"
@@ -75,14 +75,14 @@ def track_pass(frames, labels, model, settings, config, writer=None, overlays=Fa
     """
     if finite_difference:
         settings = replace(settings, finite_difference=True)
-    problem = make_problem(model, settings)
-    pose, coeffs = build.init_pose(config), np.zeros(model.n_modes)
+    # the tracker's own frame-to-frame step, as `bemtrack track` runs it (no classifier)
+    tracker = Tracker(model, settings, build.init_pose(config))
     rows, results = [], []
     for label, image in zip(labels, frames):
         cpu_start = time.process_time()
         floor = floor_seconds(image, config)
         cpu_floor = time.process_time() - cpu_start
-        result = track_one(image, label, model, problem, settings, pose, coeffs)
+        result = tracker.step(label, image)
         cpu_track = time.process_time() - cpu_start - cpu_floor
         t = result.timings
         write = 0.0
@@ -92,8 +92,6 @@ def track_pass(frames, labels, model, settings, config, writer=None, overlays=Fa
             write = time.perf_counter() - start
         rows.append([t["edges"] + t["classify"], t["fit"] + t["flow"], write, floor, cpu_track, cpu_floor])
         results.append(result)
-        if not result.lost:
-            pose, coeffs = result.pose, result.coeffs
     if writer is not None:       # the background overlays still queued belong to this pass
         start = time.perf_counter()
         writer.close()
