@@ -50,7 +50,9 @@ __all__ = ["EXPERT_OFFSET", "DATA_ENV", "DIRECTIONS", "ExpertContours", "SliceCo
            "truth_rows", "write_truth_csv", "band_means", "expert_offset_fit", "run_contours",
            "run_areas", "score_es", "hold_still", "offset_contour", "fuse_contours",
            "slice_overrides", "measure_edge_offset", "train_classifier_on_slices",
-           "evaluate_patient", "summarise", "format_table", "plot_areas", "default_data_root"]
+           "evaluate_patient", "summarise", "format_table", "plot_areas", "default_data_root",
+           "FAILURE_MM", "SUSPECT_COLUMNS", "flow_carried_contours", "suspect_frames",
+           "detector_features", "mark_suspect_frames", "detector_report", "format_detector"]
 
 #: (dx, dy) added to the expert file's points to get image (pixel-centre) coordinates.
 EXPERT_OFFSET = (-0.5, -0.5)
@@ -443,7 +445,8 @@ def evaluate_patient(patient: Patient, config_path: str | Path, out: str | Path,
     failed = [f"slice {s} {d}: {text}" for (s, d), text in seconds.items() if isinstance(text, str)]
     if failed:
         raise BemtrackError(failed[0] if len(failed) == 1 else "; ".join(failed))
-    suspect = {(s, d): mark_suspect_frames(out / f"s{s}-{d}", patient.dicom, s)
+    suspect = {(s, d): mark_suspect_frames(out / f"s{s}-{d}", patient.dicom, s,
+                                            patient.pixel_size_mm)
                for s in slices for d in directions}
     rows = [_score_slice(patient, s, out, directions) for s in slices]
     for row in rows:
@@ -479,29 +482,80 @@ def _score_slice(patient: Patient, s: int, out: Path, directions: Sequence[str])
     return row
 
 
-#: Failure detector thresholds (:func:`mark_suspect_frames`), set on the polarity-gated runs of
-#: both patients (docs/cardiac.md, section 6): a frame is suspect when the cavity area changes by
-#: more than this fraction from the previous frame ...
+#: Failure detector thresholds (:func:`suspect_frames`), set on the backward runs of both patients
+#: with three configs (docs/cardiac.md, section 6) and checked on the forward runs. A frame is
+#: suspect when the cavity area changes by more than this fraction from the previous frame ...
 MAX_AREA_STEP = 0.2
 #: ... or the band outside the contour got brighter by more than this fraction of the first
 #: frame's contrast (the contour slid into the pool) ...
-MAX_OUTSIDE_BRIGHTENING = 0.2
-#: ... or the band inside got darker by more than this (the contour jumped onto the outer wall).
+MAX_OUTSIDE_BRIGHTENING = 0.3
+#: ... or the band inside got darker by more than this (the contour jumped onto the outer wall) ...
 MAX_INSIDE_DARKENING = 0.35
-SUSPECT_COLUMNS = ["area_change", "inside_shift", "outside_shift", "suspect"]
+#: ... or the tracked contour lies farther than this (mean contour distance, mm) from where the
+#: image's optical flow alone carried the first frame's contour ...
+MAX_FLOW_GAP_MM = 1.75
+#: ... and farther than this fraction of how far the flow carried it (a basal slice moves 5-7 mm
+#: and through the plane, where the flow alone is off by ~2 mm without the track being wrong).
+MAX_FLOW_GAP_FRACTION = 0.8
+SUSPECT_COLUMNS = ["area_change", "inside_shift", "outside_shift", "flow_gap_mm", "flow_motion_mm",
+                   "suspect"]
 
 
-def mark_suspect_frames(run_dir: str | Path, dicom: str | Path, slice_index: int) -> int:
+def flow_carried_contours(images: Sequence[np.ndarray], contour: np.ndarray,
+                          window: int = 5) -> list[np.ndarray]:
+    """The first frame's contour carried through ``images`` by optical flow alone (Farnebäck,
+    frame to frame, :func:`bemtrack_cli.core.flow.flow_at`): one ``(n, 2)`` contour per image,
+    the first unchanged. No edges, no model: an estimate of the motion that fails differently
+    from the edge-based track, so a large gap between them marks a frame to check."""
+    from .core.flow import flow_at
+    carried = [np.asarray(contour, dtype=np.float64)]
+    for previous, current in zip(images, images[1:]):
+        carried.append(carried[-1] + flow_at(previous, current, carried[-1], window=window)[0])
+    return carried
+
+
+def suspect_frames(area_change: np.ndarray, inside_shift: np.ndarray, outside_shift: np.ndarray,
+                   flow_gap_mm: np.ndarray, flow_motion_mm: np.ndarray) -> np.ndarray:
+    """The failure detector's rule, per frame (arrays of one run, ``(n_frames,)`` each): bool.
+
+    Suspect when the area jumps (:data:`MAX_AREA_STEP`), the bands around the contour changed
+    (:data:`MAX_OUTSIDE_BRIGHTENING`, :data:`MAX_INSIDE_DARKENING`), or the contour left the
+    flow-carried one by more than :data:`MAX_FLOW_GAP_MM` and :data:`MAX_FLOW_GAP_FRACTION`
+    of the flow's motion. NaN features (no contrast on the first frame) never flag."""
+    with np.errstate(invalid="ignore"):
+        return ((np.abs(area_change) > MAX_AREA_STEP) | (outside_shift > MAX_OUTSIDE_BRIGHTENING)
+                | (inside_shift < -MAX_INSIDE_DARKENING)
+                | ((flow_gap_mm > MAX_FLOW_GAP_MM)
+                   & (flow_gap_mm > MAX_FLOW_GAP_FRACTION * flow_motion_mm)))
+
+
+def detector_features(images: Sequence[np.ndarray], contours: Sequence[np.ndarray],
+                      pixel_size: float = 1.0) -> dict[str, np.ndarray]:
+    """Per-frame detector features of one run: tracked ``contours`` (same material points, in
+    tracking order) on their ``images``. Keys: :data:`SUSPECT_COLUMNS` but ``suspect``."""
+    from .core.polarity import band_profiles, profile_shift
+    first = band_profiles(images[0], contours[0])
+    shifts = np.array([profile_shift(first, band_profiles(im, c)) for im, c in zip(images, contours)])
+    areas = np.array([abs(polygon_area(c)) for c in contours])
+    carried = flow_carried_contours(images, contours[0])
+    gap = [contour_metrics(c, f, pixel_size)["mean_distance_mm"] for c, f in zip(contours, carried)]
+    motion = [contour_metrics(f, carried[0], pixel_size)["mean_distance_mm"] for f in carried]
+    return {"area_change": np.concatenate([[0.0], areas[1:] / areas[:-1] - 1.0]),
+            "inside_shift": shifts[:, 0], "outside_shift": shifts[:, 1],
+            "flow_gap_mm": np.asarray(gap), "flow_motion_mm": np.asarray(motion)}
+
+
+def mark_suspect_frames(run_dir: str | Path, dicom: str | Path, slice_index: int,
+                        pixel_size: float = 1.0) -> int:
     """Add the failure detector's columns to RUN_DIR/poses.csv; returns the suspect frames.
 
-    Per frame: ``area_change`` (cavity area / previous frame's − 1), ``inside_shift`` and
-    ``outside_shift`` (:func:`bemtrack_cli.core.polarity.profile_shift` of the tracked contour
-    against the run's first frame, same material points) and ``suspect`` (true when one of
-    :data:`MAX_AREA_STEP`, :data:`MAX_OUTSIDE_BRIGHTENING`, :data:`MAX_INSIDE_DARKENING` is
-    exceeded). Rewrites the file with the extra columns (existing columns unchanged)."""
+    Per tracked frame: ``area_change`` (cavity area / previous frame's − 1), ``inside_shift`` and
+    ``outside_shift`` (:func:`bemtrack_cli.core.polarity.profile_shift` against the run's first
+    frame, same material points), ``flow_gap_mm`` (mean distance from the contour that optical
+    flow alone carried from the first frame, :func:`flow_carried_contours`), ``flow_motion_mm``
+    (how far that contour moved) and ``suspect`` (:func:`suspect_frames`). Rewrites the file
+    with the extra columns (existing columns unchanged)."""
     import csv
-
-    from .core.polarity import band_profiles, profile_shift
     path = Path(run_dir) / "poses.csv"
     with open(path, newline="", encoding="utf-8") as fh:
         reader = csv.DictReader(fh)
@@ -509,27 +563,20 @@ def mark_suspect_frames(run_dir: str | Path, dicom: str | Path, slice_index: int
         poses = list(reader)
     contours = run_contours(run_dir)
     source = readers.open_sequence(dicom, slice_index=slice_index)
-    first, previous_area, n_suspect = None, None, 0
+    tracked = [row for row in poses if int(row["frame"]) in contours]
     for row in poses:
-        frame = int(row["frame"])
-        if frame not in contours:
-            row.update(dict.fromkeys(SUSPECT_COLUMNS, ""))
-            continue
-        contour = contours[frame]
-        bands = band_profiles(source.read(source.labels.index(frame)), contour)
-        first = bands if first is None else first
-        inside, outside = profile_shift(first, bands)
-        area = abs(polygon_area(contour))
-        change = 0.0 if previous_area is None else area / previous_area - 1.0
-        previous_area = area
-        suspect = (abs(change) > MAX_AREA_STEP or outside > MAX_OUTSIDE_BRIGHTENING
-                   or inside < -MAX_INSIDE_DARKENING)
-        n_suspect += int(suspect)
-        row.update({"area_change": f"{change:.4f}", "inside_shift": f"{inside:.4f}",
-                    "outside_shift": f"{outside:.4f}", "suspect": "true" if suspect else "false"})
+        row.update(dict.fromkeys(SUSPECT_COLUMNS, ""))
+    if tracked:
+        frames = [int(row["frame"]) for row in tracked]
+        images = [source.read(source.labels.index(f)) for f in frames]
+        features = detector_features(images, [contours[f] for f in frames], pixel_size)
+        flags = suspect_frames(**features)
+        for k, row in enumerate(tracked):
+            row.update({name: f"{values[k]:.4f}" for name, values in features.items()})
+            row["suspect"] = "true" if flags[k] else "false"
     with files.CsvWriter(path, columns + SUSPECT_COLUMNS) as writer:
         writer.write_rows([[row.get(c, "") for c in columns + SUSPECT_COLUMNS] for row in poses])
-    return n_suspect
+    return int(sum(row["suspect"] == "true" for row in poses))
 
 
 def result_names(rows: Sequence[Mapping]) -> list[str]:
@@ -576,9 +623,36 @@ def format_table(patient: Patient, rows: Sequence[Mapping], mid: Sequence[int] =
                 lines.append(f"| **{label}** | | | {_NAMES[d]} | **{summary['mean_mm']:.2f}** | "
                              f"{summary['mean_hd']:.2f} | **{summary['mean_dice']:.3f}** "
                              f"(median {summary['median_dice']:.3f}) | | {summary['hold_mm']:.2f} | | |")
+    lines += ["", *(format_detector(detector_report(rows, d), _NAMES[d]) for d in result_names(rows))]
     if patient.skipped:
         lines += ["", "not scored: " + "; ".join(f"slice {s}: {why}" for s, why in patient.skipped.items())]
     return "\n".join(lines)
+
+
+#: ES mean contour distance (mm) above which a slice counts as a failure the detector must flag.
+FAILURE_MM = 2.5
+
+
+def detector_report(rows: Sequence[Mapping], result: str, failure_mm: float = FAILURE_MM) -> dict:
+    """How the failure detector did on these rows against the ES error: slices ``flagged``
+    (any suspect frame), ``hits`` (flagged, ES error > ``failure_mm``), ``missed`` (> it, not
+    flagged) and ``false_alarms`` (flagged, ≤ it); lists of slice indices."""
+    flagged = [r["slice"] for r in rows if r.get(f"{result}_suspect", 0)]
+    failed = [r["slice"] for r in rows if r[f"{result}_mm"] > failure_mm]
+    return {"failure_mm": failure_mm, "flagged": flagged, "failed": failed,
+            "hits": [s for s in failed if s in flagged],
+            "missed": [s for s in failed if s not in flagged],
+            "false_alarms": [s for s in flagged if s not in failed]}
+
+
+def format_detector(report: Mapping, name: str = "") -> str:
+    """One line: the flagged slices and the detector's hits / misses / false alarms."""
+    def listed(slices):
+        return ",".join(map(str, slices)) or "none"
+    return (f"failure detector{' (' + name + ')' if name else ''}: flagged slices {listed(report['flagged'])}; "
+            f"ES error > {report['failure_mm']:g} mm on {listed(report['failed'])}: "
+            f"{len(report['hits'])} flagged, {len(report['missed'])} missed ({listed(report['missed'])}); "
+            f"{len(report['false_alarms'])} false alarm(s) ({listed(report['false_alarms'])})")
 
 
 def _span(slices: Sequence[int]) -> str:
