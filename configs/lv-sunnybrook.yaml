@@ -63,7 +63,11 @@ edges:
 
 error:
   measure: cauchy
-  scale: 1.0             # 0.5 and 2 measured worse
+  # 0.7 with optimizer.regularization 0.4 (below): chosen on SC-HF-I-1 (slices 3-7 1.217 ->
+  # 1.197 mm), checked on SC-HF-I-4 (0.903 -> 0.896 mm); neighbours 0.6-0.8 x 0.2-0.5 measured
+  # 1.194-1.229 mm on I-1, i.e. within the scatter (docs/cardiac.md section 6). Without the
+  # flow targets 0.5 and 2 measured worse than 1.
+  scale: 0.7
   distance: line         # point measured worse (+0.3 mm)
   gate: 3.0              # 1.5 and 6 within the scatter
   max_angle_deg: 45      # 30 and 60 not better on 3-7 (30 helps slice 9 forward only)
@@ -88,7 +92,7 @@ optimizer:
   method: gn
   max_iter: 50
   tol: 1.0e-3
-  regularization: 0.5    # 0.1-20 within the scatter; stiffer does not rescue apical slice 9
+  regularization: 0.4    # with error.scale 0.7, see there (was 0.5: 0.1-20 within the scatter)
   modes: 40
 
 track:

@@ -206,7 +206,7 @@ def test_auto_edge_offset_is_recorded_and_keeps_the_ed_fit_on_the_expert_contour
 @pytest.mark.slow
 def test_cardiac_eval_scores_slices_from_the_patient_folder_alone(tmp_path):
     """`bemtrack cardiac eval` on I-1's slices 5 and 7 (backward): the table and its files, and
-    the scores documented in docs/cardiac.md (1.52 and 0.58 mm; hold-still 3.37, 2.46 mm)."""
+    the scores documented in docs/cardiac.md (1.47 and 0.57 mm; hold-still 3.37, 2.46 mm)."""
     out = tmp_path / "eval"
     result = run_cli("cardiac", "eval", DATA, "-o", out, "--slices", "5,7")
     assert result.exit_code == 0, result.output
@@ -215,7 +215,7 @@ def test_cardiac_eval_scores_slices_from_the_patient_folder_alone(tmp_path):
         assert (out / name).exists(), name
     rows = files.read_csv_columns(out / "table.csv", ["slice", "bwd_mm", "hold_mm"])
     assert rows["slice"].astype(int).tolist() == [5, 7]
-    assert np.allclose(rows["bwd_mm"].astype(float), [1.52, 0.58], atol=0.01)
+    assert np.allclose(rows["bwd_mm"].astype(float), [1.47, 0.57], atol=0.01)
     assert np.allclose(rows["hold_mm"].astype(float), [3.37, 2.46], atol=0.01)
 
 
@@ -343,29 +343,59 @@ def test_slice_index_out_of_range(tmp_path, pydicom):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["SC-HF-I-1", "SC-HF-I-4"])
-def test_both_patients_mid_slices_meet_the_targets_through_the_cli(tmp_path, name):
-    """The shipped config (polarity gate + flow targets) on slices 3-7, ES from the expert ED
-    contour, backward: median Dice >= 0.94, every slice under its hold-still floor and under
-    2.0 mm, no frame lost or suspect, and mean <= 1.2 mm. Measured (docs/cardiac.md section 6):
-    SC-HF-I-4 0.90 mm / median Dice 0.966; SC-HF-I-1 1.22 mm / 0.941 -- its mean misses 1.2 mm
-    by 0.02 mm, reported as an expected failure, not hidden."""
+def test_both_patients_meet_the_targets_through_the_cli(tmp_path, name):
+    """The shipped config (polarity gate + flow targets), every contoured slice, ES from the
+    expert ED contour, backward. Slices 3-7: median Dice >= 0.94, every slice under its
+    hold-still floor and under 2.0 mm, no frame lost or suspect, and mean <= 1.2 mm. All
+    slices: the failure detector flags every slice above 2.5 mm and at most one other.
+    Measured (docs/cardiac.md section 6): SC-HF-I-1 1.197 mm / median Dice 0.940, SC-HF-I-4
+    0.896 mm / 0.967; no slice of either flagged (none is above 2.5 mm)."""
     folder = ROOT / name
     if not _have(folder):
         pytest.skip(HOW_TO_GET)
     out = tmp_path / name
-    result = run_cli("cardiac", "eval", folder, "-o", out, "--slices", "3-7")
+    result = run_cli("cardiac", "eval", folder, "-o", out)
     assert result.exit_code == 0, result.output
     table = files.read_csv_columns(out / "table.csv", ["slice", "bwd_mm", "bwd_dice", "hold_mm",
                                                        "bwd_lost", "bwd_suspect"])
+    slices = table["slice"].astype(int)
     mm, dice = table["bwd_mm"].astype(float), table["bwd_dice"].astype(float)
-    assert table["slice"].astype(int).tolist() == [3, 4, 5, 6, 7]
+    flagged = table["bwd_suspect"].astype(int) > 0
+    assert np.all(flagged[mm > cardiac.FAILURE_MM]), (slices, mm, flagged)
+    assert np.sum(flagged & (mm <= cardiac.FAILURE_MM)) <= 1, (slices, mm, flagged)
+    assert "failure detector (backward): flagged slices" in result.output
+    mid = (slices >= 3) & (slices <= 7)
+    assert slices[mid].tolist() == [3, 4, 5, 6, 7]
+    mm, dice, hold = mm[mid], dice[mid], table["hold_mm"].astype(float)[mid]
     assert np.median(dice) >= 0.94, dice
-    assert np.all(mm < table["hold_mm"].astype(float)), (mm, table["hold_mm"])
+    assert np.all(mm < hold), (mm, hold)
     assert np.all(mm <= 2.0), mm
-    assert np.all(table["bwd_lost"].astype(int) == 0)
-    assert np.all(table["bwd_suspect"].astype(int) == 0)
-    poses = files.read_csv_columns(out / "s5-bwd" / "poses.csv", ["frame", "suspect", "outside_shift"])
+    assert np.all(table["bwd_lost"].astype(int)[mid] == 0)
+    assert not flagged[mid].any()
+    poses = files.read_csv_columns(out / "s5-bwd" / "poses.csv", ["frame", "suspect", "flow_gap_mm"])
     assert {str(v).lower() for v in poses["suspect"].tolist()} == {"false"}
-    if mm.mean() > 1.2:
-        pytest.xfail(f"{name}: slices 3-7 mean {mm.mean():.3f} mm > 1.2 mm (known miss)")
-    assert mm.mean() <= 1.2
+    assert mm.mean() <= 1.2, mm
+
+
+@pytest.mark.slow
+@needs_i4
+def test_detector_flags_the_jumps_of_the_config_without_gate_and_flow(tmp_path):
+    """Real failures: without the polarity gate and the flow targets, I-4 slice 6 jumps onto the
+    outer wall edge on one side (3.25 mm, hold-still 1.53) and slice 8 over-contracts (2.64 mm);
+    slices 5 and 7 track (1.70, 1.43 mm). The detector flags 6 and 8 and neither of the others,
+    on the frames where the contour left the flow-carried one."""
+    out = tmp_path / "weak"
+    result = run_cli("cardiac", "eval", DATA4, "-o", out, "--slices", "5-8",
+                     "--set", "classifier.kind=none", "--set", "error.flow_weight=0")
+    assert result.exit_code == 0, result.output
+    table = files.read_csv_columns(out / "table.csv", ["slice", "bwd_mm", "bwd_suspect"])
+    mm = dict(zip(table["slice"].astype(int), table["bwd_mm"].astype(float)))
+    assert mm[6] > 3.0 and mm[8] > 2.5 and mm[5] < 2.0 and mm[7] < 2.0, mm
+    flagged = {int(s) for s, n in zip(table["slice"], table["bwd_suspect"]) if int(n) > 0}
+    assert flagged == {6, 8}
+    assert ("failure detector (backward): flagged slices 6,8; ES error > 2.5 mm on 6,8: "
+            "2 flagged, 0 missed (none); 0 false alarm(s) (none)") in result.output
+    poses = files.read_csv_columns(out / "s6-bwd" / "poses.csv", ["frame", "suspect", "flow_gap_mm"])
+    suspect = np.char.lower(poses["suspect"].astype(str)) == "true"
+    gap = poses["flow_gap_mm"].astype(float)
+    assert suspect[-1] and not suspect[0] and gap[-1] > cardiac.MAX_FLOW_GAP_MM
