@@ -377,16 +377,21 @@ def test_both_patients_meet_the_targets_through_the_cli(tmp_path, name):
     assert mm.mean() <= 1.2, mm
 
 
+#: `--set`s that turn the shipped config back into the one before issue 12 (docs/cardiac.md §6)
+PREVIOUS_CONFIG = ["--set", "classifier.kind=none", "--set", "error.flow_weight=0",
+                   "--set", "error.scale=1.0", "--set", "optimizer.regularization=0.5"]
+
+
 @pytest.mark.slow
 @needs_i4
 def test_detector_flags_the_jumps_of_the_config_without_gate_and_flow(tmp_path):
-    """Real failures: without the polarity gate and the flow targets, I-4 slice 6 jumps onto the
-    outer wall edge on one side (3.25 mm, hold-still 1.53) and slice 8 over-contracts (2.64 mm);
-    slices 5 and 7 track (1.70, 1.43 mm). The detector flags 6 and 8 and neither of the others,
-    on the frames where the contour left the flow-carried one."""
+    """Real failures: with the config before issue 12 (no polarity gate, no flow targets), I-4
+    slice 6 jumps onto the outer wall edge on one side (3.25 mm, hold-still 1.53) and slice 8
+    over-contracts (2.64 mm); slices 5 and 7 track (1.70, 1.43 mm). The detector flags 6 and 8
+    and neither of the others, on the frames where the contour left the flow-carried one."""
     out = tmp_path / "weak"
     result = run_cli("cardiac", "eval", DATA4, "-o", out, "--slices", "5-8",
-                     "--set", "classifier.kind=none", "--set", "error.flow_weight=0")
+                     *PREVIOUS_CONFIG)
     assert result.exit_code == 0, result.output
     table = files.read_csv_columns(out / "table.csv", ["slice", "bwd_mm", "bwd_suspect"])
     mm = dict(zip(table["slice"].astype(int), table["bwd_mm"].astype(float)))
