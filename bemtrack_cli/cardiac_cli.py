@@ -110,7 +110,8 @@ def info(patient_dir):
 def eval_(patient_dir, output, config, overrides, slices, direction, mid, classifier_path, jobs,
           overlays):
     """Track every contoured slice from its expert ED contour to ES and print the table (ES mean
-    contour distance and Hausdorff in mm, Dice, ES/ED area ratio, hold-still floor)."""
+    contour distance and Hausdorff in mm, Dice, ES/ED area ratio, hold-still floor, suspect
+    frames) and the failure detector's flagged slices, hits and false alarms against 2.5 mm."""
     patient = cardiac.load_patient(patient_dir)
     out = Path(output)
     result = cardiac.evaluate_patient(patient, _config_path(config), out, slices=parse_slices(slices),
