@@ -220,15 +220,20 @@ class NearestEdgeGrid(NearestEdge):
         seed_labels = labels[px[:, 1], px[:, 0]]
         self._point_of_label = np.zeros(int(seed_labels.max()) + 1, dtype=np.int64)
         self._point_of_label[seed_labels] = np.arange(len(self.points))   # one point per pixel wins
-        self._labels = labels
+        self._labels = labels.ravel()
         self._size = size
+        # points and normals side by side: one row gather per query
+        self._rows = self.points if self.normals is None else np.hstack([self.points, self.normals])
 
     def query(self, xy: np.ndarray):
         ij = np.rint(xy).astype(np.intp)
         ij -= self.origin
         np.maximum(ij, 0, out=ij)                    # clipped to the grid (np.clip costs more here)
         np.minimum(ij, self._size - 1, out=ij)
-        index = self._point_of_label[self._labels[ij[:, 1], ij[:, 0]]]
-        nearest = self.points[index]
-        dist = np.hypot(xy[:, 0] - nearest[:, 0], xy[:, 1] - nearest[:, 1])
-        return dist, nearest, None if self.normals is None else self.normals[index]
+        # ndarray.take: a fraction of the cost of fancy indexing for these small gathers
+        index = self._point_of_label.take(self._labels.take(ij[:, 1] * self._size[0] + ij[:, 0]))
+        rows = self._rows.take(index, axis=0)
+        nearest = rows[:, :2]
+        offset = xy - nearest
+        dist = np.hypot(offset[:, 0], offset[:, 1])
+        return dist, nearest, None if self.normals is None else rows[:, 2:]

@@ -18,6 +18,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.linalg.lapack import dposv as _dposv
 from scipy.optimize import minimize
 
 from .edges import NearestEdge
@@ -51,6 +52,10 @@ class TemplateProblem:
         self.B_flat = self.B.reshape(2 * n_points, -1)
         self.Bx = np.ascontiguousarray(self.B[:, 0, :])     # (M, m) x-displacement per mode
         self.By = np.ascontiguousarray(self.B[:, 1, :])
+        # a float32 copy for the Gauss–Newton matrix JᵀWJ only: it shapes the LM step, while the
+        # gradient JᵀWr (float64) decides where the iteration stops, so the fit's end point does
+        # not depend on H's precision (and a float32 JᵀJ costs half the time).
+        self._B32 = self.B.astype(np.float32)
         self.energy = np.asarray(mode_energy, dtype=np.float64)
         self.measure = measure
         self.alpha = float(regularization)
@@ -126,28 +131,69 @@ class TemplateProblem:
         unit vector: a direction scaled by √w gives the rows of √W J directly (the LM normal
         equations use that).
         """
-        pose, coeffs = self.unpack(z)
-        q = self.deformed_reference(coeffs)
-        B = self.B
-        if rows is not None:                     # only these template points (e.g. sliding ones)
-            q, B = q[rows], B[rows]
-        c, s = np.cos(pose.theta), np.sin(pose.theta)
-        d = np.broadcast_to(direction, q.shape)
-        dx, dy = d[:, 0], d[:, 1]
         n = 4 + self.n_modes if n_params is None else n_params
-        J = np.empty((len(q), n))
+        n_rows = len(self.ref) if rows is None else len(rows)
+        d = np.broadcast_to(direction, (n_rows, 2))
+        J = np.empty((n_rows, n))
+        self._fill_jacobian(z, d[:, 0], d[:, 1], J, rows)
+        return J
+
+    def _fill_jacobian(self, z: np.ndarray, dx: np.ndarray, dy: np.ndarray, out: np.ndarray,
+                       rows: np.ndarray | None = None) -> None:
+        """Write dᵀ ∂r'/∂z for the directions (dx, dy) into ``out`` (k, n), float64 or float32
+        (the mode block then comes from the float32 mode matrices)."""
+        n = out.shape[1]
+        theta, scale = z[0] / self.radius, z[1] / self.radius
+        q = self.deformed_reference(z[4:])
+        if rows is not None:                     # only these template points (e.g. sliding ones)
+            q = q[rows]
+        c, s = np.cos(theta), np.sin(theta)
         rqx = c * q[:, 0] - s * q[:, 1]          # R q
         rqy = s * q[:, 0] + c * q[:, 1]
-        J[:, 0] = (pose.scale / self.radius) * (dy * rqx - dx * rqy)   # dR q = ⊥(R q)
-        J[:, 1] = (dx * rqx + dy * rqy) / self.radius
-        J[:, 2] = dx
-        J[:, 3] = dy
+        out[:, 0] = (scale / self.radius) * (dy * rqx - dx * rqy)   # dR q = ⊥(R q)
+        out[:, 1] = (dx * rqx + dy * rqy) / self.radius
+        out[:, 2] = dx
+        out[:, 3] = dy
         if n > 4:
-            local = np.empty((len(q), 2))        # S Rᵀ d, one (1×2) row per point
-            local[:, 0] = pose.scale * (c * dx + s * dy)
-            local[:, 1] = pose.scale * (c * dy - s * dx)
-            np.einsum("mi,mik->mk", local, B[:, :, :n - 4], out=J[:, 4:])
-        return J
+            local = np.empty((len(q), 2), dtype=out.dtype)   # S Rᵀ d, one (1×2) row per point
+            local[:, 0] = scale * (c * dx + s * dy)
+            local[:, 1] = scale * (c * dy - s * dx)
+            B = self.B if out.dtype == np.float64 else self._B32
+            if rows is not None:
+                B = B[rows]
+            np.einsum("mi,mik->mk", local, B[:, :, :n - 4], out=out[:, 4:])
+
+    @staticmethod
+    def in_image_axes(r: np.ndarray, frame) -> np.ndarray:
+        """Residual 2-vectors of :meth:`residuals` as image-axis vectors (M, 2): r₀ n + r₁ t in
+        the edge frame of the 'line' distance, r itself for the 'point' distance."""
+        if frame is None or frame[0] is None:
+            return r
+        normals, tangents = frame[0], frame[1]
+        return r[:, :1] * normals + r[:, 1:] * tangents
+
+    def directional_gradient(self, z: np.ndarray, e: np.ndarray, n_params: int | None = None
+                             ) -> np.ndarray:
+        """Σ_i e_iᵀ ∂r'_i/∂z for per-point vectors e (M, 2), without forming the Jacobian.
+
+        With e_i = w_i r_i (r in image axes, :meth:`in_image_axes`) this is JᵀWr of the normal
+        equations and half the gradient of Σ w_i |r_i|² (edge association held fixed).
+        """
+        n = 4 + self.n_modes if n_params is None else n_params
+        theta, scale = z[0] / self.radius, z[1] / self.radius
+        q = self.deformed_reference(z[4:])
+        c, s = np.cos(theta), np.sin(theta)
+        rqx = c * q[:, 0] - s * q[:, 1]
+        rqy = s * q[:, 0] + c * q[:, 1]
+        ex, ey = e[:, 0], e[:, 1]
+        g = np.empty(n)
+        g[0] = (scale / self.radius) * (ey @ rqx - ex @ rqy)
+        g[1] = (ex @ rqx + ey @ rqy) / self.radius
+        g[2] = ex.sum()
+        g[3] = ey.sum()
+        if n > 4:
+            g[4:] = scale * ((c * ex + s * ey) @ self.Bx[:, :n - 4] + (c * ey - s * ex) @ self.By[:, :n - 4])
+        return g
 
     # --- objective ---
     def residuals(self, z: np.ndarray, edges: NearestEdge):
@@ -254,8 +300,7 @@ class TemplateProblem:
     def cost_and_gradient(self, z: np.ndarray, edges: NearestEdge):
         r, frame, sq = self.residuals(z, edges)
         w = self.measure.weight(sq) * self.point_weights
-        Jr = self.residual_jacobian(z, frame)
-        grad = 2.0 * np.einsum("mik,mi->k", Jr, r * w[:, None])
+        grad = 2.0 * self.directional_gradient(z, w[:, None] * self.in_image_axes(r, frame))
         grad[4:] += 2.0 * self.alpha * self.energy * z[4:]
         if self.has_targets:
             grad += 2.0 * self.target_terms(z, len(z))[1]
@@ -302,74 +347,104 @@ def _lm_stage(problem, edges, z, n_active, budget, tol, stats, max_retries: int 
     """Levenberg–Marquardt on the first n_active parameters; True when converged.
 
     Converged means the proposed step moves no template point by more than ``tol`` px (checked
-    before spending an edge query on it), or no damped step lowers the cost any more.
+    before spending an edge query on it) or the next one is predicted to, or no damped step lowers
+    the cost any more (or a step below ``STALL_MOVE`` px raises it).
     """
     alpha_diag = np.zeros(n_active)
     alpha_diag[4:] = problem.alpha * problem.energy[:max(0, n_active - 4)]
+    diagonal = np.arange(n_active)
     f = problem.cost(z, edges)
     stats["evaluations"] += 1
     damping = 1e-4
+    last_move = None
     for _ in range(budget):
         stats["iterations"] += 1
         H, g = _normal_equations(problem, edges, z, n_active)
-        H += np.diag(alpha_diag)
+        H[diagonal, diagonal] += alpha_diag
         g += alpha_diag * z[:n_active]
         if problem.has_targets:               # edges only (the default): nothing to add
             H_target, g_target = problem.target_terms(z, n_active)
             H += H_target
             g += g_target
         moved = problem.transform(z)
-        marquardt = np.diag(np.diag(H)) + 1e-9 * np.eye(n_active)   # the damped diagonal, per unit damping
+        marquardt = H[diagonal, diagonal] + 1e-9     # the damped diagonal, per unit damping
         for _ in range(max_retries):
-            A = H + damping * marquardt
-            try:
-                step = -np.linalg.solve(A, g)
-            except np.linalg.LinAlgError:
+            A = H.copy()
+            A[diagonal, diagonal] += damping * marquardt
+            step = _solve(A, g)
+            if step is None:
                 damping *= 10
                 continue
             z_new = z.copy()
-            z_new[:n_active] += step
+            z_new[:n_active] -= step
             move = float(np.max(np.abs(problem.transform(z_new) - moved)))
             if move < tol:
                 return z, True          # the next step is below tolerance: done
             f_new = problem.cost(z_new, edges)
             stats["evaluations"] += 1
+            if _TRACE is not None:
+                _TRACE.append((n_active, move, f_new - f, damping))
             if f_new <= f:
                 z, f = z_new, f_new
                 damping = max(damping / 3.0, 1e-7)
                 break
+            if move < STALL_MOVE:
+                return z, True          # a tiny step that raises the cost: a local minimum
             damping *= 4.0
         else:
             return z, True              # no damped step lowers the cost: a local minimum
+        # Steps shrink about geometrically near the minimum: when the next one (this move times
+        # the last ratio) would be below tolerance, stop now instead of building the normal
+        # equations only to find that out.
+        if last_move is not None and move * (move / last_move) < tol:
+            return z, True
+        last_move = move
     return z, False
+
+
+#: px: a rejected step smaller than this ends the stage. At that scale the cost's rises come from
+#: edge points changing (the association is discrete), which more damping does not undo.
+STALL_MOVE = 0.03
+
+_TRACE = None      # a list to record (n_active, move, Δcost, damping) per trial step (profiling)
+
+
+def _solve(A: np.ndarray, b: np.ndarray) -> np.ndarray | None:
+    """A⁻¹b for the damped normal matrix (symmetric positive definite: one Cholesky through
+    LAPACK's dposv, without numpy.linalg.solve's general LU and checks); None if singular."""
+    _, x, info = _dposv(A, b, lower=False, overwrite_a=True, overwrite_b=False)
+    return x if info == 0 else None
 
 
 def _normal_equations(problem: TemplateProblem, edges: NearestEdge, z: np.ndarray, n_active: int):
     """JᵀWJ and JᵀWr of the IRLS-weighted residuals (data term only).
 
-    Built as (√W J)ᵀ(√W J) with :func:`_gram`; the weights go into the projection directions, so
-    √W J comes out of one Jacobian evaluation.
+    JᵀWJ is built as (√W J)ᵀ(√W J) with :func:`_gram`, in float32: the weights go into the
+    projection directions, so the rows of √W J come out of one Jacobian fill per block. JᵀWr is
+    float64 and needs no Jacobian at all (:meth:`TemplateProblem.directional_gradient`).
     """
     r, frame, sq = problem.residuals(z, edges)
     w = problem.measure.weight(sq) * problem.point_weights
-    if frame is None or frame[0] is None:
-        J = problem.residual_jacobian(z, frame, n_active).reshape(-1, n_active)
-        root_w = np.sqrt(np.repeat(w, 2))
-        Js = J * root_w[:, None]
-        return _gram(Js), Js.T @ (root_w * r.ravel())
-    normals, tangents, sliding, matched = frame
-    # Normal rows for every matched point; tangent rows only where a point slides past its edge
-    # point (few of them), so their Jacobian is computed for those rows alone.
-    root_w = np.sqrt(w * matched)
-    Js = problem.directional_jacobian(z, normals * root_w[:, None], n_active)
-    H = _gram(Js)
-    g = Js.T @ (root_w * r[:, 0])
-    rows = np.flatnonzero(sliding & matched)
-    if rows.size:
-        Jt = problem.directional_jacobian(z, tangents[rows] * root_w[rows, None], n_active, rows=rows)
-        H += _gram(Jt)
-        g += Jt.T @ (root_w[rows] * r[rows, 1])
-    return H, g
+    if frame is None or frame[0] is None:       # point distance: an x and a y row per point
+        root_w = np.sqrt(w if frame is None else w * frame[3])
+        zero = np.zeros_like(root_w)
+        blocks = [(root_w, zero, None), (zero, root_w, None)]
+    else:
+        normals, tangents, sliding, matched = frame
+        root_w = np.sqrt(w * matched)
+        # Normal rows for every matched point; tangent rows only where a point slides past its edge
+        # point (few of them), so their Jacobian is computed for those rows alone.
+        blocks = [(normals[:, 0] * root_w, normals[:, 1] * root_w, None)]
+        rows = np.flatnonzero(sliding & matched)
+        if rows.size:
+            blocks.append((tangents[rows, 0] * root_w[rows], tangents[rows, 1] * root_w[rows], rows))
+    Js = np.empty((sum(len(dx) for dx, _, _ in blocks), n_active), dtype=np.float32)
+    start = 0
+    for dx, dy, rows in blocks:
+        problem._fill_jacobian(z, dx, dy, Js[start:start + len(dx)], rows)
+        start += len(dx)
+    weighted = w[:, None] * problem.in_image_axes(r, frame)
+    return _gram(Js).astype(np.float64), problem.directional_gradient(z, weighted, n_active)
 
 
 # OpenBLAS splits a product across its threads once rows·cols² exceeds 4·65536 flops; for the
