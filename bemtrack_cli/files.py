@@ -64,6 +64,9 @@ def describe_os_error(exc: OSError, path: str | Path | None = None, action: str 
 def fmt(value: Any) -> str:
     """Format one CSV cell: floats with repr precision (round-trip exact), bools as
     ``true``/``false``, None and NaN-free text as is, ``nan`` for missing numbers."""
+    exact = _CELL_FORMAT.get(type(value))
+    if exact is not None:
+        return exact(value)
     if value is None:
         return ""
     if isinstance(value, (bool, np.bool_)):
@@ -73,6 +76,37 @@ def fmt(value: Any) -> str:
     if isinstance(value, (float, np.floating)):
         return repr(float(value))
     return str(value)
+
+
+def _bool_cell(value: Any) -> str:
+    return "true" if value else "false"
+
+
+# The common cell types by exact type, one dictionary lookup instead of the isinstance chain
+# (a run writes thousands of cells per frame). float.__repr__ is repr(float(v)) for np.float64,
+# a float subclass whose own repr would read "np.float64(...)".
+_CELL_FORMAT = {float: float.__repr__, np.float64: float.__repr__, int: int.__repr__,
+                bool: _bool_cell, np.bool_: _bool_cell, str: str,
+                np.int64: lambda v: str(int(v)), np.int32: lambda v: str(int(v))}
+
+
+def _table_cells(rows: list, n_columns: int) -> Iterable[tuple[str, ...]] | None:
+    """The cells of ``rows`` formatted column by column, or None when the rows are not a plain
+    table (sequences of ``n_columns`` with one exact cell type per column).
+
+    The same text as :func:`fmt` cell by cell, with the loops in C: a column of one type is
+    formatted by ``map`` with that type's formatter (a frame's contour, nodes and tractions are
+    thousands of floats).
+    """
+    if not rows or set(map(type, rows)) - {list, tuple} or set(map(len, rows)) != {n_columns}:
+        return None
+    columns = list(zip(*rows))
+    formatted = []
+    for column in columns:
+        kinds = set(map(type, column))
+        exact = _CELL_FORMAT.get(kinds.pop()) if len(kinds) == 1 else None
+        formatted.append(list(map(exact or fmt, column)))
+    return zip(*formatted)
 
 
 class CsvWriter:
@@ -131,8 +165,11 @@ class CsvWriter:
             Flush and fsync before returning (the default). With False the rows may sit in the
             file's buffer, or be partly written, until :meth:`sync`: the caller owns durability.
         """
-        cells = [self._cells(r) for r in rows]
-        if cells:
+        rows = list(rows)
+        cells = _table_cells(rows, len(self.columns))
+        if cells is None:
+            cells = [self._cells(r) for r in rows]
+        if rows:
             self._unsynced = True
         self._guarded(lambda: self._writer.writerows(cells), sync=sync)
 

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import csv
 import errno
+import io
 import json
 import os
 import pickle
@@ -184,6 +186,27 @@ def test_csv_writer_header_flush_and_append(tmp_path):
     np.testing.assert_array_equal(columns["frame"], [0, 1, 2])
     assert columns["x"][2] == 1 / 3  # repr precision round-trips exactly
     assert columns["converged"].dtype == bool
+
+
+def test_csv_writer_table_rows_are_formatted_as_cell_by_cell(tmp_path):
+    """A frame's rows go through the column-wise fast path; the text is fmt's, cell by cell,
+    including mixed-type columns, text that needs quoting, missing values and numpy scalars."""
+    rng = np.random.default_rng(5)
+    xy = rng.normal(0, 300, (50, 2))
+    rows = [[7, i, x, y] for i, (x, y) in enumerate(xy)]
+    rows += [[np.int64(8), np.int32(1), np.float32(0.1), float("nan")],
+             [True, "a,b", None, np.bool_(False)], (9, 2.0, -0.0, 1e-300)]
+    path = tmp_path / "t.csv"
+    with files.CsvWriter(path, ["a", "b", "c", "d"]) as writer:
+        writer.write_rows(rows)
+        writer.write_rows([])                        # no rows: nothing written
+    expected = io.StringIO()
+    csv.writer(expected, lineterminator="\n").writerows([["a", "b", "c", "d"]]
+                                                         + [[files.fmt(v) for v in r] for r in rows])
+    assert path.read_text() == expected.getvalue()
+    assert '"a,b"' in path.read_text() and "np.float64" not in path.read_text()
+    with pytest.raises(ValueError, match="row has 3 cells"):
+        files.CsvWriter(tmp_path / "u.csv", ["a", "b"]).write_rows([(1, 2), (1, 2, 3)])
 
 
 class _FsyncSpy:

@@ -55,7 +55,12 @@ class TemplateProblem:
         # a float32 copy for the Gauss–Newton matrix JᵀWJ only: it shapes the LM step, while the
         # gradient JᵀWr (float64) decides where the iteration stops, so the fit's end point does
         # not depend on H's precision (and a float32 JᵀJ costs half the time).
-        self._B32 = self.B.astype(np.float32)
+        # Mode matrices transposed, (m, M): the Jacobian is filled as (n, rows), one contiguous
+        # row per parameter, and JᵀJ of that layout is the faster BLAS case (measured here).
+        self._BxT = {np.dtype(np.float64): np.ascontiguousarray(self.Bx.T)}
+        self._ByT = {np.dtype(np.float64): np.ascontiguousarray(self.By.T)}
+        self._BxT[np.dtype(np.float32)] = self._BxT[np.dtype(np.float64)].astype(np.float32)
+        self._ByT[np.dtype(np.float32)] = self._ByT[np.dtype(np.float64)].astype(np.float32)
         self.energy = np.asarray(mode_energy, dtype=np.float64)
         self.measure = measure
         self.alpha = float(regularization)
@@ -134,15 +139,15 @@ class TemplateProblem:
         n = 4 + self.n_modes if n_params is None else n_params
         n_rows = len(self.ref) if rows is None else len(rows)
         d = np.broadcast_to(direction, (n_rows, 2))
-        J = np.empty((n_rows, n))
+        J = np.empty((n, n_rows))
         self._fill_jacobian(z, d[:, 0], d[:, 1], J, rows)
-        return J
+        return J.T
 
     def _fill_jacobian(self, z: np.ndarray, dx: np.ndarray, dy: np.ndarray, out: np.ndarray,
                        rows: np.ndarray | None = None) -> None:
-        """Write dᵀ ∂r'/∂z for the directions (dx, dy) into ``out`` (k, n), float64 or float32
-        (the mode block then comes from the float32 mode matrices)."""
-        n = out.shape[1]
+        """Write (dᵀ ∂r'/∂z)ᵀ for the directions (dx, dy) into ``out`` (n, k), one row per
+        parameter; float64, or float32 (from float32 mode matrices) for the normal equations."""
+        n = out.shape[0]
         theta, scale = z[0] / self.radius, z[1] / self.radius
         q = self.deformed_reference(z[4:])
         if rows is not None:                     # only these template points (e.g. sliding ones)
@@ -150,18 +155,19 @@ class TemplateProblem:
         c, s = np.cos(theta), np.sin(theta)
         rqx = c * q[:, 0] - s * q[:, 1]          # R q
         rqy = s * q[:, 0] + c * q[:, 1]
-        out[:, 0] = (scale / self.radius) * (dy * rqx - dx * rqy)   # dR q = ⊥(R q)
-        out[:, 1] = (dx * rqx + dy * rqy) / self.radius
-        out[:, 2] = dx
-        out[:, 3] = dy
+        out[0] = (scale / self.radius) * (dy * rqx - dx * rqy)   # dR q = ⊥(R q)
+        out[1] = (dx * rqx + dy * rqy) / self.radius
+        out[2] = dx
+        out[3] = dy
         if n > 4:
-            local = np.empty((len(q), 2), dtype=out.dtype)   # S Rᵀ d, one (1×2) row per point
-            local[:, 0] = scale * (c * dx + s * dy)
-            local[:, 1] = scale * (c * dy - s * dx)
-            B = self.B if out.dtype == np.float64 else self._B32
+            # S Rᵀ d per point, times the point's (2 × m) mode block
+            local_x = (scale * (c * dx + s * dy)).astype(out.dtype, copy=False)
+            local_y = (scale * (c * dy - s * dx)).astype(out.dtype, copy=False)
+            BxT, ByT = self._BxT[out.dtype][:n - 4], self._ByT[out.dtype][:n - 4]
             if rows is not None:
-                B = B[rows]
-            np.einsum("mi,mik->mk", local, B[:, :, :n - 4], out=out[:, 4:])
+                BxT, ByT = BxT[:, rows], ByT[:, rows]
+            np.multiply(BxT, local_x, out=out[4:])
+            out[4:] += ByT * local_y
 
     @staticmethod
     def in_image_axes(r: np.ndarray, frame) -> np.ndarray:
@@ -192,7 +198,8 @@ class TemplateProblem:
         g[2] = ex.sum()
         g[3] = ey.sum()
         if n > 4:
-            g[4:] = scale * ((c * ex + s * ey) @ self.Bx[:, :n - 4] + (c * ey - s * ex) @ self.By[:, :n - 4])
+            BxT, ByT = self._BxT[np.dtype(np.float64)], self._ByT[np.dtype(np.float64)]
+            g[4:] = scale * (BxT[:n - 4] @ (c * ex + s * ey) + ByT[:n - 4] @ (c * ey - s * ex))
         return g
 
     # --- objective ---
@@ -438,13 +445,14 @@ def _normal_equations(problem: TemplateProblem, edges: NearestEdge, z: np.ndarra
         rows = np.flatnonzero(sliding & matched)
         if rows.size:
             blocks.append((tangents[rows, 0] * root_w[rows], tangents[rows, 1] * root_w[rows], rows))
-    Js = np.empty((sum(len(dx) for dx, _, _ in blocks), n_active), dtype=np.float32)
+    n_rows = sum(len(dx) for dx, _, _ in blocks)
+    Js = np.empty((n_active, n_rows), dtype=np.float32)     # (√W J)ᵀ
     start = 0
     for dx, dy, rows in blocks:
-        problem._fill_jacobian(z, dx, dy, Js[start:start + len(dx)], rows)
+        problem._fill_jacobian(z, dx, dy, Js[:, start:start + len(dx)], rows)
         start += len(dx)
     weighted = w[:, None] * problem.in_image_axes(r, frame)
-    return _gram(Js).astype(np.float64), problem.directional_gradient(z, weighted, n_active)
+    return _gram(Js.T).astype(np.float64), problem.directional_gradient(z, weighted, n_active)
 
 
 # OpenBLAS splits a product across its threads once rows·cols² exceeds 4·65536 flops; for the
