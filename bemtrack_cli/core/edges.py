@@ -51,12 +51,15 @@ def _bilinear_many(fields, xy: np.ndarray) -> list[np.ndarray]:
     rows, cols = fields[0].shape
     x = np.clip(xy[:, 0], 0, cols - 1.000001)
     y = np.clip(xy[:, 1], 0, rows - 1.000001)
-    x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
+    x0, y0 = np.floor(x).astype(np.intp), np.floor(y).astype(np.intp)
     fx, fy = x - x0, y - y0
+    # flat indices and ndarray.take: the same samples as field[y0, x0] at a fraction of the cost
+    corner = y0 * cols + x0
     samples = []
     for field in fields:
-        top = field[y0, x0] * (1 - fx) + field[y0, x0 + 1] * fx
-        bottom = field[y0 + 1, x0] * (1 - fx) + field[y0 + 1, x0 + 1] * fx
+        flat = field.ravel()
+        top = flat.take(corner) * (1 - fx) + flat.take(corner + 1) * fx
+        bottom = flat.take(corner + cols) * (1 - fx) + flat.take(corner + cols + 1) * fx
         samples.append(top * (1 - fy) + bottom * fy)
     return samples
 
@@ -68,8 +71,8 @@ def detect_edges(image: np.ndarray, low: float, high: float, sigma: float = 1.0,
     canny = cv2.Canny(_as_int16(gx), _as_int16(gy), float(low), float(high), L2gradient=True)
     found = cv2.findNonZero(canny)
     pixels = np.zeros((0, 2), np.int64) if found is None else found.reshape(-1, 2).astype(np.int64)
-    rows, cols = pixels[:, 1], pixels[:, 0]
-    g = np.column_stack([gx[rows, cols], gy[rows, cols]]).astype(np.float64)
+    at = pixels[:, 1] * gx.shape[1] + pixels[:, 0]
+    g = np.column_stack([gx.ravel().take(at), gy.ravel().take(at)]).astype(np.float64)
     magnitude = np.hypot(g[:, 0], g[:, 1])
     normals = g / np.maximum(magnitude, 1e-12)[:, None]
     points = pixels.astype(np.float64)
