@@ -13,7 +13,7 @@ from bem_fixtures import (
 
 from bemtrack_cli.core import bem
 from bemtrack_cli.core.mesh import build_mesh
-from bemtrack_cli.core.model import build_model
+from bemtrack_cli.core.model import build_model, deformation_modes
 
 E, NU = 1000.0, 0.3
 STRESS = bem.Material(E, NU, "stress")
@@ -274,6 +274,26 @@ def test_deformation_modes_are_orthonormal_energy_ordered_and_exact():
     # each mode's traction is equilibrated and produces exactly that mode's displacement
     assert np.abs(model.P.T @ T).max() <= 1e-9 * np.abs(T).max()
     assert np.allclose(model.A @ T, D, atol=1e-9)
+
+
+def test_modes_from_the_known_range_equal_the_svd_modes():
+    """The QR path (range(A Z) = the complement of the rigid motions) gives the SVD's modes; with
+    a null space that is not A Z's (one rigid motion too few) it defers to the SVD."""
+    mesh = build_mesh(RECT, 24)
+    F, G = bem.assemble(mesh, STRESS)
+    A = bem.neumann_operator_lu(F, G, mesh.nodes)
+    P = bem.equilibrium_matrix(mesh, "full")
+    Z, mass, rigid = bem.equilibrium_basis(P), bem.traction_displacement_mass(mesh), bem.rigid_modes(mesh.nodes)
+    D, T, energy = deformation_modes(A, Z, mass)
+    for null in (rigid, rigid[:, :2]):
+        D_qr, T_qr, energy_qr = deformation_modes(A, Z, mass, null_displacements=null, constraints=P)
+        assert energy_qr.shape == energy.shape
+        assert np.allclose(energy_qr, energy, rtol=1e-10, atol=0)
+        sign = np.sign(np.sum(D * D_qr, axis=0))        # eigenvectors are defined up to sign
+        assert np.abs(D_qr * sign - D).max() <= 1e-10
+        assert np.abs(T_qr * sign - T).max() <= 1e-10 * np.abs(T).max()
+        assert np.abs(P.T @ T_qr).max() <= 1e-9 * np.abs(T_qr).max()
+        assert np.abs(A @ T_qr - D_qr).max() <= 1e-9
 
 
 def test_lu_neumann_solve_equals_the_papers_svd_solve():

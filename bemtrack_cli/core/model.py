@@ -16,6 +16,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.linalg
+import scipy.sparse
 
 from . import bem
 from .errors import GeometryError
@@ -49,20 +51,61 @@ class Model:
         return self.modes.shape[1]
 
 
-def deformation_modes(A: np.ndarray, Z: np.ndarray, mass: np.ndarray, rel_tol: float = 1e-9):
+def deformation_modes(A: np.ndarray, Z: np.ndarray, mass: np.ndarray, rel_tol: float = 1e-9,
+                      null_displacements: np.ndarray | None = None, constraints: np.ndarray | None = None):
     """Orthonormal displacement modes ordered by strain energy, their tractions and stiffnesses.
 
     Returns (D (4N, r), T (6N, r), λ (r,) in units of E), r = rank(A Z).
+
+    ``null_displacements`` (4N, k), orthonormal: displacements that no traction produces (the
+    rigid motions, outside the range of A = F′⁺G), with ``constraints`` P (Z = null(Pᵀ)). When
+    A Z has rank 4N − k its range is known, and the modes come from one QR instead of the SVD
+    of A Z (:func:`_modes_in_known_range`); otherwise, or without them, the SVD decides the rank.
     """
+    if null_displacements is not None and constraints is not None:
+        modes = _modes_in_known_range(A, constraints, mass, null_displacements, rel_tol)
+        if modes is not None:
+            return modes
     AZ = A @ Z
     Us, sigma, Vst = np.linalg.svd(AZ, full_matrices=False)
     rank = int(np.count_nonzero(sigma > rel_tol * sigma[0]))
     Us, sigma, Vs = Us[:, :rank], sigma[:rank], Vst[:rank].T
     min_norm_traction = Z @ (Vs / sigma)                 # (6N, r): traction giving u = Us e_i
-    stiffness = min_norm_traction.T @ mass @ Us          # ∫ t·u dΓ between modes
+    return _energy_modes(Us, min_norm_traction, mass)
+
+
+def _energy_modes(U: np.ndarray, min_norm_traction: np.ndarray, mass: np.ndarray):
+    """The basis U rotated into eigen-modes of the strain energy ∫ t·u dΓ between its columns."""
+    # M couples each element's tractions with its own three nodes: sparse, so M U costs O(N²)
+    stiffness = min_norm_traction.T @ (scipy.sparse.csr_array(mass) @ U)   # ∫ t·u dΓ between modes
     stiffness = 0.5 * (stiffness + stiffness.T)
     energy, rot = np.linalg.eigh(stiffness)
-    return Us @ rot, min_norm_traction @ rot, energy
+    return U @ rot, min_norm_traction @ rot, energy
+
+
+def _modes_in_known_range(A: np.ndarray, P: np.ndarray, mass: np.ndarray, null: np.ndarray,
+                          rel_tol: float):
+    """deformation_modes when range(A Z) is the complement of ``null``; None if its rank is short.
+
+    With U an orthonormal basis of that complement and Ã = A Z Zᵀ = A − (A Q₁)Q₁ᵀ (Q₁ an
+    orthonormal basis of range(P), the complement of Z), the minimum-norm equilibrated tractions giving
+    u = U e_i are the columns of Ã⁺U = B⁺ with B = UᵀÃ of full row rank: from Bᵀ = Q R,
+    B⁺ = Q R⁻ᵀ. One QR of a (6N × r) matrix instead of the SVD of A Z, with no product by the
+    dense Z (measured here at 256 elements: 2–3× faster).
+    """
+    n_null = null.shape[1]
+    complete, _ = np.linalg.qr(null, mode="complete")
+    U = complete[:, n_null:]                               # (4N, 4N − k)
+    Q1, _ = np.linalg.qr(P)                                # (6N, k): Z Zᵀ = I − Q₁Q₁ᵀ
+    A_equilibrated = A - (A @ Q1) @ Q1.T                   # A Z Zᵀ
+    Q, R = scipy.linalg.qr(A_equilibrated.T @ U, mode="economic", check_finite=False)
+    diagonal = np.abs(np.diag(R))
+    if diagonal.min() <= rel_tol * diagonal.max():
+        return None                                        # not of rank 4N − k: the SVD decides
+    min_norm_traction = scipy.linalg.solve_triangular(R, Q.T, check_finite=False).T   # Q R⁻ᵀ
+    # exactly equilibrated: rounding in Ã leaves components along range(P) that A would amplify
+    min_norm_traction -= Q1 @ (Q1.T @ min_norm_traction)
+    return _energy_modes(U, min_norm_traction, mass)
 
 
 def continuous_traction_basis(mesh: Mesh, load_mask: np.ndarray) -> np.ndarray:
@@ -153,7 +196,8 @@ def build_model(mesh: Mesh, material: bem.Material, *, equilibrium: str = "full"
     mass = bem.traction_displacement_mass(mesh)
     if load_mask is None:
         Z = bem.equilibrium_basis(P)
-        D, T, energy = deformation_modes(A, Z, mass)
+        D, T, energy = deformation_modes(A, Z, mass,
+                                     null_displacements=bem.rigid_modes(mesh.nodes), constraints=P)
     else:
         D, T, energy, Z = _restricted_modes(A, P, mass, mesh, load_mask)
     energy = energy / material.E
