@@ -13,7 +13,7 @@ from bemtrack_cli.core.error import ErrorMeasure
 from bemtrack_cli.core.geometry import apply_pose
 from bemtrack_cli.core.mesh import build_mesh
 from bemtrack_cli.core.model import build_model
-from bemtrack_cli.core.optimize import Pose, TemplateProblem
+from bemtrack_cli.core.optimize import Pose, TemplateProblem, _normal_equations
 from bemtrack_cli.core.track import Tracker, TrackSettings, make_problem, track_one
 
 TRUE_POSE = Pose(324.3, 236.8, np.radians(2.0), 1.01)
@@ -82,6 +82,27 @@ def test_gauss_newton_residual_jacobian_matches_finite_differences(model):
         plus, _, _ = problem.residuals(z + step, field)
         minus, _, _ = problem.residuals(z - step, field)
         assert np.allclose((plus - minus) / (2 * h), J[:, :, i], atol=1e-5)
+
+
+@pytest.mark.parametrize("distance", ["point", "line"])
+def test_normal_equations_equal_the_float64_jacobian_products(model, distance):
+    """JᵀWJ (float32 inside) to float32 precision and JᵀWr exactly, against residual_jacobian."""
+    edges = detect_edges(_frame(noise=2.0), 40, 120)
+    settings = _settings(distance=distance)
+    problem = make_problem(model, settings)
+    field = NearestEdge(edges.points, edges.normals)
+    z = problem.pack(Pose(322.0, 238.5, 0.02, 1.003), np.random.default_rng(4).normal(0, 0.3, model.n_modes))
+    r, frame, sq = problem.residuals(z, field)
+    w = problem.measure.weight(sq) * problem.point_weights
+    J = problem.residual_jacobian(z, frame)                       # (M, 2, n) float64
+    H_ref = np.einsum("mik,m,mil->kl", J, w, J)
+    g_ref = np.einsum("mik,m,mi->k", J, w, r)
+    for n_active in (4, len(z)):
+        H, g = _normal_equations(problem, field, z, n_active)
+        assert H.dtype == g.dtype == np.float64
+        scale = np.abs(H_ref[:n_active, :n_active]).max()
+        assert np.abs(H - H_ref[:n_active, :n_active]).max() <= 1e-5 * scale
+        assert np.allclose(g, g_ref[:n_active], rtol=1e-10, atol=1e-10 * np.abs(g_ref).max())
 
 
 # --- recovery ----------------------------------------------------------------------------------

@@ -389,8 +389,6 @@ def _lm_stage(problem, edges, z, n_active, budget, tol, stats, max_retries: int 
                 return z, True          # the next step is below tolerance: done
             f_new = problem.cost(z_new, edges)
             stats["evaluations"] += 1
-            if _TRACE is not None:
-                _TRACE.append((n_active, move, f_new - f, damping))
             if f_new <= f:
                 z, f = z_new, f_new
                 damping = max(damping / 3.0, 1e-7)
@@ -412,8 +410,6 @@ def _lm_stage(problem, edges, z, n_active, budget, tol, stats, max_retries: int 
 #: px: a rejected step smaller than this ends the stage. At that scale the cost's rises come from
 #: edge points changing (the association is discrete), which more damping does not undo.
 STALL_MOVE = 0.03
-
-_TRACE = None      # a list to record (n_active, move, Δcost, damping) per trial step (profiling)
 
 
 def _solve(A: np.ndarray, b: np.ndarray) -> np.ndarray | None:
