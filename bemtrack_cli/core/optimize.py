@@ -18,6 +18,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.linalg import blas as _blas
 from scipy.linalg.lapack import dposv as _dposv
 from scipy.optimize import minimize
 
@@ -451,26 +452,17 @@ def _normal_equations(problem: TemplateProblem, edges: NearestEdge, z: np.ndarra
     return _gram(Js.T).astype(np.float64), problem.directional_gradient(z, weighted, n_active)
 
 
-# OpenBLAS splits a product across its threads once rows·cols² exceeds 4·65536 flops; for the
-# few-hundred-µs products of a fit, waiting for a second thread on a loaded 2-core machine costs
-# milliseconds (measured: median 30 ms for a 799×44 JᵀWJ, 0.1 ms on one thread).
-_SINGLE_THREAD_FLOPS = 4 * 65536
-
-
 def _gram(A: np.ndarray) -> np.ndarray:
-    """AᵀA, summed over row blocks small enough that BLAS computes each on the calling thread.
+    """AᵀA (float32 or float64 A of shape (rows, n)) by one BLAS syrk call, symmetrised.
 
-    ``block.T @ block`` is numpy's symmetric (syrk) case: half the work of a general product.
+    syrk is half the work of a general product, and called directly it stays on the calling
+    thread for these sizes: numpy's ``A.T @ A`` (a threaded gemm) waited milliseconds for a
+    second thread on a loaded 2-core machine (median 0.38 ms for an 806×44 float32 JᵀWJ, 0.03 ms
+    by syrk, measured here). Either memory order of A is used without a copy.
     """
-    n_cols = A.shape[1]
-    rows = max(1, _SINGLE_THREAD_FLOPS // max(n_cols * n_cols, 1))
-    if len(A) <= rows:
-        return A.T @ A
-    H = np.zeros((n_cols, n_cols))
-    for start in range(0, len(A), rows):
-        block = A[start:start + rows]
-        H += block.T @ block
-    return H
+    syrk = _blas.ssyrk if A.dtype == np.float32 else _blas.dsyrk
+    upper = syrk(1.0, A, trans=1) if A.flags.f_contiguous else syrk(1.0, A.T, trans=0)
+    return upper + np.triu(upper, 1).T
 
 
 def fit_bfgs(problem: TemplateProblem, edges: NearestEdge, z0: np.ndarray, *, max_iter: int = 500,
