@@ -109,18 +109,25 @@ class TemplateProblem:
         return self._reference
 
     def transform(self, z: np.ndarray) -> np.ndarray:
+        """Template points in the image, X + S R(θ) q (M, 2); the last result is kept."""
         key = (z.dtype.str, z.shape, z.tobytes())
         if self._transform_key != key:
             q = self.deformed_reference(z[4:])
             theta, scale = z[0] / self.radius, z[1] / self.radius
             c, s = np.cos(theta), np.sin(theta)
-            moved = np.empty_like(q)                 # X + S R(θ) q, column by column
-            moved[:, 0] = z[2] + scale * (c * q[:, 0] - s * q[:, 1])
-            moved[:, 1] = z[3] + scale * (s * q[:, 0] + c * q[:, 1])
+            # R q is kept too: the Jacobian and the gradient at z need it
+            self._rotated = q @ np.array([[c, s], [-s, c]])
+            moved = scale * self._rotated
+            moved += z[2:4]
             moved.setflags(write=False)
             self._transformed = moved
             self._transform_key = key
         return self._transformed
+
+    def _rotated_reference(self, z: np.ndarray) -> np.ndarray:
+        """R(θ) q of the deformed reference at z (M, 2), from :meth:`transform`'s cache."""
+        self.transform(z)
+        return self._rotated
 
     def jacobian(self, z: np.ndarray, n_params: int | None = None) -> np.ndarray:
         """∂r'/∂z, shape (M, 2, n) (n = all parameters, or only the first n_params)."""
@@ -150,12 +157,11 @@ class TemplateProblem:
         parameter; float64, or float32 (from float32 mode matrices) for the normal equations."""
         n = out.shape[0]
         theta, scale = z[0] / self.radius, z[1] / self.radius
-        q = self.deformed_reference(z[4:])
+        rq = self._rotated_reference(z)          # R q
         if rows is not None:                     # only these template points (e.g. sliding ones)
-            q = q[rows]
+            rq = rq[rows]
+        rqx, rqy = rq[:, 0], rq[:, 1]
         c, s = np.cos(theta), np.sin(theta)
-        rqx = c * q[:, 0] - s * q[:, 1]          # R q
-        rqy = s * q[:, 0] + c * q[:, 1]
         out[0] = (scale / self.radius) * (dy * rqx - dx * rqy)   # dR q = ⊥(R q)
         out[1] = (dx * rqx + dy * rqy) / self.radius
         out[2] = dx
@@ -188,10 +194,9 @@ class TemplateProblem:
         """
         n = 4 + self.n_modes if n_params is None else n_params
         theta, scale = z[0] / self.radius, z[1] / self.radius
-        q = self.deformed_reference(z[4:])
+        rq = self._rotated_reference(z)
+        rqx, rqy = rq[:, 0], rq[:, 1]
         c, s = np.cos(theta), np.sin(theta)
-        rqx = c * q[:, 0] - s * q[:, 1]
-        rqy = s * q[:, 0] + c * q[:, 1]
         ex, ey = e[:, 0], e[:, 1]
         g = np.empty(n)
         g[0] = (scale / self.radius) * (ey @ rqx - ex @ rqy)
