@@ -231,20 +231,20 @@ class TemplateProblem:
     def _residuals_from(self, e: np.ndarray, normals: np.ndarray | None):
         if self.distance == "point" or normals is None:
             return e, None, np.einsum("ij,ij->i", e, e)
-        # column arithmetic instead of (M, 2) einsums: this runs at every cost evaluation
-        nx, ny = normals[:, 0], normals[:, 1]
-        tangents = np.empty_like(normals)
-        tangents[:, 0] = -ny
-        tangents[:, 1] = nx
-        along_normal = e[:, 0] * nx + e[:, 1] * ny
-        along_tangent = e[:, 1] * nx - e[:, 0] * ny
+        # 2-vectors as complex numbers (this runs at every cost evaluation): with t = i·n (n turned
+        # by +90°), conj(n)·e = nᵀe + i tᵀe gives both components in one product
+        normal_c = normals.view(np.complex128)[:, 0]
+        tangents = (1j * normal_c).view(np.float64).reshape(-1, 2)
+        local = e.view(np.complex128)[:, 0] * normal_c.conj()
+        along_normal, along_tangent = local.real, local.imag
         tolerance = self.slide_tolerance
-        sliding = np.abs(along_tangent) > tolerance
+        off_point = np.abs(along_tangent)
+        sliding = off_point > tolerance
         slide = along_tangent - np.clip(along_tangent, -tolerance, tolerance)  # sign(s)·max(0, |s| − δ)
         # Far along the tangent means the nearest edge *ends* before this point: the template point
         # has no edge (occluded or missing), so it is left unmatched instead of dragging the
         # template along the edge towards the edge's end.
-        matched = np.abs(along_tangent) <= self.gate_distance
+        matched = off_point <= self.gate_distance
         sq = np.where(matched, along_normal**2 + slide**2, self.gate_sq)
         r = np.empty_like(e)
         np.multiply(along_normal, matched, out=r[:, 0])
