@@ -53,11 +53,10 @@ class TemplateProblem:
         self.B_flat = self.B.reshape(2 * n_points, -1)
         self.Bx = np.ascontiguousarray(self.B[:, 0, :])     # (M, m) x-displacement per mode
         self.By = np.ascontiguousarray(self.B[:, 1, :])
-        # a float32 copy for the Gauss–Newton matrix JᵀWJ only: it shapes the LM step, while the
-        # gradient JᵀWr (float64) decides where the iteration stops, so the fit's end point does
-        # not depend on H's precision (and a float32 JᵀJ costs half the time).
-        # Mode matrices transposed, (m, M): the Jacobian is filled as (n, rows), one contiguous
-        # row per parameter, and JᵀJ of that layout is the faster BLAS case (measured here).
+        # The mode matrices transposed, (m, M): Jacobians are filled as (n, rows), one contiguous
+        # row per parameter. The float32 copies are for the Gauss–Newton matrix JᵀWJ only: it
+        # shapes the LM step, while the gradient JᵀWr (float64) decides where the iteration
+        # stops, so the fit's end point does not depend on H's precision.
         self._BxT = {np.dtype(np.float64): np.ascontiguousarray(self.Bx.T)}
         self._ByT = {np.dtype(np.float64): np.ascontiguousarray(self.By.T)}
         self._BxT[np.dtype(np.float32)] = self._BxT[np.dtype(np.float64)].astype(np.float32)
@@ -460,10 +459,10 @@ def _normal_equations(problem: TemplateProblem, edges: NearestEdge, z: np.ndarra
 def _gram(A: np.ndarray) -> np.ndarray:
     """AᵀA (float32 or float64 A of shape (rows, n)) by one BLAS syrk call, symmetrised.
 
-    syrk is half the work of a general product, and called directly it stays on the calling
-    thread for these sizes: numpy's ``A.T @ A`` (a threaded gemm) waited milliseconds for a
-    second thread on a loaded 2-core machine (median 0.38 ms for an 806×44 float32 JᵀWJ, 0.03 ms
-    by syrk, measured here). Either memory order of A is used without a copy.
+    syrk is half the work of a general product. numpy's ``A.T @ A`` is a threaded gemm that waits
+    for a second thread on a loaded 2-core machine; measured here under load for an 806×44
+    float32 JᵀWJ: median 0.38 ms that way, 0.06 ms summed over row blocks, 0.03 ms by syrk.
+    Either memory order of A is used without a copy.
     """
     syrk = _blas.ssyrk if A.dtype == np.float32 else _blas.dsyrk
     upper = syrk(1.0, A, trans=1) if A.flags.f_contiguous else syrk(1.0, A.T, trans=0)
