@@ -159,8 +159,8 @@ def _magnitude_at(gx: np.ndarray, gy: np.ndarray, xy: np.ndarray) -> np.ndarray:
 
 def _subpixel_offsets(gx, gy, points, normals, centre) -> np.ndarray:
     """Offset along the normal of the gradient-magnitude peak (parabola through −1, 0, +1)."""
-    behind = _magnitude_at(gx, gy, points - normals)
-    ahead = _magnitude_at(gx, gy, points + normals)
+    # both sides in one sampling pass
+    behind, ahead = np.split(_magnitude_at(gx, gy, np.concatenate([points - normals, points + normals])), 2)
     curvature = behind - 2.0 * centre + ahead
     with np.errstate(divide="ignore", invalid="ignore"):
         offset = np.where(curvature < 0, 0.5 * (behind - ahead) / curvature, 0.0)
