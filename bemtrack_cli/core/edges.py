@@ -51,12 +51,15 @@ def _bilinear_many(fields, xy: np.ndarray) -> list[np.ndarray]:
     rows, cols = fields[0].shape
     x = np.clip(xy[:, 0], 0, cols - 1.000001)
     y = np.clip(xy[:, 1], 0, rows - 1.000001)
-    x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
+    x0, y0 = np.floor(x).astype(np.intp), np.floor(y).astype(np.intp)
     fx, fy = x - x0, y - y0
+    # flat indices and ndarray.take: the same samples as field[y0, x0] at a fraction of the cost
+    corner = y0 * cols + x0
     samples = []
     for field in fields:
-        top = field[y0, x0] * (1 - fx) + field[y0, x0 + 1] * fx
-        bottom = field[y0 + 1, x0] * (1 - fx) + field[y0 + 1, x0 + 1] * fx
+        flat = field.ravel()
+        top = flat.take(corner) * (1 - fx) + flat.take(corner + 1) * fx
+        bottom = flat.take(corner + cols) * (1 - fx) + flat.take(corner + cols + 1) * fx
         samples.append(top * (1 - fy) + bottom * fy)
     return samples
 
@@ -68,8 +71,8 @@ def detect_edges(image: np.ndarray, low: float, high: float, sigma: float = 1.0,
     canny = cv2.Canny(_as_int16(gx), _as_int16(gy), float(low), float(high), L2gradient=True)
     found = cv2.findNonZero(canny)
     pixels = np.zeros((0, 2), np.int64) if found is None else found.reshape(-1, 2).astype(np.int64)
-    rows, cols = pixels[:, 1], pixels[:, 0]
-    g = np.column_stack([gx[rows, cols], gy[rows, cols]]).astype(np.float64)
+    at = pixels[:, 1] * gx.shape[1] + pixels[:, 0]
+    g = np.column_stack([gx.ravel().take(at), gy.ravel().take(at)]).astype(np.float64)
     magnitude = np.hypot(g[:, 0], g[:, 1])
     normals = g / np.maximum(magnitude, 1e-12)[:, None]
     points = pixels.astype(np.float64)
@@ -156,8 +159,8 @@ def _magnitude_at(gx: np.ndarray, gy: np.ndarray, xy: np.ndarray) -> np.ndarray:
 
 def _subpixel_offsets(gx, gy, points, normals, centre) -> np.ndarray:
     """Offset along the normal of the gradient-magnitude peak (parabola through −1, 0, +1)."""
-    behind = _magnitude_at(gx, gy, points - normals)
-    ahead = _magnitude_at(gx, gy, points + normals)
+    # both sides in one sampling pass
+    behind, ahead = np.split(_magnitude_at(gx, gy, np.concatenate([points - normals, points + normals])), 2)
     curvature = behind - 2.0 * centre + ahead
     with np.errstate(divide="ignore", invalid="ignore"):
         offset = np.where(curvature < 0, 0.5 * (behind - ahead) / curvature, 0.0)
@@ -220,15 +223,20 @@ class NearestEdgeGrid(NearestEdge):
         seed_labels = labels[px[:, 1], px[:, 0]]
         self._point_of_label = np.zeros(int(seed_labels.max()) + 1, dtype=np.int64)
         self._point_of_label[seed_labels] = np.arange(len(self.points))   # one point per pixel wins
-        self._labels = labels
+        self._labels = labels.ravel()
         self._size = size
+        # points and normals side by side: one row gather per query
+        self._rows = self.points if self.normals is None else np.hstack([self.points, self.normals])
 
     def query(self, xy: np.ndarray):
         ij = np.rint(xy).astype(np.intp)
         ij -= self.origin
         np.maximum(ij, 0, out=ij)                    # clipped to the grid (np.clip costs more here)
         np.minimum(ij, self._size - 1, out=ij)
-        index = self._point_of_label[self._labels[ij[:, 1], ij[:, 0]]]
-        nearest = self.points[index]
-        dist = np.hypot(xy[:, 0] - nearest[:, 0], xy[:, 1] - nearest[:, 1])
-        return dist, nearest, None if self.normals is None else self.normals[index]
+        # ndarray.take: a fraction of the cost of fancy indexing for these small gathers
+        index = self._point_of_label.take(self._labels.take(ij[:, 1] * self._size[0] + ij[:, 0]))
+        rows = self._rows.take(index, axis=0)
+        nearest = rows[:, :2]
+        offset = xy - nearest
+        dist = np.hypot(offset[:, 0], offset[:, 1])
+        return dist, nearest, None if self.normals is None else rows[:, 2:]

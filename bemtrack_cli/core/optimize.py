@@ -18,6 +18,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.linalg import blas as _blas
+from scipy.linalg.lapack import dposv as _dposv
 from scipy.optimize import minimize
 
 from .edges import NearestEdge
@@ -51,6 +53,14 @@ class TemplateProblem:
         self.B_flat = self.B.reshape(2 * n_points, -1)
         self.Bx = np.ascontiguousarray(self.B[:, 0, :])     # (M, m) x-displacement per mode
         self.By = np.ascontiguousarray(self.B[:, 1, :])
+        # The mode matrices transposed, (m, M): Jacobians are filled as (n, rows), one contiguous
+        # row per parameter. The float32 copies are for the Gauss–Newton matrix JᵀWJ only: it
+        # shapes the LM step, while the gradient JᵀWr (float64) decides where the iteration
+        # stops, so the fit's end point does not depend on H's precision.
+        self._BxT = {np.dtype(np.float64): np.ascontiguousarray(self.Bx.T)}
+        self._ByT = {np.dtype(np.float64): np.ascontiguousarray(self.By.T)}
+        self._BxT[np.dtype(np.float32)] = self._BxT[np.dtype(np.float64)].astype(np.float32)
+        self._ByT[np.dtype(np.float32)] = self._ByT[np.dtype(np.float64)].astype(np.float32)
         self.energy = np.asarray(mode_energy, dtype=np.float64)
         self.measure = measure
         self.alpha = float(regularization)
@@ -98,18 +108,25 @@ class TemplateProblem:
         return self._reference
 
     def transform(self, z: np.ndarray) -> np.ndarray:
+        """Template points in the image, X + S R(θ) q (M, 2); the last result is kept."""
         key = (z.dtype.str, z.shape, z.tobytes())
         if self._transform_key != key:
             q = self.deformed_reference(z[4:])
             theta, scale = z[0] / self.radius, z[1] / self.radius
             c, s = np.cos(theta), np.sin(theta)
-            moved = np.empty_like(q)                 # X + S R(θ) q, column by column
-            moved[:, 0] = z[2] + scale * (c * q[:, 0] - s * q[:, 1])
-            moved[:, 1] = z[3] + scale * (s * q[:, 0] + c * q[:, 1])
+            # R q is kept too: the Jacobian and the gradient at z need it
+            self._rotated = q @ np.array([[c, s], [-s, c]])
+            moved = scale * self._rotated
+            moved += z[2:4]
             moved.setflags(write=False)
             self._transformed = moved
             self._transform_key = key
         return self._transformed
+
+    def _rotated_reference(self, z: np.ndarray) -> np.ndarray:
+        """R(θ) q of the deformed reference at z (M, 2), from :meth:`transform`'s cache."""
+        self.transform(z)
+        return self._rotated
 
     def jacobian(self, z: np.ndarray, n_params: int | None = None) -> np.ndarray:
         """∂r'/∂z, shape (M, 2, n) (n = all parameters, or only the first n_params)."""
@@ -126,28 +143,69 @@ class TemplateProblem:
         unit vector: a direction scaled by √w gives the rows of √W J directly (the LM normal
         equations use that).
         """
-        pose, coeffs = self.unpack(z)
-        q = self.deformed_reference(coeffs)
-        B = self.B
-        if rows is not None:                     # only these template points (e.g. sliding ones)
-            q, B = q[rows], B[rows]
-        c, s = np.cos(pose.theta), np.sin(pose.theta)
-        d = np.broadcast_to(direction, q.shape)
-        dx, dy = d[:, 0], d[:, 1]
         n = 4 + self.n_modes if n_params is None else n_params
-        J = np.empty((len(q), n))
-        rqx = c * q[:, 0] - s * q[:, 1]          # R q
-        rqy = s * q[:, 0] + c * q[:, 1]
-        J[:, 0] = (pose.scale / self.radius) * (dy * rqx - dx * rqy)   # dR q = ⊥(R q)
-        J[:, 1] = (dx * rqx + dy * rqy) / self.radius
-        J[:, 2] = dx
-        J[:, 3] = dy
+        n_rows = len(self.ref) if rows is None else len(rows)
+        d = np.broadcast_to(direction, (n_rows, 2))
+        J = np.empty((n, n_rows))
+        self._fill_jacobian(z, d[:, 0], d[:, 1], J, rows)
+        return J.T
+
+    def _fill_jacobian(self, z: np.ndarray, dx: np.ndarray, dy: np.ndarray, out: np.ndarray,
+                       rows: np.ndarray | None = None) -> None:
+        """Write (dᵀ ∂r'/∂z)ᵀ for the directions (dx, dy) into ``out`` (n, k), one row per
+        parameter; float64, or float32 (from float32 mode matrices) for the normal equations."""
+        n = out.shape[0]
+        theta, scale = z[0] / self.radius, z[1] / self.radius
+        rq = self._rotated_reference(z)          # R q
+        if rows is not None:                     # only these template points (e.g. sliding ones)
+            rq = rq[rows]
+        rqx, rqy = rq[:, 0], rq[:, 1]
+        c, s = np.cos(theta), np.sin(theta)
+        out[0] = (scale / self.radius) * (dy * rqx - dx * rqy)   # dR q = ⊥(R q)
+        out[1] = (dx * rqx + dy * rqy) / self.radius
+        out[2] = dx
+        out[3] = dy
         if n > 4:
-            local = np.empty((len(q), 2))        # S Rᵀ d, one (1×2) row per point
-            local[:, 0] = pose.scale * (c * dx + s * dy)
-            local[:, 1] = pose.scale * (c * dy - s * dx)
-            np.einsum("mi,mik->mk", local, B[:, :, :n - 4], out=J[:, 4:])
-        return J
+            # S Rᵀ d per point, times the point's (2 × m) mode block
+            local_x = (scale * (c * dx + s * dy)).astype(out.dtype, copy=False)
+            local_y = (scale * (c * dy - s * dx)).astype(out.dtype, copy=False)
+            BxT, ByT = self._BxT[out.dtype][:n - 4], self._ByT[out.dtype][:n - 4]
+            if rows is not None:
+                BxT, ByT = BxT[:, rows], ByT[:, rows]
+            np.multiply(BxT, local_x, out=out[4:])
+            out[4:] += ByT * local_y
+
+    @staticmethod
+    def in_image_axes(r: np.ndarray, frame) -> np.ndarray:
+        """Residual 2-vectors of :meth:`residuals` as image-axis vectors (M, 2): r₀ n + r₁ t in
+        the edge frame of the 'line' distance, r itself for the 'point' distance."""
+        if frame is None or frame[0] is None:
+            return r
+        normals, tangents = frame[0], frame[1]
+        return r[:, :1] * normals + r[:, 1:] * tangents
+
+    def directional_gradient(self, z: np.ndarray, e: np.ndarray, n_params: int | None = None
+                             ) -> np.ndarray:
+        """Σ_i e_iᵀ ∂r'_i/∂z for per-point vectors e (M, 2), without forming the Jacobian.
+
+        With e_i = w_i r_i (r in image axes, :meth:`in_image_axes`) this is JᵀWr of the normal
+        equations and half the gradient of Σ w_i |r_i|² (edge association held fixed).
+        """
+        n = 4 + self.n_modes if n_params is None else n_params
+        theta, scale = z[0] / self.radius, z[1] / self.radius
+        rq = self._rotated_reference(z)
+        rqx, rqy = rq[:, 0], rq[:, 1]
+        c, s = np.cos(theta), np.sin(theta)
+        ex, ey = e[:, 0], e[:, 1]
+        g = np.empty(n)
+        g[0] = (scale / self.radius) * (ey @ rqx - ex @ rqy)
+        g[1] = (ex @ rqx + ey @ rqy) / self.radius
+        g[2] = ex.sum()
+        g[3] = ey.sum()
+        if n > 4:
+            BxT, ByT = self._BxT[np.dtype(np.float64)], self._ByT[np.dtype(np.float64)]
+            g[4:] = scale * (BxT[:n - 4] @ (c * ex + s * ey) + ByT[:n - 4] @ (c * ey - s * ex))
+        return g
 
     # --- objective ---
     def residuals(self, z: np.ndarray, edges: NearestEdge):
@@ -172,20 +230,20 @@ class TemplateProblem:
     def _residuals_from(self, e: np.ndarray, normals: np.ndarray | None):
         if self.distance == "point" or normals is None:
             return e, None, np.einsum("ij,ij->i", e, e)
-        # column arithmetic instead of (M, 2) einsums: this runs at every cost evaluation
-        nx, ny = normals[:, 0], normals[:, 1]
-        tangents = np.empty_like(normals)
-        tangents[:, 0] = -ny
-        tangents[:, 1] = nx
-        along_normal = e[:, 0] * nx + e[:, 1] * ny
-        along_tangent = e[:, 1] * nx - e[:, 0] * ny
+        # 2-vectors as complex numbers (this runs at every cost evaluation): with t = i·n (n turned
+        # by +90°), conj(n)·e = nᵀe + i tᵀe gives both components in one product
+        normal_c = normals.view(np.complex128)[:, 0]
+        tangents = (1j * normal_c).view(np.float64).reshape(-1, 2)
+        local = e.view(np.complex128)[:, 0] * normal_c.conj()
+        along_normal, along_tangent = local.real, local.imag
         tolerance = self.slide_tolerance
-        sliding = np.abs(along_tangent) > tolerance
+        off_point = np.abs(along_tangent)
+        sliding = off_point > tolerance
         slide = along_tangent - np.clip(along_tangent, -tolerance, tolerance)  # sign(s)·max(0, |s| − δ)
         # Far along the tangent means the nearest edge *ends* before this point: the template point
         # has no edge (occluded or missing), so it is left unmatched instead of dragging the
         # template along the edge towards the edge's end.
-        matched = np.abs(along_tangent) <= self.gate_distance
+        matched = off_point <= self.gate_distance
         sq = np.where(matched, along_normal**2 + slide**2, self.gate_sq)
         r = np.empty_like(e)
         np.multiply(along_normal, matched, out=r[:, 0])
@@ -254,8 +312,7 @@ class TemplateProblem:
     def cost_and_gradient(self, z: np.ndarray, edges: NearestEdge):
         r, frame, sq = self.residuals(z, edges)
         w = self.measure.weight(sq) * self.point_weights
-        Jr = self.residual_jacobian(z, frame)
-        grad = 2.0 * np.einsum("mik,mi->k", Jr, r * w[:, None])
+        grad = 2.0 * self.directional_gradient(z, w[:, None] * self.in_image_axes(r, frame))
         grad[4:] += 2.0 * self.alpha * self.energy * z[4:]
         if self.has_targets:
             grad += 2.0 * self.target_terms(z, len(z))[1]
@@ -302,33 +359,36 @@ def _lm_stage(problem, edges, z, n_active, budget, tol, stats, max_retries: int 
     """Levenberg–Marquardt on the first n_active parameters; True when converged.
 
     Converged means the proposed step moves no template point by more than ``tol`` px (checked
-    before spending an edge query on it), or no damped step lowers the cost any more.
+    before spending an edge query on it) or the next one is predicted to, or no damped step lowers
+    the cost any more (or a step below ``STALL_MOVE`` px raises it).
     """
     alpha_diag = np.zeros(n_active)
     alpha_diag[4:] = problem.alpha * problem.energy[:max(0, n_active - 4)]
+    diagonal = np.arange(n_active)
     f = problem.cost(z, edges)
     stats["evaluations"] += 1
     damping = 1e-4
+    last_move = None
     for _ in range(budget):
         stats["iterations"] += 1
         H, g = _normal_equations(problem, edges, z, n_active)
-        H += np.diag(alpha_diag)
+        H[diagonal, diagonal] += alpha_diag
         g += alpha_diag * z[:n_active]
         if problem.has_targets:               # edges only (the default): nothing to add
             H_target, g_target = problem.target_terms(z, n_active)
             H += H_target
             g += g_target
         moved = problem.transform(z)
-        marquardt = np.diag(np.diag(H)) + 1e-9 * np.eye(n_active)   # the damped diagonal, per unit damping
+        marquardt = H[diagonal, diagonal] + 1e-9     # the damped diagonal, per unit damping
         for _ in range(max_retries):
-            A = H + damping * marquardt
-            try:
-                step = -np.linalg.solve(A, g)
-            except np.linalg.LinAlgError:
+            A = H.copy()
+            A[diagonal, diagonal] += damping * marquardt
+            step = _solve(A, g)
+            if step is None:
                 damping *= 10
                 continue
             z_new = z.copy()
-            z_new[:n_active] += step
+            z_new[:n_active] -= step
             move = float(np.max(np.abs(problem.transform(z_new) - moved)))
             if move < tol:
                 return z, True          # the next step is below tolerance: done
@@ -338,60 +398,75 @@ def _lm_stage(problem, edges, z, n_active, budget, tol, stats, max_retries: int 
                 z, f = z_new, f_new
                 damping = max(damping / 3.0, 1e-7)
                 break
+            if move < STALL_MOVE:
+                return z, True          # a tiny step that raises the cost: a local minimum
             damping *= 4.0
         else:
             return z, True              # no damped step lowers the cost: a local minimum
+        # Steps shrink about geometrically near the minimum: when the next one (this move times
+        # the last ratio) would be below tolerance, stop now instead of building the normal
+        # equations only to find that out.
+        if last_move is not None and move * (move / last_move) < tol:
+            return z, True
+        last_move = move
     return z, False
+
+
+#: px: a rejected step smaller than this ends the stage. At that scale the cost's rises come from
+#: edge points changing (the association is discrete), which more damping does not undo.
+STALL_MOVE = 0.03
+
+
+def _solve(A: np.ndarray, b: np.ndarray) -> np.ndarray | None:
+    """A⁻¹b for the damped normal matrix (symmetric positive definite: one Cholesky through
+    LAPACK's dposv, without numpy.linalg.solve's general LU and checks); None if singular."""
+    _, x, info = _dposv(A, b, lower=False, overwrite_a=True, overwrite_b=False)
+    return x if info == 0 else None
 
 
 def _normal_equations(problem: TemplateProblem, edges: NearestEdge, z: np.ndarray, n_active: int):
     """JᵀWJ and JᵀWr of the IRLS-weighted residuals (data term only).
 
-    Built as (√W J)ᵀ(√W J) with :func:`_gram`; the weights go into the projection directions, so
-    √W J comes out of one Jacobian evaluation.
+    JᵀWJ is built as (√W J)ᵀ(√W J) with :func:`_gram`, in float32: the weights go into the
+    projection directions, so the rows of √W J come out of one Jacobian fill per block. JᵀWr is
+    float64 and needs no Jacobian at all (:meth:`TemplateProblem.directional_gradient`).
     """
     r, frame, sq = problem.residuals(z, edges)
     w = problem.measure.weight(sq) * problem.point_weights
-    if frame is None or frame[0] is None:
-        J = problem.residual_jacobian(z, frame, n_active).reshape(-1, n_active)
-        root_w = np.sqrt(np.repeat(w, 2))
-        Js = J * root_w[:, None]
-        return _gram(Js), Js.T @ (root_w * r.ravel())
-    normals, tangents, sliding, matched = frame
-    # Normal rows for every matched point; tangent rows only where a point slides past its edge
-    # point (few of them), so their Jacobian is computed for those rows alone.
-    root_w = np.sqrt(w * matched)
-    Js = problem.directional_jacobian(z, normals * root_w[:, None], n_active)
-    H = _gram(Js)
-    g = Js.T @ (root_w * r[:, 0])
-    rows = np.flatnonzero(sliding & matched)
-    if rows.size:
-        Jt = problem.directional_jacobian(z, tangents[rows] * root_w[rows, None], n_active, rows=rows)
-        H += _gram(Jt)
-        g += Jt.T @ (root_w[rows] * r[rows, 1])
-    return H, g
-
-
-# OpenBLAS splits a product across its threads once rows·cols² exceeds 4·65536 flops; for the
-# few-hundred-µs products of a fit, waiting for a second thread on a loaded 2-core machine costs
-# milliseconds (measured: median 30 ms for a 799×44 JᵀWJ, 0.1 ms on one thread).
-_SINGLE_THREAD_FLOPS = 4 * 65536
+    if frame is None or frame[0] is None:       # point distance: an x and a y row per point
+        root_w = np.sqrt(w if frame is None else w * frame[3])
+        zero = np.zeros_like(root_w)
+        blocks = [(root_w, zero, None), (zero, root_w, None)]
+    else:
+        normals, tangents, sliding, matched = frame
+        root_w = np.sqrt(w * matched)
+        # Normal rows for every matched point; tangent rows only where a point slides past its edge
+        # point (few of them), so their Jacobian is computed for those rows alone.
+        blocks = [(normals[:, 0] * root_w, normals[:, 1] * root_w, None)]
+        rows = np.flatnonzero(sliding & matched)
+        if rows.size:
+            blocks.append((tangents[rows, 0] * root_w[rows], tangents[rows, 1] * root_w[rows], rows))
+    n_rows = sum(len(dx) for dx, _, _ in blocks)
+    Js = np.empty((n_active, n_rows), dtype=np.float32)     # (√W J)ᵀ
+    start = 0
+    for dx, dy, rows in blocks:
+        problem._fill_jacobian(z, dx, dy, Js[:, start:start + len(dx)], rows)
+        start += len(dx)
+    weighted = w[:, None] * problem.in_image_axes(r, frame)
+    return _gram(Js.T).astype(np.float64), problem.directional_gradient(z, weighted, n_active)
 
 
 def _gram(A: np.ndarray) -> np.ndarray:
-    """AᵀA, summed over row blocks small enough that BLAS computes each on the calling thread.
+    """AᵀA (float32 or float64 A of shape (rows, n)) by one BLAS syrk call, symmetrised.
 
-    ``block.T @ block`` is numpy's symmetric (syrk) case: half the work of a general product.
+    syrk is half the work of a general product. numpy's ``A.T @ A`` is a threaded gemm that waits
+    for a second thread on a loaded 2-core machine; measured here under load for an 806×44
+    float32 JᵀWJ: median 0.38 ms that way, 0.06 ms summed over row blocks, 0.03 ms by syrk.
+    Either memory order of A is used without a copy.
     """
-    n_cols = A.shape[1]
-    rows = max(1, _SINGLE_THREAD_FLOPS // max(n_cols * n_cols, 1))
-    if len(A) <= rows:
-        return A.T @ A
-    H = np.zeros((n_cols, n_cols))
-    for start in range(0, len(A), rows):
-        block = A[start:start + rows]
-        H += block.T @ block
-    return H
+    syrk = _blas.ssyrk if A.dtype == np.float32 else _blas.dsyrk
+    upper = syrk(1.0, A, trans=1) if A.flags.f_contiguous else syrk(1.0, A.T, trans=0)
+    return upper + np.triu(upper, 1).T
 
 
 def fit_bfgs(problem: TemplateProblem, edges: NearestEdge, z0: np.ndarray, *, max_iter: int = 500,
