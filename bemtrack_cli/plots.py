@@ -1,23 +1,28 @@
-"""Pictures of a run: ``summary.png`` (:func:`write_run_summary`), and for ``bemtrack evaluate``
-``compare/NNN.png`` (:func:`write_compare_frames`) and ``errors.png`` (:func:`write_error_plot`).
+"""Pictures of a run: ``summary.png`` (:func:`write_run_summary`) and ``forces.png``
+(:func:`write_force_plot`), and for ``bemtrack evaluate`` ``compare/NNN.png``
+(:func:`write_compare_frames`) and ``errors.png`` (:func:`write_error_plot`).
 
 Everything is drawn from the run's own files (poses.csv, forces.csv, fiducials.csv, contour.csv,
-run.json), so a resumed run draws the whole run. Plots need matplotlib (the ``plot`` extra,
-Agg backend); without it they are skipped with one info line. The compare frames are
-:func:`bemtrack_cli.draw.render_overlay` images and need only OpenCV.
+run.json), so a resumed run draws the whole run. The two pictures every run draws are
+:mod:`bemtrack_cli.chart` line charts (OpenCV, a few ms a run, no optional dependency); the
+compare frames are :func:`bemtrack_cli.draw.render_overlay` images. Only evaluate's
+``errors.png`` needs matplotlib (the ``plot`` extra, Agg backend); without it it is skipped
+with one info line.
 """
 
 from __future__ import annotations
 
+import itertools
 import logging
 import math
+import re
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from . import draw, files, readers
+from . import chart, draw, files, readers
 from .errors import BemtrackError
 from .runs import read_run_table
 
@@ -29,6 +34,8 @@ __all__ = ["SUMMARY_PNG", "ERRORS_PNG", "COMPARE_DIR", "write_run_summary", "wri
 SUMMARY_PNG = "summary.png"
 ERRORS_PNG = "errors.png"
 COMPARE_DIR = "compare"
+#: (width, height) px of summary.png and forces.png
+SUMMARY_SIZE, FORCES_SIZE = (1280, 720), (1050, 300)
 
 FrameReader = Callable[[int], np.ndarray]
 
@@ -44,8 +51,14 @@ def _pyplot():
     return plt
 
 
-def _save(fig, path: Path) -> Path:
-    """Write a figure atomically (temporary file + os.replace, files.atomic_file)."""
+def _save(figure: chart.Chart, path: Path) -> Path:
+    """Render a chart and write it as PNG, atomically (files.write_png)."""
+    files.write_png(path, figure.render())
+    return path
+
+
+def _save_matplotlib(fig, path: Path) -> Path:
+    """Write a matplotlib figure atomically (temporary file + os.replace, files.atomic_file)."""
     with files.atomic_file(path) as fh:
         fig.savefig(fh, format="png", dpi=100)
     return path
@@ -117,6 +130,45 @@ def _points_of(table: dict[str, np.ndarray] | None, key: str, frame: int) -> tup
     return ids[order], xy[order]
 
 
+def frame_points(path: Path, key: str, frame: int) -> np.ndarray:
+    """(n, 2) xy of one frame of a ``frame,<key>,...,x,y`` table (contour.csv), in ``key``
+    order; empty when the file or the frame is missing.
+
+    Only that frame's lines are parsed: contour.csv holds ~1 point per pixel of outline for
+    every frame (~800 lines a frame for the gripper), so reading it whole would cost more
+    than drawing the picture on a long run.
+    """
+    try:
+        text = Path(path).read_text(encoding="utf-8-sig")
+    except OSError:
+        return np.empty((0, 2))
+    header = text.split("\n", 1)[0].strip().split(",")
+    if header[:1] != ["frame"] or not {key, "x", "y"} <= set(header):
+        return np.empty((0, 2))
+    columns = [header.index(c) for c in (key, "x", "y")]
+    start = re.search(rf"^{int(frame)},", text, flags=re.MULTILINE)
+    lines = []
+    if start is not None:           # a frame's rows are written together: read its block
+        prefix = f"{int(frame)},"
+        lines = list(itertools.takewhile(lambda line: line.startswith(prefix),
+                                         text[start.start():].splitlines()))
+    values = np.array([_cells(line.split(","), columns) for line in lines], dtype=np.float64)
+    if not len(values):
+        return np.empty((0, 2))
+    return values[np.argsort(values[:, 0], kind="stable"), 1:]
+
+
+def _cells(cells: list[str], columns: list[int]) -> list[float]:
+    """The numbers in ``columns`` of one CSV line (NaN where a cell is empty or missing)."""
+    out = []
+    for index in columns:
+        try:
+            out.append(float(cells[index]))
+        except (IndexError, ValueError):
+            out.append(math.nan)
+    return out
+
+
 # ----------------------------------------------------------------------------- summary.png
 
 def write_run_summary(run_dir: str | Path, *, read_frame: FrameReader | None = None,
@@ -145,10 +197,6 @@ def write_run_summary(run_dir: str | Path, *, read_frame: FrameReader | None = N
     """
     run_dir = Path(run_dir)
     out_path = Path(out_path) if out_path is not None else run_dir / SUMMARY_PNG
-    plt = _pyplot()
-    if plt is None:
-        log.info("%s skipped: matplotlib is not installed (pip install 'bemtrack[plot]')", out_path.name)
-        return None
     poses = read_run_table(run_dir, "poses")
     frame = _column(poses, "frame")
     tracked = np.isfinite(_column(poses, "x"))
@@ -157,33 +205,26 @@ def write_run_summary(run_dir: str | Path, *, read_frame: FrameReader | None = N
         return None
     forces = read_run_table(run_dir, "forces")
     fiducials = read_run_table(run_dir, "fiducials")
-    contour = read_run_table(run_dir, "contour")
     first = int(frame[tracked].min())
+    outline = frame_points(run_dir / "contour.csv", "point", first)
     if read_frame is None:
         read_frame = run_frame_reader(run_dir)
     image = _first_image(read_frame, first)
 
-    # fixed margins: constrained layout would double the drawing time (~1 s, paid by every run)
-    fig = plt.figure(figsize=(15, 8.5))
-    grid = fig.add_gridspec(3, 5, left=0.05, right=0.99, bottom=0.06, top=0.92, wspace=0.35,
-                            hspace=0.45)
     lost = _flag(poses, "lost")
-    series = [("quality", "fit quality", grid[0, 0]), ("cost", "cost", grid[0, 1]),
-              ("iterations", "iterations", grid[0, 2]), ("x", "x (px)", grid[1, 0]),
-              ("y", "y (px)", grid[1, 1]), ("rotation_deg", "rotation (deg)", grid[1, 2]),
-              ("scale", "scale", grid[2, 0])]
-    for column, title, cell in series:
-        _frame_panel(fig.add_subplot(cell), frame, _column(poses, column), lost, title)
-    force_ax = fig.add_subplot(grid[2, 1:3])
-    _force_panel(force_ax, forces, _force_unit(run_dir))
-    _trajectory_panel(fig.add_subplot(grid[:, 3:]), image, first, fiducials, contour)
     skipped = int((~tracked).sum())
-    fig.suptitle(f"{run_dir.name}: {len(frame)} frames, {int(lost.sum())} lost"
-                 + (f", {skipped} skipped (unreadable)" if skipped else ""))
-    try:
-        return _save(fig, out_path)
-    finally:
-        plt.close(fig)
+    figure = chart.Chart(SUMMARY_SIZE[0], SUMMARY_SIZE[1], rows=3, columns=5, title=(
+        f"{run_dir.name}: {len(frame)} frames, {int(lost.sum())} lost"
+        + (f", {skipped} skipped (unreadable)" if skipped else "")))
+    series = [("quality", "fit quality", 0, 0), ("cost", "cost", 0, 1),
+              ("iterations", "iterations", 0, 2), ("x", "x (px)", 1, 0),
+              ("y", "y (px)", 1, 1), ("rotation_deg", "rotation (deg)", 1, 2),
+              ("scale", "scale", 2, 0)]
+    for column, title, row, col in series:
+        figure.add(_frame_panel(frame, _column(poses, column), lost, title), row, col)
+    figure.add(_force_panel(forces, _force_unit(run_dir)), 2, slice(1, 3))
+    figure.add(_trajectory_panel(image, first, fiducials, outline), slice(None), slice(3, 5))
+    return _save(figure, out_path)
 
 
 def _first_image(read_frame: FrameReader | None, label: int) -> np.ndarray | None:
@@ -196,15 +237,14 @@ def _first_image(read_frame: FrameReader | None, label: int) -> np.ndarray | Non
         return None
 
 
-def _frame_panel(ax, frame: np.ndarray, values: np.ndarray, lost: np.ndarray, title: str) -> None:
+def _frame_panel(frame: np.ndarray, values: np.ndarray, lost: np.ndarray, title: str) -> chart.Panel:
     """One quantity against frame; lost frames as red crosses."""
-    ax.plot(frame, values, marker=".", color="tab:blue")
+    panel = chart.Panel(title, "frame", integer_x=True)
+    panel.add(frame, values)
     if lost.any():
-        ax.plot(frame[lost], values[lost], "x", color="tab:red", label="lost")
-        ax.legend(fontsize="small")
-    ax.set_title(title, fontsize="medium")
-    ax.set_xlabel("frame")
-    ax.grid(alpha=0.3)
+        panel.add(frame[lost], values[lost], chart.RED, line=False, marker="x", label="lost")
+        panel.legend = "upper right"
+    return panel
 
 
 def _force_unit(run_dir: Path) -> str:
@@ -215,52 +255,69 @@ def _force_unit(run_dir: Path) -> str:
         return "E*px"
 
 
-def _force_panel(ax, forces: dict[str, np.ndarray] | None, unit: str) -> None:
+def _force_panel(forces: dict[str, np.ndarray] | None, unit: str) -> chart.Panel:
     """|F| per region against frame (or a note that the run has no forces.csv)."""
-    ax.set_title(f"resultant force |F| ({unit})", fontsize="medium")
+    panel = chart.Panel(f"resultant force |F| ({unit})", "frame", integer_x=True,
+                        legend="upper left", legend_columns=2)
     if forces is None or not len(forces["frame"]):
-        ax.text(0.5, 0.5, "no forces.csv", ha="center", va="center", transform=ax.transAxes)
-        ax.set_axis_off()
-        return
+        panel.note = "no forces.csv"
+        return panel
     frame = _column(forces, "frame")
     magnitude = np.hypot(_column(forces, "fx"), _column(forces, "fy"))
     regions = forces["region"].astype(str)
-    for name in dict.fromkeys(regions):
+    for k, name in enumerate(dict.fromkeys(regions)):
         rows = regions == name
-        ax.plot(frame[rows], magnitude[rows], marker=".", label=name)
-    ax.set_xlabel("frame")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize="x-small", ncol=2)
+        panel.add(frame[rows], magnitude[rows], _colour(k), label=name)
+    return panel
 
 
-def _trajectory_panel(ax, image: np.ndarray | None, first: int, fiducials, contour) -> None:
-    """Each fiducial's path (start dot, line through every frame) over the first frame."""
-    if image is not None:
-        ax.imshow(draw.to_display(image)[:, :, ::-1])
-    _, outline = _points_of(contour, "point", first)
+def _colour(k: int) -> tuple[int, int, int]:
+    return chart.PALETTE[k % len(chart.PALETTE)]
+
+
+def _trajectory_panel(image: np.ndarray | None, first: int, fiducials,
+                      outline: np.ndarray) -> chart.Panel:
+    """Each fiducial's path (start dot, line through every frame) over the first frame and
+    its contour ``outline`` ((n, 2) xy)."""
+    panel = chart.Panel(f"fiducial paths (dot: first frame, square: last) over frame {first}",
+                        equal_aspect=True, y_down=True)
     if len(outline):
         closed = np.vstack([outline, outline[:1]])
-        ax.plot(closed[:, 0], closed[:, 1], color="tab:green", lw=1, label=f"contour, frame {first}")
+        panel.add(closed[:, 0], closed[:, 1], chart.GREEN, marker=None,
+                  label=f"contour, frame {first}")
+        panel.legend = "lower right"
     shown = [outline]
     if fiducials is not None and len(fiducials["frame"]):
         ids = fiducials["id"].astype(np.int64)
         order = np.lexsort((_column(fiducials, "frame"), ids))
         xs, ys = _column(fiducials, "x")[order], _column(fiducials, "y")[order]
-        for fid in np.unique(ids):
+        for k, fid in enumerate(np.unique(ids)):
             rows = ids[order] == fid
-            line, = ax.plot(xs[rows], ys[rows], lw=1.5)
-            ax.plot(xs[rows][:1], ys[rows][:1], "o", ms=4, color=line.get_color())
-            ax.plot(xs[rows][-1:], ys[rows][-1:], "s", ms=4, mfc="none", color=line.get_color())
+            colour = _colour(k)
+            panel.add(xs[rows], ys[rows], colour, marker=None, width=2)
+            panel.add(xs[rows][:1], ys[rows][:1], colour, line=False, marker="o", size=3)
+            panel.add(xs[rows][-1:], ys[rows][-1:], colour, line=False, marker="s", size=3)
         shown.append(np.column_stack([xs, ys]))
-    ax.set_title(f"fiducial paths (dot: first frame, square: last) over frame {first}",
-                 fontsize="medium")
-    _zoom_to(ax, np.vstack(shown), image)
-    if len(outline):
-        ax.legend(fontsize="small", loc="lower right")
+    panel.xlim, panel.ylim = _view_of(np.vstack(shown), image)
+    if image is not None:
+        panel.image, panel.image_origin = _crop(image, panel.xlim, panel.ylim)
+    return panel
 
 
-def _zoom_to(ax, points: np.ndarray, image: np.ndarray | None) -> None:
-    """Show the object, not the whole frame: its points' box plus a margin, y down."""
+def _crop(image: np.ndarray, xlim: tuple, ylim: tuple) -> tuple[np.ndarray, tuple[int, int]]:
+    """The part of the frame in view, for display (BGR uint8), and the (x, y) of its first
+    pixel: only what is shown is converted (the display stretch is that of the view)."""
+    height, width = image.shape[:2]
+    x0, y0 = max(int(math.floor(xlim[0])), 0), max(int(math.floor(ylim[0])), 0)
+    x1, y1 = min(int(math.ceil(xlim[1])) + 1, width), min(int(math.ceil(ylim[1])) + 1, height)
+    if x1 <= x0 or y1 <= y0:
+        return draw.to_display(image), (0, 0)
+    return draw.to_display(image[y0:y1, x0:x1]), (x0, y0)
+
+
+def _view_of(points: np.ndarray, image: np.ndarray | None) -> tuple[tuple, tuple]:
+    """Show the object, not the whole frame: its points' box plus a margin (within the
+    image when there is one); (x range, y range) with y running down."""
     points = points[np.all(np.isfinite(points), axis=1)]
     if len(points):
         low, high = points.min(axis=0), points.max(axis=0)
@@ -269,11 +326,11 @@ def _zoom_to(ax, points: np.ndarray, image: np.ndarray | None) -> None:
         if image is not None:
             low = np.maximum(low, -0.5)
             high = np.minimum(high, np.array(image.shape[1::-1]) - 0.5)
-        ax.set_xlim(low[0], high[0])
-        ax.set_ylim(high[1], low[1])           # image axes: y down, as on the frames
-    elif image is None:
-        ax.invert_yaxis()
-    ax.set_aspect("equal")
+    elif image is not None:
+        low, high = np.array([-0.5, -0.5]), np.array(image.shape[1::-1]) - 0.5
+    else:
+        low, high = np.zeros(2), np.ones(2)
+    return (float(low[0]), float(high[0])), (float(low[1]), float(high[1]))
 
 
 # ----------------------------------------------------------------------------- evaluate
@@ -312,7 +369,7 @@ def write_error_plot(result, out_path: str | Path) -> Path | None:
         axes[0, 1].grid(alpha=0.3)
     fig.suptitle(f"{Path(result.run_dir).name} vs truth")
     try:
-        return _save(fig, out_path)
+        return _save_matplotlib(fig, out_path)
     finally:
         plt.close(fig)
 
@@ -411,28 +468,19 @@ def _run_legend(run_dir: Path) -> bool:
 
 def write_force_plot(csv_path: Path, png_path: Path, unit: str) -> Path | None:
     """forces.png: |F| and its components against frame, one line per region, from forces.csv;
-    None (logged) without matplotlib (the ``plot`` extra)."""
-    plt = _pyplot()
-    if plt is None:
-        log.info("%s skipped: matplotlib is not installed (pip install 'bemtrack[plot]')", png_path.name)
-        return None
+    None when the table has no rows."""
     table = files.read_csv_columns(csv_path, ["frame", "region", "fx", "fy"])
     if not len(table["frame"]):
         return None
     frame = table["frame"].astype(float)
     fx, fy = table["fx"].astype(float), table["fy"].astype(float)
-    fig, axes = plt.subplots(1, 3, figsize=(12, 3.5), constrained_layout=True)
-    for name in dict.fromkeys(table["region"]):
-        rows = table["region"] == name
-        axes[0].plot(frame[rows], np.hypot(fx[rows], fy[rows]), marker="o", label=name)
-        axes[1].plot(frame[rows], fx[rows], marker=".")
-        axes[2].plot(frame[rows], fy[rows], marker=".")
-    for ax, title in zip(axes, (f"|F| ({unit})", f"fx ({unit})", f"fy ({unit})")):
-        ax.set_xlabel("frame")
-        ax.set_title(title)
-        ax.grid(alpha=0.3)
-    axes[0].legend(fontsize="small")
-    try:
-        return _save(fig, png_path)
-    finally:
-        plt.close(fig)
+    figure = chart.Chart(*FORCES_SIZE, rows=1, columns=3)
+    panels = [figure.add(chart.Panel(title, "frame", integer_x=True), 0, k)
+              for k, title in enumerate((f"|F| ({unit})", f"fx ({unit})", f"fy ({unit})"))]
+    for k, name in enumerate(dict.fromkeys(table["region"])):
+        rows, colour = table["region"] == name, _colour(k)
+        panels[0].add(frame[rows], np.hypot(fx[rows], fy[rows]), colour, marker="o", label=name)
+        panels[1].add(frame[rows], fx[rows], colour)
+        panels[2].add(frame[rows], fy[rows], colour)
+    panels[0].legend = "upper left"
+    return _save(figure, png_path)

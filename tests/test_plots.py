@@ -72,11 +72,11 @@ def test_summary_of_a_resumed_run_draws_every_frame(tmp_path, monkeypatch):
     invoke("track", CONTROL, "-c", GRIPPER, "-o", out, "--frames", "0-1", "-q")
     drawn, save = {}, plots._save
 
-    def keep(fig, path):
-        quality = fig.axes[0]             # first panel: fit quality against frame
-        drawn["frames"] = quality.lines[0].get_xdata().tolist()
-        drawn["trajectory_points"] = sum(len(line.get_xdata()) for line in fig.axes[-1].lines)
-        return save(fig, path)
+    def keep(figure, path):
+        quality = figure.panels[0]        # first panel: fit quality against frame
+        drawn["frames"] = quality.series[0].x.tolist()
+        drawn["trajectory_points"] = sum(len(s.x) for s in figure.panels[-1].series)
+        return save(figure, path)
 
     monkeypatch.setattr(plots, "_save", keep)
     invoke("track", CONTROL, "-c", GRIPPER, "-o", out, "--frames", "0-3", "--resume", "-q")
@@ -88,13 +88,23 @@ def test_summary_of_a_resumed_run_draws_every_frame(tmp_path, monkeypatch):
     assert drawn["trajectory_points"] == 6 * (4 + 1 + 1) + contour + 1
 
 
-def test_summary_without_matplotlib_is_skipped_with_an_info_line(run_dir, tmp_path, monkeypatch, caplog):
+def test_run_pictures_need_no_matplotlib(run_dir, tmp_path, monkeypatch):
+    """summary.png and forces.png are OpenCV charts: drawn with matplotlib not importable."""
     monkeypatch.setitem(sys.modules, "matplotlib", None)      # import matplotlib -> ImportError
+    assert plots.write_run_summary(run_dir, out_path=tmp_path / "s.png", read_frame=None) == tmp_path / "s.png"
+    assert plots.write_force_plot(run_dir / "forces.csv", tmp_path / "f.png", "N") == tmp_path / "f.png"
+    assert read_png(tmp_path / "s.png").std() > 10 and read_png(tmp_path / "f.png").std() > 10
+
+
+def test_error_plot_without_matplotlib_is_skipped_with_an_info_line(run_dir, tmp_path, monkeypatch,
+                                                                    caplog):
+    result = scoring.evaluate_run(run_dir, CONTROL / "fiducials.csv")
+    monkeypatch.setitem(sys.modules, "matplotlib", None)
     with caplog.at_level(logging.INFO, logger="bemtrack_cli.plots"):
-        assert plots.write_run_summary(run_dir, out_path=tmp_path / "s.png", read_frame=None) is None
-    assert not (tmp_path / "s.png").exists()
+        assert plots.write_error_plot(result, tmp_path / "e.png") is None
+    assert not (tmp_path / "e.png").exists()
     assert [r.getMessage() for r in caplog.records] == [
-        "s.png skipped: matplotlib is not installed (pip install 'bemtrack[plot]')"]
+        "e.png skipped: matplotlib is not installed (pip install 'bemtrack[plot]')"]
 
 
 def test_summary_without_the_sequence_still_draws(run_dir, tmp_path):
