@@ -20,8 +20,10 @@ from __future__ import annotations
 import collections
 import contextlib
 import csv
+import ctypes
 import dataclasses
 import datetime as _dt
+import functools
 import hashlib
 import io as _stdio
 import json
@@ -31,6 +33,8 @@ import multiprocessing
 import os
 import re
 import socket
+import sys
+import threading
 import time
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -429,7 +433,7 @@ class RowTask:
 
     def run(self) -> dict:
         resume, force = (False, True) if self.fresh else continue_mode(Path(self.run_dir))
-        with one_blas_thread():
+        with one_blas_thread(), roomy_malloc():
             return run_row(self.row, self.run_dir, resume, force, self.overlays)
 
 
@@ -442,13 +446,82 @@ def one_blas_thread() -> Iterator[None]:
     thread makes a row's CSVs byte-identical whichever executor ran it (rows, not BLAS calls,
     are the parallel unit of a batch). Without threadpoolctl they agree to ~1e-12.
     """
-    try:
-        from threadpoolctl import threadpool_limits
-    except ImportError:
+    controller = _threadpool_controller()
+    if controller is None:
         yield
         return
-    with threadpool_limits(limits=1, user_api="blas"):
+    with controller.limit(limits=1, user_api="blas"):
         yield
+
+
+@functools.lru_cache(maxsize=1)
+def _threadpool_controller():
+    """One threadpoolctl controller per process (None without threadpoolctl): building one
+    scans the loaded libraries, ~1 ms, which ``threadpool_limits`` would pay on every row.
+    Created at the first row, after this module's imports have loaded numpy's and scipy's BLAS."""
+    try:
+        from threadpoolctl import ThreadpoolController
+    except ImportError:
+        return None
+    return ThreadpoolController()
+
+
+#: glibc mallopt parameters (malloc.h) and the default mmap threshold, 128 KiB
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD, _GLIBC_MMAP_THRESHOLD = -1, -3, 128 * 1024
+#: while a row runs: arrays up to this size come from the heap, not a fresh mmap each time
+ROW_MMAP_THRESHOLD = 4 << 20
+
+
+@contextlib.contextmanager
+def roomy_malloc() -> Iterator[None]:
+    """Let a row reuse freed memory when the process environment pinned glibc's malloc
+    thresholds, and put them back when no row is running.
+
+    A Dask nanny starts its worker with ``MALLOC_TRIM_THRESHOLD_=65536`` (so that freed memory
+    goes back to the OS). Setting it also freezes glibc's mmap threshold at 128 KiB, so every
+    array over 128 KiB that a frame allocates (images, edge maps, BEM blocks) is a fresh mmap,
+    page-faulted in and unmapped again: ~30 000 page faults and ~35 ms of system time for a
+    1-frame row, ~40 ms for an 8-frame one, on this machine; with this, as many as without
+    the variable (~6 500). Without the variable (local workers, in-process) glibc adapts by
+    itself and nothing is changed. The numbers are the same either way: only where memory
+    comes from differs.
+    """
+    pinned = os.environ.get("MALLOC_TRIM_THRESHOLD_")
+    libc = _glibc() if pinned is not None else None
+    if libc is None:
+        yield
+        return
+    with _MALLOC_LOCK:                 # a worker with several threads runs several rows
+        _ROWS_RUNNING[0] += 1
+        if _ROWS_RUNNING[0] == 1:
+            libc.mallopt(_M_MMAP_THRESHOLD, ROW_MMAP_THRESHOLD)
+            libc.mallopt(_M_TRIM_THRESHOLD, 2 * ROW_MMAP_THRESHOLD)
+    try:
+        yield
+    finally:
+        with _MALLOC_LOCK:
+            _ROWS_RUNNING[0] -= 1
+            if _ROWS_RUNNING[0] == 0:
+                libc.mallopt(_M_MMAP_THRESHOLD, _GLIBC_MMAP_THRESHOLD)
+                with contextlib.suppress(ValueError):
+                    libc.mallopt(_M_TRIM_THRESHOLD, int(pinned))   # freed memory goes back again
+
+
+_MALLOC_LOCK = threading.Lock()
+_ROWS_RUNNING = [0]
+
+
+@functools.lru_cache(maxsize=1)
+def _glibc():
+    """The C library of this Linux process when it has mallopt (glibc), else None."""
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        libc = ctypes.CDLL(None)
+        libc.mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
+    except (OSError, AttributeError):
+        return None
+    return libc
 
 
 def execute_task(task: RowTask) -> dict:
