@@ -373,11 +373,13 @@ def run_row(row: BatchRow, run_dir: str | os.PathLike, resume: bool, force: bool
     Returns
     -------
     dict
-        ``name, status ('ok' | 'failed'), frames, lost, median_ms, wall_s, message, host, pid``
-        (frame counts over the whole run folder, so a resumed run counts its earlier frames).
+        ``name, status ('ok' | 'failed'), frames, lost, median_ms, wall_s, message, cpu_s,
+        host, pid`` (frame counts over the whole run folder, so a resumed run counts its
+        earlier frames; ``cpu_s``: CPU seconds of the whole worker process while the row ran,
+        its own threads and, on a Dask worker, Dask's).
     """
     run_dir = Path(run_dir)
-    started = time.perf_counter()
+    started, cpu_started = time.perf_counter(), time.process_time()
     status, message = "ok", ""
     try:
         config = load_config(row.config, row.overrides)
@@ -394,6 +396,7 @@ def run_row(row: BatchRow, run_dir: str | os.PathLike, resume: bool, force: bool
         status, message = "failed", f"unexpected {type(exc).__name__}: {exc}"
     return {"name": row.name, "status": status, **run_counts(run_dir),
             "wall_s": time.perf_counter() - started, "message": message,
+            "cpu_s": time.process_time() - cpu_started,
             "host": socket.gethostname(), "pid": os.getpid()}
 
 

@@ -10,8 +10,14 @@ best wall time of --repeat runs each, executor start included for ``--jobs 2`` (
 pool per batch, as the CLI does; the start alone is reported too) and excluded for Dask (an
 existing cluster, warmed up once).
 Then the per-task overhead of the Dask path: a 1-frame row submitted alone and waited for,
-minus the same row run in this process (median of --tasks). Targets on a 2-core machine:
-speed-up ≥ 1.7× (--jobs 2), ≥ 1.6× (Dask), overhead ≤ 100 ms per task.
+minus the same row run in this process (median of --tasks), split into the time the row itself
+took longer on the worker and the submit/schedule/return round trip. Targets on a 2-core
+machine: speed-up ≥ 1.7× (--jobs 2), ≥ 1.6× (Dask), overhead ≤ 100 ms per task.
+
+Figures that other users of shared cores do not distort as much as wall times: the pictures'
+cost per run (summary.png + forces.png, wall and CPU), and the CPU seconds per row on each
+executor (the worker process's CPU while the row ran, Dask's own threads included) and of the
+Dask scheduler + client (this process).
 
 The batch folders go to TMPDIR; each frame fsyncs ~7 files (so --resume continues exactly):
 ``TMPDIR=/dev/shm`` (tmpfs) takes the disk out of the measurement. On shared cores, measure when
@@ -49,19 +55,48 @@ def bench_rows(n_rows: int) -> list[batch.BatchRow]:
 
 
 def best_wall(rows, make_executor, repeat: int, overlays: bool = True) -> tuple[float, list[dict]]:
-    """Best wall time (s) of ``repeat`` batches into fresh folders; the results of the last."""
+    """Best wall time (s) of ``repeat`` batches into fresh folders; the results of that batch,
+    with ``here_cpu_s`` (CPU s of this process during it: for a LocalCluster, its scheduler
+    and the client) added to each."""
     manifest = batch.Manifest("<bench>", tuple(rows), "0" * 64)
-    walls = []
+    best, results = float("inf"), []
     for _ in range(repeat):
         with tempfile.TemporaryDirectory() as out:
             executor = make_executor()
-            started = time.perf_counter()
+            started, cpu_started = time.perf_counter(), time.process_time()
             outcome = batch.run_batch(manifest, Path(out) / "batch", executor, overlays=overlays)
-            walls.append(time.perf_counter() - started)
+            wall, here_cpu = time.perf_counter() - started, time.process_time() - cpu_started
             executor.close()
             assert not outcome.failed, outcome.line()
-            results = list(outcome.results.values())
-    return min(walls), results
+            if wall < best:
+                best = wall
+                results = [{**r, "here_cpu_s": here_cpu} for r in outcome.results.values()]
+    return best, results
+
+
+def cpu_per_row(results: list[dict]) -> str:
+    """'CPU x.xx s/row' (median over rows of the worker process's CPU while the row ran)."""
+    return f"CPU {statistics.median(r['cpu_s'] for r in results):.2f} s/row"
+
+
+def picture_ms(row: batch.BatchRow, repeat: int = 7) -> tuple[float, float, float, float]:
+    """(wall ms, CPU ms) of summary.png and of forces.png for one tracked row (medians)."""
+    from bemtrack_cli import forces_out, plots
+    with tempfile.TemporaryDirectory() as out:
+        run_dir = Path(out) / "run"
+        batch.execute_task(batch.RowTask(row, str(run_dir), fresh=True))
+        frame = plots.run_frame_reader(run_dir)
+        timings = {"summary": [], "forces": []}
+        for _ in range(repeat):
+            for name, draw in (("summary", lambda: plots.write_run_summary(run_dir, read_frame=frame)),
+                               ("forces", lambda: plots.write_force_plot(
+                                   run_dir / forces_out.FORCES_CSV, run_dir / forces_out.FORCES_PNG,
+                                   "N"))):
+                started, cpu_started = time.perf_counter(), time.process_time()
+                draw()
+                timings[name].append((time.perf_counter() - started, time.process_time() - cpu_started))
+    return tuple(statistics.median(t[k] for t in timings[name]) * 1e3
+                 for name in ("summary", "forces") for k in (0, 1))
 
 
 class _Existing:
@@ -94,21 +129,27 @@ def pool_start_s(workers: int = 2) -> float:
     return time.perf_counter() - started
 
 
-def task_overhead_ms(client, row: batch.BatchRow, n_tasks: int) -> tuple[float, float, float]:
-    """(median local ms, median Dask ms, overhead ms) of a 1-frame row run alone."""
-    local, remote = [], []
+def task_overhead_ms(client, row: batch.BatchRow, n_tasks: int) -> dict[str, float]:
+    """Medians (ms) for a 1-frame row run alone, in this process and through Dask: ``local``,
+    ``remote`` (submit to result), ``inside`` (the row's own wall time on the worker),
+    ``local_cpu``/``inside_cpu`` (CPU of the process while the row ran), ``overhead``."""
+    local, remote, inside, local_cpu, inside_cpu = [], [], [], [], []
     with tempfile.TemporaryDirectory() as out:
         for i in range(n_tasks + 1):                     # the first of each is a warm-up
             task = batch.RowTask(row, str(Path(out) / f"local{i}"), fresh=True)
             started = time.perf_counter()
-            batch.execute_task(task)
+            local_cpu.append(batch.execute_task(task)["cpu_s"])
             local.append(time.perf_counter() - started)
             task = batch.RowTask(row, str(Path(out) / f"dask{i}"), fresh=True)
             started = time.perf_counter()
-            client.submit(batch.execute_task, task, pure=False).result()
+            result = client.submit(batch.execute_task, task, pure=False).result()
             remote.append(time.perf_counter() - started)
-    local_ms, remote_ms = statistics.median(local[1:]) * 1e3, statistics.median(remote[1:]) * 1e3
-    return local_ms, remote_ms, remote_ms - local_ms
+            inside.append(result["wall_s"])
+            inside_cpu.append(result["cpu_s"])
+    ms = {name: statistics.median(values[1:]) * 1e3 for name, values in (
+        ("local", local), ("remote", remote), ("inside", inside), ("local_cpu", local_cpu),
+        ("inside_cpu", inside_cpu))}
+    return {**ms, "overhead": ms["remote"] - ms["local"]}
 
 
 def main() -> None:
@@ -122,27 +163,37 @@ def main() -> None:
     rows = bench_rows(args.rows)
     print(f"{time.strftime('%Y-%m-%d %H:%M')}: {len(rows)} rows x 8 frames, {os.cpu_count()} "
           f"cores, out in {tempfile.gettempdir()}, load average {os.getloadavg()[0]:.2f} at start")
+    summary_ms, summary_cpu, forces_ms, forces_cpu = picture_ms(rows[0])
+    print(f"pictures of a run: summary.png {summary_ms:.0f} ms (CPU {summary_cpu:.0f}), forces.png "
+          f"{forces_ms:.0f} ms (CPU {forces_cpu:.0f}); target: together well under 100 ms")
     one, results = best_wall(rows, lambda: batch.make_executor(1), args.repeat)
     frame_ms = statistics.median(r["median_ms"] for r in results)
-    print(f"--jobs 1          {one:6.2f} s   (median {frame_ms:.1f} ms/frame, "
-          f"{statistics.median(r['wall_s'] for r in results):.2f} s/row)")
+    row_s = statistics.median(r["wall_s"] for r in results)
+    frames = statistics.median(r["frames"] for r in results)
+    print(f"--jobs 1          {one:6.2f} s   (median {frame_ms:.1f} ms/frame, {row_s:.2f} s/row, "
+          f"{cpu_per_row(results)}; fixed cost {row_s - frames * frame_ms / 1e3:.2f} s/row)")
     bare, _ = best_wall(rows, lambda: batch.make_executor(1), args.repeat, overlays=False)
-    print(f"  --no-overlays   {bare:6.2f} s   (overlay PNGs: {(one - bare) / len(rows) / 8 * 1e3:.0f} "
-          "ms/frame)")
-    two, _ = best_wall(rows, lambda: batch.make_executor(2), args.repeat)
+    print(f"  --no-overlays   {bare:6.2f} s   (overlay and picture PNGs: "
+          f"{(one - bare) / len(rows) * 1e3:.0f} ms/row)")
+    two, results = best_wall(rows, lambda: batch.make_executor(2), args.repeat)
     start = min(pool_start_s() for _ in range(args.repeat))
     print(f"--jobs 2          {two:6.2f} s   speed-up {one / two:.2f}x (target >= 1.7x); "
-          f"{start:.2f} s of it starting 2 workers, {one / (two - start):.2f}x without")
+          f"{start:.2f} s of it starting 2 workers, {one / (two - start):.2f}x without; "
+          f"{cpu_per_row(results)}")
     with distributed.LocalCluster(processes=True, n_workers=2, threads_per_worker=1,
                                   dashboard_address=":0", silence_logs=logging.ERROR) as cluster:
         dask_executor = batch.DaskExecutor(cluster.scheduler_address)
         best_wall(rows[:2], lambda: _Existing(dask_executor), 1)          # warm the workers
-        on_dask, _ = best_wall(rows, lambda: _Existing(dask_executor), args.repeat)
-        print(f"--scheduler (2 w) {on_dask:6.2f} s   speed-up {one / on_dask:.2f}x (target >= 1.6x)")
+        on_dask, results = best_wall(rows, lambda: _Existing(dask_executor), args.repeat)
+        print(f"--scheduler (2 w) {on_dask:6.2f} s   speed-up {one / on_dask:.2f}x (target >= 1.6x); "
+              f"{cpu_per_row(results)}, scheduler + client {results[0]['here_cpu_s']:.2f} s CPU")
         frame_row = batch.BatchRow("one-frame", rows[0].sequence, rows[0].config, frames="0")
-        local_ms, remote_ms, overhead = task_overhead_ms(dask_executor.client, frame_row, args.tasks)
-        print(f"1-frame row: {local_ms:.0f} ms in this process, {remote_ms:.0f} ms through Dask: "
-              f"overhead {overhead:.0f} ms/task (target <= 100 ms)")
+        ms = task_overhead_ms(dask_executor.client, frame_row, args.tasks)
+        print(f"1-frame row: {ms['local']:.0f} ms in this process, {ms['remote']:.0f} ms through "
+              f"Dask: overhead {ms['overhead']:.0f} ms/task (target <= 100 ms)")
+        print(f"  of which inside the worker {ms['inside'] - ms['local']:+.0f} ms (CPU "
+              f"{ms['inside_cpu']:.0f} ms there, {ms['local_cpu']:.0f} here), submit/schedule/"
+              f"return {ms['remote'] - ms['inside']:.0f} ms")
         dask_executor.close()
     print(f"load average {os.getloadavg()[0]:.2f} at the end")
 
