@@ -616,14 +616,21 @@ class ProcessExecutor:
                         task = pending.popleft()
                         in_flight[pool.submit(execute_task, task)] = task
                     finished, _ = wait(in_flight, return_when=FIRST_COMPLETED)
-                    broken = False
+                    broken, done = False, []
                     for future in finished:
                         try:
                             result = future.result()
                         except BrokenProcessPool:
                             broken = True
                             continue
-                        on_result(in_flight.pop(future), result, attempts)
+                        done.append((in_flight.pop(future), result))
+                    # the idle worker starts its next row before this process records results
+                    # (summary.csv, batch.json, the progress bar): no worker waits on them
+                    while not broken and pending and len(in_flight) < workers:
+                        task = pending.popleft()
+                        in_flight[pool.submit(execute_task, task)] = task
+                    for task, result in done:
+                        on_result(task, result, attempts)
                     if broken:
                         return list(in_flight.values())
             except BaseException:
