@@ -362,7 +362,7 @@ def run_track(seq: Path, config: Config, run_dir: Path, *, model_path: Path | No
         finish(failing=True)
         raise
     finish(failing=False)
-    if overlays:   # pictures: off with --no-overlays (matplotlib costs ~0.5 s a run, 1.4 s to import)
+    if overlays:   # pictures: off with --no-overlays (OpenCV charts, ~35 ms of CPU a run)
         # from the CSVs, so that a resumed run draws every frame, not only this session's
         plots.write_run_summary(run_dir, read_frame=plots.source_reader(source))
     if video is not None and overlays:

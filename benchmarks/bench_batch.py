@@ -167,14 +167,15 @@ def main() -> None:
     print(f"pictures of a run: summary.png {summary_ms:.0f} ms (CPU {summary_cpu:.0f}), forces.png "
           f"{forces_ms:.0f} ms (CPU {forces_cpu:.0f}); target: together well under 100 ms")
     one, results = best_wall(rows, lambda: batch.make_executor(1), args.repeat)
+    row_cpu = statistics.median(r["cpu_s"] for r in results)
     frame_ms = statistics.median(r["median_ms"] for r in results)
     row_s = statistics.median(r["wall_s"] for r in results)
     frames = statistics.median(r["frames"] for r in results)
     print(f"--jobs 1          {one:6.2f} s   (median {frame_ms:.1f} ms/frame, {row_s:.2f} s/row, "
           f"{cpu_per_row(results)}; fixed cost {row_s - frames * frame_ms / 1e3:.2f} s/row)")
-    bare, _ = best_wall(rows, lambda: batch.make_executor(1), args.repeat, overlays=False)
+    bare, bare_results = best_wall(rows, lambda: batch.make_executor(1), args.repeat, overlays=False)
     print(f"  --no-overlays   {bare:6.2f} s   (overlay and picture PNGs: "
-          f"{(one - bare) / len(rows) * 1e3:.0f} ms/row)")
+          f"{(one - bare) / len(rows) * 1e3:.0f} ms/row; {cpu_per_row(bare_results)})")
     two, results = best_wall(rows, lambda: batch.make_executor(2), args.repeat)
     start = min(pool_start_s() for _ in range(args.repeat))
     print(f"--jobs 2          {two:6.2f} s   speed-up {one / two:.2f}x (target >= 1.7x); "
@@ -195,6 +196,11 @@ def main() -> None:
               f"{ms['inside_cpu']:.0f} ms there, {ms['local_cpu']:.0f} here), submit/schedule/"
               f"return {ms['remote'] - ms['inside']:.0f} ms")
         dask_executor.close()
+    # CPU of a row = fixed + frames x per-frame, from the 1-frame and the 8-frame rows
+    per_frame = (row_cpu - ms["local_cpu"] / 1e3) / (frames - 1)
+    print(f"CPU model (this process, every picture): {ms['local_cpu'] / 1e3 - per_frame:.2f} s a "
+          f"row + {per_frame * 1e3:.0f} ms a frame; 10 000 rows x 100 frames = "
+          f"{1e4 * (ms['local_cpu'] / 1e3 + 99 * per_frame) / 3600:.1f} core-hours")
     print(f"load average {os.getloadavg()[0]:.2f} at the end")
 
 
