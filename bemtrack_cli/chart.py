@@ -77,7 +77,7 @@ class Panel:
     integer_x: bool = False
     equal_aspect: bool = False
     y_down: bool = False
-    legend: str | None = None        # "upper left", "upper right", "lower left", "lower right"
+    legend: str | None = None        # "upper left", ..., "lower right", or "best"
     legend_columns: int = 1
     note: str | None = None
 
@@ -142,8 +142,9 @@ class Panel:
         for series in self.series:
             _draw_series(plot, series, to_px)
         if self.legend:
+            points = [_along(to_px.u(s.x), to_px.v(s.y), s.line) for s in self.series]
             _draw_legend(plot, [s for s in self.series if s.label], self.legend,
-                         self.legend_columns)
+                         self.legend_columns, np.concatenate(points) if points else None)
         return plot
 
 
@@ -315,19 +316,20 @@ def _draw_marker(plot: np.ndarray, point: np.ndarray, marker: str, size: int, co
         raise ValueError(f"unknown marker {marker!r}")
 
 
-def _draw_legend(plot: np.ndarray, entries: list[Series], where: str, columns: int) -> None:
-    """A white box of (line sample, marker, label) entries in one corner of the axes."""
+_CORNERS = ("upper right", "upper left", "lower left", "lower right")
+
+
+def _draw_legend(plot: np.ndarray, entries: list[Series], where: str, columns: int,
+                 points: np.ndarray | None = None) -> None:
+    """A white box of (line sample, marker, label) entries in one corner of the axes; "best":
+    the corner whose box covers the fewest of ``points`` (pixel coordinates of the data)."""
     if not entries:
         return
-    columns = max(1, min(columns, len(entries)))
-    rows = math.ceil(len(entries) / columns)
+    if where == "best":
+        where = min(_CORNERS, key=lambda corner: _covered(
+            _legend_box(plot.shape, entries, corner, columns), points))
+    x0, y0, box_w, box_h, rows, column_w, row_h = _legend_box(plot.shape, entries, where, columns)
     text_h, sample, pad = _text_height(_TICK_SCALE), 22, 6
-    column_w = sample + 6 + max(_text_width(s.label, _TICK_SCALE) for s in entries) + pad
-    row_h = text_h + 8
-    box_w, box_h = columns * column_w + pad, rows * row_h + pad
-    height, width = plot.shape[:2]
-    x0 = pad if "left" in where else width - box_w - pad
-    y0 = pad if "upper" in where else height - box_h - pad
     cv2.rectangle(plot, (x0, y0), (x0 + box_w, y0 + box_h), _WHITE, -1)
     cv2.rectangle(plot, (x0, y0), (x0 + box_w, y0 + box_h), _LEGEND_EDGE, 1)
     for k, entry in enumerate(entries):
@@ -340,6 +342,38 @@ def _draw_legend(plot: np.ndarray, entries: list[Series], where: str, columns: i
             _draw_marker(plot, np.array([left + sample // 2, middle]) * (1 << _SHIFT),
                          entry.marker, entry.size, entry.colour)
         _put(plot, entry.label, (left + sample + 6, middle + text_h // 2), _TICK_SCALE)
+
+
+def _along(u: np.ndarray, v: np.ndarray, line: bool, per_segment: int = 8) -> np.ndarray:
+    """The points of a series, and of a line also ``per_segment`` points along each segment."""
+    if not line or len(u) < 2:
+        return np.column_stack([u, v])
+    t = np.linspace(0, len(u) - 1, (len(u) - 1) * per_segment + 1)
+    index = np.arange(len(u))
+    return np.column_stack([np.interp(t, index, u), np.interp(t, index, v)])
+
+
+def _covered(box: tuple, points: np.ndarray | None) -> int:
+    """How many points fall inside the legend box (x0, y0, width, height, ...)."""
+    if points is None or not len(points):
+        return 0
+    x0, y0, width, height = box[:4]
+    u, v = points[:, 0], points[:, 1]
+    return int(np.sum((u >= x0) & (u <= x0 + width) & (v >= y0) & (v <= y0 + height)))
+
+
+def _legend_box(shape: tuple, entries: list[Series], where: str, columns: int) -> tuple:
+    """(x0, y0, width, height, rows, column width, row height) of the legend box in ``where``."""
+    columns = max(1, min(columns, len(entries)))
+    rows = math.ceil(len(entries) / columns)
+    text_h, sample, pad = _text_height(_TICK_SCALE), 22, 6
+    column_w = sample + 6 + max(_text_width(s.label, _TICK_SCALE) for s in entries) + pad
+    row_h = text_h + 8
+    box_w, box_h = columns * column_w + pad, rows * row_h + pad
+    height, width = shape[:2]
+    x0 = pad if "left" in where else width - box_w - pad
+    y0 = pad if "upper" in where else height - box_h - pad
+    return x0, y0, box_w, box_h, rows, column_w, row_h
 
 
 def _equal_aspect(area: tuple[int, int, int, int], ratio: float) -> tuple[int, int, int, int]:

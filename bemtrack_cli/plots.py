@@ -243,7 +243,7 @@ def _frame_panel(frame: np.ndarray, values: np.ndarray, lost: np.ndarray, title:
     panel.add(frame, values)
     if lost.any():
         panel.add(frame[lost], values[lost], chart.RED, line=False, marker="x", label="lost")
-        panel.legend = "upper right"
+        panel.legend = "best"
     return panel
 
 
@@ -258,7 +258,7 @@ def _force_unit(run_dir: Path) -> str:
 def _force_panel(forces: dict[str, np.ndarray] | None, unit: str) -> chart.Panel:
     """|F| per region against frame (or a note that the run has no forces.csv)."""
     panel = chart.Panel(f"resultant force |F| ({unit})", "frame", integer_x=True,
-                        legend="upper left", legend_columns=2)
+                        legend="best", legend_columns=2)
     if forces is None or not len(forces["frame"]):
         panel.note = "no forces.csv"
         return panel
@@ -285,7 +285,7 @@ def _trajectory_panel(image: np.ndarray | None, first: int, fiducials,
         closed = np.vstack([outline, outline[:1]])
         panel.add(closed[:, 0], closed[:, 1], chart.GREEN, marker=None,
                   label=f"contour, frame {first}")
-        panel.legend = "lower right"
+        panel.legend = "best"
     shown = [outline]
     if fiducials is not None and len(fiducials["frame"]):
         ids = fiducials["id"].astype(np.int64)
@@ -482,5 +482,5 @@ def write_force_plot(csv_path: Path, png_path: Path, unit: str) -> Path | None:
         panels[0].add(frame[rows], np.hypot(fx[rows], fy[rows]), colour, marker="o", label=name)
         panels[1].add(frame[rows], fx[rows], colour)
         panels[2].add(frame[rows], fy[rows], colour)
-    panels[0].legend = "upper left"
+    panels[0].legend = "best"
     return _save(figure, png_path)

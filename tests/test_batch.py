@@ -127,6 +127,8 @@ def test_batch_row_is_the_track_run_dir(reference, tmp_path):
     assert info["status"] == "complete" and info["executor"]["kind"] == "in-process"
     assert info["counts"] == {"ok": 6, "skipped": 0, "failed": 0, "pending": 0}
     assert len(info["manifest_sha256"]) == 64 and "numpy" in info["versions"]
+    for row in info["rows"].values():    # CPU of the worker process while the row ran
+        assert 0 < row["cpu_s"] < 60 and row["pid"] == os.getpid()
 
 
 def test_relative_paths_and_yaml_manifest(reference, tmp_path):

@@ -99,3 +99,14 @@ def test_frame_points_reads_one_frame_block_in_point_order(tmp_path):
     assert plots.frame_points(tmp_path / "none.csv", "point", 0).shape == (0, 2)
     (tmp_path / "other.csv").write_text("point,frame,x,y\n0,0,1,2\n")
     assert plots.frame_points(tmp_path / "other.csv", "point", 0).shape == (0, 2)
+
+
+def test_best_legend_goes_where_the_data_are_not():
+    plot = np.zeros((100, 200, 3), np.uint8)
+    points = np.column_stack([np.linspace(110, 195, 50), np.linspace(5, 45, 50)])  # upper right
+    chart._draw_legend(plot, [chart.Series([0], [0], label="series a")], "best", 1, points)
+    rows, cols = np.nonzero(np.all(plot == chart._LEGEND_EDGE, axis=2))
+    assert len(rows) and not (cols.mean() > 100 and rows.mean() < 50)
+    boxes = {corner: chart._legend_box(plot.shape, [chart.Series([0], [0], label="series a")],
+                                       corner, 1) for corner in chart._CORNERS}
+    assert chart._covered(boxes["upper right"], points) > 0 == chart._covered(boxes["lower left"], points)
