@@ -16,8 +16,9 @@ machine: speed-up ≥ 1.7× (--jobs 2), ≥ 1.6× (Dask), overhead ≤ 100 ms pe
 
 Figures that other users of shared cores do not distort as much as wall times: the pictures'
 cost per run (summary.png + forces.png, wall and CPU), and the CPU seconds per row on each
-executor (the worker process's CPU while the row ran, Dask's own threads included) and of the
-Dask scheduler + client (this process).
+executor (the worker process's CPU while the row ran, Dask's own threads included) and of this
+process during the batch (for the LocalCluster: its scheduler, the workers' nannies and the
+client).
 
 The batch folders go to TMPDIR; each frame fsyncs ~7 files (so --resume continues exactly):
 ``TMPDIR=/dev/shm`` (tmpfs) takes the disk out of the measurement. On shared cores, measure when
@@ -56,8 +57,8 @@ def bench_rows(n_rows: int) -> list[batch.BatchRow]:
 
 def best_wall(rows, make_executor, repeat: int, overlays: bool = True) -> tuple[float, list[dict]]:
     """Best wall time (s) of ``repeat`` batches into fresh folders; the results of that batch,
-    with ``here_cpu_s`` (CPU s of this process during it: for a LocalCluster, its scheduler
-    and the client) added to each."""
+    with ``here_cpu_s`` (CPU s of this process during it: for a LocalCluster, its scheduler,
+    the nannies and the client) added to each."""
     manifest = batch.Manifest("<bench>", tuple(rows), "0" * 64)
     best, results = float("inf"), []
     for _ in range(repeat):
@@ -180,14 +181,15 @@ def main() -> None:
     start = min(pool_start_s() for _ in range(args.repeat))
     print(f"--jobs 2          {two:6.2f} s   speed-up {one / two:.2f}x (target >= 1.7x); "
           f"{start:.2f} s of it starting 2 workers, {one / (two - start):.2f}x without; "
-          f"{cpu_per_row(results)}")
+          f"{cpu_per_row(results)}, this process {results[0]['here_cpu_s']:.2f} s CPU")
     with distributed.LocalCluster(processes=True, n_workers=2, threads_per_worker=1,
                                   dashboard_address=":0", silence_logs=logging.ERROR) as cluster:
         dask_executor = batch.DaskExecutor(cluster.scheduler_address)
         best_wall(rows[:2], lambda: _Existing(dask_executor), 1)          # warm the workers
         on_dask, results = best_wall(rows, lambda: _Existing(dask_executor), args.repeat)
         print(f"--scheduler (2 w) {on_dask:6.2f} s   speed-up {one / on_dask:.2f}x (target >= 1.6x); "
-              f"{cpu_per_row(results)}, scheduler + client {results[0]['here_cpu_s']:.2f} s CPU")
+              f"{cpu_per_row(results)}, scheduler + nannies + client (this process) "
+              f"{results[0]['here_cpu_s']:.2f} s CPU")
         frame_row = batch.BatchRow("one-frame", rows[0].sequence, rows[0].config, frames="0")
         ms = task_overhead_ms(dask_executor.client, frame_row, args.tasks)
         print(f"1-frame row: {ms['local']:.0f} ms in this process, {ms['remote']:.0f} ms through "
