@@ -213,7 +213,7 @@ def _ticks(low: float, high: float, step: float) -> np.ndarray:
 def tick_labels(ticks: Sequence[float]) -> list[str]:
     """Labels with as many decimals as the step needs (scientific notation for very large or
     small values), so neighbouring labels always differ."""
-    ticks = np.asarray(ticks, dtype=np.float64)
+    ticks = np.asarray(ticks, dtype=np.float64) + 0.0       # + 0.0: no "-0" label
     if not len(ticks):
         return []
     step = float(np.min(np.diff(ticks))) if len(ticks) > 1 else abs(float(ticks[0])) or 1.0
@@ -224,11 +224,7 @@ def tick_labels(ticks: Sequence[float]) -> list[str]:
     decimals = max(0, -math.floor(math.log10(step) + 1e-9))
     if decimals and not np.allclose(np.round(ticks, decimals), ticks, rtol=0, atol=step * 1e-6):
         decimals += 1                            # a 2.5 step: one more digit
-    return [_strip_minus_zero(f"{value:.{decimals}f}") for value in ticks]
-
-
-def _strip_minus_zero(text: str) -> str:
-    return text[1:] if text.startswith("-") and not text.strip("-0.") else text
+    return [f"{value:.{decimals}f}" for value in ticks]
 
 
 def _data_range(columns: Sequence[np.ndarray]) -> tuple[float, float]:

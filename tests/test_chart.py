@@ -110,3 +110,8 @@ def test_best_legend_goes_where_the_data_are_not():
     boxes = {corner: chart._legend_box(plot.shape, [chart.Series([0], [0], label="series a")],
                                        corner, 1) for corner in chart._CORNERS}
     assert chart._covered(boxes["upper right"], points) > 0 == chart._covered(boxes["lower left"], points)
+
+
+def test_a_negative_zero_tick_is_labelled_zero():
+    assert chart.tick_labels(np.array([-0.0, 1e-7]))[0] == "0.0e+00"
+    assert chart.tick_labels(np.array([-1.0, -0.0, 1.0])) == ["-1", "0", "1"]
