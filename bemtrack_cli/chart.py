@@ -1,10 +1,10 @@
 """Line charts as BGR arrays, drawn with OpenCV: the panels of ``summary.png`` and ``forces.png``.
 
 Every run draws these two pictures, so their cost is paid per row of a batch. Through
-matplotlib they took ~0.3-0.6 s a run (a figure of ten axes: tick objects, text layout,
-constrained layout) and ~0.5 s to import per worker process, several times the tracking of an
-8-frame run; drawn here they take a few milliseconds (benchmarks/bench_batch.py reports it) and
-need no optional dependency.
+matplotlib they took 0.6-1.0 s a run together (figures of ten and three axes: tick objects,
+text layout, constrained layout) and ~0.5 s to import per worker process, several times the
+tracking of an 8-frame run; drawn here they take ~35 ms of CPU, most of it PNG encoding
+(benchmarks/bench_batch.py reports it), and need no optional dependency.
 
 A :class:`Chart` is a title and panels placed on a grid; a :class:`Panel` holds its
 :class:`Series` (lines and markers in data coordinates), optional background image and
