@@ -532,6 +532,33 @@ def execute_task(task: RowTask) -> dict:
     return task.run()
 
 
+def execute_dask_task(task: RowTask) -> dict:
+    """Entry point of a Dask task: the row runs in a thread of its own, and the task's thread
+    waits for it.
+
+    A Dask worker's statistical profiler (``distributed.worker.profile``, on by default)
+    samples the stack of every thread running a task each 10 ms and walks it in Python; over a
+    row's deep stacks that cost ~12 % more CPU: 0.56-0.60 s per 8-frame row of
+    benchmarks/bench_batch.py with the profiler, 0.50-0.51 s without, 0.52-0.53 s with the row
+    in its own thread (2-worker LocalCluster, this machine). The dashboard's profile then shows
+    the task waiting, not the tracker. Same result, same errors.
+    """
+    outcome: dict[str, Any] = {}
+
+    def run() -> None:
+        try:
+            outcome["result"] = task.run()
+        except BaseException as exc:  # noqa: BLE001 -- raised again in the task's thread
+            outcome["error"] = exc
+
+    thread = threading.Thread(target=run, name=f"bemtrack-row-{task.row.name}", daemon=True)
+    thread.start()
+    thread.join()
+    if "error" in outcome:
+        raise outcome["error"]
+    return outcome["result"]
+
+
 def continue_mode(run_dir: Path) -> tuple[bool, bool]:
     """(resume, force) for a row in a folder an earlier attempt may have left: resume when its
     state.json records tracked frames, else start again (removing only bemtrack's files)."""
@@ -685,7 +712,7 @@ class DaskExecutor:
         futures = {}
         for task in tasks:
             key = f"bemtrack-batch-{task.row.name}-{os.urandom(4).hex()}"
-            futures[self.client.submit(execute_task, task, key=key, pure=False)] = task
+            futures[self.client.submit(execute_dask_task, task, key=key, pure=False)] = task
         try:
             for future in as_completed(futures, loop=self.client.loop):
                 task = futures[future]

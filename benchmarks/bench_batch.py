@@ -143,7 +143,7 @@ def task_overhead_ms(client, row: batch.BatchRow, n_tasks: int) -> dict[str, flo
             local.append(time.perf_counter() - started)
             task = batch.RowTask(row, str(Path(out) / f"dask{i}"), fresh=True)
             started = time.perf_counter()
-            result = client.submit(batch.execute_task, task, pure=False).result()
+            result = client.submit(batch.execute_dask_task, task, pure=False).result()
             remote.append(time.perf_counter() - started)
             inside.append(result["wall_s"])
             inside_cpu.append(result["cpu_s"])

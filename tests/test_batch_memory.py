@@ -1,5 +1,6 @@
-"""batch.roomy_malloc: rows on a Dask worker (MALLOC_TRIM_THRESHOLD_ set by its nanny) reuse
-freed memory instead of page-faulting every large array in again; elsewhere nothing changes."""
+"""How rows run on a Dask worker: batch.roomy_malloc (under the nanny's MALLOC_TRIM_THRESHOLD_
+a row reuses freed memory instead of page-faulting every large array in again; elsewhere
+nothing changes) and batch.execute_dask_task (the row in a thread of its own)."""
 
 from __future__ import annotations
 
@@ -84,3 +85,24 @@ def test_a_row_reuses_freed_memory_under_a_pinned_trim_threshold():
     outside, inside = map(int, out.stdout.split())
     assert outside > 100 * 200              # ~256 faults per array
     assert inside < outside / 10
+
+
+def test_a_dask_task_runs_its_row_in_a_thread_of_its_own(monkeypatch, tmp_path):
+    """Out of reach of the Dask worker's stack sampler; the result and errors come back as
+    they are."""
+    import threading
+    seen = []
+    row = batch.BatchRow("r", str(tmp_path), str(tmp_path / "c.yaml"))
+
+    def fake_run(task):
+        seen.append(threading.current_thread())
+        if task.row.name == "bad":
+            raise KeyError("boom")
+        return {"name": task.row.name}
+
+    monkeypatch.setattr(batch.RowTask, "run", fake_run)
+    assert batch.execute_dask_task(batch.RowTask(row, str(tmp_path / "r"))) == {"name": "r"}
+    assert seen[0] is not threading.current_thread() and seen[0].name == "bemtrack-row-r"
+    bad = batch.RowTask(batch.BatchRow("bad", str(tmp_path), str(tmp_path / "c.yaml")), "x")
+    with pytest.raises(KeyError, match="boom"):
+        batch.execute_dask_task(bad)
