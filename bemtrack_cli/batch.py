@@ -20,8 +20,10 @@ from __future__ import annotations
 import collections
 import contextlib
 import csv
+import ctypes
 import dataclasses
 import datetime as _dt
+import functools
 import hashlib
 import io as _stdio
 import json
@@ -31,6 +33,8 @@ import multiprocessing
 import os
 import re
 import socket
+import sys
+import threading
 import time
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -369,11 +373,13 @@ def run_row(row: BatchRow, run_dir: str | os.PathLike, resume: bool, force: bool
     Returns
     -------
     dict
-        ``name, status ('ok' | 'failed'), frames, lost, median_ms, wall_s, message, host, pid``
-        (frame counts over the whole run folder, so a resumed run counts its earlier frames).
+        ``name, status ('ok' | 'failed'), frames, lost, median_ms, wall_s, message, cpu_s,
+        host, pid`` (frame counts over the whole run folder, so a resumed run counts its
+        earlier frames; ``cpu_s``: CPU seconds of the whole worker process while the row ran,
+        its own threads and, on a Dask worker, Dask's).
     """
     run_dir = Path(run_dir)
-    started = time.perf_counter()
+    started, cpu_started = time.perf_counter(), time.process_time()
     status, message = "ok", ""
     try:
         config = load_config(row.config, row.overrides)
@@ -390,6 +396,7 @@ def run_row(row: BatchRow, run_dir: str | os.PathLike, resume: bool, force: bool
         status, message = "failed", f"unexpected {type(exc).__name__}: {exc}"
     return {"name": row.name, "status": status, **run_counts(run_dir),
             "wall_s": time.perf_counter() - started, "message": message,
+            "cpu_s": time.process_time() - cpu_started,
             "host": socket.gethostname(), "pid": os.getpid()}
 
 
@@ -429,7 +436,7 @@ class RowTask:
 
     def run(self) -> dict:
         resume, force = (False, True) if self.fresh else continue_mode(Path(self.run_dir))
-        with one_blas_thread():
+        with one_blas_thread(), roomy_malloc():
             return run_row(self.row, self.run_dir, resume, force, self.overlays)
 
 
@@ -442,18 +449,114 @@ def one_blas_thread() -> Iterator[None]:
     thread makes a row's CSVs byte-identical whichever executor ran it (rows, not BLAS calls,
     are the parallel unit of a batch). Without threadpoolctl they agree to ~1e-12.
     """
-    try:
-        from threadpoolctl import threadpool_limits
-    except ImportError:
+    controller = _threadpool_controller()
+    if controller is None:
         yield
         return
-    with threadpool_limits(limits=1, user_api="blas"):
+    with controller.limit(limits=1, user_api="blas"):
         yield
+
+
+@functools.lru_cache(maxsize=1)
+def _threadpool_controller():
+    """One threadpoolctl controller per process (None without threadpoolctl): building one
+    scans the loaded libraries, ~1 ms, which ``threadpool_limits`` would pay on every row.
+    Created at the first row, after this module's imports have loaded numpy's and scipy's BLAS."""
+    try:
+        from threadpoolctl import ThreadpoolController
+    except ImportError:
+        return None
+    return ThreadpoolController()
+
+
+#: glibc mallopt parameters (malloc.h) and the default mmap threshold, 128 KiB
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD, _GLIBC_MMAP_THRESHOLD = -1, -3, 128 * 1024
+#: while a row runs: arrays up to this size come from the heap, not a fresh mmap each time
+ROW_MMAP_THRESHOLD = 4 << 20
+
+
+@contextlib.contextmanager
+def roomy_malloc() -> Iterator[None]:
+    """Let a row reuse freed memory when the process environment pinned glibc's malloc
+    thresholds, and put them back when no row is running.
+
+    A Dask nanny starts its worker with ``MALLOC_TRIM_THRESHOLD_=65536`` (so that freed memory
+    goes back to the OS). Setting it also freezes glibc's mmap threshold at 128 KiB, so every
+    array over 128 KiB that a frame allocates (images, edge maps, BEM blocks) is a fresh mmap,
+    page-faulted in and unmapped again: ~30 000 page faults and ~35 ms of system time for a
+    1-frame row, ~40 ms for an 8-frame one, on this machine; with this, as many as without
+    the variable (~6 500). Without the variable (local workers, in-process) glibc adapts by
+    itself and nothing is changed. The numbers are the same either way: only where memory
+    comes from differs.
+    """
+    pinned = os.environ.get("MALLOC_TRIM_THRESHOLD_")
+    libc = _glibc() if pinned is not None else None
+    if libc is None:
+        yield
+        return
+    with _MALLOC_LOCK:                 # a worker with several threads runs several rows
+        _ROWS_RUNNING[0] += 1
+        if _ROWS_RUNNING[0] == 1:
+            libc.mallopt(_M_MMAP_THRESHOLD, ROW_MMAP_THRESHOLD)
+            libc.mallopt(_M_TRIM_THRESHOLD, 2 * ROW_MMAP_THRESHOLD)
+    try:
+        yield
+    finally:
+        with _MALLOC_LOCK:
+            _ROWS_RUNNING[0] -= 1
+            if _ROWS_RUNNING[0] == 0:
+                libc.mallopt(_M_MMAP_THRESHOLD, _GLIBC_MMAP_THRESHOLD)
+                with contextlib.suppress(ValueError):
+                    libc.mallopt(_M_TRIM_THRESHOLD, int(pinned))   # freed memory goes back again
+
+
+_MALLOC_LOCK = threading.Lock()
+_ROWS_RUNNING = [0]
+
+
+@functools.lru_cache(maxsize=1)
+def _glibc():
+    """The C library of this Linux process when it has mallopt (glibc), else None."""
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        libc = ctypes.CDLL(None)
+        libc.mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
+    except (OSError, AttributeError):
+        return None
+    return libc
 
 
 def execute_task(task: RowTask) -> dict:
     """Module-level entry point for worker processes and Dask tasks (picklable by reference)."""
     return task.run()
+
+
+def execute_dask_task(task: RowTask) -> dict:
+    """Entry point of a Dask task: the row runs in a thread of its own, and the task's thread
+    waits for it.
+
+    A Dask worker's statistical profiler (``distributed.worker.profile``, on by default)
+    samples the stack of every thread running a task each 10 ms and walks it in Python; over a
+    row's deep stacks that cost ~12 % more CPU: 0.56-0.60 s per 8-frame row of
+    benchmarks/bench_batch.py with the profiler, 0.50-0.51 s without, 0.52-0.53 s with the row
+    in its own thread (2-worker LocalCluster, this machine). The dashboard's profile then shows
+    the task waiting, not the tracker. Same result, same errors.
+    """
+    outcome: dict[str, Any] = {}
+
+    def run() -> None:
+        try:
+            outcome["result"] = task.run()
+        except BaseException as exc:  # noqa: BLE001 -- raised again in the task's thread
+            outcome["error"] = exc
+
+    thread = threading.Thread(target=run, name=f"bemtrack-row-{task.row.name}", daemon=True)
+    thread.start()
+    thread.join()
+    if "error" in outcome:
+        raise outcome["error"]
+    return outcome["result"]
 
 
 def continue_mode(run_dir: Path) -> tuple[bool, bool]:
@@ -540,14 +643,21 @@ class ProcessExecutor:
                         task = pending.popleft()
                         in_flight[pool.submit(execute_task, task)] = task
                     finished, _ = wait(in_flight, return_when=FIRST_COMPLETED)
-                    broken = False
+                    broken, done = False, []
                     for future in finished:
                         try:
                             result = future.result()
                         except BrokenProcessPool:
                             broken = True
                             continue
-                        on_result(in_flight.pop(future), result, attempts)
+                        done.append((in_flight.pop(future), result))
+                    # the idle worker starts its next row before this process records results
+                    # (summary.csv, batch.json, the progress bar): no worker waits on them
+                    while not broken and pending and len(in_flight) < workers:
+                        task = pending.popleft()
+                        in_flight[pool.submit(execute_task, task)] = task
+                    for task, result in done:
+                        on_result(task, result, attempts)
                     if broken:
                         return list(in_flight.values())
             except BaseException:
@@ -602,7 +712,7 @@ class DaskExecutor:
         futures = {}
         for task in tasks:
             key = f"bemtrack-batch-{task.row.name}-{os.urandom(4).hex()}"
-            futures[self.client.submit(execute_task, task, key=key, pure=False)] = task
+            futures[self.client.submit(execute_dask_task, task, key=key, pure=False)] = task
         try:
             for future in as_completed(futures, loop=self.client.loop):
                 task = futures[future]
