@@ -45,7 +45,8 @@ OVERLAY_NAME = re.compile(r"^\d{3,}\.png$")
 #: Files in a folder that mark it as a sequence's truth (``bemtrack synth`` writes them beside
 #: the frames); a run writing its contour.csv there would overwrite the truth it is scored on.
 TRUTH_FILES = ("contour.csv", "fiducials.csv", "truth.json")
-# An empty lock file younger than this is a run between creating the lock and writing its holder.
+# Without flock: an empty lock file younger than this is a run between creating the lock and
+# writing its holder.
 _NEW_LOCK_SECONDS = 10.0
 
 
@@ -102,6 +103,15 @@ def _pid_alive(pid: int) -> bool:
     return True
 
 
+def _same_file(path: Path, fd: int) -> bool:
+    """Whether ``path`` still names the file open as ``fd`` (not removed or replaced)."""
+    try:
+        here, there = os.stat(path), os.fstat(fd)
+    except FileNotFoundError:
+        return False
+    return (here.st_dev, here.st_ino) == (there.st_dev, there.st_ino)
+
+
 class RunLock:
     """Exclusive ownership of a run folder for one ``bemtrack track`` (or batch entry).
 
@@ -132,12 +142,16 @@ class RunLock:
                 continue
             except OSError as exc:
                 raise OutputError(describe_os_error(exc, self.path, "cannot create the run lock")) from None
-            self._fd = fd
             try:
-                self._write_holder(fd)
+                owned = self._write_holder(fd)
             except OSError as exc:
+                self._fd = fd
                 self.release()
                 raise OutputError(describe_os_error(exc, self.path, "cannot write the run lock")) from None
+            if not owned:            # broken as stale before our flock: that file is not the lock
+                os.close(fd)
+                continue
+            self._fd = fd
             return self
         raise BemtrackError(f"{self.path}: could not take the run lock (another run keeps "
                             "taking it); retry, or choose another -o")
@@ -159,14 +173,19 @@ class RunLock:
             raise OutputError(describe_os_error(exc, Path(exc.filename or run_dir),
                                                   "cannot create the run folder")) from None
 
-    def _write_holder(self, fd: int) -> None:
+    def _write_holder(self, fd: int) -> bool:
+        """flock ``fd`` and write this process as the holder; False when, between our create and
+        our flock, another run found the file empty and unlocked and removed it as stale."""
         if fcntl is not None:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            if not _same_file(self.path, fd):
+                return False
         holder = {"pid": os.getpid(), "host": socket.gethostname(),
                   "started": datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
                   "process_start": _process_start(os.getpid())}
         os.write(fd, (json.dumps(holder) + "\n").encode("utf-8"))
         os.fsync(fd)
+        return True
 
     def _read_holder(self) -> dict:
         try:
@@ -205,11 +224,16 @@ class RunLock:
                     return False     # its owner is alive and holds it
             elif self._holder_alive(holder):
                 return False
-            if not holder and time.time() - os.fstat(fd).st_mtime < _NEW_LOCK_SECONDS:
-                return False     # just created, its holder not written yet: a live run
+            # Without flock an empty young file may be a run between its create and its write.
+            # With flock it cannot be: a creator checks after its flock that its file is still
+            # the lock (_write_holder), so an empty unlocked file (a kill between create and
+            # write) is stale at once.
+            if (fcntl is None and not holder
+                    and time.time() - os.fstat(fd).st_mtime < _NEW_LOCK_SECONDS):
+                return False
             # remove exactly the file we examined, not one another run created since
             with contextlib.suppress(FileNotFoundError):
-                if os.stat(self.path).st_ino == os.fstat(fd).st_ino:
+                if _same_file(self.path, fd):
                     os.unlink(self.path)
             return True
         finally:
@@ -228,7 +252,7 @@ class RunLock:
         if self._fd is None:
             return
         with contextlib.suppress(OSError):
-            if os.stat(self.path).st_ino == os.fstat(self._fd).st_ino:
+            if _same_file(self.path, self._fd):
                 os.unlink(self.path)
         with contextlib.suppress(OSError):
             os.close(self._fd)

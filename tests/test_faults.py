@@ -131,6 +131,38 @@ def test_a_stale_lock_of_a_dead_process_is_replaced(tmp_path):
     assert frames_of(out) == [0] and not (out / rundir.LOCK_NAME).exists()
 
 
+def test_an_empty_unlocked_lock_is_stale_at_once(tmp_path):
+    """A kill between creating the lock and writing its holder leaves an empty file that nobody
+    flocks: --resume right after must take it, not wait (the batch resume test hit this)."""
+    if rundir.fcntl is None:
+        pytest.skip("needs flock")
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / rundir.LOCK_NAME).write_bytes(b"")           # brand new: mtime now
+    track(CONTROL, out, "--frames", "0", "--no-overlays")
+    assert frames_of(out) == [0] and not (out / rundir.LOCK_NAME).exists()
+
+
+def test_a_lock_removed_before_its_creator_flocks_it_is_taken_again(tmp_path, monkeypatch):
+    """The creator checks, after its flock, that its file is still the lock: a file broken as
+    stale in that instant is not a lock, and the run takes a new one."""
+    if rundir.fcntl is None:
+        pytest.skip("needs flock")
+    lock = rundir.RunLock(tmp_path / "run")
+    real_flock, calls = rundir.fcntl.flock, []
+
+    def flock_after_a_rival_broke_it(fd, op):
+        if not calls:
+            os.unlink(lock.path)                        # the rival's stale-lock removal
+        calls.append(fd)
+        return real_flock(fd, op)
+
+    monkeypatch.setattr(rundir.fcntl, "flock", flock_after_a_rival_broke_it)
+    with lock:
+        assert len(calls) == 2 and json.loads(lock.path.read_text())["pid"] == os.getpid()
+    assert not lock.path.exists()
+
+
 def test_another_hosts_lock_is_never_broken(tmp_path):
     out = tmp_path / "run"
     out.mkdir()
