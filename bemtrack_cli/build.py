@@ -167,6 +167,7 @@ def settings_from_config(config: Config) -> TrackSettings:
         flow_weight=config.error.flow_weight, flow_window=config.error.flow_window,
         method=config.optimizer.method, max_iter=config.optimizer.max_iter, tol=config.optimizer.tol,
         regularization=config.optimizer.regularization,   # per template point, as in the config
+        hold=config.optimizer.hold if prior_kind(config) == "unobserved" else 0.0,
         quality_radius=config.track.quality_radius, min_quality=config.track.min_quality,
         # the classifier samples up to `samples` px along each edge normal inside the edge window
         band_pad=max(TrackSettings.band_pad, config.classifier.samples + 3.0))

@@ -25,6 +25,7 @@ import numpy as np
 import yaml
 
 from .core.outline import mask_objects, simplify_outline
+from .core.prior import HOLD_THRESHOLD
 from .core.track import TrackSettings
 from .errors import ConfigError, InputError
 from .files import is_napari_shapes_csv, read_imagej_roi, read_napari_shapes, read_points_file
@@ -158,6 +159,10 @@ class OptimizerConfig:
     # loads.contact/support are declared, energy otherwise
     prior: str = "auto"
     prior_threshold: float = 1e-2
+    # with the 'unobserved' prior: per frame, free directions that the frame's matched points see
+    # less than this share of are held to the previous frame's deformation (core/prior.py
+    # FrameHold); 0 = off
+    hold: float = HOLD_THRESHOLD
 
 
 @dataclass(frozen=True)
@@ -797,7 +802,7 @@ def _parse_classifier(root: Section, base_dir: Path) -> ClassifierConfig:
 
 def _parse_optimizer(root: Section) -> OptimizerConfig:
     section = root.sub("optimizer", ("method", "max_iter", "tol", "regularization", "modes", "prior",
-                                     "prior_threshold"))
+                                     "prior_threshold", "hold"))
     loads = root.raw.get("loads") if isinstance(root.raw, Mapping) else None
     declared = isinstance(loads, Mapping) and any(loads.get(k) is not None for k in ("contact", "support"))
     # with declared loads the modes are few (the loaded elements' tractions): keep them all
@@ -810,6 +815,7 @@ def _parse_optimizer(root: Section) -> OptimizerConfig:
         modes=section.integer("modes", default_modes, check=at_least(1), nullable=True),
         prior=section.choice("prior", OptimizerConfig.prior, ("auto", "energy", "unobserved")),
         prior_threshold=section.number("prior_threshold", OptimizerConfig.prior_threshold, check=open_interval(0, 1)),
+        hold=section.number("hold", OptimizerConfig.hold, check=closed_interval(0, 1)),
     )
 
 

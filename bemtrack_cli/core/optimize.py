@@ -23,6 +23,7 @@ from scipy.optimize import minimize
 from .edges import NearestEdge
 from .error import ErrorMeasure
 from .geometry import Pose
+from .prior import hold_cost, hold_terms
 
 
 @dataclass(frozen=True)
@@ -77,6 +78,10 @@ class TemplateProblem:
         self.targets: np.ndarray | None = None
         self.target_metric: np.ndarray | None = None
         self.target_weight = 0.0
+        # Per-frame hold (core/prior.py FrameHold): ``frame_prior.update`` sets ``hold`` after the
+        # pose-only stage of each fit; ``fit`` clears it. None = no hold (the default).
+        self.frame_prior = None
+        self.hold = None
 
     # --- parameter packing ---
     def pack(self, pose: Pose, coeffs: np.ndarray) -> np.ndarray:
@@ -221,6 +226,8 @@ class TemplateProblem:
     def _objective(self, sq: np.ndarray, z: np.ndarray) -> float:
         c = z[4:]
         value = float(np.dot(self.point_weights, self.measure.rho(sq)) + self.alpha * np.dot(self.energy * c, c))
+        if self.hold is not None:
+            value += hold_cost(self.hold, z)
         if self.targets is not None:
             miss = self.transform(z) - self.targets
             value += self.target_weight * float(np.einsum("ij,ij->", miss, self._metric(miss)))
@@ -257,6 +264,8 @@ class TemplateProblem:
         Jr = self.residual_jacobian(z, frame)
         grad = 2.0 * np.einsum("mik,mi->k", Jr, r * w[:, None])
         grad[4:] += 2.0 * self.alpha * self.energy * z[4:]
+        if self.hold is not None:
+            grad += 2.0 * hold_terms(self.hold, z, len(z))[1]
         if self.has_targets:
             grad += 2.0 * self.target_terms(z, len(z))[1]
         return self._objective(sq, z), grad
@@ -293,6 +302,9 @@ def fit_gauss_newton(problem: TemplateProblem, edges: NearestEdge, z0: np.ndarra
                 stage_tol = max(stage_tol, 0.01 * scale)
             z, converged = _lm_stage(problem, edges, z, n_active, budget, stage_tol, stats)
             stats["converged"] = converged
+            # pose aligned: which directions this frame cannot see, held to where the fit started
+            if n_active == 4 and problem.frame_prior is not None:
+                problem.frame_prior.update(problem, edges, z, start=z0)
     problem.measure = final
     stats["message"] = "converged" if stats["converged"] else f"no convergence in {max_iter} iterations"
     return z, stats
@@ -314,6 +326,10 @@ def _lm_stage(problem, edges, z, n_active, budget, tol, stats, max_retries: int 
         H, g = _normal_equations(problem, edges, z, n_active)
         H += np.diag(alpha_diag)
         g += alpha_diag * z[:n_active]
+        if problem.hold is not None:
+            H_hold, g_hold = hold_terms(problem.hold, z, n_active)
+            H += H_hold
+            g += g_hold
         if problem.has_targets:               # edges only (the default): nothing to add
             H_target, g_target = problem.target_terms(z, n_active)
             H += H_target
@@ -434,6 +450,7 @@ def fit(problem: TemplateProblem, edges: NearestEdge, pose: Pose, coeffs: np.nda
         cost = problem.cost(z, edges)
     finally:
         problem.targets, problem.target_metric, problem.target_weight = None, None, 0.0
+        problem.hold = None
     new_pose, new_coeffs = problem.unpack(z)
     return FitResult(pose=new_pose, coeffs=np.array(new_coeffs), cost=cost,
                      iterations=stats["iterations"], evaluations=stats["evaluations"],

@@ -22,7 +22,7 @@ import numpy as np
 
 from .model import Model
 
-__all__ = ["observability", "unobserved_prior"]
+__all__ = ["HOLD_THRESHOLD", "FrameHold", "hold_cost", "hold_terms", "observability", "unobserved_prior"]
 
 
 def observability(template_map: np.ndarray, normals: np.ndarray) -> np.ndarray:
@@ -57,3 +57,93 @@ def unobserved_prior(model: Model, normals: np.ndarray, threshold: float = 1e-2,
         mode_energy=weights, template_map=model.template_map @ rotation,
         fiducial_map=model.fiducial_map @ rotation if n_fid else model.fiducial_map[:, :len(weights)])
     return rotated, int(unobserved.sum())
+
+#: FrameHold's default threshold (``optimizer.hold``): chosen on block/occlusion (README "Forces").
+HOLD_THRESHOLD = 0.25
+
+
+class FrameHold:
+    """Per-frame temporal prior on the directions that this frame's edges do not see.
+
+    The static split above is computed once, from the whole outline. When an occluder hides part
+    of it, the free (unpenalised) directions that live on the hidden part are unobserved in that
+    frame, and Cauchy tails or the occluder's own edges pull them anywhere — also through the
+    pose: a smaller scale plus a stretch of the visible part moves only the hidden face. So per
+    frame, after the pose-only stage, the observability of the pose and the free modes together
+    (parameters z_k, k ∈ pose ∪ free) is recomputed over the points that actually have a valid
+    edge match:
+
+        O_vis = Σ_i v_i j_i j_iᵀ,   j_i = ∂(n_iᵀ r'_i)/∂z_k  (image normal motion of point i),
+        v_i   = matched_i / (1 + d_i² / R²)
+
+    (matched: the tangent and orientation gates of ``TemplateProblem``; d_i the distance to the
+    nearest edge; R ``radius``), and O the same sum with v = 1 (all points; both weighted by the
+    corner weights). The generalized eigenproblem O_vis a = μ O a gives μ ∈ [0, 1], the share of
+    each direction's observability the frame sees. Directions with μ < ``threshold`` are held to
+    where the fit starts (the previous frame's deformation at this frame's aligned pose), with
+    the stiffness of the points that do not see them:
+
+        κ Σ_p (1 − μ_p) (a_pᵀ O Δz)²,   Δz = z − z_start
+
+    — each hidden point held as if it were matched where it was, only along what the visible
+    points cannot see. Held on the change, not on c itself, so it does not shrink a deformation;
+    with every point visible no direction is held and the fit is the static prior's.
+    """
+
+    def __init__(self, model: Model, normals: np.ndarray, threshold: float = HOLD_THRESHOLD,
+                 weight: float = 1.0, radius: float = 3.0):
+        free = np.flatnonzero(np.asarray(model.mode_energy) == 0.0)
+        self.columns = np.concatenate([np.arange(4), 4 + free])     # pose + free modes in z
+        self.normals = np.asarray(normals, dtype=np.float64)
+        self.threshold = float(threshold)
+        self.weight = float(weight)
+        self.radius_sq = float(radius) ** 2
+
+    def factor(self, J: np.ndarray, visibility: np.ndarray) -> np.ndarray:
+        """F (k, p) with hold = |Fᵀ Δz_k|², for normal-motion rows J (M, k) and visibilities (M,)."""
+        mu, V = np.linalg.eigh(J.T @ J)
+        rank = mu > 1e-9 * mu.max()      # e.g. a circle's rotation: seen by no point, not held here
+        mu, V = mu[rank], V[:, rank]
+        whiten = V / np.sqrt(mu)         # O = I in these coordinates
+        A = (J @ whiten) * np.sqrt(np.clip(visibility, 0.0, 1.0))[:, None]
+        seen, U = np.linalg.eigh(A.T @ A)
+        poor = seen < self.threshold
+        stiffness = np.sqrt(self.weight * np.clip(1.0 - seen[poor], 0.0, 1.0))
+        return ((V * np.sqrt(mu)) @ U[:, poor]) * stiffness
+
+    def update(self, problem, edges, z: np.ndarray, start: np.ndarray | None = None) -> None:
+        """Set ``problem.hold`` for this fit: (z indices, F, z_start), or None if nothing is held."""
+        _, frame, sq = problem.residuals(z, edges)
+        matched = np.ones(len(sq), bool) if frame is None else frame[3]
+        visibility = matched / (1.0 + sq / self.radius_sq)
+        c, s = np.cos(z[0] / problem.radius), np.sin(z[0] / problem.radius)
+        image_normals = self.normals @ np.array([[c, s], [-s, c]])        # R(θ) n_i
+        root_w = np.sqrt(problem.point_weights)[:, None]
+        J = problem.directional_jacobian(z, image_normals * root_w)[:, self.columns]
+        F = self.factor(J, visibility)
+        centre = np.array(z if start is None else start, dtype=np.float64)
+        problem.hold = (self.columns, F, centre) if F.size else None
+
+
+def hold_cost(hold, z: np.ndarray) -> float:
+    """|Fᵀ (z − z_start)|² over the held parameters (0 without a hold)."""
+    if hold is None:
+        return 0.0
+    columns, F, start = hold
+    a = F.T @ (z[columns] - start[columns])
+    return float(a @ a)
+
+
+def hold_terms(hold, z: np.ndarray, n_active: int) -> tuple[np.ndarray, np.ndarray]:
+    """The hold's half Hessian F Fᵀ and half gradient F Fᵀ Δz on the first n_active parameters,
+    as ``optimize._lm_stage`` adds them to JᵀWJ and JᵀWr (zeros without a hold)."""
+    H, g = np.zeros((n_active, n_active)), np.zeros(n_active)
+    if hold is None:
+        return H, g
+    columns, F, start = hold
+    keep = columns < n_active
+    idx, Fk = columns[keep], F[keep]
+    a = F.T @ (z[columns] - start[columns])
+    H[np.ix_(idx, idx)] = Fk @ Fk.T
+    g[idx] = Fk @ a
+    return H, g

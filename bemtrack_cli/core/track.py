@@ -36,6 +36,7 @@ from .geometry import rotation
 from .mesh import element_geometry
 from .model import Model
 from .optimize import FitResult, Pose, TemplateProblem, fit
+from .prior import FrameHold
 
 
 @dataclass(frozen=True)
@@ -78,6 +79,10 @@ class TrackSettings:
     # px the nearest-edge grid reaches beyond the box of the template and the usable edges: how
     # far template points may wander in one fit before a lookup clips to the grid's border.
     grid_margin: float = 24.0
+    # Per-frame hold of the free directions this frame's edges do not see (core/prior.py
+    # FrameHold): the share-of-observability threshold below which a direction is held to the
+    # previous frame's deformation; 0 = off. Meaningful with the 'unobserved' prior only.
+    hold: float = 0.0
 
 
 # classifier hook: (image, edges) -> boolean keep mask
@@ -153,11 +158,14 @@ def make_problem(model: Model, settings: TrackSettings) -> TemplateProblem:
                              (len(model.template_points),))
     matched_points = model.template_points - offset[:, None] * normals
     n_points = len(model.template_points)
-    return TemplateProblem(matched_points, model.template_map, model.mode_energy,
-                           settings.measure, settings.regularization * n_points, settings.distance,
-                           ref_normals=normals, max_angle_deg=settings.max_angle_deg,
-                           gate_distance=settings.gate,
-                           point_weights=corner_weights(model, settings.corner_clearance))
+    problem = TemplateProblem(matched_points, model.template_map, model.mode_energy,
+                              settings.measure, settings.regularization * n_points, settings.distance,
+                              ref_normals=normals, max_angle_deg=settings.max_angle_deg,
+                              gate_distance=settings.gate,
+                              point_weights=corner_weights(model, settings.corner_clearance))
+    if settings.hold > 0:
+        problem.frame_prior = FrameHold(model, normals, settings.hold, radius=settings.gate)
+    return problem
 
 
 def _image_points(pose: Pose, ref_points: np.ndarray) -> np.ndarray:
