@@ -11,9 +11,11 @@ frames are tracked with the body's config (configs/<body>.yaml, loads declared) 
 - ``unobserved``: the same static prior without the hold (``optimizer.hold=0``);
 - ``energy``: the regularization prior, the strain energy on every mode (``optimizer.prior=energy``).
 
-The figure is the median over frames of the tracker's ``fit`` timing (nearest-edge field + solver;
-edge detection is the same for all three and left out), from the median of --repeat passes; the
-passes interleave the priors so that a loaded machine slows all of them alike. Target (issue 11):
+The figure is the median over frames of the CPU time of the fit (``core.track.fit``: the solver,
+the hold's update included; edge detection and the nearest-edge field are the same for all three
+and left out), from the median of --repeat passes that interleave the priors. CPU time with BLAS
+on one thread, because wall-clock medians on a shared 2-core machine moved by ±40 % between
+identical passes (measured while writing this). Target (issue 11):
 ``hold`` at most 20 % more per frame than ``energy``. Iterations per frame are printed as well,
 since a prior that fits in fewer iterations is cheaper per frame even when each iteration costs more.
 """
@@ -21,33 +23,55 @@ since a prior that fits in fewer iterations is cheaper per frame even when each 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import tempfile
+import time
 from pathlib import Path
 
-import numpy as np
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")   # before numpy: CPU time = this thread's work
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from bemtrack_cli import build, readers  # noqa: E402
 from bemtrack_cli.config import load_config  # noqa: E402
+from bemtrack_cli.core import track  # noqa: E402
 from bemtrack_cli.core.track import Tracker  # noqa: E402
 from bemtrack_cli.synth_cmd import write_synthetic_set  # noqa: E402
 
 PRIORS = {"hold": [], "unobserved": ["optimizer.hold=0"], "energy": ["optimizer.prior=energy"]}
 
 
+class CpuTimedFit:
+    """``core.track.fit`` with the CPU seconds of each call recorded (the tracker calls it by
+    that module-level name)."""
+
+    def __init__(self, fit):
+        self.fit, self.seconds = fit, []
+
+    def __call__(self, *args, **kwargs):
+        start = time.process_time()
+        try:
+            return self.fit(*args, **kwargs)
+        finally:
+            self.seconds.append(time.process_time() - start)
+
+
 def one_pass(frames, labels, config) -> tuple[float, float]:
-    """Median fit seconds and mean iterations per frame of one tracking pass."""
+    """Median fit CPU seconds and mean iterations per frame of one tracking pass."""
     model = build.model_for_tracking(config, None)
     tracker = Tracker(model, build.settings_from_config(config), build.init_pose(config))
-    seconds, iterations = [], []
-    for label, image in zip(labels, frames):
-        result = tracker.step(label, image)
-        seconds.append(result.timings["fit"])
-        iterations.append(result.iterations)
-    return float(np.median(seconds)), float(np.mean(iterations))
+    timed, original = CpuTimedFit(track.fit), track.fit
+    track.fit = timed
+    try:
+        iterations = [tracker.step(label, image).iterations for label, image in zip(labels, frames)]
+    finally:
+        track.fit = original
+    return float(np.median(timed.seconds)), float(np.mean(iterations))
 
 
 def bench_set(folder: Path, body: str, repeat: int) -> dict:

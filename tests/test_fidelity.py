@@ -193,3 +193,127 @@ def test_fidelity_suite_checks_its_thresholds(block_set, tmp_path):
     result = CliRunner().invoke(main, ["evaluate", "--suite", str(path), "-o", str(tmp_path / "out"),
                                        "--check"])
     assert result.exit_code != 0 and "hausdorff_max_px" in result.output, result.output
+
+
+# --------------------------------------------------------------------------- per-frame hold
+def test_the_hold_takes_only_what_the_visible_points_do_not_see():
+    from bemtrack_cli.core.prior import FrameHold
+    hold = FrameHold.__new__(FrameHold)
+    hold.threshold, hold.weight = 0.25, 1.0
+    # two parameters: the first moves points 0, 1 along their normals, the second points 2, 3
+    J = np.array([[1.0, 0.0], [1.0, 0.0], [0.0, 1.0], [0.0, 1.0]])
+    assert hold.factor(J, np.ones(4)).shape[1] == 0                 # all seen: nothing held
+    F = hold.factor(J, np.array([1.0, 1.0, 0.0, 0.0]))             # points 2, 3 hidden
+    assert F.shape[1] == 1
+    # held like the two hidden points matched where they were: Σ_hidden (n·Δr)² = 2 Δz₂²
+    for dz in ([0.0, 1.0], [1.0, 0.0], [0.3, -0.7]):
+        assert float(np.sum((F.T @ dz) ** 2)) == pytest.approx(2.0 * dz[1] ** 2, abs=1e-12)
+    # half the points seeing it is more than the threshold's quarter: free
+    assert hold.factor(J, np.array([1.0, 1.0, 1.0, 0.0])).shape[1] == 0
+
+
+@pytest.fixture(scope="module")
+def loaded_model():
+    from bemtrack_cli.core import prior
+    from bemtrack_cli.core.track import template_normals
+    mesh = build_mesh(RECTANGLE, 40)
+    mask = forces.traction_dof_mask(mesh, [(0, 1), (2, 3)])
+    model = build_model(mesh, bem.Material(1e4, 0.3), load_mask=mask)
+    return prior.unobserved_prior(model, template_normals(model))[0]
+
+
+def _outline_edges(model, pose, keep=None):
+    from bemtrack_cli.core.edges import NearestEdge
+    from bemtrack_cli.core.geometry import rotation
+    from bemtrack_cli.core.track import template_normals, template_xy
+    points = template_xy(model, pose, np.zeros(model.n_modes))
+    normals = template_normals(model) @ rotation(pose.theta).T
+    keep = np.ones(len(points), bool) if keep is None else keep(points)
+    return NearestEdge(points[keep], normals[keep])
+
+
+def test_a_hidden_face_is_held_to_the_fit_start_and_a_seen_outline_is_not(loaded_model):
+    from bemtrack_cli.core.geometry import Pose
+    from bemtrack_cli.core.prior import hold_cost
+    from bemtrack_cli.core.track import TrackSettings, make_problem
+    problem = make_problem(loaded_model, TrackSettings(hold=0.25))
+    assert problem.frame_prior is not None
+    assert make_problem(loaded_model, TrackSettings()).frame_prior is None      # off by default
+    pose = Pose(320.0, 240.0, 0.01, 1.0)
+    z = problem.pack(pose, np.zeros(loaded_model.n_modes))
+    problem.frame_prior.update(problem, _outline_edges(loaded_model, pose), z)
+    assert problem.hold is None                       # every point on its edge: nothing held
+    # the left face and 30 px of the faces next to it hidden (as by the block's occluder)
+    hidden_edges = _outline_edges(loaded_model, pose, keep=lambda p: p[:, 0] > 270.0)
+    start = z.copy()
+    start[6:] += 0.5
+    problem.frame_prior.update(problem, hidden_edges, z, start=start)
+    assert problem.hold is not None
+    columns, F, centre = problem.hold
+    np.testing.assert_array_equal(centre, start)      # held to where the fit started
+    assert 0 < F.shape[1] < len(columns)
+    # moving the template's hidden left face along its normal costs, moving the seen right face
+    # does not (much): the held directions are the hidden part's
+    rows = problem.directional_jacobian(z, np.array([1.0, 0.0]))          # x motion per parameter
+    points = problem.transform(z)
+    left, right = points[:, 0] < 250.0, points[:, 0] > 390.0
+
+    def cost_of_moving(selected):
+        dz = np.linalg.lstsq(rows, selected.astype(float), rcond=None)[0]
+        return hold_cost(problem.hold, start + dz) - hold_cost(problem.hold, start)
+
+    assert cost_of_moving(left) > 10.0 * abs(cost_of_moving(right))
+
+
+def test_hold_gradient_and_normal_equations_match_finite_differences(loaded_model):
+    from bemtrack_cli.core.geometry import Pose
+    from bemtrack_cli.core.prior import hold_cost, hold_terms
+    from bemtrack_cli.core.track import TrackSettings, make_problem
+    problem = make_problem(loaded_model, TrackSettings(hold=0.25))
+    pose = Pose(320.0, 240.0, 0.0, 1.0)
+    z = problem.pack(pose, np.zeros(loaded_model.n_modes))
+    edges = _outline_edges(loaded_model, pose, keep=lambda p: p[:, 0] > 270.0)
+    problem.frame_prior.update(problem, edges, z)
+    rng = np.random.default_rng(4)
+    z1 = z + rng.normal(0, 0.2, len(z))
+    H, g = hold_terms(problem.hold, z1, len(z))
+    h = 1e-6
+    for i in (0, 1, 2, 5, 9, problem.frame_prior.columns[-1]):
+        step = np.zeros_like(z)
+        step[i] = h
+        numeric = (hold_cost(problem.hold, z1 + step) - hold_cost(problem.hold, z1 - step)) / (2 * h)
+        assert numeric == pytest.approx(2.0 * g[i], rel=1e-6, abs=1e-8)
+        # the cost's gradient carries the hold too
+        full = (problem.cost(z1 + step, edges) - problem.cost(z1 - step, edges)) / (2 * h)
+        assert full == pytest.approx(problem.cost_and_gradient(z1, edges)[1][i], rel=1e-5, abs=1e-6)
+    # quadratic: H is the half Hessian, g = H Δz
+    np.testing.assert_allclose(g, H @ (z1 - problem.hold[2]), atol=1e-9 * np.abs(g).max())
+
+
+def test_hold_is_a_config_key_used_with_the_unobserved_prior_only():
+    from bemtrack_cli.build import settings_from_config
+    assert settings_from_config(load_config(BLOCK)).hold == 0.25
+    assert settings_from_config(load_config(BLOCK, ["optimizer.hold=0.5"])).hold == 0.5
+    assert settings_from_config(load_config(BLOCK, ["optimizer.prior=energy"])).hold == 0.0
+    with pytest.raises(ConfigError) as info:
+        load_config(BLOCK, ["optimizer.hold=2"])
+    assert any(p.startswith("optimizer.hold:") for p in info.value.problems), info.value.problems
+
+
+@pytest.fixture(scope="module")
+def block_occlusion_set(tmp_path_factory):
+    from bemtrack_cli.synth_cmd import write_synthetic_set
+    folder = tmp_path_factory.mktemp("fidelity") / "block" / "occlusion"
+    write_synthetic_set("block", "occlusion", folder)
+    return folder
+
+
+@pytest.mark.slow
+def test_the_occluded_face_does_not_drift(block_occlusion_set, tmp_path):
+    """Fails when the occluded part's drift comes back: without the per-frame hold the hidden face
+    runs to the occluder's edge (20.9 px mean fiducial error, measured), with it 3.7 px."""
+    held = _track(block_occlusion_set, tmp_path / "held")["summary"]
+    free = _track(block_occlusion_set, tmp_path / "free", "optimizer.hold=0")["summary"]
+    assert held["fiducial_mean_px"] <= 5.0
+    assert held["hausdorff_max_px"] <= 15.0
+    assert free["fiducial_mean_px"] > 10.0
