@@ -26,4 +26,7 @@ loads:
   contact: [[94, 2]]
   support: [[43, 53]]
 
+forces:                    # a round cell has no corners: name the loaded arcs (default: one region)
+  regions: {contact: [94, 2], support: [43, 53]}
+
 fiducials: [[0, 0], [35, 0], [-35, 0], [0, 35], [0, -35], [55, 0], [70, 0]]

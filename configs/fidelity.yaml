@@ -4,8 +4,11 @@
 #     bemtrack evaluate --suite configs/fidelity.yaml -o results/fidelity --check
 # Each set is tracked with its body's own config (sets[].config); loads.contact/support are
 # declared there, so optimizer.prior 'auto' is 'unobserved'. Thresholds are set only where the
-# current prior meets the issue's targets (measured; see README "Forces"): the occlusion and
-# spurious sets are not yet tracked within 0.6 px and carry no limit.
+# current prior meets the issue's targets (measured; see README "Forces"). The occlusion sets are
+# not yet tracked within the issue's 0.6 px; their limits below are regression guards just above
+# what the per-frame hold (optimizer.hold, core/prior.py FrameHold) measures today (block 3.68,
+# cell-push 2.13, cell-aspiration 1.74, beam 1.16 px; 20.9 / 3.41 / 4.10 / 27.6 without it).
+# The spurious sets carry no limit.
 
 config: block.yaml                  # base config (each set names its own)
 
@@ -32,3 +35,7 @@ thresholds:                         # metric limits (evaluate summary keys) per 
                     force_error_contact_last: 0.05, force_error_contact_loaded_max: 0.10,
                     force_unloaded_max_frac: 0.05}
     cell-push-control: {hausdorff_max_px: 1.5, force_error_contact_last: 0.05}
+    block-occlusion: {fiducial_mean_px: 4.0}
+    cell-push-occlusion: {fiducial_mean_px: 2.5}
+    cell-aspiration-occlusion: {fiducial_mean_px: 2.0}
+    beam-occlusion: {fiducial_mean_px: 1.5}
