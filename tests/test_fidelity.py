@@ -233,9 +233,8 @@ def _outline_edges(model, pose, keep=None):
 
 
 def test_a_hidden_face_is_held_to_the_fit_start_and_a_seen_outline_is_not(loaded_model):
-    from bemtrack_cli.core.geometry import Pose
-    from bemtrack_cli.core.prior import hold_cost
-    from bemtrack_cli.core.track import TrackSettings, make_problem
+    from bemtrack_cli.core.geometry import Pose, rotation
+    from bemtrack_cli.core.track import TrackSettings, make_problem, template_normals
     problem = make_problem(loaded_model, TrackSettings(hold=0.25))
     assert problem.frame_prior is not None
     assert make_problem(loaded_model, TrackSettings()).frame_prior is None      # off by default
@@ -252,17 +251,16 @@ def test_a_hidden_face_is_held_to_the_fit_start_and_a_seen_outline_is_not(loaded
     columns, F, centre = problem.hold
     np.testing.assert_array_equal(centre, start)      # held to where the fit started
     assert 0 < F.shape[1] < len(columns)
-    # moving the template's hidden left face along its normal costs, moving the seen right face
-    # does not (much): the held directions are the hidden part's
-    rows = problem.directional_jacobian(z, np.array([1.0, 0.0]))          # x motion per parameter
+    # each held direction d is one the visible points barely see: their share of its normal
+    # motion Σ_vis (j·d)² / Σ_all (j·d)² is below the threshold (d = O⁺ F_p, since F_p ∝ O d_p; O = JᵀJ)
     points = problem.transform(z)
-    left, right = points[:, 0] < 250.0, points[:, 0] > 390.0
-
-    def cost_of_moving(selected):
-        dz = np.linalg.lstsq(rows, selected.astype(float), rcond=None)[0]
-        return hold_cost(problem.hold, start + dz) - hold_cost(problem.hold, start)
-
-    assert cost_of_moving(left) > 10.0 * abs(cost_of_moving(right))
+    visible = (points[:, 0] > 270.0).astype(float)
+    normals = template_normals(loaded_model) @ rotation(pose.theta).T
+    J = problem.directional_jacobian(z, normals * np.sqrt(problem.point_weights)[:, None])[:, columns]
+    seen_by_all = J.T @ J
+    for d in (np.linalg.pinv(seen_by_all, rcond=1e-9, hermitian=True) @ F).T:
+        motion = (J @ d) ** 2
+        assert motion @ visible < 0.25 * motion.sum()
 
 
 def test_hold_gradient_and_normal_equations_match_finite_differences(loaded_model):

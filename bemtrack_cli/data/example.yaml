@@ -151,6 +151,10 @@ optimizer:
   prior: auto
   # Relative observability (0..1) below which a direction counts as unobserved. Default 0.01.
   prior_threshold: 0.01
+  # With the unobserved prior, per frame: directions that this frame's matched edge points see
+  # less than this share (0..1) of are held to the previous frame's deformation (an occluded
+  # part stays where it was instead of running to the occluder). 0 = off. Default 0.25.
+  hold: 0.25
 
 track:
   # A template point counts as supported if an edge lies within this distance, px (> 0). Default 2.
