@@ -54,7 +54,10 @@ class ForceWriter:
         self.run_dir = run_dir
         self.model = model
         self.regions = regions_from_config(config, model)
-        self.operators = forces.region_operators(model.mesh, self.regions)
+        # with declared loads the tractions live on whole elements (core/forces.py
+        # traction_dof_mask): integrate each region over the same elements
+        self.operators = forces.region_operators(model.mesh, self.regions,
+                                                 whole_elements=config.loads.declared)
         self.force_factor, self.moment_factor, self.force_unit, self.moment_unit = unit_factors(config)
         self.writer = files.CsvWriter(run_dir / FORCES_CSV, COLUMNS, append=append)
 

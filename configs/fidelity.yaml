@@ -34,7 +34,10 @@ thresholds:                         # metric limits (evaluate summary keys) per 
     block-control: {fiducial_mean_px: 0.3, fiducial_max_px: 1.0, hausdorff_max_px: 1.5,
                     force_error_contact_last: 0.05, force_error_contact_loaded_max: 0.10,
                     force_unloaded_max_frac: 0.05}
-    cell-push-control: {hausdorff_max_px: 1.5, force_error_contact_last: 0.05}
+    cell-push-control: {hausdorff_max_px: 1.5, force_error_contact_last: 0.05,
+                        force_error_contact_loaded_max: 0.10, force_error_support_last: 0.05}
+    cell-aspiration-control: {hausdorff_max_px: 1.5, force_error_contact_last: 0.05,
+                              force_error_contact_loaded_max: 0.10, force_error_support_last: 0.05}
     block-occlusion: {fiducial_mean_px: 4.0}
     cell-push-occlusion: {fiducial_mean_px: 2.5}
     cell-aspiration-occlusion: {fiducial_mean_px: 2.0}

@@ -110,6 +110,28 @@ def test_restricted_modes_carry_no_traction_off_the_declared_ranges():
     assert np.all(model.mode_energy > 0)        # continuous tractions: no near-null jump modes
 
 
+def test_whole_element_regions_carry_all_of_a_restricted_models_load():
+    """A round cell: ranges end inside elements (96 vertices, 48 elements, no corners). The
+    restricted modes put traction on whole elements, so contact + support of every mode balance
+    only when each region is integrated over those same elements (issue 11: the exact arcs
+    dropped 27 % of the cell's support force)."""
+    angles = np.radians(3.75 * np.arange(96))
+    contour = 70.0 * np.column_stack([np.cos(angles), np.sin(angles)])
+    mesh = build_mesh(contour, 48)
+    contact, support = [(94, 2)], [(43, 53)]
+    mask = forces.traction_dof_mask(mesh, contact + support)
+    model = build_model(mesh, bem.Material(1e4, 0.45), load_mask=mask)
+    scale = np.abs(model.mode_tractions).max() * mesh.perimeter
+    for whole, balanced in ((True, True), (False, False)):
+        both = sum(forces.region_operator(mesh, ranges, whole_elements=whole)
+                   for ranges in (contact, support)) @ model.mode_tractions
+        assert (np.abs(both[:2]).max() < 1e-8 * scale) == balanced, whole
+    # where a range is whole elements (between corners) the two integrals agree
+    square = build_mesh(RECTANGLE, 40)
+    np.testing.assert_allclose(forces.region_operator(square, [(0, 1)], whole_elements=True),
+                               forces.region_operator(square, [(0, 1)]), atol=1e-9)
+
+
 # --------------------------------------------------------------------------- end to end
 @pytest.fixture(scope="module")
 def block_set(tmp_path_factory):

@@ -99,11 +99,25 @@ def traction_dof_mask(mesh: Mesh, ranges: Sequence[Range]) -> np.ndarray:
     return np.repeat(inside, 6)
 
 
-def region_operator(mesh: Mesh, region: Sequence[Range], n_gauss: int = 8) -> np.ndarray:
-    """R (3, 6N) with R t = (F_x, F_y, M) over the region, t ordered as ``Model.mode_tractions``."""
+def _whole_elements(mesh: Mesh, region: Sequence[Range]) -> list[tuple[np.ndarray, ...]]:
+    """The elements ``traction_dof_mask`` loads for these ranges, each over its whole ξ ∈ [−1, 1]."""
+    elements = np.flatnonzero(element_coverage(mesh, region) > 0.5)
+    return [(elements, -np.ones(len(elements)), np.ones(len(elements)))]
+
+
+def region_operator(mesh: Mesh, region: Sequence[Range], n_gauss: int = 8,
+                    whole_elements: bool = False) -> np.ndarray:
+    """R (3, 6N) with R t = (F_x, F_y, M) over the region, t ordered as ``Model.mode_tractions``.
+
+    ``whole_elements``: integrate the elements that ``traction_dof_mask`` counts as the range's
+    (mostly inside it) whole, instead of the exact arc. With declared loads the tractions live on
+    exactly those elements, so where a range ends inside an element (a round cell has no corners
+    to end it on) the exact arc cuts a loaded element short and drops part of the load.
+    """
     g, w = np.polynomial.legendre.leggauss(n_gauss)
     R = np.zeros((3, mesh.n_elements, 3, 2))
-    for elements, lo, hi in _clip_xi(mesh, range_arcs(mesh, region)):
+    pieces = _whole_elements(mesh, region) if whole_elements else _clip_xi(mesh, range_arcs(mesh, region))
+    for elements, lo, hi in pieces:
         if not len(elements):
             continue
         half = 0.5 * (hi - lo)
@@ -124,9 +138,10 @@ def region_operator(mesh: Mesh, region: Sequence[Range], n_gauss: int = 8) -> np
 Region = tuple[str, tuple[Range, ...]]   # a name and the vertex ranges it covers
 
 
-def region_operators(mesh: Mesh, regions: Sequence[Region]) -> np.ndarray:
+def region_operators(mesh: Mesh, regions: Sequence[Region], whole_elements: bool = False) -> np.ndarray:
     """(R, 3, 6N): one ``region_operator`` per named region."""
-    return np.stack([region_operator(mesh, ranges) for _, ranges in regions]) if regions \
+    return np.stack([region_operator(mesh, ranges, whole_elements=whole_elements)
+                     for _, ranges in regions]) if regions \
         else np.zeros((0, 3, 6 * mesh.n_elements))
 
 
