@@ -337,3 +337,30 @@ def test_the_occluded_face_does_not_drift(block_occlusion_set, tmp_path):
     assert held["fiducial_mean_px"] <= 5.0
     assert held["hausdorff_max_px"] <= 15.0
     assert free["fiducial_mean_px"] > 10.0
+
+
+@pytest.fixture(scope="module")
+def aspiration_set(tmp_path_factory):
+    from bemtrack_cli.synth_cmd import write_synthetic_set
+    folder = tmp_path_factory.mktemp("fidelity") / "cell-aspiration" / "control"
+    write_synthetic_set("cell-aspiration", "control", folder)
+    return folder
+
+
+@pytest.mark.slow
+def test_the_aspirated_cell_is_fitted_to_convergence(aspiration_set, tmp_path):
+    """A round cell slides along its own outline almost freely, so where the fit stops matters:
+    converged, the fiducials are 0.734 px off (measured); an LM stop on a predicted next step
+    (tried for speed, issue 13) ended the stages early and gave 0.979 px, forces unchanged."""
+    out = tmp_path / "run"
+    result = CliRunner().invoke(main, ["track", str(aspiration_set), "--config",
+                                       str(BLOCK.with_name("cell-aspiration.yaml")), "-o", str(out),
+                                       "--no-overlays", "-q"])
+    assert result.exit_code == 0, result.output
+    result = CliRunner().invoke(main, ["evaluate", str(out), "--truth", str(aspiration_set), "--json"])
+    summary = json.loads(result.stdout)["summary"]
+    assert summary["fiducial_mean_px"] <= 0.8
+    assert summary["hausdorff_max_px"] <= 0.5
+    assert summary["force_error_contact_last"] <= 0.05
+    assert summary["force_error_contact_loaded_max"] <= 0.10
+

@@ -371,7 +371,7 @@ def _lm_stage(problem, edges, z, n_active, budget, tol, stats, max_retries: int 
     """Levenberg–Marquardt on the first n_active parameters; True when converged.
 
     Converged means the proposed step moves no template point by more than ``tol`` px (checked
-    before spending an edge query on it) or the next one is predicted to, or no damped step lowers
+    before spending an edge query on it), or no damped step lowers
     the cost any more (or a step below ``STALL_MOVE`` px raises it).
     """
     alpha_diag = np.zeros(n_active)
@@ -380,7 +380,6 @@ def _lm_stage(problem, edges, z, n_active, budget, tol, stats, max_retries: int 
     f = problem.cost(z, edges)
     stats["evaluations"] += 1
     damping = 1e-4
-    last_move = None
     for _ in range(budget):
         stats["iterations"] += 1
         H, g = _normal_equations(problem, edges, z, n_active)
@@ -419,12 +418,9 @@ def _lm_stage(problem, edges, z, n_active, budget, tol, stats, max_retries: int 
             damping *= 4.0
         else:
             return z, True              # no damped step lowers the cost: a local minimum
-        # Steps shrink about geometrically near the minimum: when the next one (this move times
-        # the last ratio) would be below tolerance, stop now instead of building the normal
-        # equations only to find that out.
-        if last_move is not None and move * (move / last_move) < tol:
-            return z, True
-        last_move = move
+        # No stop on a predicted next step (this move times the last ratio): in a slowly
+        # converging flat direction one small ratio ends the stage early, and on the
+        # cell-aspiration control set that moved the fiducials by 0.25 px (tests/test_fidelity.py).
     return z, False
 
 
