@@ -222,14 +222,29 @@ class TemplateProblem:
             return self._last_residuals
         moved = self.transform(z)
         _, nearest, normals = edges.query(moved)
-        e = moved - nearest
         self._last_key = key
-        self._last_residuals = self._gate(z, *self._residuals_from(e, normals), normals)
+        self._last_residuals = self._residuals_from(moved - nearest, normals,
+                                                    self._orientation_gate(z, normals))
         return self._last_residuals
 
-    def _residuals_from(self, e: np.ndarray, normals: np.ndarray | None):
+    def _orientation_gate(self, z: np.ndarray, normals: np.ndarray | None) -> np.ndarray | None:
+        """Template points whose normal R(θ)·n_ref is within max_angle of their edge's (M,), or
+        None without the gate."""
+        if self.min_cos is None or self.ref_normals is None or normals is None:
+            return None
+        c, s = np.cos(z[0] / self.radius), np.sin(z[0] / self.radius)
+        ref_x, ref_y = self.ref_normals[:, 0], self.ref_normals[:, 1]
+        cosine = (c * ref_x - s * ref_y) * normals[:, 0] + (s * ref_x + c * ref_y) * normals[:, 1]
+        return np.abs(cosine) >= self.min_cos
+
+    def _residuals_from(self, e: np.ndarray, normals: np.ndarray | None, gate: np.ndarray | None = None):
+        """(r, frame, sq) from the offsets e = r' − w; points outside ``gate`` are unmatched (r = 0,
+        sq = gate_distance²). One pass: the gate goes into the same mask as the tangential one."""
         if self.distance == "point" or normals is None:
-            return e, None, np.einsum("ij,ij->i", e, e)
+            sq = np.einsum("ij,ij->i", e, e)
+            if gate is None:
+                return e, None, sq
+            return e * gate[:, None], (None, None, None, gate), np.where(gate, sq, self.gate_sq)
         # 2-vectors as complex numbers (this runs at every cost evaluation): with t = i·n (n turned
         # by +90°), conj(n)·e = nᵀe + i tᵀe gives both components in one product
         normal_c = normals.view(np.complex128)[:, 0]
@@ -244,26 +259,13 @@ class TemplateProblem:
         # has no edge (occluded or missing), so it is left unmatched instead of dragging the
         # template along the edge towards the edge's end.
         matched = off_point <= self.gate_distance
+        if gate is not None:
+            matched &= gate
         sq = np.where(matched, along_normal**2 + slide**2, self.gate_sq)
         r = np.empty_like(e)
         np.multiply(along_normal, matched, out=r[:, 0])
         np.multiply(slide, matched, out=r[:, 1])
         return r, (normals, tangents, sliding, matched), sq
-
-    def _gate(self, z, r, frame, sq, normals):
-        if self.min_cos is None or self.ref_normals is None or normals is None:
-            return r, frame, sq
-        c, s = np.cos(z[0] / self.radius), np.sin(z[0] / self.radius)
-        ref_x, ref_y = self.ref_normals[:, 0], self.ref_normals[:, 1]
-        # template normals R(θ)·n_ref against the edge normals
-        cosine = (c * ref_x - s * ref_y) * normals[:, 0] + (s * ref_x + c * ref_y) * normals[:, 1]
-        matched = np.abs(cosine) >= self.min_cos
-        if frame is not None:
-            matched &= frame[3]
-        r = r * matched[:, None]
-        sq = np.where(matched, sq, self.gate_sq)
-        frame = (None, None, None, matched) if frame is None else (*frame[:3], matched)
-        return r, frame, sq
 
     def residual_jacobian(self, z: np.ndarray, frame, n_params: int | None = None) -> np.ndarray:
         """∂r/∂z (M, 2, n) for the residuals of ``residuals`` (edge association held fixed)."""
@@ -466,7 +468,11 @@ def _gram(A: np.ndarray) -> np.ndarray:
     """
     syrk = _blas.ssyrk if A.dtype == np.float32 else _blas.dsyrk
     upper = syrk(1.0, A, trans=1) if A.flags.f_contiguous else syrk(1.0, A.T, trans=0)
-    return upper + np.triu(upper, 1).T
+    # syrk leaves the lower triangle zero: adding the transpose doubles only the diagonal
+    # (cheaper than np.triu's mask for a 44×44 matrix)
+    full = upper + upper.T
+    full.flat[::len(full) + 1] = upper.flat[::len(full) + 1]
+    return full
 
 
 def fit_bfgs(problem: TemplateProblem, edges: NearestEdge, z0: np.ndarray, *, max_iter: int = 500,

@@ -186,9 +186,20 @@ def _edge_field(edges: EdgeMap, usable: np.ndarray, template: np.ndarray, settin
     # The grid must cover wherever template points may wander during the fit. It holds every
     # usable edge already; beyond that box only the template's own motion in one frame matters.
     points = edges.points[usable]
-    lo = np.minimum(template.min(axis=0), points.min(axis=0)) - settings.grid_margin
-    hi = np.maximum(template.max(axis=0), points.max(axis=0)) + settings.grid_margin
-    return NearestEdgeGrid(edges.points[usable], edges.normals[usable], lo, hi)
+    (template_lo, template_hi), (points_lo, points_hi) = bounds(template), bounds(points)
+    lo = np.minimum(template_lo, points_lo) - settings.grid_margin
+    hi = np.maximum(template_hi, points_hi) + settings.grid_margin
+    return NearestEdgeGrid(points, edges.normals[usable], lo, hi)
+
+
+def bounds(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(lo, hi): the (x, y) minima and maxima of points (M, 2).
+
+    Column by column: ``points.min(axis=0)`` reduces along the short axis of an (M, 2) array and
+    took ~20 µs for 800 points against ~4 µs this way; it runs several times per frame.
+    """
+    x, y = points[:, 0], points[:, 1]
+    return np.array([x.min(), y.min()]), np.array([x.max(), y.max()])
 
 
 def calibrate_edge_offset(image: np.ndarray, model: Model, settings: TrackSettings, init: Pose,
@@ -224,9 +235,10 @@ def smooth_closed(values: np.ndarray, window: int) -> np.ndarray:
 
 
 def _roi_edges(edges: EdgeMap, around: np.ndarray, margin: float) -> np.ndarray:
-    lo = around.min(axis=0) - margin
-    hi = around.max(axis=0) + margin
-    return np.all((edges.points >= lo) & (edges.points <= hi), axis=1)
+    lo, hi = bounds(around)
+    lo, hi = lo - margin, hi + margin
+    x, y = edges.points[:, 0], edges.points[:, 1]     # per column: a third of np.all(..., axis=1)
+    return (x >= lo[0]) & (x <= hi[0]) & (y >= lo[1]) & (y <= hi[1])
 
 
 class Tracker:
@@ -347,8 +359,8 @@ def _band_box(template: np.ndarray, shape, settings: TrackSettings):
         return None
     # one px more than the ROI: a sub-pixel edge point inside the ROI may come from a pixel outside
     margin = settings.roi_margin + 1.0
-    return window_box(template.min(axis=0) - margin, template.max(axis=0) + margin, shape,
-                      settings.band_pad)
+    lo, hi = bounds(template)
+    return window_box(lo - margin, hi + margin, shape, settings.band_pad)
 
 
 def _band_edges(image: np.ndarray, box, template: np.ndarray, settings: TrackSettings,
