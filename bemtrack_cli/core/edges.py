@@ -196,6 +196,12 @@ class NearestEdge:
         normals = None if self.normals is None else self.normals[index]
         return dist, self.points[index], normals
 
+    def nearest(self, xy: np.ndarray):
+        """(nearest edge points (M, 2), their normals (M, 2) or None): :meth:`query` without the
+        distances, which the fit computes itself from the offsets."""
+        _, points, normals = self.query(xy)
+        return points, normals
+
 
 class NearestEdgeGrid(NearestEdge):
     """Nearest edge point by lookup in a distance-transform label map over a region of interest.
@@ -213,8 +219,10 @@ class NearestEdgeGrid(NearestEdge):
         self.token = next(_FIELD_IDS)
         self.origin = np.floor(lo).astype(int)
         size = np.ceil(hi).astype(int) - self.origin + 1            # (width, height)
-        px = np.clip(np.rint(self.points).astype(int) - self.origin, 0, size - 1)
-        mask = np.ones((size[1], size[0]), np.uint8)
+        px = np.rint(self.points).astype(int) - self.origin
+        np.maximum(px, 0, out=px)                    # clipped to the grid (np.clip costs more here)
+        np.minimum(px, size - 1, out=px)
+        mask = np.full((size[1], size[0]), 1, np.uint8)
         mask[px[:, 1], px[:, 0]] = 0
         _, labels = cv2.distanceTransformWithLabels(mask, cv2.DIST_L2, cv2.DIST_MASK_5,
                                                     labelType=cv2.DIST_LABEL_PIXEL)
@@ -226,9 +234,14 @@ class NearestEdgeGrid(NearestEdge):
         self._labels = labels.ravel()
         self._size = size
         # points and normals side by side: one row gather per query
-        self._rows = self.points if self.normals is None else np.hstack([self.points, self.normals])
+        self._rows = self.points if self.normals is None else np.concatenate([self.points, self.normals], axis=1)
 
     def query(self, xy: np.ndarray):
+        nearest, normals = self.nearest(xy)
+        offset = xy - nearest
+        return np.hypot(offset[:, 0], offset[:, 1]), nearest, normals
+
+    def nearest(self, xy: np.ndarray):
         ij = np.rint(xy).astype(np.intp)
         ij -= self.origin
         np.maximum(ij, 0, out=ij)                    # clipped to the grid (np.clip costs more here)
@@ -236,7 +249,4 @@ class NearestEdgeGrid(NearestEdge):
         # ndarray.take: a fraction of the cost of fancy indexing for these small gathers
         index = self._point_of_label.take(self._labels.take(ij[:, 1] * self._size[0] + ij[:, 0]))
         rows = self._rows.take(index, axis=0)
-        nearest = rows[:, :2]
-        offset = xy - nearest
-        dist = np.hypot(offset[:, 0], offset[:, 1])
-        return dist, nearest, None if self.normals is None else rows[:, 2:]
+        return rows[:, :2], None if self.normals is None else rows[:, 2:]

@@ -75,6 +75,8 @@ class TemplateProblem:
         # max_angle apart) is not matched; it costs ρ(gate_distance²) instead of pulling.
         self.ref_normals = None if ref_normals is None else np.asarray(ref_normals, dtype=np.float64)
         self.min_cos = None if max_angle_deg is None else float(np.cos(np.radians(max_angle_deg)))
+        self._ref_normals_conj = None if self.ref_normals is None else \
+            _as_complex(np.ascontiguousarray(self.ref_normals)).conj()
         self.gate_distance = float(gate_distance)
         self.gate_sq = float(gate_distance) ** 2
         self.radius = float(np.sqrt(np.mean(np.sum((self.ref - self.ref.mean(0)) ** 2, axis=1))))
@@ -181,8 +183,8 @@ class TemplateProblem:
         the edge frame of the 'line' distance, r itself for the 'point' distance."""
         if frame is None or frame[0] is None:
             return r
-        normals, tangents = frame[0], frame[1]
-        return r[:, :1] * normals + r[:, 1:] * tangents
+        # with t = i·n: r₀ n + r₁ t = (r₀ + i r₁)·n as complex numbers, one product
+        return (_as_complex(r) * _as_complex(frame[0])).view(np.float64).reshape(-1, 2)
 
     def directional_gradient(self, z: np.ndarray, e: np.ndarray, n_params: int | None = None
                              ) -> np.ndarray:
@@ -193,18 +195,20 @@ class TemplateProblem:
         """
         n = 4 + self.n_modes if n_params is None else n_params
         theta, scale = z[0] / self.radius, z[1] / self.radius
-        rq = self._rotated_reference(z)
-        rqx, rqy = rq[:, 0], rq[:, 1]
-        c, s = np.cos(theta), np.sin(theta)
-        ex, ey = e[:, 0], e[:, 1]
+        e_c = _as_complex(np.ascontiguousarray(e, dtype=np.float64))
+        # as complex numbers: Σ conj(R q)·e = Σ (R q)ᵀe + i Σ (R q)×e (the scale and angle rows)
+        along = np.vdot(_as_complex(self._rotated_reference(z)), e_c)
+        total = e_c.sum()
         g = np.empty(n)
-        g[0] = (scale / self.radius) * (ey @ rqx - ex @ rqy)
-        g[1] = (ex @ rqx + ey @ rqy) / self.radius
-        g[2] = ex.sum()
-        g[3] = ey.sum()
+        g[0] = (scale / self.radius) * along.imag
+        g[1] = along.real / self.radius
+        g[2], g[3] = total.real, total.imag
         if n > 4:
-            BxT, ByT = self._BxT[np.dtype(np.float64)], self._ByT[np.dtype(np.float64)]
-            g[4:] = scale * (BxT[:n - 4] @ (c * ex + s * ey) + ByT[:n - 4] @ (c * ey - s * ex))
+            # S Bᵀ Rᵀ e: Rᵀe per point by one complex product, then one product by the (2M, m)
+            # mode matrix (x and y rows interleaved, as Rᵀe's floats are)
+            local = (e_c * np.exp(-1j * theta)).view(np.float64)
+            B = self.B_flat if n - 4 == self.n_modes else self.B_flat[:, :n - 4]
+            g[4:] = scale * (local @ B)
         return g
 
     # --- objective ---
@@ -221,7 +225,7 @@ class TemplateProblem:
         if self._last_key == key:      # LM re-evaluates an accepted trial point: reuse its query
             return self._last_residuals
         moved = self.transform(z)
-        _, nearest, normals = edges.query(moved)
+        nearest, normals = edges.nearest(moved)
         self._last_key = key
         self._last_residuals = self._residuals_from(moved - nearest, normals,
                                                     self._orientation_gate(z, normals))
@@ -232,10 +236,9 @@ class TemplateProblem:
         None without the gate."""
         if self.min_cos is None or self.ref_normals is None or normals is None:
             return None
-        c, s = np.cos(z[0] / self.radius), np.sin(z[0] / self.radius)
-        ref_x, ref_y = self.ref_normals[:, 0], self.ref_normals[:, 1]
-        cosine = (c * ref_x - s * ref_y) * normals[:, 0] + (s * ref_x + c * ref_y) * normals[:, 1]
-        return np.abs(cosine) >= self.min_cos
+        # cos of the angle between R(θ) n_ref and n: Re(conj(n_ref e^{iθ}) n), as complex numbers
+        turned = self._ref_normals_conj * np.exp(-1j * z[0] / self.radius)
+        return np.abs((turned * _as_complex(normals)).real) >= self.min_cos
 
     def _residuals_from(self, e: np.ndarray, normals: np.ndarray | None, gate: np.ndarray | None = None):
         """(r, frame, sq) from the offsets e = r' − w; points outside ``gate`` are unmatched (r = 0,
@@ -254,7 +257,7 @@ class TemplateProblem:
         tolerance = self.slide_tolerance
         off_point = np.abs(along_tangent)
         sliding = off_point > tolerance
-        slide = along_tangent - np.clip(along_tangent, -tolerance, tolerance)  # sign(s)·max(0, |s| − δ)
+        slide = np.copysign(np.maximum(off_point - tolerance, 0.0), along_tangent)  # sign(s)·max(0, |s| − δ)
         # Far along the tangent means the nearest edge *ends* before this point: the template point
         # has no edge (occluded or missing), so it is left unmatched instead of dragging the
         # template along the edge towards the edge's end.
@@ -319,6 +322,11 @@ class TemplateProblem:
         if self.has_targets:
             grad += 2.0 * self.target_terms(z, len(z))[1]
         return self._objective(sq, z), grad
+
+
+def _as_complex(pairs: np.ndarray) -> np.ndarray:
+    """(M, 2) float64 pairs (last axis contiguous) as M complex numbers x + iy, without a copy."""
+    return pairs.view(np.complex128)[:, 0]
 
 
 def annealing_scales(measure: ErrorMeasure, steps: int) -> list[float]:
