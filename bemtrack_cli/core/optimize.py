@@ -147,30 +147,31 @@ class TemplateProblem:
         """
         n = 4 + self.n_modes if n_params is None else n_params
         n_rows = len(self.ref) if rows is None else len(rows)
-        d = np.broadcast_to(direction, (n_rows, 2))
+        d = np.ascontiguousarray(np.broadcast_to(direction, (n_rows, 2)), dtype=np.float64)
         J = np.empty((n, n_rows))
-        self._fill_jacobian(z, d[:, 0], d[:, 1], J, rows)
+        self._fill_jacobian(z, _as_complex(d), J, rows)
         return J.T
 
-    def _fill_jacobian(self, z: np.ndarray, dx: np.ndarray, dy: np.ndarray, out: np.ndarray,
+    def _fill_jacobian(self, z: np.ndarray, direction: np.ndarray, out: np.ndarray,
                        rows: np.ndarray | None = None) -> None:
-        """Write (dᵀ ∂r'/∂z)ᵀ for the directions (dx, dy) into ``out`` (n, k), one row per
-        parameter; float64, or float32 (from float32 mode matrices) for the normal equations."""
+        """Write (dᵀ ∂r'/∂z)ᵀ for the directions d = dx + i·dy (complex, (k,)) into ``out`` (n, k),
+        one row per parameter; float64, or float32 (from float32 mode matrices) for the normal
+        equations."""
         n = out.shape[0]
         theta, scale = z[0] / self.radius, z[1] / self.radius
-        rq = self._rotated_reference(z)          # R q
+        rq = _as_complex(self._rotated_reference(z))          # R q
         if rows is not None:                     # only these template points (e.g. sliding ones)
             rq = rq[rows]
-        rqx, rqy = rq[:, 0], rq[:, 1]
-        c, s = np.cos(theta), np.sin(theta)
-        out[0] = (scale / self.radius) * (dy * rqx - dx * rqy)   # dR q = ⊥(R q)
-        out[1] = (dx * rqx + dy * rqy) / self.radius
-        out[2] = dx
-        out[3] = dy
+        # conj(R q)·d = dᵀ(R q) + i dᵀ⊥(R q): the scale row and (dR q = ⊥(R q)) the angle row
+        along = rq.conj() * direction
+        np.multiply(along.imag, scale / self.radius, out=out[0])
+        np.multiply(along.real, 1.0 / self.radius, out=out[1])
+        out[2] = direction.real
+        out[3] = direction.imag
         if n > 4:
-            # S Rᵀ d per point, times the point's (2 × m) mode block
-            local_x = (scale * (c * dx + s * dy)).astype(out.dtype, copy=False)
-            local_y = (scale * (c * dy - s * dx)).astype(out.dtype, copy=False)
+            # S Rᵀ d per point (one complex product), times the point's (2 × m) mode block
+            local = direction * (scale * np.exp(-1j * theta))
+            local_x, local_y = local.real.astype(out.dtype), local.imag.astype(out.dtype)
             BxT, ByT = self._BxT[out.dtype][:n - 4], self._ByT[out.dtype][:n - 4]
             if rows is not None:
                 BxT, ByT = BxT[:, rows], ByT[:, rows]
@@ -443,25 +444,25 @@ def _normal_equations(problem: TemplateProblem, edges: NearestEdge, z: np.ndarra
     """
     r, frame, sq = problem.residuals(z, edges)
     w = problem.measure.weight(sq) * problem.point_weights
+    # each block: the rows' projection directions √w·d as complex numbers, and the rows
     if frame is None or frame[0] is None:       # point distance: an x and a y row per point
         root_w = np.sqrt(w if frame is None else w * frame[3])
-        zero = np.zeros_like(root_w)
-        blocks = [(root_w, zero, None), (zero, root_w, None)]
+        blocks = [(root_w + 0j, None), (1j * root_w, None)]
     else:
-        normals, tangents, sliding, matched = frame
-        root_w = np.sqrt(w * matched)
-        # Normal rows for every matched point; tangent rows only where a point slides past its edge
-        # point (few of them), so their Jacobian is computed for those rows alone.
-        blocks = [(normals[:, 0] * root_w, normals[:, 1] * root_w, None)]
+        normals, _, sliding, matched = frame
+        weighted_normals = _as_complex(normals) * np.sqrt(w * matched)
+        # Normal rows for every matched point; tangent rows (t = i·n) only where a point slides past
+        # its edge point (few of them), so their Jacobian is computed for those rows alone.
+        blocks = [(weighted_normals, None)]
         rows = np.flatnonzero(sliding & matched)
         if rows.size:
-            blocks.append((tangents[rows, 0] * root_w[rows], tangents[rows, 1] * root_w[rows], rows))
-    n_rows = sum(len(dx) for dx, _, _ in blocks)
+            blocks.append((1j * weighted_normals[rows], rows))
+    n_rows = sum(len(d) for d, _ in blocks)
     Js = np.empty((n_active, n_rows), dtype=np.float32)     # (√W J)ᵀ
     start = 0
-    for dx, dy, rows in blocks:
-        problem._fill_jacobian(z, dx, dy, Js[:, start:start + len(dx)], rows)
-        start += len(dx)
+    for direction, rows in blocks:
+        problem._fill_jacobian(z, direction, Js[:, start:start + len(direction)], rows)
+        start += len(direction)
     weighted = w[:, None] * problem.in_image_axes(r, frame)
     return _gram(Js.T).astype(np.float64), problem.directional_gradient(z, weighted, n_active)
 
