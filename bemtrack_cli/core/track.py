@@ -395,7 +395,10 @@ def _track_edges(image, box, label, model, problem, settings, pose, coeffs, temp
     edges, keep, t_edges = _band_edges(image, box, template, settings, edge_filter)
     t_classify = time.perf_counter()
     usable = keep & _roi_edges(edges, template, settings.roi_margin)
-    kept, rejected = edges.points[keep], edges.points[~keep]
+    if keep.all():           # no classifier (the default): no copies of the edge points
+        kept, rejected = edges.points, edges.points[:0]
+    else:
+        kept, rejected = edges.points[keep], edges.points[~keep]
 
     if not usable.any():
         return _lost_result(label, model, pose, coeffs, len(edges), int((~keep).sum()), kept, rejected,
