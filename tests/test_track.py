@@ -142,6 +142,32 @@ def test_grid_returns_a_near_nearest_edge_point():
     assert np.all(d_grid <= d_exact + 1.5)   # within about a pixel of the true nearest
 
 
+def test_nearest_is_query_without_the_distances():
+    rng = np.random.default_rng(1)
+    points = rng.uniform(20, 180, (300, 2))
+    angles = rng.uniform(0, 2 * np.pi, 300)
+    normals = np.column_stack([np.cos(angles), np.sin(angles)])
+    queries = rng.uniform(10, 190, (200, 2))
+    for field in (NearestEdge(points, normals),
+                  NearestEdgeGrid(points, normals, np.array([0.0, 0.0]), np.array([200.0, 200.0]))):
+        _, nearest, nearest_normals = field.query(queries)
+        only_points, only_normals = field.nearest(queries)
+        assert np.array_equal(only_points, nearest) and np.array_equal(only_normals, nearest_normals)
+
+
+@pytest.mark.parametrize("theta_deg", [0.0, 25.0])
+def test_orientation_gate_keeps_edges_within_the_angle_of_either_polarity(model, theta_deg):
+    problem = make_problem(model, _settings(max_angle_deg=45.0))
+    z = problem.pack(Pose(320.0, 240.0, np.radians(theta_deg), 1.0), np.zeros(model.n_modes))
+    ref = problem.ref_normals[:4]
+    # edge normals at these angles from each template normal turned by θ: |cos| ≥ cos 45° keeps
+    offsets = np.radians([30.0, 60.0, 150.0, 100.0])
+    turned = np.arctan2(ref[:, 1], ref[:, 0]) + np.radians(theta_deg) + offsets
+    edge_normals = np.column_stack([np.cos(turned), np.sin(turned)])
+    gate = problem._orientation_gate(z, np.vstack([edge_normals, problem.ref_normals[4:]]))
+    assert gate[:4].tolist() == [True, False, True, False]
+
+
 # --- robustness: occlusion and empty frames ---------------------------------------------------
 
 def _occluded_sequence(n=3):
