@@ -76,6 +76,8 @@ class TemplateProblem:
         # max_angle apart) is not matched; it costs ρ(gate_distance²) instead of pulling.
         self.ref_normals = None if ref_normals is None else np.asarray(ref_normals, dtype=np.float64)
         self.min_cos = None if max_angle_deg is None else float(np.cos(np.radians(max_angle_deg)))
+        self._ref_normals_conj = None if self.ref_normals is None else \
+            _as_complex(np.ascontiguousarray(self.ref_normals)).conj()
         self.gate_distance = float(gate_distance)
         self.gate_sq = float(gate_distance) ** 2
         self.radius = float(np.sqrt(np.mean(np.sum((self.ref - self.ref.mean(0)) ** 2, axis=1))))
@@ -150,30 +152,31 @@ class TemplateProblem:
         """
         n = 4 + self.n_modes if n_params is None else n_params
         n_rows = len(self.ref) if rows is None else len(rows)
-        d = np.broadcast_to(direction, (n_rows, 2))
+        d = np.ascontiguousarray(np.broadcast_to(direction, (n_rows, 2)), dtype=np.float64)
         J = np.empty((n, n_rows))
-        self._fill_jacobian(z, d[:, 0], d[:, 1], J, rows)
+        self._fill_jacobian(z, _as_complex(d), J, rows)
         return J.T
 
-    def _fill_jacobian(self, z: np.ndarray, dx: np.ndarray, dy: np.ndarray, out: np.ndarray,
+    def _fill_jacobian(self, z: np.ndarray, direction: np.ndarray, out: np.ndarray,
                        rows: np.ndarray | None = None) -> None:
-        """Write (dᵀ ∂r'/∂z)ᵀ for the directions (dx, dy) into ``out`` (n, k), one row per
-        parameter; float64, or float32 (from float32 mode matrices) for the normal equations."""
+        """Write (dᵀ ∂r'/∂z)ᵀ for the directions d = dx + i·dy (complex, (k,)) into ``out`` (n, k),
+        one row per parameter; float64, or float32 (from float32 mode matrices) for the normal
+        equations."""
         n = out.shape[0]
         theta, scale = z[0] / self.radius, z[1] / self.radius
-        rq = self._rotated_reference(z)          # R q
+        rq = _as_complex(self._rotated_reference(z))          # R q
         if rows is not None:                     # only these template points (e.g. sliding ones)
             rq = rq[rows]
-        rqx, rqy = rq[:, 0], rq[:, 1]
-        c, s = np.cos(theta), np.sin(theta)
-        out[0] = (scale / self.radius) * (dy * rqx - dx * rqy)   # dR q = ⊥(R q)
-        out[1] = (dx * rqx + dy * rqy) / self.radius
-        out[2] = dx
-        out[3] = dy
+        # conj(R q)·d = dᵀ(R q) + i dᵀ⊥(R q): the scale row and (dR q = ⊥(R q)) the angle row
+        along = rq.conj() * direction
+        np.multiply(along.imag, scale / self.radius, out=out[0])
+        np.multiply(along.real, 1.0 / self.radius, out=out[1])
+        out[2] = direction.real
+        out[3] = direction.imag
         if n > 4:
-            # S Rᵀ d per point, times the point's (2 × m) mode block
-            local_x = (scale * (c * dx + s * dy)).astype(out.dtype, copy=False)
-            local_y = (scale * (c * dy - s * dx)).astype(out.dtype, copy=False)
+            # S Rᵀ d per point (one complex product), times the point's (2 × m) mode block
+            local = direction * (scale * np.exp(-1j * theta))
+            local_x, local_y = local.real.astype(out.dtype), local.imag.astype(out.dtype)
             BxT, ByT = self._BxT[out.dtype][:n - 4], self._ByT[out.dtype][:n - 4]
             if rows is not None:
                 BxT, ByT = BxT[:, rows], ByT[:, rows]
@@ -186,8 +189,8 @@ class TemplateProblem:
         the edge frame of the 'line' distance, r itself for the 'point' distance."""
         if frame is None or frame[0] is None:
             return r
-        normals, tangents = frame[0], frame[1]
-        return r[:, :1] * normals + r[:, 1:] * tangents
+        # with t = i·n: r₀ n + r₁ t = (r₀ + i r₁)·n as complex numbers, one product
+        return (_as_complex(r) * _as_complex(frame[0])).view(np.float64).reshape(-1, 2)
 
     def directional_gradient(self, z: np.ndarray, e: np.ndarray, n_params: int | None = None
                              ) -> np.ndarray:
@@ -198,18 +201,20 @@ class TemplateProblem:
         """
         n = 4 + self.n_modes if n_params is None else n_params
         theta, scale = z[0] / self.radius, z[1] / self.radius
-        rq = self._rotated_reference(z)
-        rqx, rqy = rq[:, 0], rq[:, 1]
-        c, s = np.cos(theta), np.sin(theta)
-        ex, ey = e[:, 0], e[:, 1]
+        e_c = _as_complex(np.ascontiguousarray(e, dtype=np.float64))
+        # as complex numbers: Σ conj(R q)·e = Σ (R q)ᵀe + i Σ (R q)×e (the scale and angle rows)
+        along = np.vdot(_as_complex(self._rotated_reference(z)), e_c)
+        total = e_c.sum()
         g = np.empty(n)
-        g[0] = (scale / self.radius) * (ey @ rqx - ex @ rqy)
-        g[1] = (ex @ rqx + ey @ rqy) / self.radius
-        g[2] = ex.sum()
-        g[3] = ey.sum()
+        g[0] = (scale / self.radius) * along.imag
+        g[1] = along.real / self.radius
+        g[2], g[3] = total.real, total.imag
         if n > 4:
-            BxT, ByT = self._BxT[np.dtype(np.float64)], self._ByT[np.dtype(np.float64)]
-            g[4:] = scale * (BxT[:n - 4] @ (c * ex + s * ey) + ByT[:n - 4] @ (c * ey - s * ex))
+            # S Bᵀ Rᵀ e: Rᵀe per point by one complex product, then one product by the (2M, m)
+            # mode matrix (x and y rows interleaved, as Rᵀe's floats are)
+            local = (e_c * np.exp(-1j * theta)).view(np.float64)
+            B = self.B_flat if n - 4 == self.n_modes else self.B_flat[:, :n - 4]
+            g[4:] = scale * (local @ B)
         return g
 
     # --- objective ---
@@ -226,15 +231,29 @@ class TemplateProblem:
         if self._last_key == key:      # LM re-evaluates an accepted trial point: reuse its query
             return self._last_residuals
         moved = self.transform(z)
-        _, nearest, normals = edges.query(moved)
-        e = moved - nearest
+        nearest, normals = edges.nearest(moved)
         self._last_key = key
-        self._last_residuals = self._gate(z, *self._residuals_from(e, normals), normals)
+        self._last_residuals = self._residuals_from(moved - nearest, normals,
+                                                    self._orientation_gate(z, normals))
         return self._last_residuals
 
-    def _residuals_from(self, e: np.ndarray, normals: np.ndarray | None):
+    def _orientation_gate(self, z: np.ndarray, normals: np.ndarray | None) -> np.ndarray | None:
+        """Template points whose normal R(θ)·n_ref is within max_angle of their edge's (M,), or
+        None without the gate."""
+        if self.min_cos is None or self.ref_normals is None or normals is None:
+            return None
+        # cos of the angle between R(θ) n_ref and n: Re(conj(n_ref e^{iθ}) n), as complex numbers
+        turned = self._ref_normals_conj * np.exp(-1j * z[0] / self.radius)
+        return np.abs((turned * _as_complex(normals)).real) >= self.min_cos
+
+    def _residuals_from(self, e: np.ndarray, normals: np.ndarray | None, gate: np.ndarray | None = None):
+        """(r, frame, sq) from the offsets e = r' − w; points outside ``gate`` are unmatched (r = 0,
+        sq = gate_distance²). One pass: the gate goes into the same mask as the tangential one."""
         if self.distance == "point" or normals is None:
-            return e, None, np.einsum("ij,ij->i", e, e)
+            sq = np.einsum("ij,ij->i", e, e)
+            if gate is None:
+                return e, None, sq
+            return e * gate[:, None], (None, None, None, gate), np.where(gate, sq, self.gate_sq)
         # 2-vectors as complex numbers (this runs at every cost evaluation): with t = i·n (n turned
         # by +90°), conj(n)·e = nᵀe + i tᵀe gives both components in one product
         normal_c = normals.view(np.complex128)[:, 0]
@@ -244,31 +263,18 @@ class TemplateProblem:
         tolerance = self.slide_tolerance
         off_point = np.abs(along_tangent)
         sliding = off_point > tolerance
-        slide = along_tangent - np.clip(along_tangent, -tolerance, tolerance)  # sign(s)·max(0, |s| − δ)
+        slide = np.copysign(np.maximum(off_point - tolerance, 0.0), along_tangent)  # sign(s)·max(0, |s| − δ)
         # Far along the tangent means the nearest edge *ends* before this point: the template point
         # has no edge (occluded or missing), so it is left unmatched instead of dragging the
         # template along the edge towards the edge's end.
         matched = off_point <= self.gate_distance
+        if gate is not None:
+            matched &= gate
         sq = np.where(matched, along_normal**2 + slide**2, self.gate_sq)
         r = np.empty_like(e)
         np.multiply(along_normal, matched, out=r[:, 0])
         np.multiply(slide, matched, out=r[:, 1])
         return r, (normals, tangents, sliding, matched), sq
-
-    def _gate(self, z, r, frame, sq, normals):
-        if self.min_cos is None or self.ref_normals is None or normals is None:
-            return r, frame, sq
-        c, s = np.cos(z[0] / self.radius), np.sin(z[0] / self.radius)
-        ref_x, ref_y = self.ref_normals[:, 0], self.ref_normals[:, 1]
-        # template normals R(θ)·n_ref against the edge normals
-        cosine = (c * ref_x - s * ref_y) * normals[:, 0] + (s * ref_x + c * ref_y) * normals[:, 1]
-        matched = np.abs(cosine) >= self.min_cos
-        if frame is not None:
-            matched &= frame[3]
-        r = r * matched[:, None]
-        sq = np.where(matched, sq, self.gate_sq)
-        frame = (None, None, None, matched) if frame is None else (*frame[:3], matched)
-        return r, frame, sq
 
     def residual_jacobian(self, z: np.ndarray, frame, n_params: int | None = None) -> np.ndarray:
         """∂r/∂z (M, 2, n) for the residuals of ``residuals`` (edge association held fixed)."""
@@ -326,6 +332,11 @@ class TemplateProblem:
         if self.has_targets:
             grad += 2.0 * self.target_terms(z, len(z))[1]
         return self._objective(sq, z), grad
+
+
+def _as_complex(pairs: np.ndarray) -> np.ndarray:
+    """(M, 2) float64 pairs (last axis contiguous) as M complex numbers x + iy, without a copy."""
+    return pairs.view(np.complex128)[:, 0]
 
 
 def annealing_scales(measure: ErrorMeasure, steps: int) -> list[float]:
@@ -445,25 +456,25 @@ def _normal_equations(problem: TemplateProblem, edges: NearestEdge, z: np.ndarra
     """
     r, frame, sq = problem.residuals(z, edges)
     w = problem.measure.weight(sq) * problem.point_weights
+    # each block: the rows' projection directions √w·d as complex numbers, and the rows
     if frame is None or frame[0] is None:       # point distance: an x and a y row per point
         root_w = np.sqrt(w if frame is None else w * frame[3])
-        zero = np.zeros_like(root_w)
-        blocks = [(root_w, zero, None), (zero, root_w, None)]
+        blocks = [(root_w + 0j, None), (1j * root_w, None)]
     else:
-        normals, tangents, sliding, matched = frame
-        root_w = np.sqrt(w * matched)
-        # Normal rows for every matched point; tangent rows only where a point slides past its edge
-        # point (few of them), so their Jacobian is computed for those rows alone.
-        blocks = [(normals[:, 0] * root_w, normals[:, 1] * root_w, None)]
+        normals, _, sliding, matched = frame
+        weighted_normals = _as_complex(normals) * np.sqrt(w * matched)
+        # Normal rows for every matched point; tangent rows (t = i·n) only where a point slides past
+        # its edge point (few of them), so their Jacobian is computed for those rows alone.
+        blocks = [(weighted_normals, None)]
         rows = np.flatnonzero(sliding & matched)
         if rows.size:
-            blocks.append((tangents[rows, 0] * root_w[rows], tangents[rows, 1] * root_w[rows], rows))
-    n_rows = sum(len(dx) for dx, _, _ in blocks)
+            blocks.append((1j * weighted_normals[rows], rows))
+    n_rows = sum(len(d) for d, _ in blocks)
     Js = np.empty((n_active, n_rows), dtype=np.float32)     # (√W J)ᵀ
     start = 0
-    for dx, dy, rows in blocks:
-        problem._fill_jacobian(z, dx, dy, Js[:, start:start + len(dx)], rows)
-        start += len(dx)
+    for direction, rows in blocks:
+        problem._fill_jacobian(z, direction, Js[:, start:start + len(direction)], rows)
+        start += len(direction)
     weighted = w[:, None] * problem.in_image_axes(r, frame)
     return _gram(Js.T).astype(np.float64), problem.directional_gradient(z, weighted, n_active)
 
@@ -478,7 +489,11 @@ def _gram(A: np.ndarray) -> np.ndarray:
     """
     syrk = _blas.ssyrk if A.dtype == np.float32 else _blas.dsyrk
     upper = syrk(1.0, A, trans=1) if A.flags.f_contiguous else syrk(1.0, A.T, trans=0)
-    return upper + np.triu(upper, 1).T
+    # syrk leaves the lower triangle zero: adding the transpose doubles only the diagonal
+    # (cheaper than np.triu's mask for a 44×44 matrix)
+    full = upper + upper.T
+    full.flat[::len(full) + 1] = upper.flat[::len(full) + 1]
+    return full
 
 
 def fit_bfgs(problem: TemplateProblem, edges: NearestEdge, z0: np.ndarray, *, max_iter: int = 500,
