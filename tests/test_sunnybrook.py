@@ -386,21 +386,27 @@ PREVIOUS_CONFIG = ["--set", "classifier.kind=none", "--set", "error.flow_weight=
 @needs_i4
 def test_detector_flags_the_jumps_of_the_config_without_gate_and_flow(tmp_path):
     """Real failures: with the config before issue 12 (no polarity gate, no flow targets), I-4
-    slice 6 jumps onto the outer wall edge on one side (3.25 mm, hold-still 1.53) and slice 8
-    over-contracts (2.64 mm); slices 5 and 7 track (1.70, 1.43 mm). The detector flags 6 and 8
-    and neither of the others, on the frames where the contour left the flow-carried one."""
+    slice 1 grows onto the outer wall edge while the heart contracts (10.7 mm, area ratio 1.14
+    against the experts' 0.58) and slice 8 over-contracts (2.64 mm); slices 5-7 track (1.4-1.7
+    mm). The detector flags 1 and 8 and none of the others, on the frames where the contour left
+    the flow-carried one. (With the fit before the speed work of 2026-12-15 it was slice 6 that
+    jumped, 3.25 mm; which slice fails is chaotic, so the test asks for the criterion, not the
+    slice: every slice over 2.5 mm flagged, none under 2.0 mm, and at least two failures.)"""
     out = tmp_path / "weak"
-    result = run_cli("cardiac", "eval", DATA4, "-o", out, "--slices", "5-8",
+    result = run_cli("cardiac", "eval", DATA4, "-o", out, "--slices", "1,5-8",
                      *PREVIOUS_CONFIG)
     assert result.exit_code == 0, result.output
     table = files.read_csv_columns(out / "table.csv", ["slice", "bwd_mm", "bwd_suspect"])
     mm = dict(zip(table["slice"].astype(int), table["bwd_mm"].astype(float)))
-    assert mm[6] > 3.0 and mm[8] > 2.5 and mm[5] < 2.0 and mm[7] < 2.0, mm
     flagged = {int(s) for s, n in zip(table["slice"], table["bwd_suspect"]) if int(n) > 0}
-    assert flagged == {6, 8}
-    assert ("failure detector (backward): flagged slices 6,8; ES error > 2.5 mm on 6,8: "
-            "2 flagged, 0 missed (none); 0 false alarm(s) (none)") in result.output
-    poses = files.read_csv_columns(out / "s6-bwd" / "poses.csv", ["frame", "suspect", "flow_gap_mm"])
+    failed = {s for s, err in mm.items() if err > 2.5}
+    assert len(failed) >= 2, mm                       # the weak config does fail here
+    assert failed <= flagged, (mm, flagged)
+    assert not {s for s in flagged if mm[s] < 2.0}, (mm, flagged)
+    assert "0 missed (none); 0 false alarm(s) (none)" in result.output
+    worst = max(failed, key=mm.get)
+    poses = files.read_csv_columns(out / f"s{worst}-bwd" / "poses.csv",
+                                   ["frame", "suspect", "flow_gap_mm"])
     suspect = np.char.lower(poses["suspect"].astype(str)) == "true"
     gap = poses["flow_gap_mm"].astype(float)
     assert suspect[-1] and not suspect[0] and gap[-1] > cardiac.MAX_FLOW_GAP_MM
