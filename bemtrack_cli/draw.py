@@ -37,12 +37,11 @@ def to_display(image: np.ndarray) -> np.ndarray:
     stretched between their 0.5th and 99.5th percentiles (robust to hot pixels)."""
     arr = np.asarray(image)
     if arr.dtype != np.uint8:
-        finite = arr[np.isfinite(arr)] if np.issubdtype(arr.dtype, np.floating) else arr.ravel()
-        low, high = (np.percentile(finite, [0.5, 99.5]) if finite.size else (0.0, 1.0))
-        if high <= low:
-            high = low + 1.0
-        scaled = (np.nan_to_num(arr.astype(np.float64), nan=low) - low) * (255.0 / (high - low))
-        arr = np.clip(scaled, 0, 255).round().astype(np.uint8)
+        low, high = _display_range(arr)
+        # clipped to [low, high] first, so convertScaleAbs' |.| never folds a value and its
+        # saturate-and-round (half to even, like np.round) is the whole conversion
+        clipped = np.clip(np.nan_to_num(arr, nan=low).astype(np.float64, copy=False), low, high)
+        arr = cv2.convertScaleAbs(clipped, alpha=255.0 / (high - low), beta=-low * 255.0 / (high - low))
     if arr.ndim == 2:
         return cv2.cvtColor(arr, cv2.COLOR_GRAY2BGR)
     if arr.ndim == 3 and arr.shape[2] == 4:
@@ -50,6 +49,25 @@ def to_display(image: np.ndarray) -> np.ndarray:
     if arr.ndim == 3 and arr.shape[2] == 3:
         return arr.copy()
     raise ValueError(f"cannot display an image of shape {arr.shape}")
+
+
+#: Pixels above which the display range comes from a regular subsample (every k-th row and
+#: column): percentiles of 300 000 values cost ~5 ms an overlay, of ~20 000 a tenth of that, and
+#: a stretch for display does not need the exact 0.5th percentile.
+_RANGE_SAMPLES = 20_000
+
+
+def _display_range(arr: np.ndarray) -> tuple[float, float]:
+    """The 0.5th and 99.5th percentiles of the finite values (of a regular subsample of large
+    frames); (low, low + 1) when they coincide, (0, 1) when nothing is finite."""
+    step = max(1, int(np.sqrt(arr.size / _RANGE_SAMPLES))) if arr.ndim >= 2 else 1
+    sample = arr[::step, ::step] if arr.ndim >= 2 else arr
+    finite = (sample[np.isfinite(sample)] if np.issubdtype(sample.dtype, np.floating)
+              else sample.ravel())
+    if not finite.size:
+        return 0.0, 1.0
+    low, high = (float(v) for v in np.percentile(finite, [0.5, 99.5]))
+    return low, (high if high > low else low + 1.0)
 
 
 def _finite_points(points: np.ndarray | None) -> np.ndarray:

@@ -255,3 +255,23 @@ def test_overlay_legend_config_key():
     assert load_config(GRIPPER, overrides=["overlay.legend=false"]).overlay.legend is False
     with pytest.raises(ConfigError, match="overlay.legend"):
         load_config(GRIPPER, overrides=["overlay.legend=maybe"])
+
+
+def test_display_stretch_equals_the_exact_percentiles_on_small_frames():
+    rng = np.random.default_rng(3)
+    small = rng.normal(100.0, 20.0, (60, 80))
+    small[5, 5] = np.nan
+    low, high = np.percentile(small[np.isfinite(small)], [0.5, 99.5])
+    expected = np.clip(np.round((np.nan_to_num(small, nan=low) - low) * (255.0 / (high - low))), 0, 255)
+    np.testing.assert_array_equal(draw.to_display(small)[..., 0], expected.astype(np.uint8))
+
+
+def test_display_stretch_of_a_large_frame_comes_from_a_subsample_within_two_percent():
+    """A 640x480 frame's range from ~20 000 of its pixels: on a skewed (gamma) histogram the
+    99.5th percentile moves by 1.5 % of the span (measured), a stretch nobody sees."""
+    rng = np.random.default_rng(4)
+    frame = rng.gamma(2.0, 30.0, (480, 640))
+    low, high = draw._display_range(frame)
+    exact_low, exact_high = np.percentile(frame, [0.5, 99.5])
+    span = exact_high - exact_low
+    assert abs(low - exact_low) < 0.02 * span and abs(high - exact_high) < 0.02 * span
