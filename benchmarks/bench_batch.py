@@ -12,7 +12,10 @@ existing cluster, warmed up once).
 Then the per-task overhead of the Dask path: a 1-frame row submitted alone and waited for,
 minus the same row run in this process (median of --tasks), split into the time the row itself
 took longer on the worker and the submit/schedule/return round trip. Targets on a 2-core
-machine: speed-up ≥ 1.7× (--jobs 2), ≥ 1.6× (Dask), overhead ≤ 100 ms per task.
+machine: speed-up ≥ 1.7× (--jobs 2), ≥ 1.6× (Dask), overhead ≤ 100 ms per task. Both
+speed-ups are also measured with ``--no-overlays``, where a row is single-threaded: with
+overlays a row already draws and encodes them on a background thread, on the second core, which
+caps what 2 workers can add (the ceiling is printed).
 
 Figures that other users of shared cores do not distort as much as wall times: the pictures'
 cost per run (summary.png + forces.png, wall and CPU), and the CPU seconds per row on each
@@ -177,11 +180,20 @@ def main() -> None:
     bare, bare_results = best_wall(rows, lambda: batch.make_executor(1), args.repeat, overlays=False)
     print(f"  --no-overlays   {bare:6.2f} s   (overlay and picture PNGs: "
           f"{(one - bare) / len(rows) * 1e3:.0f} ms/row; {cpu_per_row(bare_results)})")
+    # A --jobs 1 row is not single-threaded: its overlays are drawn and encoded on a background
+    # thread (issue 13), on the second core. Then no executor on 2 cores can beat
+    # 2 / (cores one row keeps busy): the ceiling printed below.
+    busy = row_cpu / row_s
+    print(f"  a --jobs 1 row keeps {busy:.2f} cores busy (CPU / wall): 2 workers can give at most "
+          f"{2 / busy:.2f}x")
     two, results = best_wall(rows, lambda: batch.make_executor(2), args.repeat)
     start = min(pool_start_s() for _ in range(args.repeat))
     print(f"--jobs 2          {two:6.2f} s   speed-up {one / two:.2f}x (target >= 1.7x); "
           f"{start:.2f} s of it starting 2 workers, {one / (two - start):.2f}x without; "
           f"{cpu_per_row(results)}, this process {results[0]['here_cpu_s']:.2f} s CPU")
+    two_bare, _ = best_wall(rows, lambda: batch.make_executor(2), args.repeat, overlays=False)
+    print(f"  --no-overlays   {two_bare:6.2f} s   speed-up {bare / two_bare:.2f}x over --jobs 1 "
+          "--no-overlays (single-threaded rows)")
     with distributed.LocalCluster(processes=True, n_workers=2, threads_per_worker=1,
                                   dashboard_address=":0", silence_logs=logging.ERROR) as cluster:
         dask_executor = batch.DaskExecutor(cluster.scheduler_address)
@@ -190,6 +202,9 @@ def main() -> None:
         print(f"--scheduler (2 w) {on_dask:6.2f} s   speed-up {one / on_dask:.2f}x (target >= 1.6x); "
               f"{cpu_per_row(results)}, scheduler + nannies + client (this process) "
               f"{results[0]['here_cpu_s']:.2f} s CPU")
+        dask_bare, _ = best_wall(rows, lambda: _Existing(dask_executor), args.repeat, overlays=False)
+        print(f"  --no-overlays   {dask_bare:6.2f} s   speed-up {bare / dask_bare:.2f}x over --jobs 1 "
+              "--no-overlays")
         frame_row = batch.BatchRow("one-frame", rows[0].sequence, rows[0].config, frames="0")
         ms = task_overhead_ms(dask_executor.client, frame_row, args.tasks)
         print(f"1-frame row: {ms['local']:.0f} ms in this process, {ms['remote']:.0f} ms through "
