@@ -133,12 +133,17 @@ def test_whole_element_regions_carry_all_of_a_restricted_models_load():
 
 
 # --------------------------------------------------------------------------- end to end
+def _synthetic_set(factory, body: str, kind: str) -> Path:
+    """``bemtrack synth BODY KIND`` into a fresh folder (FEM truth incl. loads)."""
+    from bemtrack_cli.synth_cmd import write_synthetic_set
+    folder = factory.mktemp("fidelity") / body / kind
+    write_synthetic_set(body, kind, folder)
+    return folder
+
+
 @pytest.fixture(scope="module")
 def block_set(tmp_path_factory):
-    from bemtrack_cli.synth_cmd import write_synthetic_set
-    folder = tmp_path_factory.mktemp("fidelity") / "block" / "control"
-    write_synthetic_set("block", "control", folder)
-    return folder
+    return _synthetic_set(tmp_path_factory, "block", "control")
 
 
 def _track(folder: Path, out: Path, *overrides: str) -> dict:
@@ -322,10 +327,7 @@ def test_hold_is_a_config_key_used_with_the_unobserved_prior_only():
 
 @pytest.fixture(scope="module")
 def block_occlusion_set(tmp_path_factory):
-    from bemtrack_cli.synth_cmd import write_synthetic_set
-    folder = tmp_path_factory.mktemp("fidelity") / "block" / "occlusion"
-    write_synthetic_set("block", "occlusion", folder)
-    return folder
+    return _synthetic_set(tmp_path_factory, "block", "occlusion")
 
 
 @pytest.mark.slow
@@ -341,10 +343,7 @@ def test_the_occluded_face_does_not_drift(block_occlusion_set, tmp_path):
 
 @pytest.fixture(scope="module")
 def aspiration_set(tmp_path_factory):
-    from bemtrack_cli.synth_cmd import write_synthetic_set
-    folder = tmp_path_factory.mktemp("fidelity") / "cell-aspiration" / "control"
-    write_synthetic_set("cell-aspiration", "control", folder)
-    return folder
+    return _synthetic_set(tmp_path_factory, "cell-aspiration", "control")
 
 
 @pytest.mark.slow
