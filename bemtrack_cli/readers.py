@@ -304,13 +304,17 @@ def _refuse_slice_selection(path: Path, slice_index, slice_location) -> None:
         raise InputError(f"{path}: --slice/--slice-location apply only to DICOM input")
 
 
-def _has_dicom_magic(path: Path) -> bool:
+def _file_head(path: Path, size: int) -> bytes:
+    """The first ``size`` bytes of ``path`` (fewer if it is shorter; b"" if it cannot be read)."""
     try:
         with open(path, "rb") as fh:
-            head = fh.read(132)
+            return fh.read(size)
     except OSError:
-        return False
-    return len(head) == 132 and head[128:] == b"DICM"
+        return b""
+
+
+def _has_dicom_magic(path: Path) -> bool:
+    return _file_head(path, 132)[128:] == b"DICM"
 
 
 def _scan_folder(folder: Path) -> tuple[list[Path], list[Path]]:
@@ -737,11 +741,7 @@ _VIDEO_MAGIC = ((0, b"RIFF"), (4, b"ftyp"), (0, b"\x1a\x45\xdf\xa3"), (4, b"moov
 
 def _looks_like_video(path: Path) -> bool:
     """Whether the file starts like an AVI (RIFF), MP4/MOV (an ftyp/moov/mdat box) or MKV/WebM."""
-    try:
-        with open(path, "rb") as fh:
-            head = fh.read(12)
-    except OSError:
-        return False
+    head = _file_head(path, 12)
     return any(head[at:at + len(magic)] == magic for at, magic in _VIDEO_MAGIC)
 
 
