@@ -20,6 +20,8 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from .draw import SHIFT, fixed_point
+
 __all__ = ["PALETTE", "Series", "Panel", "Chart", "nice_ticks", "tick_labels"]
 
 #: matplotlib's "tab10" colours, BGR, so the pictures keep the colours users know
@@ -32,7 +34,6 @@ GREEN = PALETTE[2]
 _FONT = cv2.FONT_HERSHEY_SIMPLEX
 _TICK_SCALE, _TITLE_SCALE, _SUPTITLE_SCALE = 0.4, 0.47, 0.6
 _WHITE, _BLACK, _GRID, _LEGEND_EDGE = (255, 255, 255), (0, 0, 0), (225, 225, 225), (200, 200, 200)
-_SHIFT = 4                           # cv2 fractional bits: lines placed to 1/16 px
 _TICK_LENGTH = 4
 
 
@@ -270,10 +271,6 @@ class _Mapping:
                               borderValue=_WHITE)
 
 
-def _fixed(u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    return np.round(np.column_stack([u, v]) * (1 << _SHIFT)).astype(np.int32)
-
-
 def _finite_runs(ok: np.ndarray) -> list[slice]:
     """Slices of consecutive True values (a line breaks at NaN, as in matplotlib)."""
     edges = np.flatnonzero(np.diff(np.concatenate([[0], ok.astype(np.int8), [0]])))
@@ -284,30 +281,30 @@ def _draw_series(plot: np.ndarray, series: Series, to_px: _Mapping) -> None:
     u, v = to_px.u(series.x), to_px.v(series.y)
     ok = np.isfinite(u) & np.isfinite(v) & (np.abs(u) < 1e5) & (np.abs(v) < 1e5)
     if series.line:
-        runs = [_fixed(u[run], v[run]) for run in _finite_runs(ok) if run.stop - run.start > 1]
+        runs = [fixed_point(np.column_stack([u[run], v[run]])) for run in _finite_runs(ok) if run.stop - run.start > 1]
         if runs:
-            cv2.polylines(plot, runs, False, series.colour, series.width, cv2.LINE_AA, _SHIFT)
+            cv2.polylines(plot, runs, False, series.colour, series.width, cv2.LINE_AA, SHIFT)
     if series.marker:
-        for point in _fixed(u[ok], v[ok]):
+        for point in fixed_point(np.column_stack([u[ok], v[ok]])):
             _draw_marker(plot, point, series.marker, series.size, series.colour)
 
 
 def _draw_marker(plot: np.ndarray, point: np.ndarray, marker: str, size: int, colour) -> None:
-    one = 1 << _SHIFT
+    one = 1 << SHIFT
     centre = (int(point[0]), int(point[1]))
     if marker == ".":
-        cv2.circle(plot, centre, max(size - 1, 1) * one, colour, -1, cv2.LINE_AA, _SHIFT)
+        cv2.circle(plot, centre, max(size - 1, 1) * one, colour, -1, cv2.LINE_AA, SHIFT)
     elif marker == "o":
-        cv2.circle(plot, centre, size * one, colour, -1, cv2.LINE_AA, _SHIFT)
+        cv2.circle(plot, centre, size * one, colour, -1, cv2.LINE_AA, SHIFT)
     elif marker == "s":
         corner = np.array([size * one, size * one])
         cv2.rectangle(plot, tuple(map(int, point - corner)), tuple(map(int, point + corner)),
-                      colour, 1, cv2.LINE_AA, _SHIFT)
+                      colour, 1, cv2.LINE_AA, SHIFT)
     elif marker == "x":
         for dx, dy in ((1, 1), (1, -1)):
             offset = np.array([dx, dy]) * size * one
             cv2.line(plot, tuple(map(int, point - offset)), tuple(map(int, point + offset)),
-                     colour, 2, cv2.LINE_AA, _SHIFT)
+                     colour, 2, cv2.LINE_AA, SHIFT)
     else:
         raise ValueError(f"unknown marker {marker!r}")
 
@@ -335,7 +332,7 @@ def _draw_legend(plot: np.ndarray, entries: list[Series], where: str, columns: i
             cv2.line(plot, (left, middle), (left + sample, middle), entry.colour, entry.width,
                      cv2.LINE_AA)
         if entry.marker:
-            _draw_marker(plot, np.array([left + sample // 2, middle]) * (1 << _SHIFT),
+            _draw_marker(plot, np.array([left + sample // 2, middle]) * (1 << SHIFT),
                          entry.marker, entry.size, entry.colour)
         _put(plot, entry.label, (left + sample + 6, middle + text_h // 2), _TICK_SCALE)
 

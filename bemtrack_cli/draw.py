@@ -26,10 +26,10 @@ COLOURS = {
 }
 
 
-_SHIFT = 4                        # cv2 fractional bits: drawing precision 1/16 px
+SHIFT = 4                         # cv2 fractional bits: drawing precision 1/16 px
 
 
-_SUBPIXEL = 1 << _SHIFT
+_SUBPIXEL = 1 << SHIFT
 
 
 def to_display(image: np.ndarray) -> np.ndarray:
@@ -77,7 +77,7 @@ def _finite_points(points: np.ndarray | None) -> np.ndarray:
     return pts[np.all(np.isfinite(pts), axis=1)]
 
 
-def _fixed(points: np.ndarray, scale: float) -> np.ndarray:
+def fixed_point(points: np.ndarray, scale: float = 1) -> np.ndarray:
     """Pixel-centre coordinates → cv2 fixed-point coordinates at ``scale`` (nearest upscaling
     puts the centre of source pixel x at scale*x + (scale-1)/2)."""
     return np.round((points * scale + (scale - 1) / 2) * _SUBPIXEL).astype(np.int32)
@@ -95,8 +95,8 @@ def _paint_pixels(canvas: np.ndarray, points: np.ndarray | None, colour) -> None
 def _draw_cross(canvas, centre, half: int, colour) -> None:
     x, y = int(centre[0]), int(centre[1])
     d = half * _SUBPIXEL
-    cv2.line(canvas, (x - d, y), (x + d, y), colour, 1, cv2.LINE_AA, _SHIFT)
-    cv2.line(canvas, (x, y - d), (x, y + d), colour, 1, cv2.LINE_AA, _SHIFT)
+    cv2.line(canvas, (x - d, y), (x + d, y), colour, 1, cv2.LINE_AA, SHIFT)
+    cv2.line(canvas, (x, y - d), (x, y + d), colour, 1, cv2.LINE_AA, SHIFT)
 
 
 def _draw_tag(canvas, text: str, corner: str, box_colour, font_scale: float) -> None:
@@ -140,19 +140,19 @@ def render_overlay(image: np.ndarray, *, contour_xy=None, nodes_xy=None, element
 
     truth_contour = _finite_points(truth_contour_xy)
     if len(truth_contour) >= 2:
-        cv2.polylines(canvas, [_fixed(truth_contour, scale)], True, COLOURS["truth"], 1,
-                      cv2.LINE_AA, _SHIFT)
+        cv2.polylines(canvas, [fixed_point(truth_contour, scale)], True, COLOURS["truth"], 1,
+                      cv2.LINE_AA, SHIFT)
     contour = _finite_points(contour_xy)
     if len(contour) >= 2:
-        cv2.polylines(canvas, [_fixed(contour, scale)], True, COLOURS["contour"], 1,
-                      cv2.LINE_AA, _SHIFT)
+        cv2.polylines(canvas, [fixed_point(contour, scale)], True, COLOURS["contour"], 1,
+                      cv2.LINE_AA, SHIFT)
     if arrows_from is not None and arrows_vec is not None:
         starts = np.asarray(arrows_from, float).reshape(-1, 2)
         ends = starts + np.asarray(arrows_vec, float).reshape(-1, 2)
         for a, b in zip(_fixed_or_none(starts, scale), _fixed_or_none(ends, scale)):
             if a is not None and b is not None and (a != b).any():
                 cv2.arrowedLine(canvas, tuple(map(int, a)), tuple(map(int, b)), COLOURS["arrow"],
-                                1, cv2.LINE_AA, _SHIFT, 0.25)
+                                1, cv2.LINE_AA, SHIFT, 0.25)
     if nodes_xy is not None:
         nodes = np.asarray(nodes_xy, float).reshape(-1, 2)
         ends_mask = (np.zeros(len(nodes), bool) if element_ends is None
@@ -161,11 +161,11 @@ def render_overlay(image: np.ndarray, *, contour_xy=None, nodes_xy=None, element
             if point is not None:
                 radius = (mark + 1 if is_end else mark - 1) * _SUBPIXEL
                 cv2.circle(canvas, tuple(map(int, point)), radius, COLOURS["node"],
-                           -1 if is_end else 1, cv2.LINE_AA, _SHIFT)
-    for point in _fixed(_finite_points(truth_xy), scale):
+                           -1 if is_end else 1, cv2.LINE_AA, SHIFT)
+    for point in fixed_point(_finite_points(truth_xy), scale):
         cv2.circle(canvas, tuple(map(int, point)), mark * _SUBPIXEL, COLOURS["truth"], 1,
-                   cv2.LINE_AA, _SHIFT)
-    for point in _fixed(_finite_points(fiducials_xy), scale):
+                   cv2.LINE_AA, SHIFT)
+    for point in fixed_point(_finite_points(fiducials_xy), scale):
         _draw_cross(canvas, point, mark + 1, COLOURS["fiducial"])
 
     font_scale = max(0.35, min(canvas.shape[:2]) / 900)
@@ -213,7 +213,7 @@ def draw_legend(canvas: np.ndarray, kinds, font_scale: float) -> None:
 def _fixed_or_none(points: np.ndarray, scale: float) -> list[np.ndarray | None]:
     """Fixed-point coordinates per point, None where the point is not finite (keeps pairing)."""
     finite = np.all(np.isfinite(points), axis=1)
-    fixed = _fixed(np.where(finite[:, None], points, 0.0), scale)
+    fixed = fixed_point(np.where(finite[:, None], points, 0.0), scale)
     return [f if ok else None for f, ok in zip(fixed, finite)]
 
 
@@ -240,9 +240,9 @@ def mesh_preview(contour_xy, nodes_xy, element_ends=None, normals_from=None, nor
         return np.round((np.asarray(points, float) * zoom + offset) * _SUBPIXEL).astype(np.int32)
 
     if len(contour) >= 2:
-        cv2.polylines(canvas, [to_canvas(contour)], True, (190, 190, 190), 1, cv2.LINE_AA, _SHIFT)
+        cv2.polylines(canvas, [to_canvas(contour)], True, (190, 190, 190), 1, cv2.LINE_AA, SHIFT)
     if len(nodes) >= 2:
-        cv2.polylines(canvas, [to_canvas(nodes)], True, (140, 60, 0), 1, cv2.LINE_AA, _SHIFT)
+        cv2.polylines(canvas, [to_canvas(nodes)], True, (140, 60, 0), 1, cv2.LINE_AA, SHIFT)
     if normals_from is not None and normals_vec is not None:
         vec = np.asarray(normals_vec, float).reshape(-1, 2)
         longest = np.nanmax(np.linalg.norm(vec, axis=1)) if len(vec) else 0.0
@@ -251,10 +251,10 @@ def mesh_preview(contour_xy, nodes_xy, element_ends=None, normals_from=None, nor
             for a, b in zip(to_canvas(np.asarray(normals_from, float).reshape(-1, 2)),
                             to_canvas(tips)):
                 cv2.arrowedLine(canvas, tuple(map(int, a)), tuple(map(int, b)), (0, 0, 220), 1,
-                                cv2.LINE_AA, _SHIFT, 0.2)
+                                cv2.LINE_AA, SHIFT, 0.2)
     ends_mask = (np.zeros(len(nodes), bool) if element_ends is None
                  else np.asarray(element_ends, bool).reshape(-1))
     for point, is_end in zip(to_canvas(nodes), ends_mask):
         cv2.circle(canvas, tuple(map(int, point)), (4 if is_end else 3) * _SUBPIXEL, (0, 0, 0),
-                   -1 if is_end else 1, cv2.LINE_AA, _SHIFT)
+                   -1 if is_end else 1, cv2.LINE_AA, SHIFT)
     return canvas
