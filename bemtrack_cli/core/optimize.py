@@ -18,13 +18,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import blas as _blas
 from scipy.linalg.lapack import dposv as _dposv
 from scipy.optimize import minimize
 
 from .edges import NearestEdge
 from .error import ErrorMeasure
 from .geometry import Pose
+from .linalg import gram
 from .prior import hold_cost, hold_terms
 
 
@@ -450,7 +450,7 @@ def _solve(A: np.ndarray, b: np.ndarray) -> np.ndarray | None:
 def _normal_equations(problem: TemplateProblem, edges: NearestEdge, z: np.ndarray, n_active: int):
     """JᵀWJ and JᵀWr of the IRLS-weighted residuals (data term only).
 
-    JᵀWJ is built as (√W J)ᵀ(√W J) with :func:`_gram`, in float32: the weights go into the
+    JᵀWJ is built as (√W J)ᵀ(√W J) with :func:`bemtrack_cli.core.linalg.gram`, in float32: the weights go into the
     projection directions, so the rows of √W J come out of one Jacobian fill per block. JᵀWr is
     float64 and needs no Jacobian at all (:meth:`TemplateProblem.directional_gradient`).
     """
@@ -476,24 +476,7 @@ def _normal_equations(problem: TemplateProblem, edges: NearestEdge, z: np.ndarra
         problem._fill_jacobian(z, direction, Js[:, start:start + len(direction)], rows)
         start += len(direction)
     weighted = w[:, None] * problem.in_image_axes(r, frame)
-    return _gram(Js.T).astype(np.float64), problem.directional_gradient(z, weighted, n_active)
-
-
-def _gram(A: np.ndarray) -> np.ndarray:
-    """AᵀA (float32 or float64 A of shape (rows, n)) by one BLAS syrk call, symmetrised.
-
-    syrk is half the work of a general product. numpy's ``A.T @ A`` is a threaded gemm that waits
-    for a second thread on a loaded 2-core machine; measured here under load for an 806×44
-    float32 JᵀWJ: median 0.38 ms that way, 0.06 ms summed over row blocks, 0.03 ms by syrk.
-    Either memory order of A is used without a copy.
-    """
-    syrk = _blas.ssyrk if A.dtype == np.float32 else _blas.dsyrk
-    upper = syrk(1.0, A, trans=1) if A.flags.f_contiguous else syrk(1.0, A.T, trans=0)
-    # syrk leaves the lower triangle zero: adding the transpose doubles only the diagonal
-    # (cheaper than np.triu's mask for a 44×44 matrix)
-    full = upper + upper.T
-    full.flat[::len(full) + 1] = upper.flat[::len(full) + 1]
-    return full
+    return gram(Js.T).astype(np.float64), problem.directional_gradient(z, weighted, n_active)
 
 
 def fit_bfgs(problem: TemplateProblem, edges: NearestEdge, z0: np.ndarray, *, max_iter: int = 500,

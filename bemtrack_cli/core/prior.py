@@ -20,6 +20,7 @@ import dataclasses
 
 import numpy as np
 
+from .linalg import gram
 from .model import Model
 
 __all__ = ["HOLD_THRESHOLD", "FrameHold", "hold_cost", "hold_terms", "observability", "unobserved_prior"]
@@ -101,11 +102,11 @@ class FrameHold:
 
     def factor(self, J: np.ndarray, visibility: np.ndarray) -> np.ndarray:
         """F (k, p) with hold = |Fᵀ Δz_k|², for normal-motion rows J (M, k) and visibilities (M,)."""
-        mu, V = np.linalg.eigh(_gram(J))
+        mu, V = np.linalg.eigh(gram(J))
         rank = mu > 1e-9 * mu.max()      # e.g. a circle's rotation: seen by no point, not held here
         mu, V = mu[rank], V[:, rank]
         whiten = V / np.sqrt(mu)         # O = I in these coordinates
-        seen_gram = _gram(J * np.sqrt(np.clip(visibility, 0.0, 1.0))[:, None])     # O_vis
+        seen_gram = gram(J * np.sqrt(np.clip(visibility, 0.0, 1.0))[:, None])     # O_vis
         seen, U = np.linalg.eigh(whiten.T @ seen_gram @ whiten)
         poor = seen < self.threshold
         stiffness = np.sqrt(self.weight * np.clip(1.0 - seen[poor], 0.0, 1.0))
@@ -147,19 +148,3 @@ def hold_terms(hold, z: np.ndarray, n_active: int) -> tuple[np.ndarray, np.ndarr
     H[np.ix_(idx, idx)] = Fk @ Fk.T
     g[idx] = Fk @ a
     return H, g
-
-
-# As optimize._gram (which imports this module): OpenBLAS splits a product across threads once
-# rows·cols² exceeds 4·65536 flops, and on a loaded 2-core machine waiting for the second thread
-# costs milliseconds; row blocks below that stay on the calling thread.
-_SINGLE_THREAD_FLOPS = 4 * 65536
-
-
-def _gram(A: np.ndarray) -> np.ndarray:
-    """AᵀA summed over row blocks small enough for BLAS to compute each on the calling thread."""
-    rows = max(1, _SINGLE_THREAD_FLOPS // max(A.shape[1] ** 2, 1))
-    H = np.zeros((A.shape[1], A.shape[1]))
-    for start in range(0, len(A), rows):
-        block = A[start:start + rows]
-        H += block.T @ block
-    return H
