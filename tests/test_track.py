@@ -142,6 +142,32 @@ def test_grid_returns_a_near_nearest_edge_point():
     assert np.all(d_grid <= d_exact + 1.5)   # within about a pixel of the true nearest
 
 
+@pytest.mark.parametrize("layout", ["scattered", "contour"])
+def test_grid_computed_over_a_first_box_answers_as_the_whole_grid(layout):
+    """The map is computed first over the expected query box (and the points' own) only; labels
+    inside do not depend on the map's extent, and a query outside grows it to the whole region."""
+    rng = np.random.default_rng(2)
+    if layout == "scattered":
+        points = rng.uniform(40, 160, (300, 2))
+    else:
+        t = np.linspace(0, 2 * np.pi, 400, endpoint=False)
+        points = np.column_stack([100 + 50 * np.cos(t), 100 + 20 * np.sin(t)]) + rng.normal(0, 0.3, (400, 2))
+    lo, hi = np.array([0.0, 0.0]), np.array([200.0, 200.0])
+    normals = rng.normal(size=points.shape)
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    whole = NearestEdgeGrid(points, normals, lo, hi)
+    lazy = NearestEdgeGrid(points, normals, lo, hi, first=(np.array([60.0, 70.0]), np.array([140.0, 130.0])))
+    assert not lazy.grown and lazy._labels.size < whole._labels.size
+    inside = rng.uniform(points.min(axis=0), points.max(axis=0), (3000, 2))
+    for got, want in zip(lazy.nearest(inside), whole.nearest(inside)):
+        assert np.array_equal(got, want)
+    assert not lazy.grown
+    beyond = rng.uniform(-20, 220, (3000, 2))         # outside the first box and the whole region
+    for got, want in zip(lazy.nearest(beyond), whole.nearest(beyond)):
+        assert np.array_equal(got, want)
+    assert lazy.grown
+
+
 def test_nearest_is_query_without_the_distances():
     rng = np.random.default_rng(1)
     points = rng.uniform(20, 180, (300, 2))

@@ -206,19 +206,49 @@ class NearestEdge:
 class NearestEdgeGrid(NearestEdge):
     """Nearest edge point by lookup in a distance-transform label map over a region of interest.
 
-    One cv2.distanceTransformWithLabels per frame (the pipeline's floor), then every query is an
-    O(1) array lookup instead of a KD-tree search. The label map is computed from pixel centres,
-    so for a sub-pixel query it may return an edge point a fraction of a pixel farther than the
-    true nearest one; the distance itself is always computed exactly to the returned point.
+    One cv2.distanceTransformWithLabels per frame, then every query is an O(1) array lookup
+    instead of a KD-tree search. The label map is computed from pixel centres, so for a sub-pixel
+    query it may return an edge point a fraction of a pixel farther than the true nearest one; the
+    distance itself is always computed exactly to the returned point. Queries outside (lo, hi)
+    are answered at the nearest pixel of its border.
+
+    Parameters
+    ----------
+    points, normals : ndarray
+        Edge points (n, 2), image px, and their unit normals (n, 2) or None.
+    lo, hi : ndarray
+        (x, y) corners of the region the map answers for, image px.
+    first : tuple of ndarray, optional
+        (lo, hi) of where queries are expected. The map is then computed at first only over that
+        box and the points' own (the transform's cost is its pixel count), and over all of
+        (lo, hi) on the first query outside it, with the same answers either way: the chamfer
+        distance between two pixels is that of a path inside their bounding box (any detour
+        costs more), so as long as the map holds every edge pixel, its labels inside do not
+        depend on how far it extends (tests/test_track.py checks this).
     """
 
-    def __init__(self, points: np.ndarray, normals: np.ndarray | None, lo: np.ndarray, hi: np.ndarray):
+    def __init__(self, points: np.ndarray, normals: np.ndarray | None, lo: np.ndarray, hi: np.ndarray,
+                 first: tuple[np.ndarray, np.ndarray] | None = None):
         self.points = np.asarray(points, dtype=np.float64)
         self.normals = None if normals is None else np.asarray(normals, dtype=np.float64)
         self._tree = None
         self.token = next(_FIELD_IDS)
-        self.origin = np.floor(lo).astype(int)
-        size = np.ceil(hi).astype(int) - self.origin + 1            # (width, height)
+        # points and normals side by side: one row gather per query
+        self._rows = self.points if self.normals is None else np.concatenate([self.points, self.normals], axis=1)
+        self._lo, self._hi = np.floor(lo).astype(int), np.ceil(hi).astype(int)
+        self.grown = first is None          # True once the map covers all of (lo, hi)
+        if first is None:
+            self._build(self._lo, self._hi)
+        else:
+            x, y = self.points[:, 0], self.points[:, 1]
+            first_lo = np.minimum(np.floor(first[0]).astype(int), [np.floor(x.min()), np.floor(y.min())])
+            first_hi = np.maximum(np.ceil(first[1]).astype(int), [np.ceil(x.max()), np.ceil(y.max())])
+            self._build(np.maximum(first_lo, self._lo).astype(int), np.minimum(first_hi, self._hi).astype(int))
+
+    def _build(self, lo: np.ndarray, hi: np.ndarray) -> None:
+        """The label map over the integer box [lo, hi] (x, y, inclusive)."""
+        self.origin = lo
+        size = hi - lo + 1                           # (width, height)
         px = np.rint(self.points).astype(int) - self.origin
         np.maximum(px, 0, out=px)                    # clipped to the grid (np.clip costs more here)
         np.minimum(px, size - 1, out=px)
@@ -233,8 +263,7 @@ class NearestEdgeGrid(NearestEdge):
         self._point_of_label[seed_labels] = np.arange(len(self.points))   # one point per pixel wins
         self._labels = labels.ravel()
         self._size = size
-        # points and normals side by side: one row gather per query
-        self._rows = self.points if self.normals is None else np.concatenate([self.points, self.normals], axis=1)
+        self._origin_x, self._origin_y, self._width, self._height = (int(v) for v in (*lo, *size))
 
     def query(self, xy: np.ndarray):
         nearest, normals = self.nearest(xy)
@@ -242,11 +271,28 @@ class NearestEdgeGrid(NearestEdge):
         return np.hypot(offset[:, 0], offset[:, 1]), nearest, normals
 
     def nearest(self, xy: np.ndarray):
-        ij = np.rint(xy).astype(np.intp)
-        ij -= self.origin
-        np.maximum(ij, 0, out=ij)                    # clipped to the grid (np.clip costs more here)
-        np.minimum(ij, self._size - 1, out=ij)
+        # per column: (M, 2) integer arithmetic against a (2,) origin is several times slower
+        ix = np.rint(xy[:, 0]).astype(np.intp)
+        iy = np.rint(xy[:, 1]).astype(np.intp)
+        ix -= self._origin_x               # Python ints: numpy scalars cost more in these small steps
+        iy -= self._origin_y
+        width, height = self._width, self._height
+        # a query beyond the first box (as unsigned, a negative index is beyond it too): the map
+        # of the whole region from now on
+        if not self.grown and (ix.view(np.uintp).max() >= width or iy.view(np.uintp).max() >= height):
+            self.grown = True
+            ix += self._origin_x - int(self._lo[0])
+            iy += self._origin_y - int(self._lo[1])
+            self._build(self._lo, self._hi)
+            width, height = self._width, self._height
+        # clipped to the grid (np.maximum and np.minimum: half the cost of np.clip here)
+        np.maximum(ix, 0, out=ix)
+        np.minimum(ix, width - 1, out=ix)
+        np.maximum(iy, 0, out=iy)
+        np.minimum(iy, height - 1, out=iy)
+        iy *= width
+        iy += ix
         # ndarray.take: a fraction of the cost of fancy indexing for these small gathers
-        index = self._point_of_label.take(self._labels.take(ij[:, 1] * self._size[0] + ij[:, 0]))
+        index = self._point_of_label.take(self._labels.take(iy))
         rows = self._rows.take(index, axis=0)
         return rows[:, :2], None if self.normals is None else rows[:, 2:]

@@ -197,7 +197,14 @@ def _edge_field(edges: EdgeMap, usable: np.ndarray, template: np.ndarray, settin
     (template_lo, template_hi), (points_lo, points_hi) = bounds(template), bounds(points)
     lo = np.minimum(template_lo, points_lo) - settings.grid_margin
     hi = np.maximum(template_hi, points_hi) + settings.grid_margin
-    return NearestEdgeGrid(points, edges.normals[usable], lo, hi)
+    # Most fits stay within a few px of where they start: the map is computed over that box first
+    # and over the whole region only if a template point leaves it (the same answers either way).
+    first = template_lo - FIRST_GRID_MARGIN, template_hi + FIRST_GRID_MARGIN
+    return NearestEdgeGrid(points, edges.normals[usable], lo, hi, first=first)
+
+
+#: px around the start template that the nearest-edge map covers first (see NearestEdgeGrid)
+FIRST_GRID_MARGIN = 4.0
 
 
 def bounds(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
