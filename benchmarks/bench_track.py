@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Per-frame tracking cost against the full-frame floor, on 640×480 and on a 1920×1440 canvas.
 
-    python benchmarks/bench_track.py [--set control] [--repeat 3] [--solvers]
+    python benchmarks/bench_track.py [--set control] [--rounds 5] [--solvers]
 
 Everything is measured in one run, so the ratios compare like with like on a loaded machine:
 
@@ -13,9 +13,14 @@ Everything is measured in one run, so the ratios compare like with like on a loa
   must follow the contour, not the image;
 - a dense-template gripper (template.spacing so that ≥ 1000 template points are fitted).
 
-Each figure is a median over the frames, from the median of --repeat passes. Targets (issue 13):
-edges + fit ≤ 1.0× the floor (overlays off), with default outputs ≤ 1.5×, 1920×1440 ≤ 1.3× of
-640×480. ``--solvers`` adds the older solver comparison (BFGS, KD-tree, the paper's configuration).
+The floor and the tracker alternate frame by frame (the floor of a frame right before the frame
+is tracked), in ``--rounds`` passes over the sequence; each round gives the median over its frames
+of both and their ratio. Reported: the median over rounds and the minimum over rounds (the figure
+least disturbed by other jobs) of edges + fit and of the floor, the ratio of the medians and of the
+minima, and process CPU time beside wall time. The headline rows also print every round's ratio.
+Targets (issue 13): edges + fit ≤ 1.0× the floor (overlays off), with default outputs ≤ 1.5×,
+1920×1440 ≤ 1.3× of 640×480. ``--solvers`` adds the older solver comparison (BFGS, KD-tree, the
+paper's configuration).
 """
 
 from __future__ import annotations
@@ -99,31 +104,43 @@ def track_pass(frames, labels, model, settings, config, writer=None, overlays=Fa
     return np.array(rows), results
 
 
-def measure(frames, labels, truth, overrides, repeat, write=None, finite_difference=False):
-    """Per-frame medians (ms) of edges, fit, writing, total and floor from the pass whose
-    (edges + fit) / floor is the median of ``repeat`` passes; fiducial error; iterations."""
+def round_figures(rows: np.ndarray) -> dict:
+    """One round's per-frame medians (ms) from :func:`track_pass` rows; writing as a mean (the
+    background queue drains at the end of the pass, in the last frame)."""
+    ms = np.median(rows, axis=0) * 1e3
+    return {"edges": ms[0], "fit": ms[1], "write": float(np.mean(rows[:, 2]) * 1e3),
+            "track": float(np.median(rows[:, 0] + rows[:, 1]) * 1e3),
+            "wall": float(np.mean(np.sum(rows[:, :3], axis=1)) * 1e3), "floor": ms[3],
+            "cpu_track": ms[4], "cpu_floor": ms[5]}
+
+
+def measure(frames, labels, truth, overrides, rounds, write=None, finite_difference=False):
+    """Figures over ``rounds`` passes: per key the median over rounds (ms), ``min_track`` and
+    ``min_floor`` (minimum over rounds), ``ratios`` (each round's edges + fit / floor), the
+    fiducial error and iterations."""
     config = load_config(CONFIG, overrides)
     model = build.model_for_tracking(config, None)
     settings = build.settings_from_config(config)
     passes = []
-    for _ in range(repeat):
+    for _ in range(rounds):
         with tempfile.TemporaryDirectory() as tmp:
             # forces.png, drawn once per run at close, is not per-frame writing
             writer = None if write is None else pipeline.RunWriter(Path(tmp), model, config, append=False,
                                                                    pictures=False)
             rows, results = track_pass(frames, labels, model, settings, config, writer, write == "overlays",
                                        finite_difference)
-        ms = np.median(rows, axis=0) * 1e3
-        # writing as a mean: the background queue drains at the end of the pass, in the last frame
-        passes.append({"edges": ms[0], "fit": ms[1], "write": float(np.mean(rows[:, 2]) * 1e3),
-                       "track": float(np.median(rows[:, 0] + rows[:, 1]) * 1e3),
-                       "wall": float(np.mean(np.sum(rows[:, :3], axis=1)) * 1e3), "floor": ms[3],
-                       "cpu_track": ms[4], "cpu_floor": ms[5]})
-    best = sorted(passes, key=lambda f: f["track"] / f["floor"])[len(passes) // 2]
+        passes.append(round_figures(rows))
+    figures = {key: float(np.median([f[key] for f in passes])) for key in passes[0]}
     errors = [np.linalg.norm(r.fiducials_xy - truth[r.label], axis=1).mean() for r in results]
-    best.update(error=float(np.mean(errors)), iterations=float(np.median([r.iterations for r in results])),
-                points=len(model.template_points))
-    return best
+    figures.update(min_track=min(f["track"] for f in passes), min_floor=min(f["floor"] for f in passes),
+                   min_cpu_track=min(f["cpu_track"] for f in passes),
+                   min_cpu_floor=min(f["cpu_floor"] for f in passes),
+                   ratios=[f["track"] / f["floor"] for f in passes],
+                   cpu_ratios=[f["cpu_track"] / f["cpu_floor"] for f in passes],
+                   error=float(np.mean(errors)), iterations=float(np.median([r.iterations for r in results])),
+                   total_iterations=sum(r.iterations for r in results),
+                   points=len(model.template_points))
+    return figures
 
 
 def load_set(name):
@@ -143,7 +160,7 @@ def shifted_truth(truth, offset):
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--set", default="control", help="sample set under sample_data/gripper")
-    parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--rounds", "--repeat", type=int, default=5, help="passes over the sequence")
     parser.add_argument("--solvers", action="store_true", help="also the older solver comparison")
     args = parser.parse_args()
     frames, labels, truth = load_set(args.set)
@@ -153,10 +170,12 @@ def main() -> None:
     canvas_pose = [f"init.x={base.init.x + offset[0]}", f"init.y={base.init.y + offset[1]}"]
 
     print(f"{len(frames)} frames {frames[0].shape[1]}x{frames[0].shape[0]} ({args.set}), per-frame "
-          f"medians, ms, median of {args.repeat} passes; floor = full-frame Canny + exact distance "
-          f"transform of the same frames, measured frame by frame within each pass")
-    print(f"{'configuration':38} {'points':>6} {'floor':>6} {'edges':>6} {'fit':>6} {'write':>6} {'e+f':>6} "
-          f"{'x floor':>7} {'wall':>6} {'x floor':>7} {'cpu x':>6} {'fps':>6} {'iters':>5} {'fid err':>7}")
+          f"medians, ms; {args.rounds} rounds, the floor (full-frame Canny + exact distance transform) "
+          f"and bemtrack alternating frame by frame; med = median over rounds, min = minimum over rounds")
+    print(f"{'configuration':38} {'points':>6} {'floor':>13} {'edges':>6} {'fit':>6} {'write':>6} "
+          f"{'e+f':>13} {'x floor':>11} {'wall':>6} {'cpu x':>6} {'fps':>5} {'iters':>5} {'fid err':>7}")
+    print(f"{'':38} {'':>6} {'med':>6} {'min':>6} {'':>6} {'':>6} {'':>6} {'med':>6} {'min':>6} "
+          f"{'med':>5} {'min':>5}")
     rows = [
         ("gripper, no outputs", frames, truth, [], None),
         ("gripper, CSVs (--no-overlays)", frames, truth, [], "csv"),
@@ -169,31 +188,40 @@ def main() -> None:
     ]
     figures = {}
     for name, seq, seq_truth, overrides, write in rows:
-        f = measure(seq, labels, seq_truth, overrides, args.repeat, write)
+        f = measure(seq, labels, seq_truth, overrides, args.rounds, write)
         figures[name] = f
         # canvas rows: against the 640x480 floor (the cost must not follow the image)
         reference = figures["gripper, no outputs"] if name.startswith(("gripper on", "dense gripper on")) else f
-        floor, cpu_ratio = reference["floor"], f["cpu_track"] / reference["cpu_floor"]
-        print(f"{name:38} {f['points']:>6} {f['floor']:>6.2f} {f['edges']:>6.2f} {f['fit']:>6.2f} "
-              f"{f['write']:>6.2f} {f['track']:>6.2f} {f['track'] / floor:>7.2f} {f['wall']:>6.2f} "
-              f"{f['wall'] / floor:>7.2f} {cpu_ratio if write is None else float('nan'):>6.2f} "
-              f"{1e3 / f['track']:>6.0f} {f['iterations']:>5.0f} {f['error']:>7.3f}")
+        floor, min_floor = reference["floor"], reference["min_floor"]
+        cpu_ratio = f["cpu_track"] / reference["cpu_floor"]
+        print(f"{name:38} {f['points']:>6} {f['floor']:>6.2f} {f['min_floor']:>6.2f} {f['edges']:>6.2f} "
+              f"{f['fit']:>6.2f} {f['write']:>6.2f} {f['track']:>6.2f} {f['min_track']:>6.2f} "
+              f"{f['track'] / floor:>5.2f} {f['min_track'] / min_floor:>5.2f} {f['wall']:>6.2f} "
+              f"{cpu_ratio if write is None else float('nan'):>6.2f} {1e3 / f['track']:>5.0f} "
+              f"{f['iterations']:>5.0f} {f['error']:>7.3f}")
+    print("\nedges + fit / floor, round by round (wall; CPU time in brackets):")
+    for name in ("gripper, no outputs", "dense gripper (spacing 0.75)"):
+        f = figures[name]
+        rounds = " ".join(f"{r:.2f} ({c:.2f})" for r, c in zip(f["ratios"], f["cpu_ratios"]))
+        print(f"  {name:30} {rounds}; median {np.median(f['ratios']):.2f}, "
+              f"{sum(r <= 1.0 for r in f['ratios'])}/{len(f['ratios'])} rounds <= 1.0")
     small, large = figures["gripper, no outputs"], figures[f"gripper on {CANVAS[1]}x{CANVAS[0]} canvas"]
     dense, dense_large = figures["dense gripper (spacing 0.75)"], figures[f"dense gripper on {CANVAS[1]}x{CANVAS[0]}"]
     print(f"canvas / 640x480 (edges + fit): gripper {large['track'] / small['track']:.2f}x, "
           f"dense {dense_large['track'] / dense['track']:.2f}x wall; gripper "
           f"{large['cpu_track'] / small['cpu_track']:.2f}x, dense {dense_large['cpu_track'] / dense['cpu_track']:.2f}x "
           f"CPU time (target <= 1.3x)")
-    print("e+f = edges + fit; wall = edges + fit + writing (background overlays drained at the end); "
-          "x floor on the canvas rows is against the 640x480 floor; cpu x = process CPU time of edges + "
-          "fit over that of the same frames' floor (robust to other jobs' load; rows without writing)")
+    print("e+f = edges + fit; x floor = e+f / floor, of the medians and of the minima over rounds (on the "
+          "canvas rows against the 640x480 floor); wall = edges + fit + writing (background overlays "
+          "drained at the end); cpu x = process CPU time of the whole step over that of the same frames' "
+          "floor (robust to other jobs' load; rows without writing)")
     print(f"load average during the run: {' '.join(f'{v:.1f}' for v in os.getloadavg())}")
 
     if args.solvers:
         print(f"\n{'solver comparison':42} {'ms/frame':>9} {'x floor':>8} {'iters':>6} {'fid err':>8}")
         for name, overrides in SOLVERS.items():
             fd = name.startswith("paper")
-            f = measure(frames, labels, truth, overrides, 1 if fd else args.repeat, finite_difference=fd)
+            f = measure(frames, labels, truth, overrides, 1 if fd else args.rounds, finite_difference=fd)
             print(f"{name:42} {f['track']:>9.1f} {f['track'] / f['floor']:>8.1f} {f['iterations']:>6.0f} "
                   f"{f['error']:>8.3f}")
 
