@@ -67,8 +67,12 @@ def _bilinear_many(fields, xy: np.ndarray) -> list[np.ndarray]:
 def detect_edges(image: np.ndarray, low: float, high: float, sigma: float = 1.0,
                  subpixel: bool = True) -> EdgeMap:
     """Canny edges of a grey image (any numeric range; thresholds are in Sobel-gradient units)."""
+    image = image if image.dtype == np.float32 else image.astype(np.float32)
     gx, gy = smoothed_gradients(image, sigma)
-    canny = cv2.Canny(_as_int16(gx), _as_int16(gy), float(low), float(high), L2gradient=True)
+    if _gradients_fit_int16(image):
+        canny = cv2.Canny(gx.astype(np.int16), gy.astype(np.int16), float(low), float(high), L2gradient=True)
+    else:
+        canny = cv2.Canny(_as_int16(gx), _as_int16(gy), float(low), float(high), L2gradient=True)
     found = cv2.findNonZero(canny)
     pixels = np.zeros((0, 2), np.int64) if found is None else found.reshape(-1, 2).astype(np.int64)
     at = pixels[:, 1] * gx.shape[1] + pixels[:, 0]
@@ -142,6 +146,16 @@ def detect_edges_in(image: np.ndarray, box: tuple[int, int, int, int], low: floa
     origin = np.array([x0, y0])
     return EdgeMap(local.pixels + origin, local.points + origin, local.normals, local.magnitude,
                    tuple(image.shape[:2]))
+
+
+def _gradients_fit_int16(image: np.ndarray) -> bool:
+    """True when the 3×3 Sobel derivatives of the (blurred) float32 image fit int16 for sure.
+
+    |Sobel| ≤ 4·(max − min) of the blurred image, whose range lies within the image's: one
+    min/max pass over the image instead of one over each derivative (:func:`_as_int16`).
+    """
+    low, high, _, _ = cv2.minMaxLoc(image)
+    return 4.0 * (high - low) < 32000.0
 
 
 def _as_int16(gradient: np.ndarray) -> np.ndarray:
@@ -233,8 +247,6 @@ class NearestEdgeGrid(NearestEdge):
         self.normals = None if normals is None else np.asarray(normals, dtype=np.float64)
         self._tree = None
         self.token = next(_FIELD_IDS)
-        # points and normals side by side: one row gather per query
-        self._rows = self.points if self.normals is None else np.concatenate([self.points, self.normals], axis=1)
         self._lo, self._hi = np.floor(lo).astype(int), np.ceil(hi).astype(int)
         self.grown = first is None          # True once the map covers all of (lo, hi)
         if first is None:
@@ -294,5 +306,6 @@ class NearestEdgeGrid(NearestEdge):
         iy += ix
         # ndarray.take: a fraction of the cost of fancy indexing for these small gathers
         index = self._point_of_label.take(self._labels.take(iy))
-        rows = self._rows.take(index, axis=0)
-        return rows[:, :2], None if self.normals is None else rows[:, 2:]
+        # two gathers rather than one of points and normals side by side: contiguous results make
+        # the fit's arithmetic on them faster than the gather costs
+        return self.points.take(index, axis=0), None if self.normals is None else self.normals.take(index, axis=0)

@@ -62,6 +62,9 @@ class TemplateProblem:
         self._ByT = {np.dtype(np.float64): np.ascontiguousarray(self.By.T)}
         self._BxT[np.dtype(np.float32)] = self._BxT[np.dtype(np.float64)].astype(np.float32)
         self._ByT[np.dtype(np.float32)] = self._ByT[np.dtype(np.float64)].astype(np.float32)
+        # per point (M, 2, m), for Jacobian rows of a few points (one contiguous gather)
+        self._B_points = {np.dtype(np.float64): self.B, np.dtype(np.float32): self.B.astype(np.float32)}
+        self._mode_scratch = {}      # (dtype, m, M) -> buffer for the second term of the mode rows
         self.energy = np.asarray(mode_energy, dtype=np.float64)
         self.measure = measure
         self.alpha = float(regularization)
@@ -69,8 +72,9 @@ class TemplateProblem:
             raise ValueError(f"distance must be 'line' or 'point', got {distance!r}")
         self.distance = distance
         self.slide_tolerance = float(slide_tolerance)
-        self._last_key = None
-        self._last_residuals = None
+        # The last two residual evaluations, newest first: LM re-evaluates an accepted trial point
+        # (normal equations, stage and fit ends), and after a rejected trial the point before it.
+        self._residual_cache: list[tuple] = []
         self._reference_key = self._transform_key = None
         # Orientation gate: a template point whose nearest edge runs across it (normals more than
         # max_angle apart) is not matched; it costs ρ(gate_distance²) instead of pulling.
@@ -124,7 +128,8 @@ class TemplateProblem:
             # R q is kept too: the Jacobian and the gradient at z need it
             self._rotated = q @ np.array([[c, s], [-s, c]])
             moved = scale * self._rotated
-            moved += z[2:4]
+            # + X as one complex addition: an (M, 2) + (2,) broadcast costs several times more
+            _as_complex(moved)[:] += complex(z[2], z[3])
             moved.setflags(write=False)
             self._transformed = moved
             self._transform_key = key
@@ -163,7 +168,7 @@ class TemplateProblem:
         one row per parameter; float64, or float32 (from float32 mode matrices) for the normal
         equations."""
         n = out.shape[0]
-        theta, scale = z[0] / self.radius, z[1] / self.radius
+        theta, scale = float(z[0]) / self.radius, float(z[1]) / self.radius
         rq = _as_complex(self._rotated_reference(z))          # R q
         if rows is not None:                     # only these template points (e.g. sliding ones)
             rq = rq[rows]
@@ -173,15 +178,24 @@ class TemplateProblem:
         np.multiply(along.real, 1.0 / self.radius, out=out[1])
         out[2] = direction.real
         out[3] = direction.imag
-        if n > 4:
-            # S Rᵀ d per point (one complex product), times the point's (2 × m) mode block
-            local = direction * (scale * np.exp(-1j * theta))
-            local_x, local_y = local.real.astype(out.dtype), local.imag.astype(out.dtype)
-            BxT, ByT = self._BxT[out.dtype][:n - 4], self._ByT[out.dtype][:n - 4]
-            if rows is not None:
-                BxT, ByT = BxT[:, rows], ByT[:, rows]
-            np.multiply(BxT, local_x, out=out[4:])
-            out[4:] += ByT * local_y
+        if n == 4:
+            return
+        # S Rᵀ d per point (one complex product), times the point's (2 × m) mode block
+        local = direction * (scale * np.exp(-1j * theta))
+        local_x, local_y = local.real.astype(out.dtype), local.imag.astype(out.dtype)
+        if rows is not None:
+            # a few rows: the points' mode blocks gathered whole, then transposed into place
+            B = self._B_points[out.dtype][rows, :, :n - 4]
+            out[4:] = (B[:, 0] * local_x[:, None] + B[:, 1] * local_y[:, None]).T
+            return
+        BxT, ByT = self._BxT[out.dtype][:n - 4], self._ByT[out.dtype][:n - 4]
+        np.multiply(BxT, local_x, out=out[4:])
+        key = (out.dtype, n - 4, out.shape[1])
+        scratch = self._mode_scratch.get(key)
+        if scratch is None:
+            scratch = self._mode_scratch[key] = np.empty((n - 4, out.shape[1]), out.dtype)
+        np.multiply(ByT, local_y, out=scratch)
+        out[4:] += scratch
 
     @staticmethod
     def in_image_axes(r: np.ndarray, frame) -> np.ndarray:
@@ -228,14 +242,14 @@ class TemplateProblem:
         have a tangential floor that makes ICP-style iterations crawl; the line form removes it.
         """
         key = (edges.token, z.tobytes())
-        if self._last_key == key:      # LM re-evaluates an accepted trial point: reuse its query
-            return self._last_residuals
+        for cached_key, cached in self._residual_cache:
+            if cached_key == key:
+                return cached
         moved = self.transform(z)
         nearest, normals = edges.nearest(moved)
-        self._last_key = key
-        self._last_residuals = self._residuals_from(moved - nearest, normals,
-                                                    self._orientation_gate(z, normals))
-        return self._last_residuals
+        result = self._residuals_from(moved - nearest, normals, self._orientation_gate(z, normals))
+        self._residual_cache = [(key, result), *self._residual_cache[:1]]
+        return result
 
     def _orientation_gate(self, z: np.ndarray, normals: np.ndarray | None) -> np.ndarray | None:
         """Template points whose normal R(θ)·n_ref is within max_angle of their edge's (M,), or
@@ -387,14 +401,13 @@ def _lm_stage(problem, edges, z, n_active, budget, tol, stats, max_retries: int 
     """
     alpha_diag = np.zeros(n_active)
     alpha_diag[4:] = problem.alpha * problem.energy[:max(0, n_active - 4)]
-    diagonal = np.arange(n_active)
     f = problem.cost(z, edges)
     stats["evaluations"] += 1
     damping = 1e-4
     for _ in range(budget):
         stats["iterations"] += 1
         H, g = _normal_equations(problem, edges, z, n_active)
-        H[diagonal, diagonal] += alpha_diag
+        _diagonal(H)[:] += alpha_diag
         g += alpha_diag * z[:n_active]
         if problem.hold is not None:
             H_hold, g_hold = hold_terms(problem.hold, z, n_active)
@@ -405,10 +418,10 @@ def _lm_stage(problem, edges, z, n_active, budget, tol, stats, max_retries: int 
             H += H_target
             g += g_target
         moved = problem.transform(z)
-        marquardt = H[diagonal, diagonal] + 1e-9     # the damped diagonal, per unit damping
+        marquardt = _diagonal(H) + 1e-9     # the damped diagonal, per unit damping
         for _ in range(max_retries):
             A = H.copy()
-            A[diagonal, diagonal] += damping * marquardt
+            _diagonal(A)[:] += damping * marquardt
             step = _solve(A, g)
             if step is None:
                 damping *= 10
@@ -433,6 +446,11 @@ def _lm_stage(problem, edges, z, n_active, budget, tol, stats, max_retries: int 
         # converging flat direction one small ratio ends the stage early, and on the
         # cell-aspiration control set that moved the fiducials by 0.25 px (tests/test_fidelity.py).
     return z, False
+
+
+def _diagonal(A: np.ndarray) -> np.ndarray:
+    """The diagonal of a contiguous square matrix as a writable view (fancy indexing copies)."""
+    return A.reshape(-1)[::len(A) + 1]
 
 
 #: px: a rejected step smaller than this ends the stage. At that scale the cost's rises come from
