@@ -28,6 +28,9 @@ class EdgeMap:
         return len(self.points)
 
     def subset(self, keep: np.ndarray) -> EdgeMap:
+        """The edges where the boolean mask ``keep`` is set (this map itself when it keeps all)."""
+        if keep.all():               # the common case in a band: no copies of five arrays
+            return self
         return EdgeMap(self.pixels[keep], self.points[keep], self.normals[keep],
                        self.magnitude[keep], self.shape)
 

@@ -193,18 +193,19 @@ def _edge_field(edges: EdgeMap, usable: np.ndarray, template: np.ndarray, settin
         return NearestEdge.from_edges(edges, usable)
     # The grid must cover wherever template points may wander during the fit. It holds every
     # usable edge already; beyond that box only the template's own motion in one frame matters.
-    points = edges.points[usable]
+    edges = edges.subset(usable)
+    points = edges.points
     (template_lo, template_hi), (points_lo, points_hi) = bounds(template), bounds(points)
     lo = np.minimum(template_lo, points_lo) - settings.grid_margin
     hi = np.maximum(template_hi, points_hi) + settings.grid_margin
     # Most fits stay within a few px of where they start: the map is computed over that box first
     # and over the whole region only if a template point leaves it (the same answers either way).
     first = template_lo - FIRST_GRID_MARGIN, template_hi + FIRST_GRID_MARGIN
-    return NearestEdgeGrid(points, edges.normals[usable], lo, hi, first=first)
+    return NearestEdgeGrid(points, edges.normals, lo, hi, first=first)
 
 
 #: px around the start template that the nearest-edge map covers first (see NearestEdgeGrid)
-FIRST_GRID_MARGIN = 4.0
+FIRST_GRID_MARGIN = 2.0
 
 
 def bounds(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
