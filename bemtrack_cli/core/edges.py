@@ -56,14 +56,18 @@ def _bilinear_many(fields, xy: np.ndarray) -> list[np.ndarray]:
     y = np.clip(xy[:, 1], 0, rows - 1.000001)
     x0, y0 = np.floor(x).astype(np.intp), np.floor(y).astype(np.intp)
     fx, fy = x - x0, y - y0
-    # flat indices and ndarray.take: the same samples as field[y0, x0] at a fraction of the cost
-    corner = y0 * cols + x0
+    # flat indices and ndarray.take: the same samples as field[y0, x0] at a fraction of the cost;
+    # the four corners' indices and the weights are shared by all fields
+    top_left = y0 * cols + x0
+    top_right, bottom_left = top_left + 1, top_left + cols
+    bottom_right = bottom_left + 1
+    left, upper = 1 - fx, 1 - fy         # weights of the left column and the upper row
     samples = []
     for field in fields:
         flat = field.ravel()
-        top = flat.take(corner) * (1 - fx) + flat.take(corner + 1) * fx
-        bottom = flat.take(corner + cols) * (1 - fx) + flat.take(corner + cols + 1) * fx
-        samples.append(top * (1 - fy) + bottom * fy)
+        top = flat.take(top_left) * left + flat.take(top_right) * fx
+        bottom = flat.take(bottom_left) * left + flat.take(bottom_right) * fx
+        samples.append(top * upper + bottom * fy)
     return samples
 
 
