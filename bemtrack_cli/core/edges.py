@@ -267,22 +267,43 @@ class NearestEdgeGrid(NearestEdge):
     def _build(self, lo: np.ndarray, hi: np.ndarray) -> None:
         """The label map over the integer box [lo, hi] (x, y, inclusive)."""
         self.origin = lo
-        size = hi - lo + 1                           # (width, height)
-        px = np.rint(self.points).astype(int) - self.origin
-        np.maximum(px, 0, out=px)                    # clipped to the grid (np.clip costs more here)
-        np.minimum(px, size - 1, out=px)
-        mask = np.full((size[1], size[0]), 1, np.uint8)
-        mask[px[:, 1], px[:, 0]] = 0
+        self._size = size = hi - lo + 1              # (width, height)
+        self._origin_x, self._origin_y, self._width, self._height = (int(v) for v in (*lo, *size))
+        seeds = self._pixel_index(self.points)      # the edge points' pixels, flat
+        mask = np.full((self._height, self._width), 1, np.uint8)
+        mask.ravel()[seeds] = 0
         _, labels = cv2.distanceTransformWithLabels(mask, cv2.DIST_L2, cv2.DIST_MASK_5,
                                                     labelType=cv2.DIST_LABEL_PIXEL)
+        self._labels = labels.ravel()
         # Every pixel carries the label of an edge pixel, so the seeds' labels are all there are;
         # label → point goes through a small table at query time instead of a full-grid gather.
-        seed_labels = labels[px[:, 1], px[:, 0]]
+        seed_labels = self._labels.take(seeds)
         self._point_of_label = np.zeros(int(seed_labels.max()) + 1, dtype=np.int64)
         self._point_of_label[seed_labels] = np.arange(len(self.points))   # one point per pixel wins
-        self._labels = labels.ravel()
-        self._size = size
-        self._origin_x, self._origin_y, self._width, self._height = (int(v) for v in (*lo, *size))
+
+    def _pixel_index(self, xy: np.ndarray) -> np.ndarray:
+        """Flat index into the map of the pixel nearest each point (M, 2), clipped to the map."""
+        return self._clipped_index(*self._map_pixels(xy))
+
+    def _map_pixels(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(column, row) in the map of the pixel nearest each point (M, 2), not clipped."""
+        # per column: (M, 2) integer arithmetic against a (2,) origin is several times slower
+        ix = np.rint(xy[:, 0]).astype(np.intp)
+        iy = np.rint(xy[:, 1]).astype(np.intp)
+        ix -= self._origin_x               # Python ints: numpy scalars cost more in these small steps
+        iy -= self._origin_y
+        return ix, iy
+
+    def _clipped_index(self, ix: np.ndarray, iy: np.ndarray) -> np.ndarray:
+        """iy·width + ix for map columns and rows clipped to the map (ix, iy are overwritten)."""
+        # np.maximum and np.minimum: half the cost of np.clip here
+        np.maximum(ix, 0, out=ix)
+        np.minimum(ix, self._width - 1, out=ix)
+        np.maximum(iy, 0, out=iy)
+        np.minimum(iy, self._height - 1, out=iy)
+        iy *= self._width
+        iy += ix
+        return iy
 
     def query(self, xy: np.ndarray):
         nearest, normals = self.nearest(xy)
@@ -290,29 +311,16 @@ class NearestEdgeGrid(NearestEdge):
         return np.hypot(offset[:, 0], offset[:, 1]), nearest, normals
 
     def nearest(self, xy: np.ndarray):
-        # per column: (M, 2) integer arithmetic against a (2,) origin is several times slower
-        ix = np.rint(xy[:, 0]).astype(np.intp)
-        iy = np.rint(xy[:, 1]).astype(np.intp)
-        ix -= self._origin_x               # Python ints: numpy scalars cost more in these small steps
-        iy -= self._origin_y
-        width, height = self._width, self._height
+        ix, iy = self._map_pixels(xy)
         # a query beyond the first box (as unsigned, a negative index is beyond it too): the map
         # of the whole region from now on
-        if not self.grown and (ix.view(np.uintp).max() >= width or iy.view(np.uintp).max() >= height):
+        if not self.grown and (ix.view(np.uintp).max() >= self._width or iy.view(np.uintp).max() >= self._height):
             self.grown = True
             ix += self._origin_x - int(self._lo[0])
             iy += self._origin_y - int(self._lo[1])
             self._build(self._lo, self._hi)
-            width, height = self._width, self._height
-        # clipped to the grid (np.maximum and np.minimum: half the cost of np.clip here)
-        np.maximum(ix, 0, out=ix)
-        np.minimum(ix, width - 1, out=ix)
-        np.maximum(iy, 0, out=iy)
-        np.minimum(iy, height - 1, out=iy)
-        iy *= width
-        iy += ix
         # ndarray.take: a fraction of the cost of fancy indexing for these small gathers
-        index = self._point_of_label.take(self._labels.take(iy))
+        index = self._point_of_label.take(self._labels.take(self._clipped_index(ix, iy)))
         # two gathers rather than one of points and normals side by side: contiguous results make
         # the fit's arithmetic on them faster than the gather costs
         return self.points.take(index, axis=0), None if self.normals is None else self.normals.take(index, axis=0)
