@@ -428,7 +428,7 @@ def _lm_stage(problem, edges, z, n_active, budget, tol, stats, max_retries: int 
                 continue
             z_new = z.copy()
             z_new[:n_active] -= step
-            move = float(np.max(np.abs(problem.transform(z_new) - moved)))
+            move = float(np.abs(problem.transform(z_new) - moved).max())   # the method: no np.max wrapper
             if move < tol:
                 return z, True          # the next step is below tolerance: done
             f_new = problem.cost(z_new, edges)
