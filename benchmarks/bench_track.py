@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Per-frame tracking cost against the full-frame floor, on 640×480 and on a 1920×1440 canvas.
 
-    python benchmarks/bench_track.py [--set control] [--rounds 5] [--solvers]
+    python benchmarks/bench_track.py [--set control] [--rounds 5] [--headline-rounds 15] [--solvers]
 
 Everything is measured in one run, so the ratios compare like with like on a loaded machine:
 
@@ -17,7 +17,8 @@ The floor and the tracker alternate frame by frame (the floor of a frame right b
 is tracked), in ``--rounds`` passes over the sequence; each round gives the median over its frames
 of both and their ratio. Reported: the median over rounds and the minimum over rounds (the figure
 least disturbed by other jobs) of edges + fit and of the floor, the ratio of the medians and of the
-minima, and process CPU time beside wall time. The headline rows also print every round's ratio.
+minima, and process CPU time beside wall time. The headline (the issue's two targets) runs the
+gripper and the dense gripper alternately, round by round, and prints every round's ratio.
 Targets (issue 13): edges + fit ≤ 1.0× the floor (overlays off), with default outputs ≤ 1.5×,
 1920×1440 ≤ 1.3× of 640×480. ``--solvers`` adds the older solver comparison (BFGS, KD-tree, the
 paper's configuration).
@@ -143,6 +144,24 @@ def measure(frames, labels, truth, overrides, rounds, write=None, finite_differe
     return figures
 
 
+def headline(frames, labels, configurations, rounds):
+    """Per-round edges + fit / floor of several configurations (name -> overrides, no outputs)
+    whose passes alternate round by round (the order turned every round), so that a burst of
+    other jobs' load falls on all of them alike. Returns name -> list of round figures."""
+    prepared = {}
+    for name, overrides in configurations.items():
+        config = load_config(CONFIG, overrides)
+        prepared[name] = (build.model_for_tracking(config, None), build.settings_from_config(config), config)
+    figures = {name: [] for name in configurations}
+    order = list(configurations)
+    for k in range(rounds):
+        for name in (order if k % 2 == 0 else order[::-1]):
+            model, settings, config = prepared[name]
+            rows, _ = track_pass(frames, labels, model, settings, config)
+            figures[name].append(round_figures(rows))
+    return figures
+
+
 def load_set(name):
     folder = REPO / "sample_data" / "gripper" / name
     source = readers.open_sequence(folder)
@@ -161,6 +180,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--set", default="control", help="sample set under sample_data/gripper")
     parser.add_argument("--rounds", "--repeat", type=int, default=5, help="passes over the sequence")
+    parser.add_argument("--headline-rounds", type=int, default=15,
+                        help="rounds of the gripper / dense gripper headline (alternating)")
     parser.add_argument("--solvers", action="store_true", help="also the older solver comparison")
     args = parser.parse_args()
     frames, labels, truth = load_set(args.set)
@@ -199,12 +220,17 @@ def main() -> None:
               f"{f['track'] / floor:>5.2f} {f['min_track'] / min_floor:>5.2f} {f['wall']:>6.2f} "
               f"{cpu_ratio if write is None else float('nan'):>6.2f} {1e3 / f['track']:>5.0f} "
               f"{f['iterations']:>5.0f} {f['error']:>7.3f}")
-    print("\nedges + fit / floor, round by round (wall; CPU time in brackets):")
-    for name in ("gripper, no outputs", "dense gripper (spacing 0.75)"):
-        f = figures[name]
-        rounds = " ".join(f"{r:.2f} ({c:.2f})" for r, c in zip(f["ratios"], f["cpu_ratios"]))
-        print(f"  {name:30} {rounds}; median {np.median(f['ratios']):.2f}, "
-              f"{sum(r <= 1.0 for r in f['ratios'])}/{len(f['ratios'])} rounds <= 1.0")
+    print(f"\nheadline: edges + fit / floor per round, gripper and dense gripper alternating round by round "
+          f"({args.headline_rounds} rounds; wall, CPU time in brackets):")
+    for name, passes in headline(frames, labels, {"gripper": [], "dense gripper": DENSE},
+                                 args.headline_rounds).items():
+        ratios = np.array([f["track"] / f["floor"] for f in passes])
+        cpu = np.array([f["cpu_track"] / f["cpu_floor"] for f in passes])
+        track, floor = min(f["track"] for f in passes), min(f["floor"] for f in passes)
+        print(f"  {name:14} {' '.join(f'{r:.2f}({c:.2f})' for r, c in zip(ratios, cpu))}")
+        print(f"  {'':14} median {np.median(ratios):.2f} (CPU {np.median(cpu):.2f}), {np.sum(ratios <= 1.0)}"
+              f"/{len(ratios)} rounds <= 1.0; min over rounds: edges + fit {track:.2f} ms, floor "
+              f"{floor:.2f} ms = {track / floor:.2f}x")
     small, large = figures["gripper, no outputs"], figures[f"gripper on {CANVAS[1]}x{CANVAS[0]} canvas"]
     dense, dense_large = figures["dense gripper (spacing 0.75)"], figures[f"dense gripper on {CANVAS[1]}x{CANVAS[0]}"]
     print(f"canvas / 640x480 (edges + fit): gripper {large['track'] / small['track']:.2f}x, "
