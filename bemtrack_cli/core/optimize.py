@@ -64,7 +64,6 @@ class TemplateProblem:
         self._ByT[np.dtype(np.float32)] = self._ByT[np.dtype(np.float64)].astype(np.float32)
         # per point (M, 2, m), for Jacobian rows of a few points (one contiguous gather)
         self._B_points = {np.dtype(np.float64): self.B, np.dtype(np.float32): self.B.astype(np.float32)}
-        self._mode_scratch = {}      # (dtype, m, M) -> buffer for the second term of the mode rows
         self.energy = np.asarray(mode_energy, dtype=np.float64)
         self.measure = measure
         self.alpha = float(regularization)
@@ -190,12 +189,7 @@ class TemplateProblem:
             return
         BxT, ByT = self._BxT[out.dtype][:n - 4], self._ByT[out.dtype][:n - 4]
         np.multiply(BxT, local_x, out=out[4:])
-        key = (out.dtype, n - 4, out.shape[1])
-        scratch = self._mode_scratch.get(key)
-        if scratch is None:
-            scratch = self._mode_scratch[key] = np.empty((n - 4, out.shape[1]), out.dtype)
-        np.multiply(ByT, local_y, out=scratch)
-        out[4:] += scratch
+        out[4:] += ByT * local_y
 
     @staticmethod
     def in_image_axes(r: np.ndarray, frame) -> np.ndarray:
