@@ -245,7 +245,8 @@ class NearestEdgeGrid(NearestEdge):
         (lo, hi) on the first query outside it, with the same answers either way: the chamfer
         distance between two pixels is that of a path inside their bounding box (any detour
         costs more), so as long as the map holds every edge pixel, its labels inside do not
-        depend on how far it extends (tests/test_track.py checks this).
+        depend on how far it extends (tests/test_track.py checks this). That needs (lo, hi) to
+        hold every point, as the tracker's region does.
     """
 
     def __init__(self, points: np.ndarray, normals: np.ndarray | None, lo: np.ndarray, hi: np.ndarray,
