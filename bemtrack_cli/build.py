@@ -52,12 +52,16 @@ def model_digest(config: Config) -> str:
 def build_model_from_config(config: Config) -> Model:
     """The full model (all its modes); tracking keeps the first optimizer.modes of them.
 
-    With ``loads.contact``/``loads.support`` the tractions are restricted to those ranges."""
+    With ``loads.contact``/``loads.support`` the tractions are restricted to those ranges, and
+    with ``loads.clamp`` (the default) the support moves only rigidly."""
     mesh = mesh_from_config(config)
     load_mask = forces.traction_dof_mask(mesh, config.loads.ranges) if config.loads.declared else None
-    return build_model(mesh, material_from_config(config),
-                       equilibrium=config.material.equilibrium, spacing=config.template.spacing,
-                       match=config.template.match, fiducials=config.fiducials, load_mask=load_mask)
+    model = build_model(mesh, material_from_config(config),
+                        equilibrium=config.material.equilibrium, spacing=config.template.spacing,
+                        match=config.template.match, fiducials=config.fiducials, load_mask=load_mask)
+    if config.loads.support and config.loads.clamp:
+        model = forces.clamp_modes(model, config.loads.support)
+    return model
 
 
 def save_model(model: Model, config: Config, path: Path) -> None:

@@ -186,6 +186,9 @@ class LoadsConfig:
     """Where loads may act (inclusive vertex ranges of template.contour); None = anywhere."""
     contact: tuple[tuple[int, int], ...] | None = None
     support: tuple[tuple[int, int], ...] | None = None
+    # the support holds the body: its nodes move only rigidly (core/forces.py clamp_modes);
+    # false: it only carries reaction tractions and may deform
+    clamp: bool = True
 
     @property
     def declared(self) -> bool:
@@ -900,7 +903,7 @@ def _check_overlaps(section: Section, named: list[tuple[str, tuple[int, int]]], 
 
 
 def _parse_loads(root: Section, count: int | None) -> LoadsConfig:
-    section = root.sub("loads", ("contact", "support"))
+    section = root.sub("loads", ("contact", "support", "clamp"))
     values = {}
     for key in ("contact", "support"):
         raw = section.present(key)
@@ -908,7 +911,7 @@ def _parse_loads(root: Section, count: int | None) -> LoadsConfig:
     named = [(f"{key}[{i}]", pair) for key in ("contact", "support")
              if isinstance(values[key], tuple) for i, pair in enumerate(values[key])]
     _check_overlaps(section, named, count)
-    return LoadsConfig(**values)
+    return LoadsConfig(**values, clamp=section.boolean("clamp", LoadsConfig.clamp))
 
 
 def _parse_forces(root: Section, count: int | None) -> ForcesConfig:

@@ -349,8 +349,10 @@ def aspiration_set(tmp_path_factory):
 @pytest.mark.slow
 def test_the_aspirated_cell_is_fitted_to_convergence(aspiration_set, tmp_path):
     """A round cell slides along its own outline almost freely, so where the fit stops matters:
-    converged, the fiducials are 0.734 px off (measured); an LM stop on a predicted next step
-    (tried for speed, issue 13) ended the stages early and gave 0.979 px, forces unchanged."""
+    converged, the fiducials are 0.734 px off (measured before the clamped support; 0.593 with
+    it); an LM stop on a predicted next step (tried for speed, issue 13) ended the stages early
+    and gave 0.979 px, forces unchanged. The clamp puts the largest contour error at the clamp's
+    ends (the BEM's stress singularity there): Hausdorff 0.41 → 0.52 px."""
     out = tmp_path / "run"
     result = CliRunner().invoke(main, ["track", str(aspiration_set), "--config",
                                        str(BLOCK.with_name("cell-aspiration.yaml")), "-o", str(out),
@@ -359,7 +361,7 @@ def test_the_aspirated_cell_is_fitted_to_convergence(aspiration_set, tmp_path):
     result = CliRunner().invoke(main, ["evaluate", str(out), "--truth", str(aspiration_set), "--json"])
     summary = json.loads(result.stdout)["summary"]
     assert summary["fiducial_mean_px"] <= 0.8
-    assert summary["hausdorff_max_px"] <= 0.5
+    assert summary["hausdorff_max_px"] <= 0.6
     assert summary["force_error_contact_last"] <= 0.05
     assert summary["force_error_contact_loaded_max"] <= 0.10
 

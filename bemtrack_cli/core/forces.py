@@ -19,14 +19,17 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from . import bem
 from .errors import GeometryError
 from .geometry import turning_angles_deg
 from .mesh import Mesh, element_geometry, map_vertex_index, shape_functions
+from .model import Model
+from .prior import in_mode_basis
 
 Range = tuple[int, int]
 
 __all__ = ["range_arcs", "element_coverage", "traction_dof_mask", "region_operator",
-           "region_operators", "default_regions", "resultants"]
+           "region_operators", "default_regions", "resultants", "region_nodes", "clamp_modes"]
 
 
 def _element_arclength(mesh: Mesh) -> np.ndarray:
@@ -170,3 +173,52 @@ def _input_range(mesh: Mesh, a: int, b: int) -> Range:
 def resultants(operators: np.ndarray, tractions: np.ndarray) -> np.ndarray:
     """(R, 3) region resultants of tractions (6N,) or (N, 3, 2) (reference axes)."""
     return operators @ np.asarray(tractions, dtype=np.float64).reshape(-1)
+
+
+def region_nodes(mesh: Mesh, ranges: Sequence[Range], tol: float = 1e-6) -> np.ndarray:
+    """Indices of the mesh nodes on the ranges' arcs, ends included (within ``tol`` × perimeter).
+
+    The exact arcs, not ``traction_dof_mask``'s whole elements: a range ending inside an element
+    (a round cell's) would otherwise clamp up to half an element more than the range says."""
+    s = np.asarray(mesh.node_arclength, dtype=np.float64)
+    slack = tol * mesh.perimeter
+    inside = np.zeros(len(s), dtype=bool)
+    for sa, sb in range_arcs(mesh, ranges):
+        offset = np.mod(s - sa + slack, mesh.perimeter) - slack      # arc length past s_a
+        inside |= offset <= sb - sa + slack
+    return np.flatnonzero(inside)
+
+
+def clamp_modes(model: Model, support: Sequence[Range], rel_tol: float = 1e-9) -> Model:
+    """The model's modes restricted to those that move the support only rigidly (a clamp).
+
+    A support holds the body: in the body's own frame its nodes do not move, and the rigid
+    motion of the whole body is the pose's. The modes are orthogonal to the rigid motions of
+    the whole boundary, so a clamped field appears in them as u = u_clamped + (a rigid motion);
+    the constraint is therefore that the support nodes' displacement is a rigid motion of those
+    nodes: (I − Q Qᵀ) D_s c = 0, with Q an orthonormal basis of the support nodes' rigid
+    motions and D_s the modes' rows there. The kept subspace (the null space of that matrix,
+    from its SVD) is re-diagonalised for the strain energy, ascending, as ``build_model``
+    orders it.
+
+    Without it the support may slide and stretch along itself, unseen by the edges (a flat
+    support face, a round cell's held arc), and with it every hidden face that depends on it;
+    the FEM truth of the synthetic sets is clamped the same way (synth/fem.py).
+    """
+    nodes = region_nodes(model.mesh, support)
+    if len(nodes) < 2:
+        raise GeometryError("loads.support covers too few mesh nodes to clamp; widen it or use "
+                            "more mesh nodes")
+    rigid = bem.rigid_modes(model.mesh.nodes[nodes])                   # (2n_s, 3), orthonormal
+    rows = np.stack([2 * nodes, 2 * nodes + 1], axis=1).ravel()
+    support_motion = model.modes[rows]
+    strain = support_motion - rigid @ (rigid.T @ support_motion)        # non-rigid part, (2n_s, m)
+    _, sigma, Vt = np.linalg.svd(strain, full_matrices=True)
+    rank = int(np.count_nonzero(sigma > rel_tol * sigma[0])) if sigma.size and sigma[0] > 0 else 0
+    kept = Vt[rank:].T                                                  # (m, k)
+    if kept.shape[1] == 0:
+        raise GeometryError("clamping loads.support leaves no deformation mode; widen "
+                            "loads.contact or set loads.clamp: false")
+    stiffness = kept.T @ (np.asarray(model.mode_energy)[:, None] * kept)
+    energy, rotation = np.linalg.eigh(0.5 * (stiffness + stiffness.T))
+    return in_mode_basis(model, kept @ rotation, energy)

@@ -8,10 +8,11 @@ module rotates the mode basis so that the prior can act there alone:
 
     O = Σ_i B_iᵀ n_i n_iᵀ B_i     (m × m: normal displacement of template point i per mode)
 
-Eigen-directions of O with μ_j ≤ τ · max μ are *unobserved*; the strain energy is kept as the
-prior on them (diagonalised within that subspace), and the observed directions get no prior at
-all. The returned model's ``mode_energy`` holds those per-mode prior weights, so the optimiser's
-penalty α Σ w_j c_j² is unchanged in form.
+Eigen-directions of O with μ_j ≤ τ · max μ are *unobserved*; the strain energy of their departure
+from the minimum-energy completion of the observed part is the prior on them (diagonalised within
+that subspace), and the observed directions get no prior at all. The returned model's
+``mode_energy`` holds those per-mode prior weights, so the optimiser's penalty α Σ w_j c_j² is
+unchanged in form.
 """
 
 from __future__ import annotations
@@ -23,7 +24,8 @@ import numpy as np
 from .linalg import gram
 from .model import Model
 
-__all__ = ["HOLD_THRESHOLD", "FrameHold", "hold_cost", "hold_terms", "observability", "unobserved_prior"]
+__all__ = ["HOLD_THRESHOLD", "FrameHold", "hold_cost", "hold_terms", "in_mode_basis", "observability",
+           "unobserved_prior"]
 
 
 def observability(template_map: np.ndarray, normals: np.ndarray) -> np.ndarray:
@@ -33,31 +35,49 @@ def observability(template_map: np.ndarray, normals: np.ndarray) -> np.ndarray:
     return normal_rows.T @ normal_rows
 
 
+def in_mode_basis(model: Model, rotation: np.ndarray, energy: np.ndarray) -> Model:
+    """The model with its modes replaced by ``modes @ rotation`` (m × k) and prior weights
+    ``energy`` (k,): displacements, tractions, template and fiducial maps all change together."""
+    n_fid = len(model.fiducials)
+    return dataclasses.replace(
+        model, modes=model.modes @ rotation, mode_tractions=model.mode_tractions @ rotation,
+        mode_energy=np.asarray(energy, dtype=np.float64), template_map=model.template_map @ rotation,
+        fiducial_map=model.fiducial_map @ rotation if n_fid else np.zeros((0, rotation.shape[1])))
+
+
 def unobserved_prior(model: Model, normals: np.ndarray, threshold: float = 1e-2,
                      observed_weight: float = 0.0) -> tuple[Model, int]:
     """The model in a mode basis split into observed (prior weight 0) and unobserved directions
     (prior weight = strain-energy stiffness within that subspace); also the number unobserved.
 
     ``threshold`` τ: relative observability below which a direction counts as unobserved.
-    ``observed_weight`` ε: the observed directions keep ε times their strain energy (0 = none),
-    a hold for frames where occlusion hides part of the outline.
+    ``observed_weight`` ε: the observed directions keep ε times their (conditional) strain energy
+    (0 = none).
+
+    The prior is the strain energy *conditional on the observed part*: with c = V_o a + V_u b
+    (observed / unobserved eigen-directions of O), the energy aᵀK_oo a + 2aᵀK_ou b + bᵀK_uu b is
+    written as aᵀ S a + b'ᵀ K_uu b' with b' = b + K_uu⁻¹ K_uo a and S = K_oo − K_ou K_uu⁻¹ K_uo
+    (the Schur complement), i.e. the observed modes carry their minimum-energy completion
+    −K_uu⁻¹ K_uo a in the unobserved directions, and only the departure b' from it is penalised.
+    Centring the prior on b = 0 instead pulls the unobserved part of every real deformation to
+    zero: an edge sees only normal motion, and the minimum-energy tangential completion of a
+    given normal motion is the one with no tangential traction (a frictionless indenter's,
+    pipette's or suction's), which is what b' = 0 gives. Measured on the block control set:
+    mean fiducial error 0.094 → 0.055 px (README "Forces").
     """
     seen = observability(model.template_map, normals)
     mu, V = np.linalg.eigh(0.5 * (seen + seen.T))
     unobserved = mu <= threshold * mu.max()
     K = np.diag(model.mode_energy)
-    Vu = V[:, unobserved]
-    ku, Ru = np.linalg.eigh(Vu.T @ K @ Vu)
-    Vo = V[:, ~unobserved]
-    ko, Ro = np.linalg.eigh(Vo.T @ K @ Vo)
-    rotation = np.hstack([Vo @ Ro, Vu @ Ru])
+    Vu, Vo = V[:, unobserved], V[:, ~unobserved]
+    K_uu, K_uo = Vu.T @ K @ Vu, Vu.T @ K @ Vo
+    completion = np.linalg.solve(K_uu, K_uo) if unobserved.any() else np.zeros((0, Vo.shape[1]))
+    schur = Vo.T @ K @ Vo - K_uo.T @ completion
+    ko, Ro = np.linalg.eigh(0.5 * (schur + schur.T))
+    ku, Ru = np.linalg.eigh(K_uu)
+    rotation = np.hstack([(Vo - Vu @ completion) @ Ro, Vu @ Ru])
     weights = np.concatenate([observed_weight * np.maximum(ko, 0.0), np.maximum(ku, 0.0)])
-    n_fid = len(model.fiducials)
-    rotated = dataclasses.replace(
-        model, modes=model.modes @ rotation, mode_tractions=model.mode_tractions @ rotation,
-        mode_energy=weights, template_map=model.template_map @ rotation,
-        fiducial_map=model.fiducial_map @ rotation if n_fid else model.fiducial_map[:, :len(weights)])
-    return rotated, int(unobserved.sum())
+    return in_mode_basis(model, rotation, weights), int(unobserved.sum())
 
 #: FrameHold's default threshold (``optimizer.hold``): chosen on block/occlusion (README "Forces").
 HOLD_THRESHOLD = 0.25

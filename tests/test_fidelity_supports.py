@@ -1,0 +1,144 @@
+"""Clamped supports and the conditional strain-energy prior (issue 11): a declared support moves
+only rigidly, and the prior on the poorly observed directions is centred on the minimum-energy
+completion of what the edges see."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from bemtrack_cli import build
+from bemtrack_cli.cli import main
+from bemtrack_cli.config import load_config
+from bemtrack_cli.core import bem, forces, prior
+from bemtrack_cli.core.mesh import build_mesh
+from bemtrack_cli.core.model import build_model
+from bemtrack_cli.core.track import template_normals
+from bemtrack_cli.errors import ConfigError
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+RECTANGLE = np.array([[-80, -55], [80, -55], [80, 55], [-80, 55]], float)
+
+
+def _non_rigid_part(model, nodes):
+    """‖(I − Q Qᵀ) D_s‖ / ‖D_s‖ of the modes' rows on ``nodes``: 0 when they move rigidly."""
+    rigid = bem.rigid_modes(model.mesh.nodes[nodes])
+    rows = np.stack([2 * nodes, 2 * nodes + 1], axis=1).ravel()
+    motion = model.modes[rows]
+    return np.linalg.norm(motion - rigid @ (rigid.T @ motion)) / np.linalg.norm(motion)
+
+
+@pytest.fixture(scope="module")
+def block_loaded():
+    mesh = build_mesh(RECTANGLE, 40)
+    mask = forces.traction_dof_mask(mesh, [(0, 1), (2, 3)])
+    return build_model(mesh, bem.Material(1e4, 0.3), load_mask=mask)
+
+
+def test_clamped_modes_move_the_support_only_rigidly(block_loaded):
+    support = [(2, 3)]
+    nodes = forces.region_nodes(block_loaded.mesh, support)
+    assert _non_rigid_part(block_loaded, nodes) > 0.1          # unclamped: the support deforms
+    clamped = forces.clamp_modes(block_loaded, support)
+    assert _non_rigid_part(clamped, nodes) < 1e-9
+    assert 0 < clamped.n_modes < block_loaded.n_modes
+    np.testing.assert_allclose(clamped.modes.T @ clamped.modes, np.eye(clamped.n_modes), atol=1e-9)
+    assert np.all(np.diff(clamped.mode_energy) >= 0) and clamped.mode_energy[0] > 0
+    # displacements, tractions and the template map change together
+    np.testing.assert_allclose(clamped.template_map,
+                               block_loaded.template_map @ (block_loaded.modes.T @ clamped.modes),
+                               atol=1e-9)
+    # each kept mode is a combination of the loaded-traction modes: no traction off the ranges
+    mask = forces.traction_dof_mask(block_loaded.mesh, [(0, 1), (2, 3)])
+    assert np.abs(clamped.mode_tractions[~mask]).max() == 0.0
+
+
+def test_region_nodes_are_the_exact_arc_not_whole_elements():
+    """The cell's support [43, 53] ends inside elements (vertex i at 3.75 i deg, 48 elements):
+    its nodes are those from 161.25 to 198.75 deg, where the FEM truth is clamped, not the
+    157.5–202.5 deg of the elements the tractions live on (which put the contour 1.1 px off at
+    the clamp's ends on cell-aspiration control, measured)."""
+    config = load_config(CONFIGS / "cell-push.yaml")
+    mesh = build.mesh_from_config(config)
+    nodes = forces.region_nodes(mesh, config.loads.support)
+    angles = np.sort(np.degrees(np.arctan2(mesh.nodes[nodes, 1], mesh.nodes[nodes, 0])) % 360)
+    np.testing.assert_allclose(angles, 161.25 + 3.75 * np.arange(11), atol=1e-6)
+    # a range that wraps past vertex 0 (the block's contact is [0, 1]; try [3, 0] on the block)
+    square = build_mesh(RECTANGLE, 40)
+    left = square.nodes[forces.region_nodes(square, [(3, 0)])]
+    assert np.allclose(left[:, 0], -80.0) and len(left) == 9
+
+
+def test_clamp_is_a_config_key_on_by_default():
+    assert load_config(CONFIGS / "block.yaml").loads.clamp is True
+    assert load_config(CONFIGS / "block.yaml", ["loads.clamp=false"]).loads.clamp is False
+    with pytest.raises(ConfigError) as info:
+        load_config(CONFIGS / "block.yaml", ["loads.clamp=3"])
+    assert any(p.startswith("loads.clamp:") for p in info.value.problems), info.value.problems
+
+
+def test_the_built_model_is_clamped_unless_told_not_to():
+    for overrides, clamped in (((), True), (("loads.clamp=false",), False)):
+        config = load_config(CONFIGS / "block.yaml", ["mesh.nodes=40", *overrides])
+        model = build.build_model_from_config(config)
+        nodes = forces.region_nodes(model.mesh, config.loads.support)
+        assert (_non_rigid_part(model, nodes) < 1e-9) == clamped
+
+
+def test_the_prior_is_the_energy_conditional_on_the_observed_part(block_loaded):
+    """In the rotated basis the strain energy splits exactly into observed (prior weight 0) and
+    unobserved columns, with no cross term: each observed mode carries its minimum-energy
+    completion, so the prior does not pull the unobserved part of a real deformation to zero."""
+    rotated, n_unobserved = prior.unobserved_prior(block_loaded, template_normals(block_loaded))
+    assert 0 < n_unobserved < rotated.n_modes
+    R = block_loaded.modes.T @ rotated.modes                      # c_old = R c_new
+    K = R.T @ (block_loaded.mode_energy[:, None] * R)              # the energy in the new basis
+    observed = rotated.mode_energy == 0
+    assert observed.sum() == rotated.n_modes - n_unobserved
+    scale = np.abs(K).max()
+    assert np.abs(K[np.ix_(observed, ~observed)]).max() < 1e-9 * scale
+    np.testing.assert_allclose(K[np.ix_(~observed, ~observed)], np.diag(rotated.mode_energy[~observed]),
+                               atol=1e-9 * scale)
+    # same displacements as before: the basis spans the same space
+    assert np.linalg.svd(R, compute_uv=False).min() > 1e-6
+    # the prior vanishes on the minimum-energy completion of an observed displacement
+    a = np.zeros(rotated.n_modes)
+    a[np.flatnonzero(observed)[:3]] = [1.0, -2.0, 0.5]
+    c_old = R @ a
+    unobs_dirs = R[:, ~observed]                                   # vary the unobserved part
+    energy = lambda c: c @ (block_loaded.mode_energy * c)          # noqa: E731
+    grad = 2 * unobs_dirs.T @ (block_loaded.mode_energy * c_old)
+    assert np.abs(grad).max() < 1e-9 * energy(c_old)
+
+
+def _run(folder: Path, config: Path, out: Path, *overrides: str) -> dict:
+    args = ["track", str(folder), "--config", str(config), "-o", str(out), "--no-overlays", "-q"]
+    for override in overrides:
+        args += ["--set", override]
+    result = CliRunner().invoke(main, args)
+    assert result.exit_code == 0, result.output
+    result = CliRunner().invoke(main, ["evaluate", str(out), "--truth", str(folder), "--json"])
+    assert result.exit_code == 0, result.output
+    return json.loads(result.stdout)["summary"]
+
+
+@pytest.fixture(scope="module")
+def block_spurious_set(tmp_path_factory):
+    from bemtrack_cli.synth_cmd import write_synthetic_set
+    folder = tmp_path_factory.mktemp("supports") / "block" / "spurious"
+    write_synthetic_set("block", "spurious", folder)
+    return folder
+
+
+@pytest.mark.slow
+def test_a_clamped_support_keeps_clutter_from_sliding_the_block(block_spurious_set, tmp_path):
+    """Clutter under the block's faces slides them along themselves when the support may deform:
+    2.90 px mean fiducial error with loads.clamp=false, 0.39 px clamped (measured)."""
+    clamped = _run(block_spurious_set, CONFIGS / "block.yaml", tmp_path / "clamped")
+    free = _run(block_spurious_set, CONFIGS / "block.yaml", tmp_path / "free", "loads.clamp=false")
+    assert clamped["fiducial_mean_px"] <= 0.6
+    assert free["fiducial_mean_px"] > 1.5
