@@ -276,7 +276,18 @@ def test_a_hidden_face_is_held_to_the_fit_start_and_a_seen_outline_is_not(loaded
     problem.frame_prior.update(problem, hidden_edges, z, start=start)
     assert problem.hold is not None
     columns, F, centre = problem.hold
-    np.testing.assert_array_equal(centre, start)      # held to where the fit started
+    # held to the start's deformation and scale, at the rigid pose that leaves the visible
+    # points' normal motion from z least changed (least squares: its normal equations hold)
+    np.testing.assert_array_equal(centre[[1]], start[[1]])
+    np.testing.assert_array_equal(centre[4:], start[4:])
+    _, frame, sq = problem.residuals(z, hidden_edges)
+    root_v = np.sqrt(frame[3] / (1.0 + sq / 9.0))[:, None]        # the hold's visibility weights
+    J_vis = root_v * problem.directional_jacobian(
+        z, template_normals(loaded_model) @ rotation(pose.theta).T
+        * np.sqrt(problem.point_weights)[:, None])[:, columns]
+    residual = J_vis @ (centre - z)[columns]
+    assert np.abs(J_vis[:, [0, 2, 3]].T @ residual).max() < 1e-9 * np.abs(J_vis.T @ J_vis).max()
+    assert not np.allclose(centre[[0, 2, 3]], z[[0, 2, 3]])      # the modes' change is offset
     assert 0 < F.shape[1] < len(columns)
     # each held direction d is one the visible points barely see: their share of its normal
     # motion Σ_vis (j·d)² / Σ_all (j·d)² is below the threshold (d = O⁺ F_p, since F_p ∝ O d_p; O = JᵀJ)
@@ -288,6 +299,31 @@ def test_a_hidden_face_is_held_to_the_fit_start_and_a_seen_outline_is_not(loaded
     for d in (np.linalg.pinv(seen_by_all, rcond=1e-9, hermitian=True) @ F).T:
         motion = (J @ d) ** 2
         assert motion @ visible < 0.25 * motion.sum()
+
+
+def test_a_body_moving_under_the_occluder_is_followed_not_held_back():
+    """The hold's centre is the previous shape moved rigidly with the visible points: a body
+    translated 4 px left and turned with its left face hidden is fitted to its new pose. Held at
+    the previous frame's parameters themselves (the centre before), the hidden face stays
+    behind: a translation has a component in the held directions."""
+    from bemtrack_cli.core import prior
+    from bemtrack_cli.core.geometry import Pose
+    from bemtrack_cli.core.optimize import fit
+    from bemtrack_cli.core.track import TrackSettings, make_problem, template_normals, template_xy
+    mesh = build_mesh(RECTANGLE, 40)
+    mask = forces.traction_dof_mask(mesh, [(0, 1), (2, 3)])
+    clamped = forces.clamp_modes(build_model(mesh, bem.Material(1e4, 0.3), load_mask=mask), [(2, 3)])
+    model = prior.unobserved_prior(clamped, template_normals(clamped))[0]
+    problem = make_problem(model, TrackSettings(hold=0.25))
+    previous = Pose(320.0, 240.0, 0.0, 1.0)
+    moved = Pose(316.0, 241.0, np.radians(0.8), 1.0)
+    edges = _outline_edges(model, moved, keep=lambda p: p[:, 0] > 270.0)
+    result = fit(problem, edges, previous, np.zeros(model.n_modes))
+    truth = template_xy(model, moved, np.zeros(model.n_modes))
+    tracked = template_xy(model, result.pose, result.coeffs)
+    hidden = truth[:, 0] <= 270.0
+    assert np.abs(tracked - truth)[hidden].max() < 0.3
+    assert np.abs(tracked - truth)[~hidden].max() < 0.3
 
 
 def test_hold_gradient_and_normal_equations_match_finite_differences(loaded_model):

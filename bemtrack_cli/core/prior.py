@@ -133,7 +133,10 @@ class FrameHold:
         return ((V * np.sqrt(mu)) @ U[:, poor]) * stiffness
 
     def update(self, problem, edges, z: np.ndarray, start: np.ndarray | None = None) -> None:
-        """Set ``problem.hold`` for this fit: (z indices, F, z_start), or None if nothing is held."""
+        """Set ``problem.hold`` for this fit: (z indices, F, centre), or None if nothing is held.
+
+        ``z``: the parameters after the pose-only stage; ``start``: where the fit started (the
+        previous frame's solution; None = ``z``). The centre is :meth:`centre`."""
         _, frame, sq = problem.residuals(z, edges)
         matched = np.ones(len(sq), bool) if frame is None else frame[3]
         visibility = matched / (1.0 + sq / self.radius_sq)
@@ -142,8 +145,33 @@ class FrameHold:
         root_w = np.sqrt(problem.point_weights)[:, None]
         J = problem.directional_jacobian(z, image_normals * root_w)[:, self.columns]
         F = self.factor(J, visibility)
-        centre = np.array(z if start is None else start, dtype=np.float64)
+        centre = self.centre(J, visibility, z, start)
         problem.hold = (self.columns, F, centre) if F.size else None
+
+    def centre(self, J: np.ndarray, visibility: np.ndarray, z: np.ndarray,
+               start: np.ndarray | None) -> np.ndarray:
+        """Where the held directions are held: the previous frame's deformation and scale, moved
+        rigidly to where this frame's visible points put the body.
+
+        z_c = start with (θ, X, Y) from the pose-only stage's z, corrected by the rigid motion Δ
+        that keeps the visible points' normal motion unchanged when the scale goes back to
+        start's: min_Δ Σ_i v_i (j_iᵀ(z_c − z))² over Δ (linear, 3 unknowns). Held at ``start``
+        itself, the hidden part would also be held against the rigid motion the visible points
+        see (a translation has a component in the held directions): the block, which moves 9 px
+        left under its occluder, lagged (3.70 px mean fiducial error; 1.67 px centred here).
+        The scale is not taken from the pose-only stage: that stage fits the previous shape to
+        a more deformed one, and the visible part's extra compression shows as a smaller scale.
+        """
+        if start is None:
+            return np.array(z, dtype=np.float64)
+        centre = np.array(start, dtype=np.float64)
+        centre[[0, 2, 3]] = z[[0, 2, 3]]
+        offset = (centre - z)[self.columns]              # the scale (and modes) put back
+        root_v = np.sqrt(np.clip(visibility, 0.0, 1.0))
+        rigid = J[:, [0, 2, 3]] * root_v[:, None]         # pose columns come first in J
+        shift, *_ = np.linalg.lstsq(rigid, -(J @ offset) * root_v, rcond=1e-9)
+        centre[[0, 2, 3]] += shift
+        return centre
 
 
 def hold_cost(hold, z: np.ndarray) -> float:
