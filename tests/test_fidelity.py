@@ -239,6 +239,33 @@ def test_the_hold_takes_only_what_the_visible_points_do_not_see():
     assert hold.factor(J, np.array([1.0, 1.0, 1.0, 0.0])).shape[1] == 0
 
 
+def test_with_every_point_visible_enough_nothing_is_held_and_no_jacobian_is_made(loaded_model):
+    """μ ≥ min visibility (O_vis ⪰ min v · O): the bound behind the hold's early exit, on random
+    rows, and the exit itself (the Jacobian, the update's main cost, is not computed)."""
+    from bemtrack_cli.core.geometry import Pose
+    from bemtrack_cli.core.prior import FrameHold
+    from bemtrack_cli.core.track import TrackSettings, make_problem
+    hold = FrameHold.__new__(FrameHold)
+    hold.threshold, hold.weight = 0.25, 1.0
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        J = rng.normal(size=(60, 6)) * rng.uniform(0.1, 3.0, 6)
+        visibility = rng.uniform(0.25, 1.0, 60)
+        assert hold.factor(J, visibility).shape[1] == 0
+    problem = make_problem(loaded_model, TrackSettings(hold=0.25))
+    pose = Pose(320.0, 240.0, 0.0, 1.0)
+    z = problem.pack(pose, np.zeros(loaded_model.n_modes))
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("the Jacobian was computed")
+    problem.directional_jacobian = refuse
+    problem.frame_prior.update(problem, _outline_edges(loaded_model, pose), z, start=z)
+    assert problem.hold is None
+    with pytest.raises(AssertionError, match="Jacobian"):     # a hidden face needs it
+        problem.frame_prior.update(problem, _outline_edges(loaded_model, pose,
+                                                           keep=lambda p: p[:, 0] > 270.0), z)
+
+
 @pytest.fixture(scope="module")
 def loaded_model():
     from bemtrack_cli.core import prior

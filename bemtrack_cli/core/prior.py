@@ -140,6 +140,14 @@ class FrameHold:
         _, frame, sq = problem.residuals(z, edges)
         matched = np.ones(len(sq), bool) if frame is None else frame[3]
         visibility = matched / (1.0 + sq / self.radius_sq)
+        # O_vis ⪰ (min_i v_i) O over the points that count, so every share μ is at least the
+        # smallest visibility: with all of them above the threshold nothing can be held, and the
+        # Jacobian and both eigen-decompositions are skipped (the control sets' usual frame;
+        # block control: 0.86 ms of a 3.6 ms fit, benchmarks/bench_prior.py).
+        counted = problem.point_weights > 0
+        if not counted.any() or visibility[counted].min() >= self.threshold:
+            problem.hold = None
+            return
         c, s = np.cos(z[0] / problem.radius), np.sin(z[0] / problem.radius)
         image_normals = self.normals @ np.array([[c, s], [-s, c]])        # R(θ) n_i
         root_w = np.sqrt(problem.point_weights)[:, None]
