@@ -396,11 +396,11 @@ def block_occlusion_set(tmp_path_factory):
 @pytest.mark.slow
 def test_the_occluded_face_does_not_drift(block_occlusion_set, tmp_path):
     """Fails when the occluded part's drift comes back: without the per-frame hold the hidden face
-    runs to the occluder's edge (20.9 px mean fiducial error, measured), with it 3.7 px."""
+    runs to the occluder's edge (22.0 px mean fiducial error, measured), with it 1.67 px."""
     held = _track(block_occlusion_set, tmp_path / "held")["summary"]
     free = _track(block_occlusion_set, tmp_path / "free", "optimizer.hold=0")["summary"]
-    assert held["fiducial_mean_px"] <= 5.0
-    assert held["hausdorff_max_px"] <= 15.0
+    assert held["fiducial_mean_px"] <= 2.0
+    assert held["hausdorff_max_px"] <= 7.0
     assert free["fiducial_mean_px"] > 10.0
 
 
