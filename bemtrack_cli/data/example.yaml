@@ -190,6 +190,9 @@ overlay:
 loads:
   contact: null
   support: null
+  # The support holds the body: its nodes move only rigidly with it (a clamp, as in an FEM
+  # model's fixed boundary). false: it only carries reaction tractions and may deform. Default true.
+  clamp: true
 
 # Regions for forces.csv (resultant fx, fy, moment per frame): a list of [first, last] ranges or
 # a mapping name: [first, last]. Default null (one region per edge between corners).
