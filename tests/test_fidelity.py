@@ -241,7 +241,8 @@ def test_the_hold_takes_only_what_the_visible_points_do_not_see():
 
 def test_with_every_point_visible_enough_nothing_is_held_and_no_jacobian_is_made(loaded_model):
     """μ ≥ min visibility (O_vis ⪰ min v · O): the bound behind the hold's early exit, on random
-    rows, and the exit itself (the Jacobian, the update's main cost, is not computed)."""
+    rows, and the exit itself (without the weak-direction term the Jacobian, the update's main
+    cost, is not computed)."""
     from bemtrack_cli.core.geometry import Pose
     from bemtrack_cli.core.prior import FrameHold
     from bemtrack_cli.core.track import TrackSettings, make_problem
@@ -253,6 +254,7 @@ def test_with_every_point_visible_enough_nothing_is_held_and_no_jacobian_is_made
         visibility = rng.uniform(0.25, 1.0, 60)
         assert hold.factor(J, visibility).shape[1] == 0
     problem = make_problem(loaded_model, TrackSettings(hold=0.25))
+    problem.frame_prior.weak_threshold = 0.0        # the weak-direction term needs the Jacobian
     pose = Pose(320.0, 240.0, 0.0, 1.0)
     z = problem.pack(pose, np.zeros(loaded_model.n_modes))
 
@@ -292,6 +294,7 @@ def test_a_hidden_face_is_held_to_the_fit_start_and_a_seen_outline_is_not(loaded
     problem = make_problem(loaded_model, TrackSettings(hold=0.25))
     assert problem.frame_prior is not None
     assert make_problem(loaded_model, TrackSettings()).frame_prior is None      # off by default
+    problem.frame_prior.weak_threshold = 0.0        # the hold alone (the weak term: test_fidelity_supports)
     pose = Pose(320.0, 240.0, 0.01, 1.0)
     z = problem.pack(pose, np.zeros(loaded_model.n_modes))
     problem.frame_prior.update(problem, _outline_edges(loaded_model, pose), z)
@@ -358,6 +361,7 @@ def test_hold_gradient_and_normal_equations_match_finite_differences(loaded_mode
     from bemtrack_cli.core.prior import hold_cost, hold_terms
     from bemtrack_cli.core.track import TrackSettings, make_problem
     problem = make_problem(loaded_model, TrackSettings(hold=0.25))
+    problem.frame_prior.weak_threshold = 0.0        # one term: its centre is problem.hold[2]
     pose = Pose(320.0, 240.0, 0.0, 1.0)
     z = problem.pack(pose, np.zeros(loaded_model.n_modes))
     edges = _outline_edges(loaded_model, pose, keep=lambda p: p[:, 0] > 270.0)

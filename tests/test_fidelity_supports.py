@@ -142,3 +142,77 @@ def test_a_clamped_support_keeps_clutter_from_sliding_the_block(block_spurious_s
     free = _run(block_spurious_set, CONFIGS / "block.yaml", tmp_path / "free", "loads.clamp=false")
     assert clamped["fiducial_mean_px"] <= 0.6
     assert free["fiducial_mean_px"] > 1.5
+
+
+# --------------------------------------------------------------------------- weak directions
+def _weak_hold(energy, threshold=1e-3):
+    hold = prior.FrameHold.__new__(prior.FrameHold)
+    hold.columns = np.arange(4 + len(energy))
+    hold.weak_threshold = threshold
+    hold.free_energy = np.diag(np.asarray(energy, float))
+    return hold
+
+
+def test_weak_directions_get_the_least_energy_and_their_pose_part_stays_free():
+    """A direction of pose + free modes that the outline barely sees (eigenvalue 1e-6 of the
+    largest) is penalised by the modes' energy beyond its minimum given the rest:
+    α (hᵀ E c)² / (hᵀ E h) for its mode part h; nothing when no direction is that weak."""
+    hold = _weak_hold([1.0, 4.0])
+    d = np.array([0.6, 0.0, 0.0, 0.0, 0.48, 0.64])             # rotation + two modes, unit length
+    others = np.linalg.svd(np.eye(6) - np.outer(d, d))[0][:, :5]
+    V = np.column_stack([d, others])
+    mu = np.array([1e-6, 1.0, 2.0, 3.0, 4.0, 5.0])
+    F = hold.weak_factor((mu, V), alpha=2.0)
+    assert F.shape == (6, 1) and np.all(F[:4] == 0.0)           # the pose part is not penalised
+    E, h = np.diag([1.0, 4.0]), d[4:]
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        z = rng.normal(size=6)
+        expected = 2.0 * (h @ E @ z[4:]) ** 2 / (h @ E @ h)
+        assert float(np.sum((F.T @ z) ** 2)) == pytest.approx(expected, rel=1e-12)
+    # a mode combination E-orthogonal to h (the least-energy explanation) costs nothing
+    c = np.array([4.0 * h[1], -h[0]])                           # (E h) ⟂ c
+    assert float(np.sum((F.T @ np.concatenate([np.zeros(4), c])) ** 2)) < 1e-20
+    assert hold.weak_factor((np.array([1.0, 2.0, 3.0, 4.0, 5.0, 6.0]), V), 2.0).shape[1] == 0
+    # the hold's terms add up: a list of terms costs and weighs the sum of its parts
+    centre = rng.normal(size=6)
+    terms = [(hold.columns, F, np.zeros(6)), (hold.columns, 0.5 * V[:, 1:3], centre)]
+    z = rng.normal(size=6)
+    assert prior.hold_cost(terms, z) == pytest.approx(sum(prior.hold_cost(t, z) for t in terms))
+    H, g = prior.hold_terms(terms, z, 6)
+    parts = [prior.hold_terms(t, z, 6) for t in terms]
+    np.testing.assert_allclose(H, parts[0][0] + parts[1][0])
+    np.testing.assert_allclose(g, parts[0][1] + parts[1][1])
+
+
+def test_free_energy_is_the_conditional_energy_of_the_free_modes():
+    config = load_config(CONFIGS / "cell-push.yaml")
+    model = build.model_for_tracking(config, None)
+    hold = prior.FrameHold(model, template_normals(model))
+    free = model.mode_energy == 0.0
+    assert hold.free_energy.shape == (free.sum(), free.sum())
+    # in the prior's basis the free modes' energies are diagonal and positive (Schur complement)
+    off = hold.free_energy - np.diag(np.diag(hold.free_energy))
+    assert np.abs(off).max() < 1e-6 * np.abs(hold.free_energy).max()
+    assert np.all(np.diag(hold.free_energy) > 0)
+
+
+@pytest.fixture(scope="module")
+def cell_push_set(tmp_path_factory):
+    from bemtrack_cli.synth_cmd import write_synthetic_set
+    folder = tmp_path_factory.mktemp("supports") / "cell-push" / "control"
+    write_synthetic_set("cell-push", "control", folder)
+    return folder
+
+
+@pytest.mark.slow
+def test_a_round_cells_rotation_is_pinned_by_its_dent(cell_push_set, tmp_path, monkeypatch):
+    """Measured: cell-push control 0.277 px mean fiducial error with the weak-direction energy,
+    0.399 px without it (its error then a rotation of up to 1.4°)."""
+    with_weak = _run(cell_push_set, CONFIGS / "cell-push.yaml", tmp_path / "weak")
+    monkeypatch.setattr(prior.FrameHold, "weak_factor",
+                        lambda self, eig, alpha: np.zeros((len(self.columns), 0)))
+    without = _run(cell_push_set, CONFIGS / "cell-push.yaml", tmp_path / "none")
+    assert with_weak["fiducial_mean_px"] <= 0.3
+    assert without["fiducial_mean_px"] > 0.35
+    assert with_weak["hausdorff_max_px"] <= 1.5

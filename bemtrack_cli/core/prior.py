@@ -21,6 +21,7 @@ import dataclasses
 
 import numpy as np
 
+from . import bem
 from .linalg import gram
 from .model import Model
 
@@ -81,6 +82,9 @@ def unobserved_prior(model: Model, normals: np.ndarray, threshold: float = 1e-2,
 
 #: FrameHold's default threshold (``optimizer.hold``): chosen on block/occlusion (README "Forces").
 HOLD_THRESHOLD = 0.25
+#: FrameHold's weak-direction threshold (relative to the largest eigenvalue of O over pose + free
+#: modes): chosen on cell-push control; 3e-4 to 3e-3 gave the same cell fits, 1e-2 broke them.
+WEAK_THRESHOLD = 3e-4
 
 
 class FrameHold:
@@ -112,17 +116,26 @@ class FrameHold:
     """
 
     def __init__(self, model: Model, normals: np.ndarray, threshold: float = HOLD_THRESHOLD,
-                 weight: float = 1.0, radius: float = 3.0):
+                 weight: float = 1.0, radius: float = 3.0, weak_threshold: float = WEAK_THRESHOLD):
         free = np.flatnonzero(np.asarray(model.mode_energy) == 0.0)
         self.columns = np.concatenate([np.arange(4), 4 + free])     # pose + free modes in z
         self.normals = np.asarray(normals, dtype=np.float64)
         self.threshold = float(threshold)
         self.weight = float(weight)
         self.radius_sq = float(radius) ** 2
+        self.weak_threshold = float(weak_threshold)
+        # the free modes' (conditional) strain energy, in the units of mode_energy (λ = K / E):
+        # the static prior gives them none, the weak directions below use it
+        self.free_energy = np.zeros((len(free), len(free)))
+        if self.weak_threshold > 0 and len(free):
+            mass = bem.traction_displacement_mass(model.mesh)
+            K = model.mode_tractions[:, free].T @ (mass @ model.modes[:, free]) / model.material.E
+            self.free_energy = 0.5 * (K + K.T)
 
-    def factor(self, J: np.ndarray, visibility: np.ndarray) -> np.ndarray:
-        """F (k, p) with hold = |Fᵀ Δz_k|², for normal-motion rows J (M, k) and visibilities (M,)."""
-        mu, V = np.linalg.eigh(gram(J))
+    def factor(self, J: np.ndarray, visibility: np.ndarray, eig=None) -> np.ndarray:
+        """F (k, p) with hold = |Fᵀ Δz_k|², for normal-motion rows J (M, k) and visibilities (M,);
+        ``eig``: the eigen-decomposition of JᵀJ if already computed."""
+        mu, V = np.linalg.eigh(gram(J)) if eig is None else eig
         rank = mu > 1e-9 * mu.max()      # e.g. a circle's rotation: seen by no point, not held here
         mu, V = mu[rank], V[:, rank]
         whiten = V / np.sqrt(mu)         # O = I in these coordinates
@@ -131,6 +144,33 @@ class FrameHold:
         poor = seen < self.threshold
         stiffness = np.sqrt(self.weight * np.clip(1.0 - seen[poor], 0.0, 1.0))
         return ((V * np.sqrt(mu)) @ U[:, poor]) * stiffness
+
+    def weak_factor(self, eig, alpha: float) -> np.ndarray:
+        """F_w (k, p) with penalty |F_wᵀ z_k|²: the free modes' strain energy along the directions
+        of pose + free modes that the whole outline barely sees (eigenvalues of O = JᵀJ below
+        ``weak_threshold`` × the largest), beyond its minimum given the rest.
+
+        On a round cell such a direction is a rotation plus a shift of the dent along the outline
+        by an asymmetric contact pressure: the dent alone pins the rotation, and with the free
+        modes carrying no prior the fit took either (cell-push control: all of its 0.40 px error
+        was a rotation, 1.4° at the last frame). The direction exists only once the cell is
+        dented, so it is found per frame. With H the mode parts of those directions and E the
+        free modes' energy, the penalty α cᵀ E H (Hᵀ E H)⁻¹ Hᵀ E c picks, among outlines that
+        look alike, the one with the least strain energy (a pipette's symmetric push); the pose
+        parts stay free. Zero when no direction is that weak (the block, the beam).
+        """
+        mu, V = eig
+        weak = mu < self.weak_threshold * mu.max()
+        if self.weak_threshold <= 0 or not weak.any() or not self.free_energy.size:
+            return np.zeros((len(self.columns), 0))
+        H = V[4:, weak]
+        scaled = self.free_energy @ H                                # E H
+        inner = H.T @ scaled                                         # Hᵀ E H
+        w, U = np.linalg.eigh(0.5 * (inner + inner.T))
+        keep = w > 1e-12 * max(w.max(), 0.0)
+        F = np.zeros((len(self.columns), int(keep.sum())))
+        F[4:] = scaled @ (U[:, keep] / np.sqrt(w[keep])) * np.sqrt(alpha)
+        return F
 
     def update(self, problem, edges, z: np.ndarray, start: np.ndarray | None = None) -> None:
         """Set ``problem.hold`` for this fit: (z indices, F, centre), or None if nothing is held.
@@ -142,19 +182,26 @@ class FrameHold:
         visibility = matched / (1.0 + sq / self.radius_sq)
         # O_vis ⪰ (min_i v_i) O over the points that count, so every share μ is at least the
         # smallest visibility: with all of them above the threshold nothing can be held, and the
-        # Jacobian and both eigen-decompositions are skipped (the control sets' usual frame;
-        # block control: 0.86 ms of a 3.6 ms fit, benchmarks/bench_prior.py).
+        # hold's eigen-decomposition is skipped (the control sets' usual frame).
         counted = problem.point_weights > 0
-        if not counted.any() or visibility[counted].min() >= self.threshold:
+        hidden = counted.any() and visibility[counted].min() < self.threshold
+        if not hidden and self.weak_threshold <= 0:
             problem.hold = None
             return
         c, s = np.cos(z[0] / problem.radius), np.sin(z[0] / problem.radius)
         image_normals = self.normals @ np.array([[c, s], [-s, c]])        # R(θ) n_i
         root_w = np.sqrt(problem.point_weights)[:, None]
         J = problem.directional_jacobian(z, image_normals * root_w)[:, self.columns]
-        F = self.factor(J, visibility)
-        centre = self.centre(J, visibility, z, start)
-        problem.hold = (self.columns, F, centre) if F.size else None
+        eig = np.linalg.eigh(gram(J))
+        terms = []
+        if hidden:
+            F = self.factor(J, visibility, eig)
+            if F.size:
+                terms.append((self.columns, F, self.centre(J, visibility, z, start)))
+        weak = self.weak_factor(eig, problem.alpha)
+        if weak.size:
+            terms.append((self.columns, weak, np.zeros(len(z))))
+        problem.hold = None if not terms else terms[0] if len(terms) == 1 else terms
 
     def centre(self, J: np.ndarray, visibility: np.ndarray, z: np.ndarray,
                start: np.ndarray | None) -> np.ndarray:
@@ -182,25 +229,31 @@ class FrameHold:
         return centre
 
 
-def hold_cost(hold, z: np.ndarray) -> float:
-    """|Fᵀ (z − z_start)|² over the held parameters (0 without a hold)."""
+def _terms(hold) -> list:
+    """The hold as a list of (columns, F, centre) terms (a single term, a list, or None)."""
     if hold is None:
-        return 0.0
-    columns, F, start = hold
-    a = F.T @ (z[columns] - start[columns])
-    return float(a @ a)
+        return []
+    return list(hold) if isinstance(hold, list) else [hold]
+
+
+def hold_cost(hold, z: np.ndarray) -> float:
+    """Σ |Fᵀ (z − z_c)|² over the hold's terms and their parameters (0 without a hold)."""
+    total = 0.0
+    for columns, F, start in _terms(hold):
+        a = F.T @ (z[columns] - start[columns])
+        total += float(a @ a)
+    return total
 
 
 def hold_terms(hold, z: np.ndarray, n_active: int) -> tuple[np.ndarray, np.ndarray]:
     """The hold's half Hessian F Fᵀ and half gradient F Fᵀ Δz on the first n_active parameters,
-    as ``optimize._lm_stage`` adds them to JᵀWJ and JᵀWr (zeros without a hold)."""
+    summed over its terms, as ``optimize._lm_stage`` adds them to JᵀWJ and JᵀWr (zeros without
+    a hold)."""
     H, g = np.zeros((n_active, n_active)), np.zeros(n_active)
-    if hold is None:
-        return H, g
-    columns, F, start = hold
-    keep = columns < n_active
-    idx, Fk = columns[keep], F[keep]
-    a = F.T @ (z[columns] - start[columns])
-    H[np.ix_(idx, idx)] = Fk @ Fk.T
-    g[idx] = Fk @ a
+    for columns, F, start in _terms(hold):
+        keep = columns < n_active
+        idx, Fk = columns[keep], F[keep]
+        a = F.T @ (z[columns] - start[columns])
+        H[np.ix_(idx, idx)] += Fk @ Fk.T
+        g[idx] += Fk @ a
     return H, g
