@@ -84,6 +84,8 @@ def unobserved_prior(model: Model, normals: np.ndarray, threshold: float = 1e-2,
 HOLD_THRESHOLD = 0.25
 #: FrameHold's weak-direction threshold (relative to the largest eigenvalue of O over pose + free
 #: modes): chosen on cell-push control; 3e-4 to 3e-3 gave the same cell fits, 1e-2 broke them.
+#: On cell-push the rotation's direction is at 1e-9..2e-5 and three more lie at 1.2e-4..2.5e-4;
+#: those three carry the gain (5e-5, the rotation's alone: 0.378 px against 0.277).
 WEAK_THRESHOLD = 3e-4
 
 
