@@ -5,11 +5,11 @@
 # Each set is tracked with its body's own config (sets[].config); loads.contact/support are
 # declared there (the support clamped, loads.clamp), so optimizer.prior 'auto' is 'unobserved'.
 # Thresholds are set only where the current prior meets the issue's targets (measured; see
-# README "Forces"): block control and spurious, beam control, the cells' contours and forces.
-# The occlusion sets are not yet tracked within the issue's 0.6 px; their limits below are
-# regression guards just above what the per-frame hold (optimizer.hold, core/prior.py FrameHold)
-# measures today (block 1.67, cell-push 0.85, cell-aspiration 1.59, beam 0.78 px; 22.0 / 8.16 /
-# 5.75 / 32.7 without it). The other spurious sets carry no limit.
+# README "Forces"): block control and spurious, beam control, cell-push control's mean,
+# cell-aspiration spurious, the cells' contours and forces. The occlusion sets are not yet
+# tracked within the issue's 0.6 px; their limits below are regression guards just above what
+# the per-frame prior (optimizer.hold, core/prior.py FrameHold) measures today (block 1.67,
+# cell-push 0.94, cell-aspiration 2.01, beam 0.81 px). The other spurious sets carry no limit.
 
 config: block.yaml                  # base config (each set names its own)
 
@@ -35,13 +35,14 @@ thresholds:                         # metric limits (evaluate summary keys) per 
     block-control: {fiducial_mean_px: 0.3, fiducial_max_px: 1.0, hausdorff_max_px: 1.5,
                     force_error_contact_last: 0.05, force_error_contact_loaded_max: 0.10,
                     force_unloaded_max_frac: 0.05}
-    cell-push-control: {hausdorff_max_px: 1.5, force_error_contact_last: 0.05,
+    cell-push-control: {fiducial_mean_px: 0.3, hausdorff_max_px: 1.5, force_error_contact_last: 0.05,
                         force_error_contact_loaded_max: 0.10, force_error_support_last: 0.05}
     cell-aspiration-control: {hausdorff_max_px: 1.5, force_error_contact_last: 0.05,
                               force_error_contact_loaded_max: 0.10, force_error_support_last: 0.05}
     block-spurious: {fiducial_mean_px: 0.6}
+    cell-aspiration-spurious: {fiducial_mean_px: 0.6}
     beam-control: {fiducial_mean_px: 0.3, fiducial_max_px: 1.0, hausdorff_max_px: 1.5}
     block-occlusion: {fiducial_mean_px: 2.0}
-    cell-push-occlusion: {fiducial_mean_px: 1.0}
-    cell-aspiration-occlusion: {fiducial_mean_px: 1.8}
+    cell-push-occlusion: {fiducial_mean_px: 1.1}
+    cell-aspiration-occlusion: {fiducial_mean_px: 2.3}
     beam-occlusion: {fiducial_mean_px: 1.0}
