@@ -239,6 +239,35 @@ def test_the_hold_takes_only_what_the_visible_points_do_not_see():
     assert hold.factor(J, np.array([1.0, 1.0, 1.0, 0.0])).shape[1] == 0
 
 
+def test_with_every_point_visible_enough_nothing_is_held_and_no_jacobian_is_made(loaded_model):
+    """μ ≥ min visibility (O_vis ⪰ min v · O): the bound behind the hold's early exit, on random
+    rows, and the exit itself (without the weak-direction term the Jacobian, the update's main
+    cost, is not computed)."""
+    from bemtrack_cli.core.geometry import Pose
+    from bemtrack_cli.core.prior import FrameHold
+    from bemtrack_cli.core.track import TrackSettings, make_problem
+    hold = FrameHold.__new__(FrameHold)
+    hold.threshold, hold.weight = 0.25, 1.0
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        J = rng.normal(size=(60, 6)) * rng.uniform(0.1, 3.0, 6)
+        visibility = rng.uniform(0.25, 1.0, 60)
+        assert hold.factor(J, visibility).shape[1] == 0
+    problem = make_problem(loaded_model, TrackSettings(hold=0.25))
+    problem.frame_prior.weak_threshold = 0.0        # the weak-direction term needs the Jacobian
+    pose = Pose(320.0, 240.0, 0.0, 1.0)
+    z = problem.pack(pose, np.zeros(loaded_model.n_modes))
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("the Jacobian was computed")
+    problem.directional_jacobian = refuse
+    problem.frame_prior.update(problem, _outline_edges(loaded_model, pose), z, start=z)
+    assert problem.hold is None
+    with pytest.raises(AssertionError, match="Jacobian"):     # a hidden face needs it
+        problem.frame_prior.update(problem, _outline_edges(loaded_model, pose,
+                                                           keep=lambda p: p[:, 0] > 270.0), z)
+
+
 @pytest.fixture(scope="module")
 def loaded_model():
     from bemtrack_cli.core import prior
@@ -265,6 +294,7 @@ def test_a_hidden_face_is_held_to_the_fit_start_and_a_seen_outline_is_not(loaded
     problem = make_problem(loaded_model, TrackSettings(hold=0.25))
     assert problem.frame_prior is not None
     assert make_problem(loaded_model, TrackSettings()).frame_prior is None      # off by default
+    problem.frame_prior.weak_threshold = 0.0        # the hold alone (the weak term: test_fidelity_supports)
     pose = Pose(320.0, 240.0, 0.01, 1.0)
     z = problem.pack(pose, np.zeros(loaded_model.n_modes))
     problem.frame_prior.update(problem, _outline_edges(loaded_model, pose), z)
@@ -276,7 +306,18 @@ def test_a_hidden_face_is_held_to_the_fit_start_and_a_seen_outline_is_not(loaded
     problem.frame_prior.update(problem, hidden_edges, z, start=start)
     assert problem.hold is not None
     columns, F, centre = problem.hold
-    np.testing.assert_array_equal(centre, start)      # held to where the fit started
+    # held to the start's deformation and scale, at the rigid pose that leaves the visible
+    # points' normal motion from z least changed (least squares: its normal equations hold)
+    np.testing.assert_array_equal(centre[[1]], start[[1]])
+    np.testing.assert_array_equal(centre[4:], start[4:])
+    _, frame, sq = problem.residuals(z, hidden_edges)
+    root_v = np.sqrt(frame[3] / (1.0 + sq / 9.0))[:, None]        # the hold's visibility weights
+    J_vis = root_v * problem.directional_jacobian(
+        z, template_normals(loaded_model) @ rotation(pose.theta).T
+        * np.sqrt(problem.point_weights)[:, None])[:, columns]
+    residual = J_vis @ (centre - z)[columns]
+    assert np.abs(J_vis[:, [0, 2, 3]].T @ residual).max() < 1e-9 * np.abs(J_vis.T @ J_vis).max()
+    assert not np.allclose(centre[[0, 2, 3]], z[[0, 2, 3]])      # the modes' change is offset
     assert 0 < F.shape[1] < len(columns)
     # each held direction d is one the visible points barely see: their share of its normal
     # motion Σ_vis (j·d)² / Σ_all (j·d)² is below the threshold (d = O⁺ F_p, since F_p ∝ O d_p; O = JᵀJ)
@@ -290,11 +331,37 @@ def test_a_hidden_face_is_held_to_the_fit_start_and_a_seen_outline_is_not(loaded
         assert motion @ visible < 0.25 * motion.sum()
 
 
+def test_a_body_moving_under_the_occluder_is_followed_not_held_back():
+    """The hold's centre is the previous shape moved rigidly with the visible points: a body
+    translated 4 px left and turned with its left face hidden is fitted to its new pose. Held at
+    the previous frame's parameters themselves (the centre before), the hidden face stays
+    behind: a translation has a component in the held directions."""
+    from bemtrack_cli.core import prior
+    from bemtrack_cli.core.geometry import Pose
+    from bemtrack_cli.core.optimize import fit
+    from bemtrack_cli.core.track import TrackSettings, make_problem, template_normals, template_xy
+    mesh = build_mesh(RECTANGLE, 40)
+    mask = forces.traction_dof_mask(mesh, [(0, 1), (2, 3)])
+    clamped = forces.clamp_modes(build_model(mesh, bem.Material(1e4, 0.3), load_mask=mask), [(2, 3)])
+    model = prior.unobserved_prior(clamped, template_normals(clamped))[0]
+    problem = make_problem(model, TrackSettings(hold=0.25))
+    previous = Pose(320.0, 240.0, 0.0, 1.0)
+    moved = Pose(316.0, 241.0, np.radians(0.8), 1.0)
+    edges = _outline_edges(model, moved, keep=lambda p: p[:, 0] > 270.0)
+    result = fit(problem, edges, previous, np.zeros(model.n_modes))
+    truth = template_xy(model, moved, np.zeros(model.n_modes))
+    tracked = template_xy(model, result.pose, result.coeffs)
+    hidden = truth[:, 0] <= 270.0
+    assert np.abs(tracked - truth)[hidden].max() < 0.3
+    assert np.abs(tracked - truth)[~hidden].max() < 0.3
+
+
 def test_hold_gradient_and_normal_equations_match_finite_differences(loaded_model):
     from bemtrack_cli.core.geometry import Pose
     from bemtrack_cli.core.prior import hold_cost, hold_terms
     from bemtrack_cli.core.track import TrackSettings, make_problem
     problem = make_problem(loaded_model, TrackSettings(hold=0.25))
+    problem.frame_prior.weak_threshold = 0.0        # one term: its centre is problem.hold[2]
     pose = Pose(320.0, 240.0, 0.0, 1.0)
     z = problem.pack(pose, np.zeros(loaded_model.n_modes))
     edges = _outline_edges(loaded_model, pose, keep=lambda p: p[:, 0] > 270.0)
@@ -333,11 +400,11 @@ def block_occlusion_set(tmp_path_factory):
 @pytest.mark.slow
 def test_the_occluded_face_does_not_drift(block_occlusion_set, tmp_path):
     """Fails when the occluded part's drift comes back: without the per-frame hold the hidden face
-    runs to the occluder's edge (20.9 px mean fiducial error, measured), with it 3.7 px."""
+    runs to the occluder's edge (22.0 px mean fiducial error, measured), with it 1.67 px."""
     held = _track(block_occlusion_set, tmp_path / "held")["summary"]
     free = _track(block_occlusion_set, tmp_path / "free", "optimizer.hold=0")["summary"]
-    assert held["fiducial_mean_px"] <= 5.0
-    assert held["hausdorff_max_px"] <= 15.0
+    assert held["fiducial_mean_px"] <= 2.0
+    assert held["hausdorff_max_px"] <= 7.0
     assert free["fiducial_mean_px"] > 10.0
 
 
@@ -349,8 +416,10 @@ def aspiration_set(tmp_path_factory):
 @pytest.mark.slow
 def test_the_aspirated_cell_is_fitted_to_convergence(aspiration_set, tmp_path):
     """A round cell slides along its own outline almost freely, so where the fit stops matters:
-    converged, the fiducials are 0.734 px off (measured); an LM stop on a predicted next step
-    (tried for speed, issue 13) ended the stages early and gave 0.979 px, forces unchanged."""
+    converged, the fiducials are 0.734 px off (measured before the clamped support; 0.593 with
+    it); an LM stop on a predicted next step (tried for speed, issue 13) ended the stages early
+    and gave 0.979 px, forces unchanged. The clamp puts the largest contour error at the clamp's
+    ends (the BEM's stress singularity there): Hausdorff 0.41 → 0.52 px."""
     out = tmp_path / "run"
     result = CliRunner().invoke(main, ["track", str(aspiration_set), "--config",
                                        str(BLOCK.with_name("cell-aspiration.yaml")), "-o", str(out),
@@ -359,7 +428,7 @@ def test_the_aspirated_cell_is_fitted_to_convergence(aspiration_set, tmp_path):
     result = CliRunner().invoke(main, ["evaluate", str(out), "--truth", str(aspiration_set), "--json"])
     summary = json.loads(result.stdout)["summary"]
     assert summary["fiducial_mean_px"] <= 0.8
-    assert summary["hausdorff_max_px"] <= 0.5
+    assert summary["hausdorff_max_px"] <= 0.6
     assert summary["force_error_contact_last"] <= 0.05
     assert summary["force_error_contact_loaded_max"] <= 0.10
 

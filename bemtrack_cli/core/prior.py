@@ -8,10 +8,11 @@ module rotates the mode basis so that the prior can act there alone:
 
     O = Σ_i B_iᵀ n_i n_iᵀ B_i     (m × m: normal displacement of template point i per mode)
 
-Eigen-directions of O with μ_j ≤ τ · max μ are *unobserved*; the strain energy is kept as the
-prior on them (diagonalised within that subspace), and the observed directions get no prior at
-all. The returned model's ``mode_energy`` holds those per-mode prior weights, so the optimiser's
-penalty α Σ w_j c_j² is unchanged in form.
+Eigen-directions of O with μ_j ≤ τ · max μ are *unobserved*; the strain energy of their departure
+from the minimum-energy completion of the observed part is the prior on them (diagonalised within
+that subspace), and the observed directions get no prior at all. The returned model's
+``mode_energy`` holds those per-mode prior weights, so the optimiser's penalty α Σ w_j c_j² is
+unchanged in form.
 """
 
 from __future__ import annotations
@@ -20,10 +21,12 @@ import dataclasses
 
 import numpy as np
 
+from . import bem
 from .linalg import gram
 from .model import Model
 
-__all__ = ["HOLD_THRESHOLD", "FrameHold", "hold_cost", "hold_terms", "observability", "unobserved_prior"]
+__all__ = ["HOLD_THRESHOLD", "FrameHold", "hold_cost", "hold_terms", "in_mode_basis", "observability",
+           "unobserved_prior"]
 
 
 def observability(template_map: np.ndarray, normals: np.ndarray) -> np.ndarray:
@@ -33,34 +36,57 @@ def observability(template_map: np.ndarray, normals: np.ndarray) -> np.ndarray:
     return normal_rows.T @ normal_rows
 
 
+def in_mode_basis(model: Model, rotation: np.ndarray, energy: np.ndarray) -> Model:
+    """The model with its modes replaced by ``modes @ rotation`` (m × k) and prior weights
+    ``energy`` (k,): displacements, tractions, template and fiducial maps all change together."""
+    n_fid = len(model.fiducials)
+    return dataclasses.replace(
+        model, modes=model.modes @ rotation, mode_tractions=model.mode_tractions @ rotation,
+        mode_energy=np.asarray(energy, dtype=np.float64), template_map=model.template_map @ rotation,
+        fiducial_map=model.fiducial_map @ rotation if n_fid else np.zeros((0, rotation.shape[1])))
+
+
 def unobserved_prior(model: Model, normals: np.ndarray, threshold: float = 1e-2,
                      observed_weight: float = 0.0) -> tuple[Model, int]:
     """The model in a mode basis split into observed (prior weight 0) and unobserved directions
     (prior weight = strain-energy stiffness within that subspace); also the number unobserved.
 
     ``threshold`` τ: relative observability below which a direction counts as unobserved.
-    ``observed_weight`` ε: the observed directions keep ε times their strain energy (0 = none),
-    a hold for frames where occlusion hides part of the outline.
+    ``observed_weight`` ε: the observed directions keep ε times their (conditional) strain energy
+    (0 = none).
+
+    The prior is the strain energy *conditional on the observed part*: with c = V_o a + V_u b
+    (observed / unobserved eigen-directions of O), the energy aᵀK_oo a + 2aᵀK_ou b + bᵀK_uu b is
+    written as aᵀ S a + b'ᵀ K_uu b' with b' = b + K_uu⁻¹ K_uo a and S = K_oo − K_ou K_uu⁻¹ K_uo
+    (the Schur complement), i.e. the observed modes carry their minimum-energy completion
+    −K_uu⁻¹ K_uo a in the unobserved directions, and only the departure b' from it is penalised.
+    Centring the prior on b = 0 instead pulls the unobserved part of every real deformation to
+    zero: an edge sees only normal motion, and the minimum-energy tangential completion of a
+    given normal motion is the one with no tangential traction (a frictionless indenter's,
+    pipette's or suction's), which is what b' = 0 gives. Measured on the block control set:
+    mean fiducial error 0.094 → 0.055 px (README "Forces").
     """
     seen = observability(model.template_map, normals)
     mu, V = np.linalg.eigh(0.5 * (seen + seen.T))
     unobserved = mu <= threshold * mu.max()
     K = np.diag(model.mode_energy)
-    Vu = V[:, unobserved]
-    ku, Ru = np.linalg.eigh(Vu.T @ K @ Vu)
-    Vo = V[:, ~unobserved]
-    ko, Ro = np.linalg.eigh(Vo.T @ K @ Vo)
-    rotation = np.hstack([Vo @ Ro, Vu @ Ru])
+    Vu, Vo = V[:, unobserved], V[:, ~unobserved]
+    K_uu, K_uo = Vu.T @ K @ Vu, Vu.T @ K @ Vo
+    completion = np.linalg.solve(K_uu, K_uo) if unobserved.any() else np.zeros((0, Vo.shape[1]))
+    schur = Vo.T @ K @ Vo - K_uo.T @ completion
+    ko, Ro = np.linalg.eigh(0.5 * (schur + schur.T))
+    ku, Ru = np.linalg.eigh(K_uu)
+    rotation = np.hstack([(Vo - Vu @ completion) @ Ro, Vu @ Ru])
     weights = np.concatenate([observed_weight * np.maximum(ko, 0.0), np.maximum(ku, 0.0)])
-    n_fid = len(model.fiducials)
-    rotated = dataclasses.replace(
-        model, modes=model.modes @ rotation, mode_tractions=model.mode_tractions @ rotation,
-        mode_energy=weights, template_map=model.template_map @ rotation,
-        fiducial_map=model.fiducial_map @ rotation if n_fid else model.fiducial_map[:, :len(weights)])
-    return rotated, int(unobserved.sum())
+    return in_mode_basis(model, rotation, weights), int(unobserved.sum())
 
 #: FrameHold's default threshold (``optimizer.hold``): chosen on block/occlusion (README "Forces").
 HOLD_THRESHOLD = 0.25
+#: FrameHold's weak-direction threshold (relative to the largest eigenvalue of O over pose + free
+#: modes): chosen on cell-push control; 3e-4 to 3e-3 gave the same cell fits, 1e-2 broke them.
+#: On cell-push the rotation's direction is at 1e-9..2e-5 and three more lie at 1.2e-4..2.5e-4;
+#: those three carry the gain (5e-5, the rotation's alone: 0.378 px against 0.277).
+WEAK_THRESHOLD = 3e-4
 
 
 class FrameHold:
@@ -92,17 +118,26 @@ class FrameHold:
     """
 
     def __init__(self, model: Model, normals: np.ndarray, threshold: float = HOLD_THRESHOLD,
-                 weight: float = 1.0, radius: float = 3.0):
+                 weight: float = 1.0, radius: float = 3.0, weak_threshold: float = WEAK_THRESHOLD):
         free = np.flatnonzero(np.asarray(model.mode_energy) == 0.0)
         self.columns = np.concatenate([np.arange(4), 4 + free])     # pose + free modes in z
         self.normals = np.asarray(normals, dtype=np.float64)
         self.threshold = float(threshold)
         self.weight = float(weight)
         self.radius_sq = float(radius) ** 2
+        self.weak_threshold = float(weak_threshold)
+        # the free modes' (conditional) strain energy, in the units of mode_energy (λ = K / E):
+        # the static prior gives them none, the weak directions below use it
+        self.free_energy = np.zeros((len(free), len(free)))
+        if self.weak_threshold > 0 and len(free):
+            mass = bem.traction_displacement_mass(model.mesh)
+            K = model.mode_tractions[:, free].T @ (mass @ model.modes[:, free]) / model.material.E
+            self.free_energy = 0.5 * (K + K.T)
 
-    def factor(self, J: np.ndarray, visibility: np.ndarray) -> np.ndarray:
-        """F (k, p) with hold = |Fᵀ Δz_k|², for normal-motion rows J (M, k) and visibilities (M,)."""
-        mu, V = np.linalg.eigh(gram(J))
+    def factor(self, J: np.ndarray, visibility: np.ndarray, eig=None) -> np.ndarray:
+        """F (k, p) with hold = |Fᵀ Δz_k|², for normal-motion rows J (M, k) and visibilities (M,);
+        ``eig``: the eigen-decomposition of JᵀJ if already computed."""
+        mu, V = np.linalg.eigh(gram(J)) if eig is None else eig
         rank = mu > 1e-9 * mu.max()      # e.g. a circle's rotation: seen by no point, not held here
         mu, V = mu[rank], V[:, rank]
         whiten = V / np.sqrt(mu)         # O = I in these coordinates
@@ -112,39 +147,115 @@ class FrameHold:
         stiffness = np.sqrt(self.weight * np.clip(1.0 - seen[poor], 0.0, 1.0))
         return ((V * np.sqrt(mu)) @ U[:, poor]) * stiffness
 
+    def weak_factor(self, eig, alpha: float) -> np.ndarray:
+        """F_w (k, p) with penalty |F_wᵀ z_k|²: the free modes' strain energy along the directions
+        of pose + free modes that the whole outline barely sees (eigenvalues of O = JᵀJ below
+        ``weak_threshold`` × the largest), beyond its minimum given the rest.
+
+        On a round cell such a direction is a rotation plus a shift of the dent along the outline
+        by an asymmetric contact pressure: the dent alone pins the rotation, and with the free
+        modes carrying no prior the fit took either (cell-push control: all of its 0.40 px error
+        was a rotation, 1.4° at the last frame). The direction exists only once the cell is
+        dented, so it is found per frame. With H the mode parts of those directions and E the
+        free modes' energy, the penalty α cᵀ E H (Hᵀ E H)⁻¹ Hᵀ E c picks, among outlines that
+        look alike, the one with the least strain energy (a pipette's symmetric push); the pose
+        parts stay free. Zero when no direction is that weak (the block, the beam).
+        """
+        mu, V = eig
+        weak = mu < self.weak_threshold * mu.max()
+        if self.weak_threshold <= 0 or not weak.any() or not self.free_energy.size:
+            return np.zeros((len(self.columns), 0))
+        H = V[4:, weak]
+        scaled = self.free_energy @ H                                # E H
+        inner = H.T @ scaled                                         # Hᵀ E H
+        w, U = np.linalg.eigh(0.5 * (inner + inner.T))
+        keep = w > 1e-12 * max(w.max(), 0.0)
+        F = np.zeros((len(self.columns), int(keep.sum())))
+        F[4:] = scaled @ (U[:, keep] / np.sqrt(w[keep])) * np.sqrt(alpha)
+        return F
+
     def update(self, problem, edges, z: np.ndarray, start: np.ndarray | None = None) -> None:
-        """Set ``problem.hold`` for this fit: (z indices, F, z_start), or None if nothing is held."""
+        """Set ``problem.hold`` for this fit: (z indices, F, centre), or None if nothing is held.
+
+        ``z``: the parameters after the pose-only stage; ``start``: where the fit started (the
+        previous frame's solution; None = ``z``). The centre is :meth:`centre`."""
         _, frame, sq = problem.residuals(z, edges)
         matched = np.ones(len(sq), bool) if frame is None else frame[3]
         visibility = matched / (1.0 + sq / self.radius_sq)
+        # O_vis ⪰ (min_i v_i) O over the points that count, so every share μ is at least the
+        # smallest visibility: with all of them above the threshold nothing can be held, and the
+        # hold's eigen-decomposition is skipped (the control sets' usual frame).
+        counted = problem.point_weights > 0
+        hidden = counted.any() and visibility[counted].min() < self.threshold
+        if not hidden and self.weak_threshold <= 0:
+            problem.hold = None
+            return
         c, s = np.cos(z[0] / problem.radius), np.sin(z[0] / problem.radius)
         image_normals = self.normals @ np.array([[c, s], [-s, c]])        # R(θ) n_i
         root_w = np.sqrt(problem.point_weights)[:, None]
         J = problem.directional_jacobian(z, image_normals * root_w)[:, self.columns]
-        F = self.factor(J, visibility)
-        centre = np.array(z if start is None else start, dtype=np.float64)
-        problem.hold = (self.columns, F, centre) if F.size else None
+        eig = np.linalg.eigh(gram(J))
+        terms = []
+        if hidden:
+            F = self.factor(J, visibility, eig)
+            if F.size:
+                terms.append((self.columns, F, self.centre(J, visibility, z, start)))
+        weak = self.weak_factor(eig, problem.alpha)
+        if weak.size:
+            terms.append((self.columns, weak, np.zeros(len(z))))
+        problem.hold = None if not terms else terms[0] if len(terms) == 1 else terms
+
+    def centre(self, J: np.ndarray, visibility: np.ndarray, z: np.ndarray,
+               start: np.ndarray | None) -> np.ndarray:
+        """Where the held directions are held: the previous frame's deformation and scale, moved
+        rigidly to where this frame's visible points put the body.
+
+        z_c = start with (θ, X, Y) from the pose-only stage's z, corrected by the rigid motion Δ
+        that keeps the visible points' normal motion unchanged when the scale goes back to
+        start's: min_Δ Σ_i v_i (j_iᵀ(z_c − z))² over Δ (linear, 3 unknowns). Held at ``start``
+        itself, the hidden part would also be held against the rigid motion the visible points
+        see (a translation has a component in the held directions): the block, which moves 9 px
+        left under its occluder, lagged (3.70 px mean fiducial error; 1.67 px centred here).
+        The scale is not taken from the pose-only stage: that stage fits the previous shape to
+        a more deformed one, and the visible part's extra compression shows as a smaller scale.
+        """
+        if start is None:
+            return np.array(z, dtype=np.float64)
+        centre = np.array(start, dtype=np.float64)
+        centre[[0, 2, 3]] = z[[0, 2, 3]]
+        offset = (centre - z)[self.columns]              # the scale (and modes) put back
+        root_v = np.sqrt(np.clip(visibility, 0.0, 1.0))
+        rigid = J[:, [0, 2, 3]] * root_v[:, None]         # pose columns come first in J
+        shift, *_ = np.linalg.lstsq(rigid, -(J @ offset) * root_v, rcond=1e-9)
+        centre[[0, 2, 3]] += shift
+        return centre
+
+
+def _terms(hold) -> list:
+    """The hold as a list of (columns, F, centre) terms (a single term, a list, or None)."""
+    if hold is None:
+        return []
+    return list(hold) if isinstance(hold, list) else [hold]
 
 
 def hold_cost(hold, z: np.ndarray) -> float:
-    """|Fᵀ (z − z_start)|² over the held parameters (0 without a hold)."""
-    if hold is None:
-        return 0.0
-    columns, F, start = hold
-    a = F.T @ (z[columns] - start[columns])
-    return float(a @ a)
+    """Σ |Fᵀ (z − z_c)|² over the hold's terms and their parameters (0 without a hold)."""
+    total = 0.0
+    for columns, F, start in _terms(hold):
+        a = F.T @ (z[columns] - start[columns])
+        total += float(a @ a)
+    return total
 
 
 def hold_terms(hold, z: np.ndarray, n_active: int) -> tuple[np.ndarray, np.ndarray]:
     """The hold's half Hessian F Fᵀ and half gradient F Fᵀ Δz on the first n_active parameters,
-    as ``optimize._lm_stage`` adds them to JᵀWJ and JᵀWr (zeros without a hold)."""
+    summed over its terms, as ``optimize._lm_stage`` adds them to JᵀWJ and JᵀWr (zeros without
+    a hold)."""
     H, g = np.zeros((n_active, n_active)), np.zeros(n_active)
-    if hold is None:
-        return H, g
-    columns, F, start = hold
-    keep = columns < n_active
-    idx, Fk = columns[keep], F[keep]
-    a = F.T @ (z[columns] - start[columns])
-    H[np.ix_(idx, idx)] = Fk @ Fk.T
-    g[idx] = Fk @ a
+    for columns, F, start in _terms(hold):
+        keep = columns < n_active
+        idx, Fk = columns[keep], F[keep]
+        a = F.T @ (z[columns] - start[columns])
+        H[np.ix_(idx, idx)] += Fk @ Fk.T
+        g[idx] += Fk @ a
     return H, g
