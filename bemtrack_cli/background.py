@@ -1,7 +1,11 @@
-"""Output work (overlay PNGs) on one worker thread, off the tracking loop's critical path.
+"""Output work (overlay PNGs) on one worker thread, off the tracking loop's critical path, or
+inline.
 
-Rendering and PNG-encoding an overlay costs about as much as tracking the frame; OpenCV and
-numpy release the GIL while they do it, so on a second core it overlaps the next frame's fit.
+Drawing and encoding an overlay costs a fraction of tracking the frame; OpenCV, numpy and zlib
+release the GIL while they do it, so for one `bemtrack track` it overlaps the next frame's fit
+on a second core (:class:`BackgroundWriter`). A batch worker already has a core per row, so
+there the same jobs run inline (:class:`InlineWriter`): a second thread per row would only
+compete with the other workers' rows.
 
 Guarantees, so that a run's files are the same as when written inline:
 
@@ -101,3 +105,39 @@ class BackgroundWriter:
         # original exception through rather than a later write error.
         with contextlib.suppress(Exception):
             self.close()
+
+
+class InlineWriter:
+    """:class:`BackgroundWriter`'s interface, running each job in the calling thread at once.
+
+    For rows of a batch, where every core already runs a row: same files, same order, and a
+    job's exception is raised by the :meth:`submit` that ran it (nothing is left to raise at
+    :meth:`close`). After a failure every later submit raises that error again, as a
+    :class:`BackgroundWriter` does.
+    """
+
+    def __init__(self) -> None:
+        self._error: BaseException | None = None
+        self._closed = False
+
+    def submit(self, job: Callable[..., Any], *args: Any, **kwargs: Any) -> None:
+        """Run ``job(*args, **kwargs)`` now; raise its exception (or an earlier job's)."""
+        if self._error is not None:
+            raise self._error
+        if self._closed:
+            raise RuntimeError("InlineWriter is closed")
+        try:
+            job(*args, **kwargs)
+        except BaseException as exc:
+            self._error = exc
+            raise
+
+    def close(self) -> None:
+        """Nothing waits: every job ran in :meth:`submit`. Safe to call more than once."""
+        self._closed = True
+
+    def __enter__(self) -> InlineWriter:  # noqa: PYI034 - no subclasses, no Self on 3.10
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        self.close()

@@ -357,7 +357,10 @@ def run_row(row: BatchRow, run_dir: str | os.PathLike, resume: bool, force: bool
     """Track one manifest row into ``run_dir`` (the RUN_DIR of `bemtrack track`).
 
     The only place the batch calls :func:`bemtrack_cli.pipeline.run_track`. Runs in a worker
-    process or on a Dask worker; never raises for a failed row.
+    process or on a Dask worker; never raises for a failed row. The row is single-threaded:
+    its overlays are drawn inline, not on `bemtrack track`'s background thread, because the
+    executor already gives each core a row (a second thread per row would only take CPU from
+    the other workers' rows; see README, "What a row costs").
 
     Parameters
     ----------
@@ -388,7 +391,8 @@ def run_row(row: BatchRow, run_dir: str | os.PathLike, resume: bool, force: bool
             model_path=Path(row.model) if row.model else None,
             classifier_path=Path(row.classifier) if row.classifier else None,
             frames=row.frames, force=force, resume=resume, slice_index=row.slice_index,
-            slice_location=row.slice_location, overlays=overlays, overrides=row.overrides)
+            slice_location=row.slice_location, overlays=overlays, overrides=row.overrides,
+            overlay_thread=False)
     except BemtrackError as exc:
         status, message = "failed", str(exc)
     except Exception as exc:     # a bug or an unforeseen library error: this row alone fails

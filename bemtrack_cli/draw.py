@@ -37,11 +37,7 @@ def to_display(image: np.ndarray) -> np.ndarray:
     stretched between their 0.5th and 99.5th percentiles (robust to hot pixels)."""
     arr = np.asarray(image)
     if arr.dtype != np.uint8:
-        low, high = _display_range(arr)
-        # clipped to [low, high] first, so convertScaleAbs' |.| never folds a value and its
-        # saturate-and-round (half to even, like np.round) is the whole conversion
-        clipped = np.clip(np.nan_to_num(arr, nan=low).astype(np.float64, copy=False), low, high)
-        arr = cv2.convertScaleAbs(clipped, alpha=255.0 / (high - low), beta=-low * 255.0 / (high - low))
+        arr = _stretched(arr)
     if arr.ndim == 2:
         return cv2.cvtColor(arr, cv2.COLOR_GRAY2BGR)
     if arr.ndim == 3 and arr.shape[2] == 4:
@@ -49,6 +45,29 @@ def to_display(image: np.ndarray) -> np.ndarray:
     if arr.ndim == 3 and arr.shape[2] == 3:
         return arr.copy()
     raise ValueError(f"cannot display an image of shape {arr.shape}")
+
+
+#: The non-uint8 dtypes OpenCV's arithmetic takes as they are (others go through float64).
+_CV2_DTYPES = tuple(np.dtype(t) for t in (np.int8, np.uint16, np.int16, np.int32, np.float32,
+                                          np.float64))
+
+
+def _stretched(arr: np.ndarray) -> np.ndarray:
+    """Non-uint8 data → uint8, [low, high] (:func:`_display_range`) mapped onto [0, 255].
+
+    convertScaleAbs' saturate-and-round (half to even, like np.round) is the conversion: above
+    ``high`` it saturates at 255 by itself; below ``low`` its |.| would fold a value back up, so
+    those pixels (and NaN, shown as ``low``) are set to 0 after. No float copy of the frame is
+    made (~0.6 ms against ~2 ms for clip + nan_to_num of a 640×480 float64 frame)."""
+    low, high = _display_range(arr)
+    if arr.dtype not in _CV2_DTYPES:
+        arr = arr.astype(np.float64)
+    arr = np.ascontiguousarray(arr)
+    shown = cv2.convertScaleAbs(arr, alpha=255.0 / (high - low), beta=-low * 255.0 / (high - low))
+    below = cv2.compare(arr, low, cv2.CMP_LT)             # 255 where below low, else 0
+    if arr.dtype.kind == "f":
+        below |= cv2.compare(arr, arr, cv2.CMP_NE)        # NaN: the one value unequal to itself
+    return cv2.subtract(shown, below)                     # saturates to 0 where marked
 
 
 #: Pixels above which the display range comes from a regular subsample (every k-th row and
@@ -215,6 +234,93 @@ def _fixed_or_none(points: np.ndarray, scale: float) -> list[np.ndarray | None]:
     finite = np.all(np.isfinite(points), axis=1)
     fixed = fixed_point(np.where(finite[:, None], points, 0.0), scale)
     return [f if ok else None for f, ok in zip(fixed, finite)]
+
+
+# --------------------------------------------------------------------------- indexed overlays
+# An overlay is a grey frame with a few marks on it, so it fits a 256-entry palette: written as
+# an indexed PNG (files.write_indexed_png) it deflates one byte a pixel instead of three, ~4×
+# less work than a BGR PNG, and reads back as BGR with any PNG reader.
+
+#: Levels per channel of the colour cube that anti-aliased edges of the marks snap to.
+_CUBE_LEVELS = np.array([0, 85, 170, 255], np.uint8)
+
+
+def _overlay_palette() -> tuple[np.ndarray, int]:
+    """(palette, n_greys): ``palette`` (256, 3) BGR uint8 is ``n_greys`` greys, dark to light
+    (index = grey rank, so smooth frames deflate well), then every non-grey cell of the
+    4-level colour cube, then the mark colours of ``COLOURS`` that are not on the cube."""
+    cube = np.stack(np.meshgrid(_CUBE_LEVELS, _CUBE_LEVELS, _CUBE_LEVELS, indexing="ij"),
+                    axis=-1).reshape(-1, 3)
+    cube = cube[~((cube[:, 0] == cube[:, 1]) & (cube[:, 1] == cube[:, 2]))]
+    marks = [c for c in dict.fromkeys(COLOURS.values())
+             if len(set(c)) > 1 and not (cube == c).all(axis=1).any()]
+    colours = np.vstack([cube, np.array(marks, np.uint8).reshape(-1, 3)])
+    n_greys = 256 - len(colours)
+    greys = np.round(np.arange(n_greys) * 255.0 / (n_greys - 1)).astype(np.uint8)
+    return np.vstack([np.repeat(greys[:, None], 3, axis=1), colours]), n_greys
+
+
+#: The palette of every overlay PNG: 193 greys (a step of 1.33 grey levels, below what banding
+#: needs to be seen), the 60 colours of the cube and the marks' own colours exactly.
+OVERLAY_PALETTE, _N_GREYS = _overlay_palette()
+#: grey level → index of the nearest palette grey
+_GREY_INDEX = np.round(np.arange(256) * (_N_GREYS - 1) / 255.0).astype(np.uint8)
+
+
+def palette_indices(canvas: np.ndarray) -> np.ndarray:
+    """A BGR uint8 overlay → (H, W) uint8 indices into :data:`OVERLAY_PALETTE`.
+
+    Grey pixels (B = G = R: the frame, the label box and its text) take the nearest palette
+    grey (within 0.67 of a level). The few thousand others (marks and their anti-aliased
+    borders) take the nearest palette entry in RGB distance: a mark's own colour exactly, a
+    strong blend the nearest cube colour, a faint blend the grey it lies on. Deterministic, so
+    the same canvas gives the same bytes on every executor."""
+    canvas = np.ascontiguousarray(canvas)
+    if canvas.ndim != 3 or canvas.shape[2] != 3 or canvas.dtype != np.uint8:
+        raise ValueError(f"palette_indices needs a BGR uint8 image, got {canvas.dtype} "
+                         f"{canvas.shape}")
+    blue, green, red = (cv2.extractChannel(canvas, k) for k in range(3))
+    indices = cv2.LUT(green, _GREY_INDEX)
+    coloured = cv2.findNonZero(cv2.bitwise_or(cv2.absdiff(blue, green), cv2.absdiff(green, red)))
+    if coloured is None:
+        return indices
+    cols, rows = coloured.reshape(-1, 2).T
+    indices[rows, cols] = _nearest_entry(canvas[rows, cols])
+    return indices
+
+
+def _cube_entries() -> np.ndarray:
+    """(64,) palette index of each cube cell, by code 16·b + 4·g + r of its levels (0..3); a
+    grey cell (its value is a palette grey exactly: 0, 85, 170, 255) → that grey."""
+    levels = np.arange(4)
+    codes = np.stack(np.meshgrid(levels, levels, levels, indexing="ij"), axis=-1).reshape(-1, 3)
+    matches = (OVERLAY_PALETTE[None, :, :] == _CUBE_LEVELS[codes][:, None, :]).all(axis=2)
+    return np.argmax(matches, axis=1).astype(np.uint8)     # the first match: greys come first
+
+
+_CUBE_ENTRY = _cube_entries()
+#: palette indices of the mark colours beyond the cube
+_EXTRA_INDEX = np.arange(_N_GREYS + 60, 256, dtype=np.uint8)
+
+
+#: the palette's channels as int32 rows (B, G, R), for distances
+_PALETTE_CHANNELS = OVERLAY_PALETTE.T.astype(np.int32)
+
+
+def _nearest_entry(pixels: np.ndarray) -> np.ndarray:
+    """Index of the palette entry nearest to each (N, 3) BGR pixel in squared RGB distance:
+    the best of the nearest cube cell (each channel rounded to its level), the grey of the
+    pixel's mean and the mark colours beyond the cube; O(N), ~0.3 ms for 10 000 pixels."""
+    b, g, r = pixels.T.astype(np.int32)
+    cube = _CUBE_ENTRY[((b * 3 + 127) // 255) * 16 + ((g * 3 + 127) // 255) * 4
+                       + (r * 3 + 127) // 255]
+    grey = _GREY_INDEX[((b + g + r) * 2 + 3) // 6]                      # round(mean)
+    options = np.vstack([cube, grey, np.repeat(_EXTRA_INDEX[:, None], len(b), axis=1)])
+    distance = np.zeros(options.shape, np.int32)
+    for channel, value in zip(_PALETTE_CHANNELS, (b, g, r)):
+        step = channel[options] - value
+        distance += step * step
+    return options[np.argmin(distance, axis=0), np.arange(len(b))]
 
 
 def mesh_preview(contour_xy, nodes_xy, element_ends=None, normals_from=None, normals_vec=None,

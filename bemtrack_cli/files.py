@@ -15,9 +15,11 @@ import json
 import logging
 import math
 import os
+import struct
 import tempfile
 import threading
 import zipfile
+import zlib
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -582,6 +584,51 @@ def write_png(path: str | Path, image: np.ndarray) -> None:
         raise BemtrackError(f"{path}: cannot encode PNG (image shape {arr.shape})")
     with _atomic_target(path) as fh:       # a full disk leaves the old PNG or none, never half
         fh.write(encoded.tobytes())
+
+
+#: zlib settings of indexed PNGs: run-length matching only, which on noisy 640×480 frames
+#: deflates as small as level 1's full search (~180 kB) in ~2.6 ms instead of ~4 ms (level 6:
+#: ~14 ms); PNG filter "None" on every row (a Sub/Up filter costs ~1.5 ms in numpy, and the
+#: palette's grey ranks are already what a smooth frame compresses well from).
+_PNG_ZLIB = {"level": 1, "strategy": zlib.Z_RLE}
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def _png_chunk(kind: bytes, data: bytes) -> bytes:
+    return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+
+def indexed_png_bytes(indices: np.ndarray, palette_bgr: np.ndarray) -> bytes:
+    """An 8-bit palette PNG (colour type 3) of ``indices`` (H, W) uint8 into ``palette_bgr``
+    (N ≤ 256, 3) BGR uint8: IHDR, PLTE, one IDAT, IEND, written with zlib and struct."""
+    indices = np.asarray(indices)
+    palette = np.asarray(palette_bgr, np.uint8)
+    if indices.ndim != 2 or indices.dtype != np.uint8 or not indices.size:
+        raise ValueError(f"indexed PNG needs (H, W) uint8 indices, got {indices.dtype} "
+                         f"{indices.shape}")
+    if palette.ndim != 2 or palette.shape[1] != 3 or not 1 <= len(palette) <= 256:
+        raise ValueError(f"indexed PNG needs a (N <= 256, 3) palette, got {palette.shape}")
+    height, width = indices.shape
+    rows = np.empty((height, width + 1), np.uint8)
+    rows[:, 0] = 0                                # filter type None on every scanline
+    rows[:, 1:] = indices
+    deflate = zlib.compressobj(_PNG_ZLIB["level"], zlib.DEFLATED, 15, 8, _PNG_ZLIB["strategy"])
+    data = deflate.compress(rows) + deflate.flush()
+    header = struct.pack(">IIBBBBB", width, height, 8, 3, 0, 0, 0)   # 8-bit, palette, no interlace
+    return b"".join([_PNG_SIGNATURE, _png_chunk(b"IHDR", header),
+                     _png_chunk(b"PLTE", palette[:, ::-1].tobytes()),    # PNG stores RGB
+                     _png_chunk(b"IDAT", data), _png_chunk(b"IEND", b"")])
+
+
+def write_indexed_png(path: str | Path, indices: np.ndarray, palette_bgr: np.ndarray) -> None:
+    """Write a palette PNG (:func:`indexed_png_bytes`) atomically, like :func:`write_png`: the
+    overlays' format (draw.palette_indices), ~3 ms for 640×480 against ~9 ms for a BGR PNG.
+    Every PNG reader (OpenCV, imageio, Pillow, browsers) shows it as colour; OpenCV's
+    ``imread(IMREAD_COLOR)`` gives the palette's BGR values."""
+    path = Path(path)
+    encoded = indexed_png_bytes(indices, palette_bgr)
+    with _atomic_target(path) as fh:       # a full disk leaves the old PNG or none, never half
+        fh.write(encoded)
 
 
 def write_video(path: str | Path, frames: Iterable[np.ndarray], fps: float = 5) -> None:

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from . import api, build, draw, files, plots, readers, rundir
-from .background import BackgroundWriter
+from .background import BackgroundWriter, InlineWriter
 from .build import (
     CLASSIFIER_FORMAT_VERSION,
     init_pose,
@@ -134,7 +134,8 @@ class RunWriter:
     kill or a power cut could lose."""
 
     def __init__(self, run_dir: Path, model: Model, config: Config, append: bool,
-                 manifest: rundir.Manifest | None = None, pictures: bool = True):
+                 manifest: rundir.Manifest | None = None, pictures: bool = True,
+                 overlay_thread: bool = True):
         self.run_dir = run_dir
         self.pictures = pictures        # forces.png at close (off with --no-overlays)
         self.model = model
@@ -149,7 +150,8 @@ class RunWriter:
         self.fiducials = files.CsvWriter(run_dir / "fiducials.csv", ["frame", "id", "x", "y"], append=append)
         self.contour = files.CsvWriter(run_dir / "contour.csv", ["frame", "point", "x", "y"], append=append)
         self.traction_scale = config.overlay.traction_scale
-        self.overlays = BackgroundWriter()   # PNG overlays off the tracking loop, in frame order
+        # PNG overlays off the tracking loop, in frame order; inline in a batch worker
+        self.overlays = BackgroundWriter() if overlay_thread else InlineWriter()
         self.forces = ForceWriter(run_dir, model, config, append=append)
         self.min_fit = config.track.min_fit
 
@@ -211,8 +213,8 @@ class RunWriter:
             name = f"{label:03d}.png"
             if self.manifest is not None:
                 self.manifest.record([f"overlays/{name}"])     # listed before it exists
-            self.overlays.submit(lambda: files.write_png(self.run_dir / "overlays" / name,
-                                                         self.overlay(result, image)))
+            self.overlays.submit(lambda: write_overlay(self.run_dir / "overlays" / name,
+                                                       self.overlay(result, image)))
 
     def overlay(self, result: FrameResult, image: np.ndarray) -> np.ndarray:
         tractions = result.tractions.reshape(-1, 2)
@@ -236,6 +238,12 @@ class RunWriter:
             legend=self.config.overlay.legend)
 
 
+def write_overlay(path: Path, canvas: np.ndarray) -> None:
+    """An overlay (BGR uint8) as an indexed PNG in draw's fixed palette: ~5 ms for 640×480
+    drawn and written, against ~15 ms as a BGR PNG (docs/architecture.md, "Overlays")."""
+    files.write_indexed_png(path, draw.palette_indices(canvas), draw.OVERLAY_PALETTE)
+
+
 def _read_state(run_dir: Path) -> dict | None:
     path = run_dir / "state.json"
     return files.read_json(path) if path.exists() else None
@@ -248,14 +256,16 @@ def run_track(seq: Path, config: Config, run_dir: Path, *, model_path: Path | No
               slice_location: float | None = None, overlays: bool = True,
               video: Path | None = None, overrides: Sequence[str] = (),
               progress: Callable[[int, int, FrameResult | None], None] | None = None,
-              channel: int | None = None, fail_if_all_lost: bool = True) -> RunSummary:
+              channel: int | None = None, fail_if_all_lost: bool = True,
+              overlay_thread: bool = True) -> RunSummary:
     """`bemtrack track`: :func:`bemtrack_cli.api.track_iter` over one sequence, into RUN_DIR.
 
     Stops with a BemtrackError at the first lost frame when ``track.on_lost`` is ``error`` (its
     rows are written first, so --resume continues after it), and after the run when no frame of
     it was tracked (every one lost or skipped) unless ``fail_if_all_lost`` is False (a suite
-    expects some variants to fail). The lock, the manifest and the sequence guard are
-    :func:`_owning_run_dir`'s."""
+    expects some variants to fail). ``overlay_thread``: draw and write the overlays on a
+    background thread (one run alone) or inline (False: a batch row, whose worker already has a
+    core to itself). The lock, the manifest and the sequence guard are :func:`_owning_run_dir`'s."""
     source = readers.open_sequence(seq, slice_index=slice_index, slice_location=slice_location,
                                    channel=channel)
     positions = readers.parse_frame_spec(frames, source.labels)
@@ -297,7 +307,8 @@ def run_track(seq: Path, config: Config, run_dir: Path, *, model_path: Path | No
     _record_edge_offset(run_info, tracker, config)
     files.write_json(run_dir / "run.json", run_info)
 
-    writer = RunWriter(run_dir, model, config, append=append, manifest=manifest, pictures=overlays)
+    writer = RunWriter(run_dir, model, config, append=append, manifest=manifest, pictures=overlays,
+                       overlay_thread=overlay_thread)
     run_info["forces"] = writer.forces.describe()
     run_info["prior"] = build.prior_kind(config)
     files.write_json(run_dir / "run.json", run_info)

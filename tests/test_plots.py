@@ -244,9 +244,12 @@ def test_track_overlays_have_the_legend_unless_overlay_legend_false(tmp_path):
     assert len(changed)
     top, left = changed.min(axis=0)
     assert top > a.shape[0] * 0.6 and left > a.shape[1] * 0.6
-    # without the legend the corner is the bare frame (the gripper is far from it)
+    # without the legend the corner is the bare frame (the gripper is far from it), in the
+    # overlay palette's greys: within 0.67 of a level of the display stretch
     frame = draw.to_display(readers.open_sequence(CONTROL).read(0))
-    np.testing.assert_array_equal(b[top:, left:], frame[top:, left:])
+    np.testing.assert_array_equal(b[top:, left:],
+                                  draw.OVERLAY_PALETTE[draw.palette_indices(frame)][top:, left:])
+    assert np.abs(b[top:, left:].astype(int) - frame[top:, left:]).max() <= 1
     assert json.loads((without / "run.json").read_text())["config"]["overlay"]["legend"] is False
 
 
