@@ -4,6 +4,7 @@ the mesh preview. Arrays in, BGR uint8 arrays out; writing them is :mod:`bemtrac
 
 from __future__ import annotations
 
+import functools
 import logging
 
 import cv2
@@ -168,23 +169,23 @@ def render_overlay(image: np.ndarray, *, contour_xy=None, nodes_xy=None, element
     if arrows_from is not None and arrows_vec is not None:
         starts = np.asarray(arrows_from, float).reshape(-1, 2)
         ends = starts + np.asarray(arrows_vec, float).reshape(-1, 2)
-        for a, b in zip(_fixed_or_none(starts, scale), _fixed_or_none(ends, scale)):
-            if a is not None and b is not None and (a != b).any():
-                cv2.arrowedLine(canvas, tuple(map(int, a)), tuple(map(int, b)), COLOURS["arrow"],
-                                1, cv2.LINE_AA, SHIFT, 0.25)
+        start_px, start_ok = _fixed_and_finite(starts, scale)
+        end_px, end_ok = _fixed_and_finite(ends, scale)
+        drawn = start_ok & end_ok & (start_px != end_px).any(axis=1)
+        for a, b in zip(start_px[drawn].tolist(), end_px[drawn].tolist()):
+            cv2.arrowedLine(canvas, a, b, COLOURS["arrow"], 1, cv2.LINE_AA, SHIFT, 0.25)
     if nodes_xy is not None:
         nodes = np.asarray(nodes_xy, float).reshape(-1, 2)
         ends_mask = (np.zeros(len(nodes), bool) if element_ends is None
                      else np.asarray(element_ends, bool).reshape(-1))
-        for point, is_end in zip(_fixed_or_none(nodes, scale), ends_mask):
-            if point is not None:
-                radius = (mark + 1 if is_end else mark - 1) * _SUBPIXEL
-                cv2.circle(canvas, tuple(map(int, point)), radius, COLOURS["node"],
-                           -1 if is_end else 1, cv2.LINE_AA, SHIFT)
-    for point in fixed_point(_finite_points(truth_xy), scale):
-        cv2.circle(canvas, tuple(map(int, point)), mark * _SUBPIXEL, COLOURS["truth"], 1,
-                   cv2.LINE_AA, SHIFT)
-    for point in fixed_point(_finite_points(fiducials_xy), scale):
+        node_px, node_ok = _fixed_and_finite(nodes, scale)
+        for point, is_end in zip(node_px[node_ok].tolist(), ends_mask[node_ok].tolist()):
+            radius = (mark + 1 if is_end else mark - 1) * _SUBPIXEL
+            cv2.circle(canvas, point, radius, COLOURS["node"], -1 if is_end else 1, cv2.LINE_AA,
+                       SHIFT)
+    for point in fixed_point(_finite_points(truth_xy), scale).tolist():
+        cv2.circle(canvas, point, mark * _SUBPIXEL, COLOURS["truth"], 1, cv2.LINE_AA, SHIFT)
+    for point in fixed_point(_finite_points(fiducials_xy), scale).tolist():
         _draw_cross(canvas, point, mark + 1, COLOURS["fiducial"])
 
     font_scale = max(0.35, min(canvas.shape[:2]) / 900)
@@ -208,32 +209,44 @@ LEGEND_NAMES = {"contour": "contour", "node": "nodes", "fiducial": "fiducials",
 
 def draw_legend(canvas: np.ndarray, kinds, font_scale: float) -> None:
     """A dark box in the bottom-right corner of ``canvas`` (in place): one line per kind of
-    mark (keys of ``LEGEND_NAMES``), a colour swatch and its name in white."""
-    kinds = list(kinds)
+    mark (keys of ``LEGEND_NAMES``), a colour swatch and its name in white. The box is opaque,
+    so it is drawn once per (kinds, font scale) and pasted (~1 ms of text layout a frame
+    saved)."""
+    kinds = tuple(kinds)
     if not kinds:
         return
+    patch = _legend_patch(kinds, float(font_scale))
+    height, width = canvas.shape[:2]
+    x0, y0 = max(width - patch.shape[1], 0), max(height - patch.shape[0], 0)
+    canvas[y0:, x0:] = patch[:height - y0, :width - x0]
+
+
+@functools.lru_cache(maxsize=16)
+def _legend_patch(kinds: tuple[str, ...], font_scale: float) -> np.ndarray:
+    """The legend box of :func:`draw_legend` as a BGR array (read-only: it is shared)."""
     font, pad = cv2.FONT_HERSHEY_SIMPLEX, 3
     sizes = [cv2.getTextSize(LEGEND_NAMES[k], font, font_scale, 1)[0] for k in kinds]
     line = max(h for _, h in sizes) + 2 * pad
     swatch = line - 2 * pad
     width = swatch + 3 * pad + max(w for w, _ in sizes)
     height = line * len(kinds) + pad
-    x0, y0 = max(canvas.shape[1] - width, 0), max(canvas.shape[0] - height, 0)
-    cv2.rectangle(canvas, (x0, y0), (canvas.shape[1] - 1, canvas.shape[0] - 1),
-                  COLOURS["label_box"], -1)
+    patch = np.empty((height, width, 3), np.uint8)
+    patch[:] = COLOURS["label_box"]
     for row, kind in enumerate(kinds):
-        top = y0 + pad + row * line
-        cv2.rectangle(canvas, (x0 + pad, top + pad), (x0 + pad + swatch - 1, top + pad + swatch - 1),
+        top = pad + row * line
+        cv2.rectangle(patch, (pad, top + pad), (pad + swatch - 1, top + pad + swatch - 1),
                       COLOURS[kind], -1)
-        cv2.putText(canvas, LEGEND_NAMES[kind], (x0 + 2 * pad + swatch, top + pad + swatch),
+        cv2.putText(patch, LEGEND_NAMES[kind], (2 * pad + swatch, top + pad + swatch),
                     font, font_scale, (255, 255, 255), 1, cv2.LINE_AA)
+    patch.flags.writeable = False
+    return patch
 
 
-def _fixed_or_none(points: np.ndarray, scale: float) -> list[np.ndarray | None]:
-    """Fixed-point coordinates per point, None where the point is not finite (keeps pairing)."""
+def _fixed_and_finite(points: np.ndarray, scale: float) -> tuple[np.ndarray, np.ndarray]:
+    """(fixed-point coordinates (N, 2), finite mask (N,)): rows that are not finite hold 0 and
+    are False in the mask, so two point lists stay paired."""
     finite = np.all(np.isfinite(points), axis=1)
-    fixed = fixed_point(np.where(finite[:, None], points, 0.0), scale)
-    return [f if ok else None for f, ok in zip(fixed, finite)]
+    return fixed_point(np.where(finite[:, None], points, 0.0), scale), finite
 
 
 # --------------------------------------------------------------------------- indexed overlays
