@@ -321,14 +321,19 @@ _PALETTE_CHANNELS = OVERLAY_PALETTE.T.astype(np.int32)
 
 
 def _nearest_entry(pixels: np.ndarray) -> np.ndarray:
-    """Index of the palette entry nearest to each (N, 3) BGR pixel in squared RGB distance:
-    the best of the nearest cube cell (each channel rounded to its level), the grey of the
-    pixel's mean and the mark colours beyond the cube; O(N), ~0.3 ms for 10 000 pixels."""
+    """Index of the palette entry nearest to each (N, 3) BGR pixel in squared RGB distance.
+
+    Exact, from a few candidates a pixel instead of all 256 entries: the nearest cube cell
+    (each channel rounded to its level: the cube is separable), the two palette greys around
+    the pixel's mean (the nearest grey is one of them) and the mark colours beyond the cube.
+    O(N), ~0.3 ms for 10 000 pixels."""
     b, g, r = pixels.T.astype(np.int32)
     cube = _CUBE_ENTRY[((b * 3 + 127) // 255) * 16 + ((g * 3 + 127) // 255) * 4
                        + (r * 3 + 127) // 255]
-    grey = _GREY_INDEX[((b + g + r) * 2 + 3) // 6]                      # round(mean)
-    options = np.vstack([cube, grey, np.repeat(_EXTRA_INDEX[:, None], len(b), axis=1)])
+    grey_below = ((b + g + r) * (_N_GREYS - 1)) // (3 * 255)
+    grey_above = np.minimum(grey_below + 1, _N_GREYS - 1)
+    options = np.vstack([cube, grey_below, grey_above,
+                         np.repeat(_EXTRA_INDEX[:, None], len(b), axis=1)]).astype(np.uint8)
     distance = np.zeros(options.shape, np.int32)
     for channel, value in zip(_PALETTE_CHANNELS, (b, g, r)):
         step = channel[options] - value

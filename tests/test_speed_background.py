@@ -5,7 +5,7 @@ import time
 
 import pytest
 
-from bemtrack_cli.background import BackgroundWriter
+from bemtrack_cli.background import BackgroundWriter, InlineWriter
 from bemtrack_cli.errors import BemtrackError
 
 
@@ -107,14 +107,49 @@ def test_an_overlay_write_error_is_the_same_clean_cli_error(tmp_path, monkeypatc
     from bemtrack_cli import files
     from bemtrack_cli.cli import main
 
-    def no_space(path, image):
+    def no_space(path, indices, palette):
         raise BemtrackError(f"{path}: cannot write PNG (No space left on device); check the "
                             "folder is writable")
-    monkeypatch.setattr(files, "write_png", no_space)
+    monkeypatch.setattr(files, "write_indexed_png", no_space)     # what the overlays use
     repo = Path(__file__).resolve().parents[1]
     result = CliRunner().invoke(main, ["track", str(repo / "sample_data" / "gripper" / "control"),
                                        "-c", str(repo / "configs" / "gripper.yaml"),
                                        "-o", str(tmp_path / "run"), "-q"])
     assert result.exit_code == 1
     assert "Error: " in result.output and "cannot write PNG (No space left on device)" in result.output
-    assert "Traceback" not in result.output
+    assert "overlays" in result.output and "Traceback" not in result.output
+
+
+# --- InlineWriter: the same interface for batch rows, every job in the calling thread ---------
+
+def test_inline_jobs_run_at_once_in_order_in_the_calling_thread():
+    done = []
+    with InlineWriter() as writer:
+        for i in range(5):
+            writer.submit(lambda i=i: done.append((i, threading.current_thread().name)))
+            assert len(done) == i + 1                 # ran before submit returned
+    assert done == [(i, threading.current_thread().name) for i in range(5)]
+
+
+def test_an_inline_failure_is_raised_by_its_submit_and_by_every_later_one():
+    error = BemtrackError("out/overlays/003.png: cannot write PNG (No space left on device)")
+    ran = []
+
+    def fail():
+        raise error
+    writer = InlineWriter()
+    with pytest.raises(BemtrackError) as caught:
+        writer.submit(fail)
+    assert caught.value is error
+    with pytest.raises(BemtrackError) as again:
+        writer.submit(lambda: ran.append(1))
+    assert again.value is error and ran == []
+    writer.close()                                    # nothing left to raise
+    writer.close()
+
+
+def test_inline_submit_after_close_is_refused():
+    writer = InlineWriter()
+    writer.close()
+    with pytest.raises(RuntimeError, match="closed"):
+        writer.submit(lambda: None)
