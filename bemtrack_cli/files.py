@@ -566,7 +566,8 @@ def _read_npz(path: Path, rerun: str) -> tuple[dict[str, np.ndarray], dict[str, 
 
 
 def read_colour(path: str | Path) -> np.ndarray:
-    """A BGR uint8 image as written by write_png (e.g. overlays, for write_video)."""
+    """A BGR uint8 image as written by write_png or write_indexed_png (the overlays, read back
+    for write_video)."""
     image = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if image is None:
         raise InputError(f"{path}: cannot read image")

@@ -13,9 +13,12 @@ Then the per-task overhead of the Dask path: a 1-frame row submitted alone and w
 minus the same row run in this process (median of --tasks), split into the time the row itself
 took longer on the worker and the submit/schedule/return round trip. Targets on a 2-core
 machine: speed-up ≥ 1.7× (--jobs 2), ≥ 1.6× (Dask), overhead ≤ 100 ms per task. Both
-speed-ups are also measured with ``--no-overlays``, where a row is single-threaded: with
-overlays a row already draws and encodes them on a background thread, on the second core, which
-caps what 2 workers can add (the ceiling is printed).
+speed-ups are also measured with ``--no-overlays``. A batch row is single-threaded: it draws
+its overlays inline (`bemtrack track` alone draws them on a background thread), so the cores a
+row keeps busy, printed with the ceiling they set for 2 workers, should be ~1.0.
+First, the cost of one overlay (median over a row's frames, wall and CPU): drawing it
+(display stretch + marks, draw.render_overlay) and writing it (palette quantisation + PNG
+encoding + the atomic write with its fsync, pipeline.write_overlay).
 
 Figures that other users of shared cores do not distort as much as wall times: the pictures'
 cost per run (summary.png + forces.png, wall and CPU), and the CPU seconds per row on each
@@ -103,6 +106,34 @@ def picture_ms(row: batch.BatchRow, repeat: int = 7) -> tuple[float, float, floa
                  for name in ("summary", "forces") for k in (0, 1))
 
 
+def overlay_ms(row: batch.BatchRow) -> dict[str, float]:
+    """Medians (ms) over one row's frames, run in this process: ``draw``/``draw_cpu``
+    (RunWriter.overlay) and ``write``/``write_cpu`` (pipeline.write_overlay)."""
+    from bemtrack_cli import pipeline
+    timings: dict[str, list[float]] = {"draw": [], "draw_cpu": [], "write": [], "write_cpu": []}
+
+    def timed(name, function):
+        def run(*args):
+            started, cpu_started = time.perf_counter(), time.process_time()
+            try:
+                return function(*args)
+            finally:
+                timings[name].append(time.perf_counter() - started)
+                timings[f"{name}_cpu"].append(time.process_time() - cpu_started)
+        return run
+
+    draw, write = pipeline.RunWriter.overlay, pipeline.write_overlay
+    pipeline.RunWriter.overlay = timed("draw", draw)
+    pipeline.write_overlay = timed("write", write)
+    try:
+        with tempfile.TemporaryDirectory() as out:
+            for _ in range(3):
+                batch.execute_task(batch.RowTask(row, str(Path(out) / "run"), fresh=True))
+    finally:
+        pipeline.RunWriter.overlay, pipeline.write_overlay = draw, write
+    return {name: statistics.median(values) * 1e3 for name, values in timings.items()}
+
+
 class _Existing:
     """A DaskExecutor-like wrapper that leaves the shared client open between batches."""
 
@@ -170,6 +201,10 @@ def main() -> None:
     summary_ms, summary_cpu, forces_ms, forces_cpu = picture_ms(rows[0])
     print(f"pictures of a run: summary.png {summary_ms:.0f} ms (CPU {summary_cpu:.0f}), forces.png "
           f"{forces_ms:.0f} ms (CPU {forces_cpu:.0f}); target: together well under 100 ms")
+    ms = overlay_ms(rows[0])
+    print(f"one overlay: drawn {ms['draw']:.1f} ms (CPU {ms['draw_cpu']:.1f}), palette + PNG + "
+          f"atomic write {ms['write']:.1f} ms (CPU {ms['write_cpu']:.1f}): "
+          f"{ms['draw'] + ms['write']:.1f} ms a frame, inline in a batch row")
     one, results = best_wall(rows, lambda: batch.make_executor(1), args.repeat)
     row_cpu = statistics.median(r["cpu_s"] for r in results)
     frame_ms = statistics.median(r["median_ms"] for r in results)
@@ -180,9 +215,9 @@ def main() -> None:
     bare, bare_results = best_wall(rows, lambda: batch.make_executor(1), args.repeat, overlays=False)
     print(f"  --no-overlays   {bare:6.2f} s   (overlay and picture PNGs: "
           f"{(one - bare) / len(rows) * 1e3:.0f} ms/row; {cpu_per_row(bare_results)})")
-    # A --jobs 1 row is not single-threaded: its overlays are drawn and encoded on a background
-    # thread (issue 13), on the second core. Then no executor on 2 cores can beat
-    # 2 / (cores one row keeps busy): the ceiling printed below.
+    # No executor on 2 cores can beat 2 / (cores one row keeps busy): the ceiling printed below
+    # (~2: a batch row draws its overlays inline; on a background thread, as `bemtrack track`
+    # does, a row kept 1.33 cores busy and capped 2 workers at ~1.5x).
     busy = row_cpu / row_s
     print(f"  a --jobs 1 row keeps {busy:.2f} cores busy (CPU / wall): 2 workers can give at most "
           f"{2 / busy:.2f}x")
