@@ -353,7 +353,7 @@ def _check_sequence(sequence: str, frames: str | None, slice_index, slice_locati
 # =============================================================================================
 
 def run_row(row: BatchRow, run_dir: str | os.PathLike, resume: bool, force: bool,
-            overlays: bool = True) -> dict:
+            overlays: bool = True, overlay_thread: bool = False) -> dict:
     """Track one manifest row into ``run_dir`` (the RUN_DIR of `bemtrack track`).
 
     The only place the batch calls :func:`bemtrack_cli.pipeline.run_track`. Runs in a worker
@@ -371,7 +371,10 @@ def run_row(row: BatchRow, run_dir: str | os.PathLike, resume: bool, force: bool
     resume, force : bool
         Passed to ``run_track`` (continue an interrupted run / overwrite the folder).
     overlays : bool
-        Write ``overlays/NNN.png`` (``--no-overlays``: off; they are ~90 % of a run's bytes).
+        Write ``overlays/NNN.png`` (``--no-overlays``: off; they are ~75 % of a run's bytes).
+    overlay_thread : bool
+        Draw the overlays on a background thread, as `bemtrack track` does (default False:
+        inline, one thread per row; the same files either way).
 
     Returns
     -------
@@ -392,7 +395,7 @@ def run_row(row: BatchRow, run_dir: str | os.PathLike, resume: bool, force: bool
             classifier_path=Path(row.classifier) if row.classifier else None,
             frames=row.frames, force=force, resume=resume, slice_index=row.slice_index,
             slice_location=row.slice_location, overlays=overlays, overrides=row.overrides,
-            overlay_thread=False)
+            overlay_thread=overlay_thread)
     except BemtrackError as exc:
         status, message = "failed", str(exc)
     except Exception as exc:     # a bug or an unforeseen library error: this row alone fails
@@ -437,11 +440,13 @@ class RowTask:
     run_dir: str
     fresh: bool = False
     overlays: bool = True
+    overlay_thread: bool = False      # inline: the executor gives each core a row (run_row)
 
     def run(self) -> dict:
         resume, force = (False, True) if self.fresh else continue_mode(Path(self.run_dir))
         with one_blas_thread(), roomy_malloc():
-            return run_row(self.row, self.run_dir, resume, force, self.overlays)
+            return run_row(self.row, self.run_dir, resume, force, self.overlays,
+                           self.overlay_thread)
 
 
 @contextlib.contextmanager

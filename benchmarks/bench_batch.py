@@ -34,6 +34,7 @@ the load average is below 1: a busy machine has no second core to give.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import importlib
 import logging
 import os
@@ -134,6 +135,14 @@ def overlay_ms(row: batch.BatchRow) -> dict[str, float]:
     return {name: statistics.median(values) * 1e3 for name, values in timings.items()}
 
 
+class _OnThread(batch.InProcessExecutor):
+    """--jobs 1 with each row's overlays on a background thread, as `bemtrack track` draws them
+    (what a batch row did before rows were single-threaded): the figure to compare with."""
+
+    def run(self, tasks, on_result):
+        super().run([dataclasses.replace(t, overlay_thread=True) for t in tasks], on_result)
+
+
 class _Existing:
     """A DaskExecutor-like wrapper that leaves the shared client open between batches."""
 
@@ -212,6 +221,9 @@ def main() -> None:
     frames = statistics.median(r["frames"] for r in results)
     print(f"--jobs 1          {one:6.2f} s   (median {frame_ms:.1f} ms/frame, {row_s:.2f} s/row, "
           f"{cpu_per_row(results)}; fixed cost {row_s - frames * frame_ms / 1e3:.2f} s/row)")
+    threaded, threaded_results = best_wall(rows, _OnThread, args.repeat)
+    print(f"  overlays on a thread {threaded:6.2f} s (as `bemtrack track`; {cpu_per_row(threaded_results)}, "
+          f"{statistics.median(r['cpu_s'] / r['wall_s'] for r in threaded_results):.2f} cores busy)")
     bare, bare_results = best_wall(rows, lambda: batch.make_executor(1), args.repeat, overlays=False)
     print(f"  --no-overlays   {bare:6.2f} s   (overlay and picture PNGs: "
           f"{(one - bare) / len(rows) * 1e3:.0f} ms/row; {cpu_per_row(bare_results)})")
