@@ -1,5 +1,6 @@
 """Drawing: overlays of a tracked frame (contour, nodes, fiducials, traction arrows, edges) and
-the mesh preview. Arrays in, BGR uint8 arrays out; writing them is :mod:`bemtrack_cli.files`.
+the mesh preview, and the palette the overlays are written in. Arrays in, BGR uint8 arrays (or
+palette indices) out; writing them is :mod:`bemtrack_cli.files`.
 """
 
 from __future__ import annotations
@@ -59,7 +60,8 @@ def _stretched(arr: np.ndarray) -> np.ndarray:
     convertScaleAbs' saturate-and-round (half to even, like np.round) is the conversion: above
     ``high`` it saturates at 255 by itself; below ``low`` its |.| would fold a value back up, so
     those pixels (and NaN, shown as ``low``) are set to 0 after. No float copy of the frame is
-    made (~0.6 ms against ~2 ms for clip + nan_to_num of a 640×480 float64 frame)."""
+    made: ~1 ms for a 640×480 float64 frame, percentiles included, against ~2 ms with clip +
+    nan_to_num; the same bytes."""
     low, high = _display_range(arr)
     if arr.dtype not in _CV2_DTYPES:
         arr = arr.astype(np.float64)
@@ -313,7 +315,7 @@ def _cube_entries() -> np.ndarray:
 
 _CUBE_ENTRY = _cube_entries()
 #: palette indices of the mark colours beyond the cube
-_EXTRA_INDEX = np.arange(_N_GREYS + 60, 256, dtype=np.uint8)
+_EXTRA_INDEX = np.arange(_N_GREYS + len(_CUBE_LEVELS) ** 3 - len(_CUBE_LEVELS), 256, dtype=np.uint8)
 
 
 #: the palette's channels as int32 rows (B, G, R), for distances

@@ -42,6 +42,8 @@ def test_palette_is_greys_dark_to_light_then_colours_with_every_mark_colour_exac
     assert len(np.unique(PALETTE, axis=0)) == 256                # no entry wasted
     for name, colour in draw.COLOURS.items():
         assert (PALETTE == colour).all(axis=1).any(), name       # every mark colour exactly
+    cube = np.array([[b, g, r] for b in range(4) for g in range(4) for r in range(4)]) * 85
+    np.testing.assert_array_equal(PALETTE[draw._CUBE_ENTRY], cube)   # every cube cell is there
 
 
 def test_grey_pixels_stay_within_a_level_and_mark_colours_are_kept_exactly():
