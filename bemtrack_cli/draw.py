@@ -1,9 +1,11 @@
 """Drawing: overlays of a tracked frame (contour, nodes, fiducials, traction arrows, edges) and
-the mesh preview. Arrays in, BGR uint8 arrays out; writing them is :mod:`bemtrack_cli.files`.
+the mesh preview, and the palette the overlays are written in. Arrays in, BGR uint8 arrays (or
+palette indices) out; writing them is :mod:`bemtrack_cli.files`.
 """
 
 from __future__ import annotations
 
+import functools
 import logging
 
 import cv2
@@ -37,11 +39,7 @@ def to_display(image: np.ndarray) -> np.ndarray:
     stretched between their 0.5th and 99.5th percentiles (robust to hot pixels)."""
     arr = np.asarray(image)
     if arr.dtype != np.uint8:
-        low, high = _display_range(arr)
-        # clipped to [low, high] first, so convertScaleAbs' |.| never folds a value and its
-        # saturate-and-round (half to even, like np.round) is the whole conversion
-        clipped = np.clip(np.nan_to_num(arr, nan=low).astype(np.float64, copy=False), low, high)
-        arr = cv2.convertScaleAbs(clipped, alpha=255.0 / (high - low), beta=-low * 255.0 / (high - low))
+        arr = _stretched(arr)
     if arr.ndim == 2:
         return cv2.cvtColor(arr, cv2.COLOR_GRAY2BGR)
     if arr.ndim == 3 and arr.shape[2] == 4:
@@ -49,6 +47,30 @@ def to_display(image: np.ndarray) -> np.ndarray:
     if arr.ndim == 3 and arr.shape[2] == 3:
         return arr.copy()
     raise ValueError(f"cannot display an image of shape {arr.shape}")
+
+
+#: The non-uint8 dtypes OpenCV's arithmetic takes as they are (others go through float64).
+_CV2_DTYPES = tuple(np.dtype(t) for t in (np.int8, np.uint16, np.int16, np.int32, np.float32,
+                                          np.float64))
+
+
+def _stretched(arr: np.ndarray) -> np.ndarray:
+    """Non-uint8 data → uint8, [low, high] (:func:`_display_range`) mapped onto [0, 255].
+
+    convertScaleAbs' saturate-and-round (half to even, like np.round) is the conversion: above
+    ``high`` it saturates at 255 by itself; below ``low`` its |.| would fold a value back up, so
+    those pixels (and NaN, shown as ``low``) are set to 0 after. No float copy of the frame is
+    made: ~1 ms for a 640×480 float64 frame, percentiles included, against ~2 ms with clip +
+    nan_to_num; the same bytes."""
+    low, high = _display_range(arr)
+    if arr.dtype not in _CV2_DTYPES:
+        arr = arr.astype(np.float64)
+    arr = np.ascontiguousarray(arr)
+    shown = cv2.convertScaleAbs(arr, alpha=255.0 / (high - low), beta=-low * 255.0 / (high - low))
+    below = cv2.compare(arr, low, cv2.CMP_LT)             # 255 where below low, else 0
+    if arr.dtype.kind == "f":
+        below |= cv2.compare(arr, arr, cv2.CMP_NE)        # NaN: the one value unequal to itself
+    return cv2.subtract(shown, below)                     # saturates to 0 where marked
 
 
 #: Pixels above which the display range comes from a regular subsample (every k-th row and
@@ -149,23 +171,23 @@ def render_overlay(image: np.ndarray, *, contour_xy=None, nodes_xy=None, element
     if arrows_from is not None and arrows_vec is not None:
         starts = np.asarray(arrows_from, float).reshape(-1, 2)
         ends = starts + np.asarray(arrows_vec, float).reshape(-1, 2)
-        for a, b in zip(_fixed_or_none(starts, scale), _fixed_or_none(ends, scale)):
-            if a is not None and b is not None and (a != b).any():
-                cv2.arrowedLine(canvas, tuple(map(int, a)), tuple(map(int, b)), COLOURS["arrow"],
-                                1, cv2.LINE_AA, SHIFT, 0.25)
+        start_px, start_ok = _fixed_and_finite(starts, scale)
+        end_px, end_ok = _fixed_and_finite(ends, scale)
+        drawn = start_ok & end_ok & (start_px != end_px).any(axis=1)
+        for a, b in zip(start_px[drawn].tolist(), end_px[drawn].tolist()):
+            cv2.arrowedLine(canvas, a, b, COLOURS["arrow"], 1, cv2.LINE_AA, SHIFT, 0.25)
     if nodes_xy is not None:
         nodes = np.asarray(nodes_xy, float).reshape(-1, 2)
         ends_mask = (np.zeros(len(nodes), bool) if element_ends is None
                      else np.asarray(element_ends, bool).reshape(-1))
-        for point, is_end in zip(_fixed_or_none(nodes, scale), ends_mask):
-            if point is not None:
-                radius = (mark + 1 if is_end else mark - 1) * _SUBPIXEL
-                cv2.circle(canvas, tuple(map(int, point)), radius, COLOURS["node"],
-                           -1 if is_end else 1, cv2.LINE_AA, SHIFT)
-    for point in fixed_point(_finite_points(truth_xy), scale):
-        cv2.circle(canvas, tuple(map(int, point)), mark * _SUBPIXEL, COLOURS["truth"], 1,
-                   cv2.LINE_AA, SHIFT)
-    for point in fixed_point(_finite_points(fiducials_xy), scale):
+        node_px, node_ok = _fixed_and_finite(nodes, scale)
+        for point, is_end in zip(node_px[node_ok].tolist(), ends_mask[node_ok].tolist()):
+            radius = (mark + 1 if is_end else mark - 1) * _SUBPIXEL
+            cv2.circle(canvas, point, radius, COLOURS["node"], -1 if is_end else 1, cv2.LINE_AA,
+                       SHIFT)
+    for point in fixed_point(_finite_points(truth_xy), scale).tolist():
+        cv2.circle(canvas, point, mark * _SUBPIXEL, COLOURS["truth"], 1, cv2.LINE_AA, SHIFT)
+    for point in fixed_point(_finite_points(fiducials_xy), scale).tolist():
         _draw_cross(canvas, point, mark + 1, COLOURS["fiducial"])
 
     font_scale = max(0.35, min(canvas.shape[:2]) / 900)
@@ -189,32 +211,136 @@ LEGEND_NAMES = {"contour": "contour", "node": "nodes", "fiducial": "fiducials",
 
 def draw_legend(canvas: np.ndarray, kinds, font_scale: float) -> None:
     """A dark box in the bottom-right corner of ``canvas`` (in place): one line per kind of
-    mark (keys of ``LEGEND_NAMES``), a colour swatch and its name in white."""
-    kinds = list(kinds)
+    mark (keys of ``LEGEND_NAMES``), a colour swatch and its name in white. The box is opaque,
+    so it is drawn once per (kinds, font scale) and pasted (~1 ms of text layout a frame
+    saved)."""
+    kinds = tuple(kinds)
     if not kinds:
         return
+    patch = _legend_patch(kinds, float(font_scale))
+    height, width = canvas.shape[:2]
+    x0, y0 = max(width - patch.shape[1], 0), max(height - patch.shape[0], 0)
+    canvas[y0:, x0:] = patch[:height - y0, :width - x0]
+
+
+@functools.lru_cache(maxsize=16)
+def _legend_patch(kinds: tuple[str, ...], font_scale: float) -> np.ndarray:
+    """The legend box of :func:`draw_legend` as a BGR array (read-only: it is shared)."""
     font, pad = cv2.FONT_HERSHEY_SIMPLEX, 3
     sizes = [cv2.getTextSize(LEGEND_NAMES[k], font, font_scale, 1)[0] for k in kinds]
     line = max(h for _, h in sizes) + 2 * pad
     swatch = line - 2 * pad
     width = swatch + 3 * pad + max(w for w, _ in sizes)
     height = line * len(kinds) + pad
-    x0, y0 = max(canvas.shape[1] - width, 0), max(canvas.shape[0] - height, 0)
-    cv2.rectangle(canvas, (x0, y0), (canvas.shape[1] - 1, canvas.shape[0] - 1),
-                  COLOURS["label_box"], -1)
+    patch = np.empty((height, width, 3), np.uint8)
+    patch[:] = COLOURS["label_box"]
     for row, kind in enumerate(kinds):
-        top = y0 + pad + row * line
-        cv2.rectangle(canvas, (x0 + pad, top + pad), (x0 + pad + swatch - 1, top + pad + swatch - 1),
+        top = pad + row * line
+        cv2.rectangle(patch, (pad, top + pad), (pad + swatch - 1, top + pad + swatch - 1),
                       COLOURS[kind], -1)
-        cv2.putText(canvas, LEGEND_NAMES[kind], (x0 + 2 * pad + swatch, top + pad + swatch),
+        cv2.putText(patch, LEGEND_NAMES[kind], (2 * pad + swatch, top + pad + swatch),
                     font, font_scale, (255, 255, 255), 1, cv2.LINE_AA)
+    patch.flags.writeable = False
+    return patch
 
 
-def _fixed_or_none(points: np.ndarray, scale: float) -> list[np.ndarray | None]:
-    """Fixed-point coordinates per point, None where the point is not finite (keeps pairing)."""
+def _fixed_and_finite(points: np.ndarray, scale: float) -> tuple[np.ndarray, np.ndarray]:
+    """(fixed-point coordinates (N, 2), finite mask (N,)): rows that are not finite hold 0 and
+    are False in the mask, so two point lists stay paired."""
     finite = np.all(np.isfinite(points), axis=1)
-    fixed = fixed_point(np.where(finite[:, None], points, 0.0), scale)
-    return [f if ok else None for f, ok in zip(fixed, finite)]
+    return fixed_point(np.where(finite[:, None], points, 0.0), scale), finite
+
+
+# --------------------------------------------------------------------------- indexed overlays
+# An overlay is a grey frame with a few marks on it, so it fits a 256-entry palette: written as
+# an indexed PNG (files.write_indexed_png) it deflates one byte a pixel instead of three, ~4×
+# less work than a BGR PNG, and reads back as BGR with any PNG reader.
+
+#: Levels per channel of the colour cube that anti-aliased edges of the marks snap to.
+_CUBE_LEVELS = np.array([0, 85, 170, 255], np.uint8)
+
+
+def _overlay_palette() -> tuple[np.ndarray, int]:
+    """(palette, n_greys): ``palette`` (256, 3) BGR uint8 is ``n_greys`` greys, dark to light
+    (index = grey rank, so smooth frames deflate well), then every non-grey cell of the
+    4-level colour cube, then the mark colours of ``COLOURS`` that are not on the cube."""
+    cube = np.stack(np.meshgrid(_CUBE_LEVELS, _CUBE_LEVELS, _CUBE_LEVELS, indexing="ij"),
+                    axis=-1).reshape(-1, 3)
+    cube = cube[~((cube[:, 0] == cube[:, 1]) & (cube[:, 1] == cube[:, 2]))]
+    marks = [c for c in dict.fromkeys(COLOURS.values())
+             if len(set(c)) > 1 and not (cube == c).all(axis=1).any()]
+    colours = np.vstack([cube, np.array(marks, np.uint8).reshape(-1, 3)])
+    n_greys = 256 - len(colours)
+    greys = np.round(np.arange(n_greys) * 255.0 / (n_greys - 1)).astype(np.uint8)
+    return np.vstack([np.repeat(greys[:, None], 3, axis=1), colours]), n_greys
+
+
+#: The palette of every overlay PNG: 193 greys (a step of 1.33 grey levels, below what banding
+#: needs to be seen), the 60 colours of the cube and the marks' own colours exactly.
+OVERLAY_PALETTE, _N_GREYS = _overlay_palette()
+#: grey level → index of the nearest palette grey
+_GREY_INDEX = np.round(np.arange(256) * (_N_GREYS - 1) / 255.0).astype(np.uint8)
+
+
+def palette_indices(canvas: np.ndarray) -> np.ndarray:
+    """A BGR uint8 overlay → (H, W) uint8 indices into :data:`OVERLAY_PALETTE`.
+
+    Grey pixels (B = G = R: the frame, the label box and its text) take the nearest palette
+    grey (within 0.67 of a level). The few thousand others (marks and their anti-aliased
+    borders) take the nearest palette entry in RGB distance: a mark's own colour exactly, a
+    strong blend the nearest cube colour, a faint blend the grey it lies on. Deterministic, so
+    the same canvas gives the same bytes on every executor."""
+    canvas = np.ascontiguousarray(canvas)
+    if canvas.ndim != 3 or canvas.shape[2] != 3 or canvas.dtype != np.uint8:
+        raise ValueError(f"palette_indices needs a BGR uint8 image, got {canvas.dtype} "
+                         f"{canvas.shape}")
+    blue, green, red = (cv2.extractChannel(canvas, k) for k in range(3))
+    indices = cv2.LUT(green, _GREY_INDEX)
+    coloured = cv2.findNonZero(cv2.bitwise_or(cv2.absdiff(blue, green), cv2.absdiff(green, red)))
+    if coloured is None:
+        return indices
+    cols, rows = coloured.reshape(-1, 2).T
+    indices[rows, cols] = _nearest_entry(canvas[rows, cols])
+    return indices
+
+
+def _cube_entries() -> np.ndarray:
+    """(64,) palette index of each cube cell, by code 16·b + 4·g + r of its levels (0..3); a
+    grey cell (its value is a palette grey exactly: 0, 85, 170, 255) → that grey."""
+    levels = np.arange(4)
+    codes = np.stack(np.meshgrid(levels, levels, levels, indexing="ij"), axis=-1).reshape(-1, 3)
+    matches = (OVERLAY_PALETTE[None, :, :] == _CUBE_LEVELS[codes][:, None, :]).all(axis=2)
+    return np.argmax(matches, axis=1).astype(np.uint8)     # the first match: greys come first
+
+
+_CUBE_ENTRY = _cube_entries()
+#: palette indices of the mark colours beyond the cube
+_EXTRA_INDEX = np.arange(_N_GREYS + len(_CUBE_LEVELS) ** 3 - len(_CUBE_LEVELS), 256, dtype=np.uint8)
+
+
+#: the palette's channels as int32 rows (B, G, R), for distances
+_PALETTE_CHANNELS = OVERLAY_PALETTE.T.astype(np.int32)
+
+
+def _nearest_entry(pixels: np.ndarray) -> np.ndarray:
+    """Index of the palette entry nearest to each (N, 3) BGR pixel in squared RGB distance.
+
+    Exact, from a few candidates a pixel instead of all 256 entries: the nearest cube cell
+    (each channel rounded to its level: the cube is separable), the two palette greys around
+    the pixel's mean (the nearest grey is one of them) and the mark colours beyond the cube.
+    O(N), ~0.3 ms for 10 000 pixels."""
+    b, g, r = pixels.T.astype(np.int32)
+    cube = _CUBE_ENTRY[((b * 3 + 127) // 255) * 16 + ((g * 3 + 127) // 255) * 4
+                       + (r * 3 + 127) // 255]
+    grey_below = ((b + g + r) * (_N_GREYS - 1)) // (3 * 255)
+    grey_above = np.minimum(grey_below + 1, _N_GREYS - 1)
+    options = np.vstack([cube, grey_below, grey_above,
+                         np.repeat(_EXTRA_INDEX[:, None], len(b), axis=1)]).astype(np.uint8)
+    distance = np.zeros(options.shape, np.int32)
+    for channel, value in zip(_PALETTE_CHANNELS, (b, g, r)):
+        step = channel[options] - value
+        distance += step * step
+    return options[np.argmin(distance, axis=0), np.arange(len(b))]
 
 
 def mesh_preview(contour_xy, nodes_xy, element_ends=None, normals_from=None, normals_vec=None,
