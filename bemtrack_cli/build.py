@@ -19,7 +19,7 @@ from . import __version__, draw, files
 from .config import Config, config_digest
 from .core import bem, forces, prior
 from .core import classifier as clf
-from .core.edges import EdgeMap, detect_edges
+from .core.edges import EdgeMap, detect_edges, window_pad
 from .core.error import ErrorMeasure
 from .core.mesh import Mesh, build_mesh, node_normals
 from .core.model import MODEL_FORMAT_VERSION, Model, build_model, model_from_arrays, model_to_arrays
@@ -169,8 +169,14 @@ def settings_from_config(config: Config) -> TrackSettings:
         regularization=config.optimizer.regularization,   # per template point, as in the config
         hold=config.optimizer.hold if prior_kind(config) == "unobserved" else 0.0,
         quality_radius=config.track.quality_radius, min_quality=config.track.min_quality,
-        # the classifier samples up to `samples` px along each edge normal inside the edge window
-        band_pad=max(TrackSettings.band_pad, config.classifier.samples + 3.0))
+        # the classifier samples up to `samples` px along each edge normal inside the edge window;
+        # None: the blur's own support (core/edges.py window_pad) is the larger
+        band_pad=_band_pad(config))
+
+
+def _band_pad(config: Config) -> float | None:
+    reach = config.classifier.samples + 3.0
+    return None if reach <= window_pad(config.edges.sigma) else reach
 
 
 def init_pose(config: Config) -> Pose:

@@ -3,6 +3,7 @@
 import dataclasses
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -13,8 +14,9 @@ from bemtrack_cli.core.edges import (
     detect_edges,
     detect_edges_in,
     window_box,
+    window_pad,
 )
-from bemtrack_cli.core.track import make_problem, template_xy, track_one
+from bemtrack_cli.core.track import _band_box, _band_edges, _roi_edges, make_problem, template_xy, track_one
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -42,6 +44,56 @@ def test_window_edges_equal_whole_frame_edges_inside_the_window(name):
     np.testing.assert_allclose(full.points[a], window.points[b], rtol=0, atol=1e-12)
     np.testing.assert_array_equal(full.normals[a], window.normals[b])
     assert window.shape == image.shape
+
+
+@pytest.mark.parametrize("sigma", [0.0, 0.7, 1.0, 2.0, 3.3])
+def test_window_pad_holds_the_blur_kernel_radius_plus_four(sigma):
+    impulse = np.zeros((81, 81), np.float32)
+    impulse[40, 40] = 1.0
+    blurred = impulse if sigma == 0 else cv2.GaussianBlur(impulse, (0, 0), sigmaX=sigma, sigmaY=sigma)
+    radius = int(np.flatnonzero(blurred[40]).max()) - 40
+    assert window_pad(sigma) == radius + 4
+    assert window_pad(1.0) == 8
+
+
+def _tracker_band(sigma, pad=None):
+    """The gripper tracker's settings (σ, band pad) and its template at the start pose."""
+    config = load_config(REPO / "configs" / "gripper.yaml")
+    model = build.model_for_tracking(config, None)
+    settings = dataclasses.replace(build.settings_from_config(config), edge_sigma=sigma, band_pad=pad)
+    return settings, template_xy(model, build.init_pose(config), np.zeros(model.n_modes))
+
+
+def _same_edges(a, b):
+    return (np.array_equal(a.pixels, b.pixels) and np.array_equal(a.normals, b.normals)
+            and np.allclose(a.points, b.points, rtol=0, atol=1e-12))
+
+
+@pytest.mark.parametrize("sigma", [0.7, 1.0, 2.0])
+def test_band_pad_of_sigma_gives_the_edges_of_a_wide_pad_in_the_region_the_fit_reads(sigma):
+    """window_pad(σ) around the tracker's ROI: the ROI's edges (the only ones the fit reads) are
+    those of a 48 px pad, on every frame of the three gripper sets."""
+    settings, template = _tracker_band(sigma)
+    wide = dataclasses.replace(settings, band_pad=48.0)
+    for name in ("control", "spurious", "occlusion"):
+        for image in _sequence(name):
+            edges, _, _ = _band_edges(image, _band_box(template, image.shape, settings), template, settings, None)
+            reference, _, _ = _band_edges(image, _band_box(template, image.shape, wide), template, wide, None)
+            assert len(edges) > 500 and _same_edges(edges, reference)
+
+
+@pytest.mark.parametrize("name", ["control", "spurious", "occlusion"])
+def test_band_edges_are_the_whole_frames_in_the_region_the_fit_reads(name):
+    """With the config's σ = 1 (8 px pad) the ROI's edges of the band are the whole frame's there
+    on every frame: no chain the fit sees is cut by hysteresis at the window's border."""
+    settings, template = _tracker_band(1.0)
+    margin = settings.roi_margin + 1.0
+    assert _band_box(template, (480, 640), settings) == window_box(
+        template.min(0) - margin, template.max(0) + margin, (480, 640), 8)
+    for image in _sequence(name):
+        edges, _, _ = _band_edges(image, _band_box(template, image.shape, settings), template, settings, None)
+        full = detect_edges(image, settings.edge_low, settings.edge_high, 1.0, True)
+        assert _same_edges(edges, full.subset(_roi_edges(full, template, settings.roi_margin + 1.0)))
 
 
 def test_window_box_is_clipped_to_the_image_and_none_outside_it():

@@ -98,6 +98,20 @@ def detect_edges(image: np.ndarray, low: float, high: float, sigma: float = 1.0,
 WINDOW_PAD = 16
 
 
+def window_pad(sigma: float) -> int:
+    """px of image a window needs around the edges it reports, for the Gaussian σ of :func:`detect_edges`.
+
+    An edge pixel is the whole frame's when every pixel its value depends on is blurred as in the
+    whole frame: OpenCV's kernel radius for σ (``ksize = round(8σ + 1) | 1`` for float images), one
+    px for the Sobel derivative and one for the neighbours non-maximum suppression and the sub-pixel
+    step compare. Two more: the sub-pixel point of a pixel up to ½ px outside a region is inside it,
+    and one spare. σ = 1 gives 8 px (the 16 of :data:`WINDOW_PAD` cost ~10 % more window).
+    Hysteresis is not local (see :func:`detect_edges_in`).
+    """
+    radius = 0 if sigma <= 0 else (int(round(8.0 * sigma + 1.0)) | 1) // 2
+    return radius + 4
+
+
 def window_box(lo: np.ndarray, hi: np.ndarray, shape: tuple[int, int], pad: float = WINDOW_PAD):
     """The pixel window around a region, clipped to the image.
 

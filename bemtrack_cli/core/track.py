@@ -21,13 +21,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .edges import (
-    WINDOW_PAD,
     EdgeMap,
     NearestEdge,
     NearestEdgeGrid,
     detect_edges,
     detect_edges_in,
     window_box,
+    window_pad,
 )
 from .error import ErrorMeasure
 from .errors import BadFrameError, BemtrackError
@@ -75,7 +75,8 @@ class TrackSettings:
     # blur/Sobel/classifier support): the same edges as the whole frame there, at the window's
     # cost. A frame the window loses is tracked again on the whole frame. False = whole frame.
     band: bool = True
-    band_pad: float = WINDOW_PAD
+    # None = the support of edge_sigma's blur (core/edges.py window_pad: 8 px for σ = 1)
+    band_pad: float | None = None
     # px the nearest-edge grid reaches beyond the box of the template and the usable edges: how
     # far template points may wander in one fit before a lookup clips to the grid's border.
     grid_margin: float = 24.0
@@ -376,7 +377,8 @@ def _band_box(template: np.ndarray, shape, settings: TrackSettings):
     # one px more than the ROI: a sub-pixel edge point inside the ROI may come from a pixel outside
     margin = settings.roi_margin + 1.0
     lo, hi = bounds(template)
-    return window_box(lo - margin, hi + margin, shape, settings.band_pad)
+    pad = window_pad(settings.edge_sigma) if settings.band_pad is None else settings.band_pad
+    return window_box(lo - margin, hi + margin, shape, pad)
 
 
 def _band_edges(image: np.ndarray, box, template: np.ndarray, settings: TrackSettings,
