@@ -17,8 +17,15 @@ between A and B when a change is only about speed). Overrides are dotted config 
 Instruction counts do not move with the machine's load. Under callgrind, ``--callgrind`` counts
 only the tracker's passes (no floor, OpenCV on one thread; one warm-up pass uncounted):
 
-    valgrind --tool=callgrind --instr-atstart=no python benchmarks/bench_min_of_n.py --callgrind
+    OPENBLAS_NUM_THREADS=1 valgrind --tool=callgrind --instr-atstart=no \
+        $(python -c 'import sys; print(sys.executable)') benchmarks/bench_min_of_n.py --callgrind
     # "Collected : N": N / (passes x frames) instructions per frame
+
+Both settings matter: through a wrapper script such as pyenv's ``python`` shim valgrind counts
+the shell, not Python (an empty profile, no "Collected"); and without OPENBLAS_NUM_THREADS=1 the
+JᵀWJ syrk of the full stage (threaded by OpenBLAS from ~250 rows) adds its worker thread's
+spin-waiting, which valgrind's serialised threads inflate ~10× (4.3 G instead of 0.39 G for the
+dense template, 2026-12-15); the results are bit-identical either way.
 """
 
 from __future__ import annotations

@@ -110,7 +110,8 @@ class TemplateProblem:
     def deformed_reference(self, coeffs: np.ndarray) -> np.ndarray:
         # LM evaluates the same coefficients several times per iteration (normal equations, step
         # size check, trial cost): the last result is kept. Callers must not modify it.
-        key = (coeffs.dtype.str, coeffs.shape, coeffs.tobytes())
+        # the bytes alone: the coefficients are always float64 vectors of one length here
+        key = coeffs.tobytes()
         if self._reference_key != key:
             self._reference = self.ref + (self.B_flat @ coeffs).reshape(-1, 2)
             self._reference.setflags(write=False)
@@ -119,7 +120,7 @@ class TemplateProblem:
 
     def transform(self, z: np.ndarray) -> np.ndarray:
         """Template points in the image, X + S R(θ) q (M, 2); the last result is kept."""
-        key = (z.dtype.str, z.shape, z.tobytes())
+        key = z.tobytes()                 # z is always a float64 vector (pack, the solvers)
         if self._transform_key != key:
             q = self.deformed_reference(z[4:])
             theta, scale = z[0] / self.radius, z[1] / self.radius
