@@ -25,7 +25,7 @@ from . import bem
 from .linalg import gram
 from .model import Model
 
-__all__ = ["HOLD_THRESHOLD", "FrameHold", "hold_cost", "hold_terms", "in_mode_basis", "observability",
+__all__ = ["HOLD_THRESHOLD", "FrameHold", "HoldTerm", "hold_cost", "hold_terms", "in_mode_basis", "observability",
            "unobserved_prior"]
 
 
@@ -126,6 +126,8 @@ class FrameHold:
         self.weight = float(weight)
         self.radius_sq = float(radius) ** 2
         self.weak_threshold = float(weak_threshold)
+        self._mode_cache = None          # (N, key) of :meth:`_mode_rows`
+        self._mode_rows_gram = None
         # the free modes' (conditional) strain energy, in the units of mode_energy (λ = K / E):
         # the static prior gives them none, the weak directions below use it
         self.free_energy = np.zeros((len(free), len(free)))
@@ -190,20 +192,55 @@ class FrameHold:
         if not hidden and self.weak_threshold <= 0:
             problem.hold = None
             return
+        J_pose, J_modes = self.jacobian(problem, z)
+        eig = np.linalg.eigh(self.observability_gram(J_pose, J_modes, z[1] / problem.radius))
+        terms = []
+        if hidden:
+            J = np.hstack([J_pose, J_modes])
+            F = self.factor(J, visibility, eig)
+            if F.size:
+                terms.append(HoldTerm(self.columns, F, self.centre(J, visibility, z, start)))
+        weak = self.weak_factor(eig, problem.alpha)
+        if weak.size:
+            terms.append(HoldTerm(self.columns, weak, np.zeros(len(z))))
+        problem.hold = None if not terms else terms[0] if len(terms) == 1 else terms
+
+    def jacobian(self, problem, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The normal-motion rows J = [J_pose | J_modes] (M, 4) and (M, free) at z, each row
+        scaled by √(corner weight).
+
+        The image normal of point i is R(θ) n_i, so its motion per mode is S (R n_i)ᵀ R B_i =
+        S n_iᵀ B_i: the free-mode block is the scale times a matrix fixed per model and weights
+        (kept; recomputing it was about a fifth of this update). Only the pose block depends
+        on θ and the deformation."""
+        modes = self._mode_rows(problem)
         c, s = np.cos(z[0] / problem.radius), np.sin(z[0] / problem.radius)
         image_normals = self.normals @ np.array([[c, s], [-s, c]])        # R(θ) n_i
         root_w = np.sqrt(problem.point_weights)[:, None]
-        J = problem.directional_jacobian(z, image_normals * root_w)[:, self.columns]
-        eig = np.linalg.eigh(gram(J))
-        terms = []
-        if hidden:
-            F = self.factor(J, visibility, eig)
-            if F.size:
-                terms.append((self.columns, F, self.centre(J, visibility, z, start)))
-        weak = self.weak_factor(eig, problem.alpha)
-        if weak.size:
-            terms.append((self.columns, weak, np.zeros(len(z))))
-        problem.hold = None if not terms else terms[0] if len(terms) == 1 else terms
+        J_pose = problem.directional_jacobian(z, image_normals * root_w, 4)
+        return J_pose, (z[1] / problem.radius) * modes[0]
+
+    def observability_gram(self, J_pose: np.ndarray, J_modes: np.ndarray, scale: float) -> np.ndarray:
+        """O = JᵀJ from its blocks: the free-mode block is scale² × the kept N ᵀN (see
+        :meth:`jacobian`), so only the pose rows' products (M × 4 × k) are computed per frame."""
+        G = np.empty((len(self.columns), len(self.columns)))
+        G[:4, :4] = gram(J_pose)
+        G[:4, 4:] = J_pose.T @ J_modes
+        G[4:, :4] = G[:4, 4:].T
+        G[4:, 4:] = scale**2 * self._mode_rows_gram
+        return G
+
+    def _mode_rows(self, problem) -> tuple[np.ndarray, bytes]:
+        """N (M, free) = √w_i n_iᵀ B_i over the free modes, for ``problem``'s template map and
+        corner weights: computed once per problem (and again if its weights change)."""
+        key = (id(problem), problem.point_weights.tobytes())
+        if self._mode_cache is None or self._mode_cache[1] != key:
+            free = self.columns[4:] - 4
+            root_w = np.sqrt(problem.point_weights)[:, None]
+            N = root_w * (self.normals[:, :1] * problem.Bx[:, free] + self.normals[:, 1:] * problem.By[:, free])
+            self._mode_cache = (N, key)
+            self._mode_rows_gram = gram(N) if N.shape[1] else np.zeros((0, 0))
+        return self._mode_cache
 
     def centre(self, J: np.ndarray, visibility: np.ndarray, z: np.ndarray,
                start: np.ndarray | None) -> np.ndarray:
@@ -231,6 +268,18 @@ class FrameHold:
         return centre
 
 
+class HoldTerm(tuple):
+    """One hold term (columns, F, centre), as ``problem.hold`` carries it, with its half Hessian
+    F Fᵀ kept once computed: F is fixed for the whole fit, and ``optimize._lm_stage`` asks for
+    it at every iteration (rebuilding it each time cost ~40 µs of an iteration's ~250 µs on the
+    occlusion sets, measured with benchmarks/bench_prior.py's sets)."""
+
+    def __new__(cls, columns, F, centre):
+        term = super().__new__(cls, (columns, F, centre))
+        term.hessians = {}
+        return term
+
+
 def _terms(hold) -> list:
     """The hold as a list of (columns, F, centre) terms (a single term, a list, or None)."""
     if hold is None:
@@ -247,15 +296,34 @@ def hold_cost(hold, z: np.ndarray) -> float:
     return total
 
 
+def _term_hessian(term, n_active: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(the term's columns below n_active, F on them, F Fᵀ embedded in n_active × n_active);
+    cached on a :class:`HoldTerm`."""
+    cache = getattr(term, "hessians", None)
+    if cache is not None and n_active in cache:
+        return cache[n_active]
+    columns, F, _ = term
+    keep = columns < n_active
+    idx, Fk = columns[keep], F[keep]
+    H = np.zeros((n_active, n_active))
+    H[np.ix_(idx, idx)] = Fk @ Fk.T
+    entry = (idx, Fk, H)
+    if cache is not None:
+        cache[n_active] = entry
+    return entry
+
+
 def hold_terms(hold, z: np.ndarray, n_active: int) -> tuple[np.ndarray, np.ndarray]:
     """The hold's half Hessian F Fᵀ and half gradient F Fᵀ Δz on the first n_active parameters,
     summed over its terms, as ``optimize._lm_stage`` adds them to JᵀWJ and JᵀWr (zeros without
     a hold)."""
-    H, g = np.zeros((n_active, n_active)), np.zeros(n_active)
-    for columns, F, start in _terms(hold):
-        keep = columns < n_active
-        idx, Fk = columns[keep], F[keep]
-        a = F.T @ (z[columns] - start[columns])
-        H[np.ix_(idx, idx)] += Fk @ Fk.T
-        g[idx] += Fk @ a
+    terms = _terms(hold)
+    if not terms:
+        return np.zeros((n_active, n_active)), np.zeros(n_active)
+    H, g = None, np.zeros(n_active)
+    for term in terms:
+        columns, F, start = term
+        idx, Fk, H_term = _term_hessian(term, n_active)
+        H = H_term.copy() if H is None else H + H_term
+        g[idx] += Fk @ (F.T @ (z[columns] - start[columns]))
     return H, g
