@@ -164,7 +164,7 @@ class FrameHold:
         parts stay free. Zero when no direction is that weak (the block, the beam).
         """
         mu, V = eig
-        weak = mu < self.weak_threshold * mu.max()
+        weak = self._weak(mu)
         if self.weak_threshold <= 0 or not weak.any() or not self.free_energy.size:
             return np.zeros((len(self.columns), 0))
         H = V[4:, weak]
@@ -175,6 +175,14 @@ class FrameHold:
         F = np.zeros((len(self.columns), int(keep.sum())))
         F[4:] = scaled @ (U[:, keep] / np.sqrt(w[keep])) * np.sqrt(alpha)
         return F
+
+    def _weak(self, mu: np.ndarray) -> np.ndarray:
+        """Which eigenvalues of O are weak: below ``weak_threshold`` × the largest."""
+        return mu < self.weak_threshold * mu.max()
+
+    def _any_weak(self, mu: np.ndarray) -> bool:
+        """Whether :meth:`weak_factor` can give a term at all for eigenvalues ``mu`` of O."""
+        return self.weak_threshold > 0 and bool(self.free_energy.size) and bool(self._weak(mu).any())
 
     def update(self, problem, edges, z: np.ndarray, start: np.ndarray | None = None) -> None:
         """Set ``problem.hold`` for this fit: (z indices, F, centre), or None if nothing is held.
@@ -193,7 +201,13 @@ class FrameHold:
             problem.hold = None
             return
         J_pose, J_modes = self.jacobian(problem, z)
-        eig = np.linalg.eigh(self.observability_gram(J_pose, J_modes, z[1] / problem.radius))
+        seen = self.observability_gram(J_pose, J_modes, z[1] / problem.radius)
+        if not hidden and not self._any_weak(np.linalg.eigvalsh(seen)):
+            # eigenvalues alone are about half an eigen-decomposition (k = 35 on the block,
+            # whose control frames have no weak direction)
+            problem.hold = None
+            return
+        eig = np.linalg.eigh(seen)
         terms = []
         if hidden:
             J = np.hstack([J_pose, J_modes])
