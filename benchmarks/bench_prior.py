@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Per-frame fit time of the deformation priors on the fidelity sets (issue 11).
 
-    python benchmarks/bench_prior.py [--bodies block beam] [--sets control occlusion] [--repeat 3]
+    python benchmarks/bench_prior.py [--bodies block beam] [--sets control occlusion] [--repeat 3] [--own]
 
 For each body's set (written by ``bemtrack synth`` into a temporary folder, 8 frames), the same
 frames are tracked with the body's config (configs/<body>.yaml, loads declared) under three priors:
@@ -13,11 +13,15 @@ frames are tracked with the body's config (configs/<body>.yaml, loads declared) 
 
 The figure is the median over frames of the CPU time of the fit (``core.track.fit``: the solver,
 the hold's update included; edge detection and the nearest-edge field are the same for all three
-and left out), from the median of --repeat passes that interleave the priors. CPU time with BLAS
-on one thread, because wall-clock medians on a shared 2-core machine moved by ±40 % between
-identical passes (measured while writing this). Target (issue 11):
+and left out), each frame's least over --repeat passes that interleave the priors. CPU time with
+BLAS on one thread, because wall-clock medians on a shared 2-core machine moved by ±40 % between
+identical passes (measured while writing this); the least over passes, because CPU time too grew
+by up to 30 % between identical passes at load 5–6 on the 2 cores (18:54, 2026-12-15). Target (issue 11):
 ``hold`` at most 20 % more per frame than ``energy``. Iterations per frame are printed as well,
-since a prior that fits in fewer iterations is cheaper per frame even when each iteration costs more.
+since a prior that fits in fewer iterations is cheaper per frame even when each iteration costs more,
+and so is ``per iter.``: hold/energy of the fit CPU time summed over the frames divided by the
+iterations — the cost of the prior's own work (the hold's update, its terms in
+every iteration) apart from how many iterations the fit takes; ``--own`` times that work itself.
 """
 
 from __future__ import annotations
@@ -39,7 +43,7 @@ sys.path.insert(0, str(REPO))
 
 from bemtrack_cli import build, readers  # noqa: E402
 from bemtrack_cli.config import load_config  # noqa: E402
-from bemtrack_cli.core import track  # noqa: E402
+from bemtrack_cli.core import optimize, prior, track  # noqa: E402
 from bemtrack_cli.core.track import Tracker  # noqa: E402
 from bemtrack_cli.synth_cmd import write_synthetic_set  # noqa: E402
 
@@ -61,20 +65,62 @@ class CpuTimedFit:
             self.seconds.append(time.process_time() - start)
 
 
-def one_pass(frames, labels, config) -> tuple[float, float]:
-    """Median fit CPU seconds and mean iterations per frame of one tracking pass."""
+class HoldClock:
+    """CPU seconds spent in the hold's own code (``FrameHold.update`` and the per-iteration
+    ``hold_terms`` / ``hold_cost`` that core/optimize.py calls), while installed."""
+
+    def __init__(self):
+        self.seconds = 0.0
+        self.originals = {}
+
+    def _timed(self, function):
+        def timed(*args, **kwargs):
+            start = time.process_time()
+            try:
+                return function(*args, **kwargs)
+            finally:
+                self.seconds += time.process_time() - start
+        return timed
+
+    def __enter__(self):
+        self.originals = {(prior.FrameHold, "update"): prior.FrameHold.update,
+                          (optimize, "hold_terms"): optimize.hold_terms,
+                          (optimize, "hold_cost"): optimize.hold_cost}
+        for (owner, name), function in self.originals.items():
+            setattr(owner, name, self._timed(function))
+        return self
+
+    def __exit__(self, *exc):
+        for (owner, name), function in self.originals.items():
+            setattr(owner, name, function)
+
+
+def one_pass(frames, labels, config) -> tuple[np.ndarray, np.ndarray]:
+    """Fit CPU seconds and iterations of each frame of one tracking pass (every fit call of a
+    frame summed, retries included)."""
     model = build.model_for_tracking(config, None)
     tracker = Tracker(model, build.settings_from_config(config), build.init_pose(config))
     timed, original = CpuTimedFit(track.fit), track.fit
     track.fit = timed
+    seconds, iterations = [], []
     try:
-        iterations = [tracker.step(label, image).iterations for label, image in zip(labels, frames)]
+        for label, image in zip(labels, frames):
+            calls = len(timed.seconds)
+            iterations.append(tracker.step(label, image).iterations)
+            seconds.append(sum(timed.seconds[calls:]))
     finally:
         track.fit = original
-    return float(np.median(timed.seconds)), float(np.mean(iterations))
+    return np.array(seconds), np.array(iterations, dtype=float)
 
 
-def bench_set(folder: Path, body: str, repeat: int) -> dict:
+def bench_set(folder: Path, body: str, repeat: int, own: bool = False) -> dict:
+    """Per prior: (median over frames of the frame's least fit CPU time over the passes, mean
+    iterations per frame, that CPU time summed over frames per iteration).
+
+    The fits are deterministic (same iterations every pass), so a frame's least time over the
+    interleaved passes is the one least disturbed by the other processes on the machine.
+    ``own``: also "own", the hold's own CPU seconds per frame (:class:`HoldClock`; the least
+    over --repeat further passes)."""
     source = readers.open_sequence(folder)
     labels = list(source.labels)
     frames = [source.read(i) for i in range(len(source))]
@@ -87,7 +133,19 @@ def bench_set(folder: Path, body: str, repeat: int) -> dict:
             seconds, iters = one_pass(frames, labels, config)
             timings[name].append(seconds)
             iterations[name] = iters
-    return {name: (float(np.median(t)), iterations[name]) for name, t in timings.items()}
+    result = {}
+    if own:             # separate passes: the clock's own calls would add to the figures above
+        least = np.inf
+        for _ in range(repeat):
+            with HoldClock() as clock:
+                one_pass(frames, labels, configs["hold"])
+            least = min(least, clock.seconds / len(frames))
+        result["own"] = least
+    for name, passes in timings.items():
+        least = np.min(passes, axis=0)                    # per frame, over the passes
+        result[name] = (float(np.median(least)), float(np.mean(iterations[name])),
+                        float(least.sum() / iterations[name].sum()))
+    return result
 
 
 def main(argv=None) -> int:
@@ -95,19 +153,23 @@ def main(argv=None) -> int:
     parser.add_argument("--bodies", nargs="*", default=["block", "cell-push", "beam"])
     parser.add_argument("--sets", nargs="*", default=["control", "occlusion"])
     parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--own", action="store_true",
+                        help="also time the hold's own code per frame (extra passes)")
     args = parser.parse_args(argv)
     print(f"{'set':26s} " + " ".join(f"{name + ' ms':>14s}" for name in PRIORS)
-          + f" {'hold/energy':>12s}  iterations (hold/unobserved/energy)")
+          + f" {'hold/energy':>12s} {'per iter.':>10s}  iterations (hold/unobserved/energy)")
     with tempfile.TemporaryDirectory() as tmp:
         for body in args.bodies:
             for set_name in args.sets:
                 folder = Path(tmp) / body / set_name
                 write_synthetic_set(body, set_name, folder)
-                result = bench_set(folder, body, args.repeat)
-                ms = {name: 1e3 * seconds for name, (seconds, _) in result.items()}
+                result = bench_set(folder, body, args.repeat, args.own)
+                own = f"  own {1e3 * result.pop('own'):.2f} ms" if args.own else ""
+                ms = {name: 1e3 * seconds for name, (seconds, _, _) in result.items()}
                 iters = "/".join(f"{result[name][1]:.1f}" for name in PRIORS)
+                per_iteration = result["hold"][2] / result["energy"][2]
                 print(f"{body + '/' + set_name:26s} " + " ".join(f"{ms[name]:14.1f}" for name in PRIORS)
-                      + f" {ms['hold'] / ms['energy']:12.2f}  {iters}", flush=True)
+                      + f" {ms['hold'] / ms['energy']:12.2f} {per_iteration:10.2f}  {iters}{own}", flush=True)
     return 0
 
 
