@@ -382,6 +382,54 @@ def test_hold_gradient_and_normal_equations_match_finite_differences(loaded_mode
     np.testing.assert_allclose(g, H @ (z1 - problem.hold[2]), atol=1e-9 * np.abs(g).max())
 
 
+def test_the_holds_kept_mode_rows_give_the_problems_jacobian(loaded_model):
+    """FrameHold keeps the free-mode block n_iᵀ B_i once (it is S times that at any pose): J and
+    O = JᵀJ from it equal the problem's own Jacobian at a turned, scaled, deformed z, and new
+    corner weights are picked up."""
+    from bemtrack_cli.core.geometry import Pose, rotation
+    from bemtrack_cli.core.track import TrackSettings, make_problem, template_normals
+    problem = make_problem(loaded_model, TrackSettings(hold=0.25))
+    hold = problem.frame_prior
+    rng = np.random.default_rng(7)
+    pose = Pose(320.0, 240.0, 0.3, 1.2)
+    z = problem.pack(pose, rng.normal(0, 0.5, loaded_model.n_modes))
+    for weights in (problem.point_weights.copy(), rng.uniform(0.0, 1.0, len(problem.point_weights))):
+        problem.point_weights = weights
+        normals = template_normals(loaded_model) @ rotation(pose.theta).T * np.sqrt(weights)[:, None]
+        expected = problem.directional_jacobian(z, normals)[:, hold.columns]
+        J_pose, J_modes = hold.jacobian(problem, z)
+        J = np.hstack([J_pose, J_modes])
+        np.testing.assert_allclose(J, expected, rtol=0, atol=1e-12 * np.abs(expected).max())
+        seen = hold.observability_gram(J_pose, J_modes, z[1] / problem.radius)
+        np.testing.assert_allclose(seen, expected.T @ expected, rtol=0,
+                                   atol=1e-12 * np.abs(expected.T @ expected).max())
+
+
+def test_hold_terms_keep_f_ft_and_give_the_same_as_plain_terms():
+    """A HoldTerm's F Fᵀ is computed once per active size; the terms equal those of a plain
+    (columns, F, centre) tuple, also when only the first parameters are active."""
+    from bemtrack_cli.core.prior import HoldTerm, hold_cost, hold_terms
+    rng = np.random.default_rng(8)
+    columns = np.array([0, 1, 2, 3, 5, 7])
+    F, centre, z = rng.normal(size=(6, 3)), rng.normal(size=9), rng.normal(size=9)
+    term = HoldTerm(columns, F, centre)
+    columns_, F_, centre_ = term                                    # still a 3-tuple
+    assert columns_ is columns and F_ is F and centre_ is centre
+    for n_active in (9, 6, 9):                                      # the second 9: from the cache
+        H, g = hold_terms(term, z, n_active)
+        H_plain, g_plain = hold_terms((columns, F, centre), z, n_active)
+        np.testing.assert_array_equal(H, H_plain)
+        np.testing.assert_array_equal(g, g_plain)
+    assert sorted(term.hessians) == [6, 9]
+    H, _ = hold_terms(term, z, 9)
+    H[0, 0] += 1.0                                                  # the caller may add to it
+    np.testing.assert_array_equal(hold_terms(term, z, 9)[0], hold_terms((columns, F, centre), z, 9)[0])
+    full = np.zeros((9, 9))
+    full[np.ix_(columns, columns)] = F @ F.T
+    np.testing.assert_allclose(hold_terms([term, term], z, 9)[0], 2 * full, rtol=1e-14)
+    assert hold_cost(term, z) == hold_cost((columns, F, centre), z)
+
+
 def test_hold_is_a_config_key_used_with_the_unobserved_prior_only():
     from bemtrack_cli.build import settings_from_config
     assert settings_from_config(load_config(BLOCK)).hold == 0.25
