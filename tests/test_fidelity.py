@@ -408,7 +408,7 @@ def test_the_holds_kept_mode_rows_give_the_problems_jacobian(loaded_model):
 def test_hold_terms_keep_f_ft_and_give_the_same_as_plain_terms():
     """A HoldTerm's F Fᵀ is computed once per active size; the terms equal those of a plain
     (columns, F, centre) tuple, also when only the first parameters are active."""
-    from bemtrack_cli.core.prior import HoldTerm, hold_cost, hold_terms
+    from bemtrack_cli.core.prior import HoldTerm, HoldTerms, hold_cost, hold_terms
     rng = np.random.default_rng(8)
     columns = np.array([0, 1, 2, 3, 5, 7])
     F, centre, z = rng.normal(size=(6, 3)), rng.normal(size=9), rng.normal(size=9)
@@ -428,6 +428,14 @@ def test_hold_terms_keep_f_ft_and_give_the_same_as_plain_terms():
     full[np.ix_(columns, columns)] = F @ F.T
     np.testing.assert_allclose(hold_terms([term, term], z, 9)[0], 2 * full, rtol=1e-14)
     assert hold_cost(term, z) == hold_cost((columns, F, centre), z)
+    # several terms: their summed F Fᵀ is kept too (the same sums, the gradient at each z)
+    other = HoldTerm(columns, 0.5 * F, np.zeros(9))
+    plain = [(columns, F, centre), (columns, 0.5 * F, np.zeros(9))]
+    terms = HoldTerms([term, other])
+    for z_k in (z, rng.normal(size=9)):
+        for got, want in zip(hold_terms(terms, z_k, 9), hold_terms(plain, z_k, 9)):
+            np.testing.assert_array_equal(got, want)
+    assert list(terms.hessians) == [9]
 
 
 def test_hold_is_a_config_key_used_with_the_unobserved_prior_only():

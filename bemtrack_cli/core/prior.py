@@ -25,8 +25,8 @@ from . import bem
 from .linalg import gram
 from .model import Model
 
-__all__ = ["HOLD_THRESHOLD", "FrameHold", "HoldTerm", "hold_cost", "hold_terms", "in_mode_basis", "observability",
-           "unobserved_prior"]
+__all__ = ["HOLD_THRESHOLD", "FrameHold", "HoldTerm", "HoldTerms", "hold_cost", "hold_terms", "in_mode_basis",
+           "observability", "unobserved_prior"]
 
 
 def observability(template_map: np.ndarray, normals: np.ndarray) -> np.ndarray:
@@ -217,7 +217,7 @@ class FrameHold:
         weak = self.weak_factor(eig, problem.alpha)
         if weak.size:
             terms.append(HoldTerm(self.columns, weak, np.zeros(len(z))))
-        problem.hold = None if not terms else terms[0] if len(terms) == 1 else terms
+        problem.hold = None if not terms else terms[0] if len(terms) == 1 else HoldTerms(terms)
 
     def jacobian(self, problem, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The normal-motion rows J = [J_pose | J_modes] (M, 4) and (M, free) at z, each row
@@ -291,7 +291,17 @@ class HoldTerm(tuple):
     def __new__(cls, columns, F, centre):
         term = super().__new__(cls, (columns, F, centre))
         term.hessians = {}
+        term.held_centre = centre[columns]      # z_c on the term's columns, for the Δz of each call
         return term
+
+
+class HoldTerms(list):
+    """Several :class:`HoldTerm` (e.g. the hold and the weak directions), with the sum of their
+    F Fᵀ kept per active size."""
+
+    def __init__(self, terms):
+        super().__init__(terms)
+        self.hessians = {}
 
 
 def _terms(hold) -> list:
@@ -301,11 +311,18 @@ def _terms(hold) -> list:
     return list(hold) if isinstance(hold, list) else [hold]
 
 
+def _offset(term, z: np.ndarray) -> np.ndarray:
+    """Δz = z − z_c on the term's columns."""
+    columns, _, start = term
+    held = getattr(term, "held_centre", None)
+    return z[columns] - (start[columns] if held is None else held)
+
+
 def hold_cost(hold, z: np.ndarray) -> float:
     """Σ |Fᵀ (z − z_c)|² over the hold's terms and their parameters (0 without a hold)."""
     total = 0.0
-    for columns, F, start in _terms(hold):
-        a = F.T @ (z[columns] - start[columns])
+    for term in _terms(hold):
+        a = term[1].T @ _offset(term, z)
         total += float(a @ a)
     return total
 
@@ -334,10 +351,15 @@ def hold_terms(hold, z: np.ndarray, n_active: int) -> tuple[np.ndarray, np.ndarr
     terms = _terms(hold)
     if not terms:
         return np.zeros((n_active, n_active)), np.zeros(n_active)
-    H, g = None, np.zeros(n_active)
+    kept = hold.hessians if isinstance(hold, HoldTerms) else {}
+    H = kept[n_active].copy() if n_active in kept else None
+    summed = H is None
+    g = np.zeros(n_active)
     for term in terms:
-        columns, F, start = term
         idx, Fk, H_term = _term_hessian(term, n_active)
-        H = H_term.copy() if H is None else H + H_term
-        g[idx] += Fk @ (F.T @ (z[columns] - start[columns]))
+        if summed:
+            H = H_term.copy() if H is None else H + H_term
+        g[idx] += Fk @ (term[1].T @ _offset(term, z))
+    if summed and isinstance(hold, HoldTerms):
+        kept[n_active] = H.copy()
     return H, g
