@@ -126,7 +126,7 @@ class FrameHold:
         self.weight = float(weight)
         self.radius_sq = float(radius) ** 2
         self.weak_threshold = float(weak_threshold)
-        self._mode_cache = None          # (N, key) of :meth:`_mode_rows`
+        self._mode_cache = None          # (N, √w n, key) of :meth:`_mode_rows`
         self._mode_rows_gram = None
         # the free modes' (conditional) strain energy, in the units of mode_energy (λ = K / E):
         # the static prior gives them none, the weak directions below use it
@@ -227,12 +227,10 @@ class FrameHold:
         S n_iᵀ B_i: the free-mode block is the scale times a matrix fixed per model and weights
         (kept; recomputing it was about a fifth of this update). Only the pose block depends
         on θ and the deformation."""
-        modes = self._mode_rows(problem)
+        N, weighted_normals, _ = self._mode_rows(problem)
         c, s = np.cos(z[0] / problem.radius), np.sin(z[0] / problem.radius)
-        image_normals = self.normals @ np.array([[c, s], [-s, c]])        # R(θ) n_i
-        root_w = np.sqrt(problem.point_weights)[:, None]
-        J_pose = problem.directional_jacobian(z, image_normals * root_w, 4)
-        return J_pose, (z[1] / problem.radius) * modes[0]
+        J_pose = problem.directional_jacobian(z, weighted_normals @ np.array([[c, s], [-s, c]]), 4)
+        return J_pose, (z[1] / problem.radius) * N
 
     def observability_gram(self, J_pose: np.ndarray, J_modes: np.ndarray, scale: float) -> np.ndarray:
         """O = JᵀJ from its blocks: the free-mode block is scale² × the kept N ᵀN (see
@@ -244,15 +242,17 @@ class FrameHold:
         G[4:, 4:] = scale**2 * self._mode_rows_gram
         return G
 
-    def _mode_rows(self, problem) -> tuple[np.ndarray, bytes]:
-        """N (M, free) = √w_i n_iᵀ B_i over the free modes, for ``problem``'s template map and
-        corner weights: computed once per problem (and again if its weights change)."""
+    def _mode_rows(self, problem) -> tuple[np.ndarray, np.ndarray, tuple]:
+        """(N, √w_i n_i, key): N (M, free) = √w_i n_iᵀ B_i over the free modes, for
+        ``problem``'s template map and corner weights, and the weighted reference normals (M, 2)
+        whose rotation gives the pose rows; computed once per problem (again if its weights
+        change). Also sets NᵀN."""
         key = (id(problem), problem.point_weights.tobytes())
-        if self._mode_cache is None or self._mode_cache[1] != key:
+        if self._mode_cache is None or self._mode_cache[2] != key:
             free = self.columns[4:] - 4
             root_w = np.sqrt(problem.point_weights)[:, None]
             N = root_w * (self.normals[:, :1] * problem.Bx[:, free] + self.normals[:, 1:] * problem.By[:, free])
-            self._mode_cache = (N, key)
+            self._mode_cache = (N, self.normals * root_w, key)
             self._mode_rows_gram = gram(N) if N.shape[1] else np.zeros((0, 0))
         return self._mode_cache
 
