@@ -185,6 +185,30 @@ def test_weak_directions_get_the_least_energy_and_their_pose_part_stays_free():
     np.testing.assert_allclose(g, parts[0][1] + parts[1][1])
 
 
+def test_a_frame_is_declared_free_of_weak_directions_only_when_it_is():
+    """FrameHold skips the eigen-decomposition of O when one Cholesky of O − τ b I (b ≥ the
+    largest eigenvalue, Gershgorin) proves every eigenvalue above τ × the largest: never when a
+    weak direction exists, and on a well-conditioned O it does skip."""
+    hold = _weak_hold([1.0, 4.0], threshold=3e-4)
+    rng = np.random.default_rng(11)
+    skipped = 0
+    for smallest in np.logspace(-6, -1, 40):
+        Q = np.linalg.qr(rng.normal(size=(6, 6)))[0]
+        mu = np.concatenate([[smallest], rng.uniform(0.2, 1.0, 5)])
+        seen = (Q * mu) @ Q.T
+        no_weak = hold._surely_no_weak(seen.copy())
+        eigenvalues = np.linalg.eigvalsh(seen)
+        weak_exists = eigenvalues[0] < 3e-4 * eigenvalues[-1]
+        assert not (no_weak and weak_exists), smallest
+        if eigenvalues[0] > 1.01 * 3e-4 * np.abs(seen).sum(axis=1).max():
+            assert no_weak, smallest         # above τ b: proven, and the eigh skipped
+        skipped += no_weak
+    assert skipped >= 15
+    assert not hold._surely_no_weak(np.diag([1e-5, 1.0, 1.0, 1.0, 1.0, 1.0]))
+    hold.weak_threshold = 0.0
+    assert hold._surely_no_weak(np.diag([1e-5, 1.0, 1.0, 1.0, 1.0, 1.0]))     # no weak term at all
+
+
 def test_free_energy_is_the_conditional_energy_of_the_free_modes():
     config = load_config(CONFIGS / "cell-push.yaml")
     model = build.model_for_tracking(config, None)

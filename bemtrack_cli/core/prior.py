@@ -20,6 +20,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+from scipy.linalg.lapack import dpotrf as _dpotrf
 
 from . import bem
 from .linalg import gram
@@ -180,9 +181,19 @@ class FrameHold:
         """Which eigenvalues of O are weak: below ``weak_threshold`` × the largest."""
         return mu < self.weak_threshold * mu.max()
 
-    def _any_weak(self, mu: np.ndarray) -> bool:
-        """Whether :meth:`weak_factor` can give a term at all for eigenvalues ``mu`` of O."""
-        return self.weak_threshold > 0 and bool(self.free_energy.size) and bool(self._weak(mu).any())
+    def _surely_no_weak(self, seen: np.ndarray) -> bool:
+        """True only if :meth:`weak_factor` gives no term for O = ``seen``: no free modes, no
+        threshold, or O − τ b I positive definite (one Cholesky) with b = O's largest absolute
+        row sum ≥ its largest eigenvalue (Gershgorin), so that every eigenvalue exceeds τ × the
+        largest. False means "decide from the eigenvalues": the proof is one-sided (b is 1.02–
+        1.15 × the largest eigenvalue on the fidelity sets; the block's control frames have
+        their smallest at 3.9e-4 of the largest, above τ b)."""
+        if self.weak_threshold <= 0 or not self.free_energy.size:
+            return True
+        bound = np.abs(seen).sum(axis=1).max()
+        shifted = seen - self.weak_threshold * bound * np.eye(len(seen))
+        _, info = _dpotrf(shifted, lower=0, clean=0, overwrite_a=1)
+        return info == 0
 
     def update(self, problem, edges, z: np.ndarray, start: np.ndarray | None = None) -> None:
         """Set ``problem.hold`` for this fit: (z indices, F, centre), or None if nothing is held.
@@ -202,10 +213,8 @@ class FrameHold:
             return
         J_pose, J_modes = self.jacobian(problem, z)
         seen = self.observability_gram(J_pose, J_modes, z[1] / problem.radius)
-        if not hidden and not self._any_weak(np.linalg.eigvalsh(seen)):
-            # eigenvalues alone are about half an eigen-decomposition (k = 35 on the block,
-            # whose control frames have no weak direction)
-            problem.hold = None
+        if not hidden and self._surely_no_weak(seen):
+            problem.hold = None          # the block's control frames (k = 35): no eigh at all
             return
         eig = np.linalg.eigh(seen)
         terms = []
