@@ -234,7 +234,7 @@ class FrameHold:
 
         The image normal of point i is R(θ) n_i, so its motion per mode is S (R n_i)ᵀ R B_i =
         S n_iᵀ B_i: the free-mode block is the scale times a matrix fixed per model and weights
-        (kept; recomputing it was about a fifth of this update). Only the pose block depends
+        (kept; recomputing it was an eighth to a fifth of this update). Only the pose block depends
         on θ and the deformation."""
         N, weighted_normals, _ = self._mode_rows(problem)
         c, s = np.cos(z[0] / problem.radius), np.sin(z[0] / problem.radius)
