@@ -20,13 +20,14 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+from scipy.linalg.lapack import dpotrf as _dpotrf
 
 from . import bem
 from .linalg import gram
 from .model import Model
 
-__all__ = ["HOLD_THRESHOLD", "FrameHold", "hold_cost", "hold_terms", "in_mode_basis", "observability",
-           "unobserved_prior"]
+__all__ = ["HOLD_THRESHOLD", "FrameHold", "HoldTerm", "HoldTerms", "hold_cost", "hold_terms", "in_mode_basis",
+           "observability", "unobserved_prior"]
 
 
 def observability(template_map: np.ndarray, normals: np.ndarray) -> np.ndarray:
@@ -126,6 +127,8 @@ class FrameHold:
         self.weight = float(weight)
         self.radius_sq = float(radius) ** 2
         self.weak_threshold = float(weak_threshold)
+        self._mode_cache = None          # (N, √w n, key) of :meth:`_mode_rows`
+        self._mode_rows_gram = None
         # the free modes' (conditional) strain energy, in the units of mode_energy (λ = K / E):
         # the static prior gives them none, the weak directions below use it
         self.free_energy = np.zeros((len(free), len(free)))
@@ -162,7 +165,7 @@ class FrameHold:
         parts stay free. Zero when no direction is that weak (the block, the beam).
         """
         mu, V = eig
-        weak = mu < self.weak_threshold * mu.max()
+        weak = self._weak(mu)
         if self.weak_threshold <= 0 or not weak.any() or not self.free_energy.size:
             return np.zeros((len(self.columns), 0))
         H = V[4:, weak]
@@ -173,6 +176,24 @@ class FrameHold:
         F = np.zeros((len(self.columns), int(keep.sum())))
         F[4:] = scaled @ (U[:, keep] / np.sqrt(w[keep])) * np.sqrt(alpha)
         return F
+
+    def _weak(self, mu: np.ndarray) -> np.ndarray:
+        """Which eigenvalues of O are weak: below ``weak_threshold`` × the largest."""
+        return mu < self.weak_threshold * mu.max()
+
+    def _surely_no_weak(self, seen: np.ndarray) -> bool:
+        """True only if :meth:`weak_factor` gives no term for O = ``seen``: no free modes, no
+        threshold, or O − τ b I positive definite (one Cholesky) with b = O's largest absolute
+        row sum ≥ its largest eigenvalue (Gershgorin), so that every eigenvalue exceeds τ × the
+        largest. False means "decide from the eigenvalues": the proof is one-sided (b is 1.02–
+        1.15 × the largest eigenvalue on the fidelity sets; the block's control frames have
+        their smallest at 3.9e-4 of the largest, above τ b)."""
+        if self.weak_threshold <= 0 or not self.free_energy.size:
+            return True
+        bound = np.abs(seen).sum(axis=1).max()
+        shifted = seen - self.weak_threshold * bound * np.eye(len(seen))
+        _, info = _dpotrf(shifted, lower=0, clean=0, overwrite_a=1)
+        return info == 0
 
     def update(self, problem, edges, z: np.ndarray, start: np.ndarray | None = None) -> None:
         """Set ``problem.hold`` for this fit: (z indices, F, centre), or None if nothing is held.
@@ -190,20 +211,59 @@ class FrameHold:
         if not hidden and self.weak_threshold <= 0:
             problem.hold = None
             return
-        c, s = np.cos(z[0] / problem.radius), np.sin(z[0] / problem.radius)
-        image_normals = self.normals @ np.array([[c, s], [-s, c]])        # R(θ) n_i
-        root_w = np.sqrt(problem.point_weights)[:, None]
-        J = problem.directional_jacobian(z, image_normals * root_w)[:, self.columns]
-        eig = np.linalg.eigh(gram(J))
+        J_pose, J_modes = self.jacobian(problem, z)
+        seen = self.observability_gram(J_pose, J_modes, z[1] / problem.radius)
+        if not hidden and self._surely_no_weak(seen):
+            problem.hold = None          # the block's control frames (k = 35): no eigh at all
+            return
+        eig = np.linalg.eigh(seen)
         terms = []
         if hidden:
+            J = np.hstack([J_pose, J_modes])
             F = self.factor(J, visibility, eig)
             if F.size:
-                terms.append((self.columns, F, self.centre(J, visibility, z, start)))
+                terms.append(HoldTerm(self.columns, F, self.centre(J, visibility, z, start)))
         weak = self.weak_factor(eig, problem.alpha)
         if weak.size:
-            terms.append((self.columns, weak, np.zeros(len(z))))
-        problem.hold = None if not terms else terms[0] if len(terms) == 1 else terms
+            terms.append(HoldTerm(self.columns, weak, np.zeros(len(z))))
+        problem.hold = None if not terms else terms[0] if len(terms) == 1 else HoldTerms(terms)
+
+    def jacobian(self, problem, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The normal-motion rows J = [J_pose | J_modes] (M, 4) and (M, free) at z, each row
+        scaled by √(corner weight).
+
+        The image normal of point i is R(θ) n_i, so its motion per mode is S (R n_i)ᵀ R B_i =
+        S n_iᵀ B_i: the free-mode block is the scale times a matrix fixed per model and weights
+        (kept; recomputing it was an eighth to a fifth of this update). Only the pose block depends
+        on θ and the deformation."""
+        N, weighted_normals, _ = self._mode_rows(problem)
+        c, s = np.cos(z[0] / problem.radius), np.sin(z[0] / problem.radius)
+        J_pose = problem.directional_jacobian(z, weighted_normals @ np.array([[c, s], [-s, c]]), 4)
+        return J_pose, (z[1] / problem.radius) * N
+
+    def observability_gram(self, J_pose: np.ndarray, J_modes: np.ndarray, scale: float) -> np.ndarray:
+        """O = JᵀJ from its blocks: the free-mode block is scale² × the kept N ᵀN (see
+        :meth:`jacobian`), so only the pose rows' products (M × 4 × k) are computed per frame."""
+        G = np.empty((len(self.columns), len(self.columns)))
+        G[:4, :4] = gram(J_pose)
+        G[:4, 4:] = J_pose.T @ J_modes
+        G[4:, :4] = G[:4, 4:].T
+        G[4:, 4:] = scale**2 * self._mode_rows_gram
+        return G
+
+    def _mode_rows(self, problem) -> tuple[np.ndarray, np.ndarray, tuple]:
+        """(N, √w_i n_i, key): N (M, free) = √w_i n_iᵀ B_i over the free modes, for
+        ``problem``'s template map and corner weights, and the weighted reference normals (M, 2)
+        whose rotation gives the pose rows; computed once per problem (again if its weights
+        change). Also sets NᵀN."""
+        key = (id(problem), problem.point_weights.tobytes())
+        if self._mode_cache is None or self._mode_cache[2] != key:
+            free = self.columns[4:] - 4
+            root_w = np.sqrt(problem.point_weights)[:, None]
+            N = root_w * (self.normals[:, :1] * problem.Bx[:, free] + self.normals[:, 1:] * problem.By[:, free])
+            self._mode_cache = (N, self.normals * root_w, key)
+            self._mode_rows_gram = gram(N) if N.shape[1] else np.zeros((0, 0))
+        return self._mode_cache
 
     def centre(self, J: np.ndarray, visibility: np.ndarray, z: np.ndarray,
                start: np.ndarray | None) -> np.ndarray:
@@ -231,6 +291,28 @@ class FrameHold:
         return centre
 
 
+class HoldTerm(tuple):
+    """One hold term (columns, F, centre), as ``problem.hold`` carries it, with its half Hessian
+    F Fᵀ kept once computed: F is fixed for the whole fit, and ``optimize._lm_stage`` asks for
+    it at every iteration (rebuilding it each time cost ~40 µs of an iteration's ~250 µs on the
+    occlusion sets, measured with benchmarks/bench_prior.py's sets)."""
+
+    def __new__(cls, columns, F, centre):
+        term = super().__new__(cls, (columns, F, centre))
+        term.hessians = {}
+        term.held_centre = centre[columns]      # z_c on the term's columns, for the Δz of each call
+        return term
+
+
+class HoldTerms(list):
+    """Several :class:`HoldTerm` (e.g. the hold and the weak directions), with the sum of their
+    F Fᵀ kept per active size."""
+
+    def __init__(self, terms):
+        super().__init__(terms)
+        self.hessians = {}
+
+
 def _terms(hold) -> list:
     """The hold as a list of (columns, F, centre) terms (a single term, a list, or None)."""
     if hold is None:
@@ -238,24 +320,55 @@ def _terms(hold) -> list:
     return list(hold) if isinstance(hold, list) else [hold]
 
 
+def _offset(term, z: np.ndarray) -> np.ndarray:
+    """Δz = z − z_c on the term's columns."""
+    columns, _, start = term
+    held = getattr(term, "held_centre", None)
+    return z[columns] - (start[columns] if held is None else held)
+
+
 def hold_cost(hold, z: np.ndarray) -> float:
     """Σ |Fᵀ (z − z_c)|² over the hold's terms and their parameters (0 without a hold)."""
     total = 0.0
-    for columns, F, start in _terms(hold):
-        a = F.T @ (z[columns] - start[columns])
+    for term in _terms(hold):
+        a = term[1].T @ _offset(term, z)
         total += float(a @ a)
     return total
+
+
+def _term_hessian(term, n_active: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(the term's columns below n_active, F on them, F Fᵀ embedded in n_active × n_active);
+    cached on a :class:`HoldTerm`."""
+    cache = getattr(term, "hessians", None)
+    if cache is not None and n_active in cache:
+        return cache[n_active]
+    columns, F, _ = term
+    keep = columns < n_active
+    idx, Fk = columns[keep], F[keep]
+    H = np.zeros((n_active, n_active))
+    H[np.ix_(idx, idx)] = Fk @ Fk.T
+    entry = (idx, Fk, H)
+    if cache is not None:
+        cache[n_active] = entry
+    return entry
 
 
 def hold_terms(hold, z: np.ndarray, n_active: int) -> tuple[np.ndarray, np.ndarray]:
     """The hold's half Hessian F Fᵀ and half gradient F Fᵀ Δz on the first n_active parameters,
     summed over its terms, as ``optimize._lm_stage`` adds them to JᵀWJ and JᵀWr (zeros without
     a hold)."""
-    H, g = np.zeros((n_active, n_active)), np.zeros(n_active)
-    for columns, F, start in _terms(hold):
-        keep = columns < n_active
-        idx, Fk = columns[keep], F[keep]
-        a = F.T @ (z[columns] - start[columns])
-        H[np.ix_(idx, idx)] += Fk @ Fk.T
-        g[idx] += Fk @ a
+    terms = _terms(hold)
+    if not terms:
+        return np.zeros((n_active, n_active)), np.zeros(n_active)
+    kept = hold.hessians if isinstance(hold, HoldTerms) else {}
+    H = kept[n_active].copy() if n_active in kept else None
+    summed = H is None
+    g = np.zeros(n_active)
+    for term in terms:
+        idx, Fk, H_term = _term_hessian(term, n_active)
+        if summed:
+            H = H_term.copy() if H is None else H + H_term
+        g[idx] += Fk @ (term[1].T @ _offset(term, z))
+    if summed and isinstance(hold, HoldTerms):
+        kept[n_active] = H.copy()
     return H, g
