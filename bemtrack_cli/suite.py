@@ -640,8 +640,10 @@ def format_suite_table(result: SuiteResult) -> str:
     suite = result.suite
     header = "| Variant | " + " | ".join(suite.set_names) + " |"
     rule = "|---|" + "---:|" * len(suite.sets)
-    lines = ["Mean fiducial error, px: ours (paper's Table 1 in parentheses).", "",
-             header, rule]
+    has_paper = any(result.paper(v.name, s.name) is not None for v in suite.variants for s in suite.sets)
+    title = "Mean fiducial error, px: ours (paper's Table 1 in parentheses)." if has_paper else \
+        "Mean fiducial error, px."
+    lines = [title, "", header, rule]
     any_lost = False
     for variant in suite.variants:
         cells = []

@@ -526,6 +526,8 @@ def test_run_suite_reuses_runs_whose_run_json_records_the_overrides(project):
     tools = FakeTools()
     result = run_suite(suite, out, track_fn=tools.track, train_fn=tools.train)
     assert tools.track_calls == [] and all(e.reused for e in result.entries)
+    # no paper figures in this suite: the table does not promise them in parentheses
+    assert format_suite_table(result).splitlines()[0] == "Mean fiducial error, px."
 
 
 def test_check_thresholds(project):
