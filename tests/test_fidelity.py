@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import yaml
 from click.testing import CliRunner
+from fidelity_helpers import synthetic_set, track_and_evaluate
 
 from bemtrack_cli.cli import main
 from bemtrack_cli.config import load_config
@@ -133,28 +134,13 @@ def test_whole_element_regions_carry_all_of_a_restricted_models_load():
 
 
 # --------------------------------------------------------------------------- end to end
-def _synthetic_set(factory, body: str, kind: str) -> Path:
-    """``bemtrack synth BODY KIND`` into a fresh folder (FEM truth incl. loads)."""
-    from bemtrack_cli.synth_cmd import write_synthetic_set
-    folder = factory.mktemp("fidelity") / body / kind
-    write_synthetic_set(body, kind, folder)
-    return folder
-
-
 @pytest.fixture(scope="module")
 def block_set(tmp_path_factory):
-    return _synthetic_set(tmp_path_factory, "block", "control")
+    return synthetic_set(tmp_path_factory, "block", "control")
 
 
 def _track(folder: Path, out: Path, *overrides: str) -> dict:
-    args = ["track", str(folder), "--config", str(BLOCK), "-o", str(out), "--no-overlays", "-q"]
-    for override in overrides:
-        args += ["--set", override]
-    result = CliRunner().invoke(main, args)
-    assert result.exit_code == 0, result.output
-    result = CliRunner().invoke(main, ["evaluate", str(out), "--truth", str(folder), "--json"])
-    assert result.exit_code == 0, result.output
-    return json.loads(result.stdout)
+    return track_and_evaluate(folder, BLOCK, out, *overrides)
 
 
 def _dent_error(out: Path, folder: Path) -> float:
@@ -450,7 +436,7 @@ def test_hold_is_a_config_key_used_with_the_unobserved_prior_only():
 
 @pytest.fixture(scope="module")
 def block_occlusion_set(tmp_path_factory):
-    return _synthetic_set(tmp_path_factory, "block", "occlusion")
+    return synthetic_set(tmp_path_factory, "block", "occlusion")
 
 
 @pytest.mark.slow
@@ -466,7 +452,7 @@ def test_the_occluded_face_does_not_drift(block_occlusion_set, tmp_path):
 
 @pytest.fixture(scope="module")
 def aspiration_set(tmp_path_factory):
-    return _synthetic_set(tmp_path_factory, "cell-aspiration", "control")
+    return synthetic_set(tmp_path_factory, "cell-aspiration", "control")
 
 
 @pytest.mark.slow

@@ -4,15 +4,13 @@ completion of what the edges see."""
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 import pytest
-from click.testing import CliRunner
+from fidelity_helpers import synthetic_set, track_and_evaluate
 
 from bemtrack_cli import build
-from bemtrack_cli.cli import main
 from bemtrack_cli.config import load_config
 from bemtrack_cli.core import bem, forces, prior
 from bemtrack_cli.core.mesh import build_mesh
@@ -116,22 +114,12 @@ def test_the_prior_is_the_energy_conditional_on_the_observed_part(block_loaded):
 
 
 def _run(folder: Path, config: Path, out: Path, *overrides: str) -> dict:
-    args = ["track", str(folder), "--config", str(config), "-o", str(out), "--no-overlays", "-q"]
-    for override in overrides:
-        args += ["--set", override]
-    result = CliRunner().invoke(main, args)
-    assert result.exit_code == 0, result.output
-    result = CliRunner().invoke(main, ["evaluate", str(out), "--truth", str(folder), "--json"])
-    assert result.exit_code == 0, result.output
-    return json.loads(result.stdout)["summary"]
+    return track_and_evaluate(folder, config, out, *overrides)["summary"]
 
 
 @pytest.fixture(scope="module")
 def block_spurious_set(tmp_path_factory):
-    from bemtrack_cli.synth_cmd import write_synthetic_set
-    folder = tmp_path_factory.mktemp("supports") / "block" / "spurious"
-    write_synthetic_set("block", "spurious", folder)
-    return folder
+    return synthetic_set(tmp_path_factory, "block", "spurious")
 
 
 @pytest.mark.slow
@@ -223,10 +211,7 @@ def test_free_energy_is_the_conditional_energy_of_the_free_modes():
 
 @pytest.fixture(scope="module")
 def cell_push_set(tmp_path_factory):
-    from bemtrack_cli.synth_cmd import write_synthetic_set
-    folder = tmp_path_factory.mktemp("supports") / "cell-push" / "control"
-    write_synthetic_set("cell-push", "control", folder)
-    return folder
+    return synthetic_set(tmp_path_factory, "cell-push", "control")
 
 
 @pytest.mark.slow
