@@ -43,7 +43,7 @@ sys.path.insert(0, str(REPO))
 
 from bemtrack_cli import build, readers  # noqa: E402
 from bemtrack_cli.config import load_config  # noqa: E402
-from bemtrack_cli.core import optimize, prior, track  # noqa: E402
+from bemtrack_cli.core import prior, track  # noqa: E402
 from bemtrack_cli.core.track import Tracker  # noqa: E402
 from bemtrack_cli.synth_cmd import write_synthetic_set  # noqa: E402
 
@@ -67,7 +67,7 @@ class CpuTimedFit:
 
 class HoldClock:
     """CPU seconds spent in the hold's own code (``FrameHold.update`` and the per-iteration
-    ``hold_terms`` / ``hold_cost`` that core/optimize.py calls), while installed."""
+    ``Hold.normal_terms`` / ``Hold.cost`` that core/optimize.py calls), while installed."""
 
     def __init__(self):
         self.seconds = 0.0
@@ -84,8 +84,8 @@ class HoldClock:
 
     def __enter__(self):
         self.originals = {(prior.FrameHold, "update"): prior.FrameHold.update,
-                          (optimize, "hold_terms"): optimize.hold_terms,
-                          (optimize, "hold_cost"): optimize.hold_cost}
+                          (prior.Hold, "normal_terms"): prior.Hold.normal_terms,
+                          (prior.Hold, "cost"): prior.Hold.cost}
         for (owner, name), function in self.originals.items():
             setattr(owner, name, self._timed(function))
         return self

@@ -291,7 +291,7 @@ def test_a_hidden_face_is_held_to_the_fit_start_and_a_seen_outline_is_not(loaded
     start[6:] += 0.5
     problem.frame_prior.update(problem, hidden_edges, z, start=start)
     assert problem.hold is not None
-    columns, F, centre = problem.hold
+    (columns, F, centre), = problem.hold.terms
     # held to the start's deformation and scale, at the rigid pose that leaves the visible
     # points' normal motion from z least changed (least squares: its normal equations hold)
     np.testing.assert_array_equal(centre[[1]], start[[1]])
@@ -344,28 +344,27 @@ def test_a_body_moving_under_the_occluder_is_followed_not_held_back():
 
 def test_hold_gradient_and_normal_equations_match_finite_differences(loaded_model):
     from bemtrack_cli.core.geometry import Pose
-    from bemtrack_cli.core.prior import hold_cost, hold_terms
     from bemtrack_cli.core.track import TrackSettings, make_problem
     problem = make_problem(loaded_model, TrackSettings(hold=0.25))
-    problem.frame_prior.weak_threshold = 0.0        # one term: its centre is problem.hold[2]
+    problem.frame_prior.weak_threshold = 0.0        # one term: the hold's own
     pose = Pose(320.0, 240.0, 0.0, 1.0)
     z = problem.pack(pose, np.zeros(loaded_model.n_modes))
     edges = _outline_edges(loaded_model, pose, keep=lambda p: p[:, 0] > 270.0)
     problem.frame_prior.update(problem, edges, z)
     rng = np.random.default_rng(4)
     z1 = z + rng.normal(0, 0.2, len(z))
-    H, g = hold_terms(problem.hold, z1, len(z))
+    H, g = problem.hold.normal_terms(z1, len(z))
     h = 1e-6
     for i in (0, 1, 2, 5, 9, problem.frame_prior.columns[-1]):
         step = np.zeros_like(z)
         step[i] = h
-        numeric = (hold_cost(problem.hold, z1 + step) - hold_cost(problem.hold, z1 - step)) / (2 * h)
+        numeric = (problem.hold.cost(z1 + step) - problem.hold.cost(z1 - step)) / (2 * h)
         assert numeric == pytest.approx(2.0 * g[i], rel=1e-6, abs=1e-8)
         # the cost's gradient carries the hold too
         full = (problem.cost(z1 + step, edges) - problem.cost(z1 - step, edges)) / (2 * h)
         assert full == pytest.approx(problem.cost_and_gradient(z1, edges)[1][i], rel=1e-5, abs=1e-6)
     # quadratic: H is the half Hessian, g = H Δz
-    np.testing.assert_allclose(g, H @ (z1 - problem.hold[2]), atol=1e-9 * np.abs(g).max())
+    np.testing.assert_allclose(g, H @ (z1 - problem.hold.terms[0][2]), atol=1e-9 * np.abs(g).max())
 
 
 def test_the_holds_kept_mode_rows_give_the_problems_jacobian(loaded_model):
@@ -391,37 +390,31 @@ def test_the_holds_kept_mode_rows_give_the_problems_jacobian(loaded_model):
                                    atol=1e-12 * np.abs(expected.T @ expected).max())
 
 
-def test_hold_terms_keep_f_ft_and_give_the_same_as_plain_terms():
-    """A HoldTerm's F Fᵀ is computed once per active size; the terms equal those of a plain
-    (columns, F, centre) tuple, also when only the first parameters are active."""
-    from bemtrack_cli.core.prior import HoldTerm, HoldTerms, hold_cost, hold_terms
+def test_a_holds_normal_terms_are_its_terms_sum_and_kept_per_active_size():
+    """Hold keeps Σ F Fᵀ per active size: the same as building it from the terms each time,
+    also when only the first parameters are active; callers may add to what they get."""
+    from bemtrack_cli.core.prior import Hold
     rng = np.random.default_rng(8)
     columns = np.array([0, 1, 2, 3, 5, 7])
-    F, centre, z = rng.normal(size=(6, 3)), rng.normal(size=9), rng.normal(size=9)
-    term = HoldTerm(columns, F, centre)
-    columns_, F_, centre_ = term                                    # still a 3-tuple
-    assert columns_ is columns and F_ is F and centre_ is centre
-    for n_active in (9, 6, 9):                                      # the second 9: from the cache
-        H, g = hold_terms(term, z, n_active)
-        H_plain, g_plain = hold_terms((columns, F, centre), z, n_active)
-        np.testing.assert_array_equal(H, H_plain)
-        np.testing.assert_array_equal(g, g_plain)
-    assert sorted(term.hessians) == [6, 9]
-    H, _ = hold_terms(term, z, 9)
-    H[0, 0] += 1.0                                                  # the caller may add to it
-    np.testing.assert_array_equal(hold_terms(term, z, 9)[0], hold_terms((columns, F, centre), z, 9)[0])
-    full = np.zeros((9, 9))
-    full[np.ix_(columns, columns)] = F @ F.T
-    np.testing.assert_allclose(hold_terms([term, term], z, 9)[0], 2 * full, rtol=1e-14)
-    assert hold_cost(term, z) == hold_cost((columns, F, centre), z)
-    # several terms: their summed F Fᵀ is kept too (the same sums, the gradient at each z)
-    other = HoldTerm(columns, 0.5 * F, np.zeros(9))
-    plain = [(columns, F, centre), (columns, 0.5 * F, np.zeros(9))]
-    terms = HoldTerms([term, other])
-    for z_k in (z, rng.normal(size=9)):
-        for got, want in zip(hold_terms(terms, z_k, 9), hold_terms(plain, z_k, 9)):
-            np.testing.assert_array_equal(got, want)
-    assert list(terms.hessians) == [9]
+    F, centre = rng.normal(size=(6, 3)), rng.normal(size=9)
+    F2, centre2 = 0.5 * F[:, :2], np.zeros(9)
+    hold = Hold([(columns, F, centre), (columns, F2, centre2)])
+    for z in (rng.normal(size=9), rng.normal(size=9)):
+        for n_active in (9, 6, 9):                                  # the second 9: kept
+            H, g = hold.normal_terms(z, n_active)
+            keep = columns < n_active
+            idx = columns[keep]
+            H_want, g_want = np.zeros((n_active, n_active)), np.zeros(n_active)
+            for F_k, c_k in ((F, centre), (F2, centre2)):
+                H_want[np.ix_(idx, idx)] += F_k[keep] @ F_k[keep].T
+                g_want[idx] += F_k[keep] @ (F_k.T @ (z[columns] - c_k[columns]))
+            np.testing.assert_allclose(H, H_want, rtol=1e-14, atol=0)
+            np.testing.assert_allclose(g, g_want, rtol=1e-14, atol=1e-15)
+            H[0, 0] += 1.0                                          # the caller may add to it
+        want = sum(float(np.sum((F_k.T @ (z[columns] - c_k[columns])) ** 2))
+                   for F_k, c_k in ((F, centre), (F2, centre2)))
+        assert hold.cost(z) == pytest.approx(want, rel=1e-14)
+    assert sorted(hold._hessians) == [6, 9]
 
 
 def test_hold_is_a_config_key_used_with_the_unobserved_prior_only():

@@ -162,15 +162,16 @@ def test_weak_directions_get_the_least_energy_and_their_pose_part_stays_free():
     c = np.array([4.0 * h[1], -h[0]])                           # (E h) ⟂ c
     assert float(np.sum((F.T @ np.concatenate([np.zeros(4), c])) ** 2)) < 1e-20
     assert hold.weak_factor((np.array([1.0, 2.0, 3.0, 4.0, 5.0, 6.0]), V), 2.0).shape[1] == 0
-    # the hold's terms add up: a list of terms costs and weighs the sum of its parts
+    # the hold's terms add up: several terms cost and weigh the sum of their parts
     centre = rng.normal(size=6)
     terms = [(hold.columns, F, np.zeros(6)), (hold.columns, 0.5 * V[:, 1:3], centre)]
     z = rng.normal(size=6)
-    assert prior.hold_cost(terms, z) == pytest.approx(sum(prior.hold_cost(t, z) for t in terms))
-    H, g = prior.hold_terms(terms, z, 6)
-    parts = [prior.hold_terms(t, z, 6) for t in terms]
-    np.testing.assert_allclose(H, parts[0][0] + parts[1][0])
-    np.testing.assert_allclose(g, parts[0][1] + parts[1][1])
+    both, parts = prior.Hold(terms), [prior.Hold([t]) for t in terms]
+    assert both.cost(z) == pytest.approx(sum(p.cost(z) for p in parts))
+    H, g = both.normal_terms(z, 6)
+    (H0, g0), (H1, g1) = (p.normal_terms(z, 6) for p in parts)
+    np.testing.assert_allclose(H, H0 + H1)
+    np.testing.assert_allclose(g, g0 + g1)
 
 
 def test_a_frame_is_declared_free_of_weak_directions_only_when_it_is():

@@ -25,7 +25,6 @@ from .edges import NearestEdge
 from .error import ErrorMeasure
 from .geometry import Pose
 from .linalg import gram
-from .prior import hold_cost, hold_terms
 
 
 @dataclass(frozen=True)
@@ -300,7 +299,7 @@ class TemplateProblem:
         c = z[4:]
         value = float(np.dot(self.point_weights, self.measure.rho(sq)) + self.alpha * np.dot(self.energy * c, c))
         if self.hold is not None:
-            value += hold_cost(self.hold, z)
+            value += self.hold.cost(z)
         if self.targets is not None:
             miss = self.transform(z) - self.targets
             value += self.target_weight * float(np.einsum("ij,ij->", miss, self._metric(miss)))
@@ -337,7 +336,7 @@ class TemplateProblem:
         grad = 2.0 * self.directional_gradient(z, w[:, None] * self.in_image_axes(r, frame))
         grad[4:] += 2.0 * self.alpha * self.energy * z[4:]
         if self.hold is not None:
-            grad += 2.0 * hold_terms(self.hold, z, len(z))[1]
+            grad += 2.0 * self.hold.normal_terms(z, len(z))[1]
         if self.has_targets:
             grad += 2.0 * self.target_terms(z, len(z))[1]
         return self._objective(sq, z), grad
@@ -405,7 +404,7 @@ def _lm_stage(problem, edges, z, n_active, budget, tol, stats, max_retries: int 
         _diagonal(H)[:] += alpha_diag
         g += alpha_diag * z[:n_active]
         if problem.hold is not None:
-            H_hold, g_hold = hold_terms(problem.hold, z, n_active)
+            H_hold, g_hold = problem.hold.normal_terms(z, n_active)
             H += H_hold
             g += g_hold
         if problem.has_targets:               # edges only (the default): nothing to add

@@ -26,8 +26,7 @@ from . import bem
 from .linalg import gram
 from .model import Model
 
-__all__ = ["HOLD_THRESHOLD", "FrameHold", "HoldTerm", "HoldTerms", "hold_cost", "hold_terms", "in_mode_basis",
-           "observability", "unobserved_prior"]
+__all__ = ["HOLD_THRESHOLD", "FrameHold", "Hold", "in_mode_basis", "observability", "unobserved_prior"]
 
 
 def observability(template_map: np.ndarray, normals: np.ndarray) -> np.ndarray:
@@ -196,7 +195,7 @@ class FrameHold:
         return info == 0
 
     def update(self, problem, edges, z: np.ndarray, start: np.ndarray | None = None) -> None:
-        """Set ``problem.hold`` for this fit: (z indices, F, centre), or None if nothing is held.
+        """Set ``problem.hold`` for this fit: a :class:`Hold`, or None if nothing is held.
 
         ``z``: the parameters after the pose-only stage; ``start``: where the fit started (the
         previous frame's solution; None = ``z``). The centre is :meth:`centre`."""
@@ -222,11 +221,11 @@ class FrameHold:
             J = np.hstack([J_pose, J_modes])
             F = self.factor(J, visibility, eig)
             if F.size:
-                terms.append(HoldTerm(self.columns, F, self.centre(J, visibility, z, start)))
+                terms.append((self.columns, F, self.centre(J, visibility, z, start)))
         weak = self.weak_factor(eig, problem.alpha)
         if weak.size:
-            terms.append(HoldTerm(self.columns, weak, np.zeros(len(z))))
-        problem.hold = None if not terms else terms[0] if len(terms) == 1 else HoldTerms(terms)
+            terms.append((self.columns, weak, np.zeros(len(z))))
+        problem.hold = Hold(terms) if terms else None
 
     def jacobian(self, problem, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The normal-motion rows J = [J_pose | J_modes] (M, 4) and (M, free) at z, each row
@@ -291,84 +290,42 @@ class FrameHold:
         return centre
 
 
-class HoldTerm(tuple):
-    """One hold term (columns, F, centre), as ``problem.hold`` carries it, with its half Hessian
-    F Fᵀ kept once computed: F is fixed for the whole fit, and ``optimize._lm_stage`` asks for
-    it at every iteration (rebuilding it each time cost ~40 µs of an iteration's ~250 µs on the
-    occlusion sets, measured with benchmarks/bench_prior.py's sets)."""
+class Hold:
+    """The per-frame hold as ``problem.hold`` carries it: a sum of terms |Fᵀ (z − z_c)|², each
+    over some columns of z (the hold itself, the weak directions).
 
-    def __new__(cls, columns, F, centre):
-        term = super().__new__(cls, (columns, F, centre))
-        term.hessians = {}
-        term.held_centre = centre[columns]      # z_c on the term's columns, for the Δz of each call
-        return term
-
-
-class HoldTerms(list):
-    """Several :class:`HoldTerm` (e.g. the hold and the weak directions), with the sum of their
-    F Fᵀ kept per active size."""
+    ``terms``: (columns, F, centre) per term, centre a full parameter vector. F is fixed for the
+    whole fit while ``optimize._lm_stage`` asks for the terms at every iteration, so the summed
+    half Hessian F Fᵀ is kept per active size (rebuilding it each time cost ~40 µs of an
+    iteration's ~250 µs on the occlusion sets, benchmarks/bench_prior.py).
+    """
 
     def __init__(self, terms):
-        super().__init__(terms)
-        self.hessians = {}
+        self.terms = [(np.asarray(columns), F, centre) for columns, F, centre in terms]
+        self._held = [centre[columns] for columns, _, centre in self.terms]    # z_c on the columns
+        self._hessians: dict[int, np.ndarray] = {}
 
+    def _offsets(self, z: np.ndarray):
+        """(columns, F, Fᵀ Δz) per term, Δz = z − z_c on the term's columns."""
+        return [(columns, F, F.T @ (z[columns] - held))
+                for (columns, F, _), held in zip(self.terms, self._held)]
 
-def _terms(hold) -> list:
-    """The hold as a list of (columns, F, centre) terms (a single term, a list, or None)."""
-    if hold is None:
-        return []
-    return list(hold) if isinstance(hold, list) else [hold]
+    def cost(self, z: np.ndarray) -> float:
+        """Σ |Fᵀ (z − z_c)|² over the terms."""
+        return float(sum(a @ a for _, _, a in self._offsets(z)))
 
-
-def _offset(term, z: np.ndarray) -> np.ndarray:
-    """Δz = z − z_c on the term's columns."""
-    columns, _, start = term
-    held = getattr(term, "held_centre", None)
-    return z[columns] - (start[columns] if held is None else held)
-
-
-def hold_cost(hold, z: np.ndarray) -> float:
-    """Σ |Fᵀ (z − z_c)|² over the hold's terms and their parameters (0 without a hold)."""
-    total = 0.0
-    for term in _terms(hold):
-        a = term[1].T @ _offset(term, z)
-        total += float(a @ a)
-    return total
-
-
-def _term_hessian(term, n_active: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(the term's columns below n_active, F on them, F Fᵀ embedded in n_active × n_active);
-    cached on a :class:`HoldTerm`."""
-    cache = getattr(term, "hessians", None)
-    if cache is not None and n_active in cache:
-        return cache[n_active]
-    columns, F, _ = term
-    keep = columns < n_active
-    idx, Fk = columns[keep], F[keep]
-    H = np.zeros((n_active, n_active))
-    H[np.ix_(idx, idx)] = Fk @ Fk.T
-    entry = (idx, Fk, H)
-    if cache is not None:
-        cache[n_active] = entry
-    return entry
-
-
-def hold_terms(hold, z: np.ndarray, n_active: int) -> tuple[np.ndarray, np.ndarray]:
-    """The hold's half Hessian F Fᵀ and half gradient F Fᵀ Δz on the first n_active parameters,
-    summed over its terms, as ``optimize._lm_stage`` adds them to JᵀWJ and JᵀWr (zeros without
-    a hold)."""
-    terms = _terms(hold)
-    if not terms:
-        return np.zeros((n_active, n_active)), np.zeros(n_active)
-    kept = hold.hessians if isinstance(hold, HoldTerms) else {}
-    H = kept[n_active].copy() if n_active in kept else None
-    summed = H is None
-    g = np.zeros(n_active)
-    for term in terms:
-        idx, Fk, H_term = _term_hessian(term, n_active)
-        if summed:
-            H = H_term.copy() if H is None else H + H_term
-        g[idx] += Fk @ (term[1].T @ _offset(term, z))
-    if summed and isinstance(hold, HoldTerms):
-        kept[n_active] = H.copy()
-    return H, g
+    def normal_terms(self, z: np.ndarray, n_active: int) -> tuple[np.ndarray, np.ndarray]:
+        """The half Hessian Σ F Fᵀ and half gradient Σ F Fᵀ Δz on the first n_active parameters,
+        as ``optimize._lm_stage`` adds them to JᵀWJ and JᵀWr (z: the full parameter vector)."""
+        if n_active not in self._hessians:
+            H = np.zeros((n_active, n_active))
+            for columns, F, _ in self.terms:
+                keep = columns < n_active
+                F_kept = F[keep]             # F_kept @ F_kept.T: numpy's symmetric (syrk) product
+                H[np.ix_(columns[keep], columns[keep])] += F_kept @ F_kept.T
+            self._hessians[n_active] = H
+        g = np.zeros(n_active)
+        for columns, F, a in self._offsets(z):
+            keep = columns < n_active
+            g[columns[keep]] += F[keep] @ a
+        return self._hessians[n_active].copy(), g
