@@ -32,10 +32,12 @@ import math
 import multiprocessing
 import os
 import re
+import signal
 import socket
 import sys
 import threading
 import time
+import warnings
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
@@ -58,6 +60,12 @@ OPTIONAL_COLUMNS = ("frames", "slice", "slice_location", "model", "classifier", 
 COLUMNS = REQUIRED_COLUMNS + OPTIONAL_COLUMNS
 SUMMARY_COLUMNS = ["name", "status", "frames", "lost", "median_ms", "wall_s", "message"]
 SUMMARY_FILE, BATCH_FILE = "summary.csv", "batch.json"
+#: a row's resume checkpoints (fsync of its CSVs, then state.json; pipeline.run_track) at most
+#: once a second, and at its end: a killed row redoes up to a second of tracking on --resume.
+#: A checkpoint every frame, as `bemtrack track` makes, is ~7 fsyncs and 6 short-lived threads
+#: a frame; the 8 rows x 8 frames of benchmarks/bench_batch.py on 2 workers took 1.46 s that
+#: way and 1.19 s this way (best of 5 interleaved runs, 2026-12-15; 2.41 and 2.20 s in-process)
+ROW_CHECKPOINT_S = 1.0
 MANIFEST_SUFFIXES = {".csv": "csv", ".yaml": "yaml", ".yml": "yaml"}
 #: statuses in summary.csv: ok, failed, or skipped (finished in an earlier batch, --resume)
 FINISHED_STATUSES = ("ok", "skipped")
@@ -395,7 +403,7 @@ def run_row(row: BatchRow, run_dir: str | os.PathLike, resume: bool, force: bool
             classifier_path=Path(row.classifier) if row.classifier else None,
             frames=row.frames, force=force, resume=resume, slice_index=row.slice_index,
             slice_location=row.slice_location, overlays=overlays, overrides=row.overrides,
-            overlay_thread=overlay_thread)
+            overlay_thread=overlay_thread, checkpoint_s=ROW_CHECKPOINT_S)
     except BemtrackError as exc:
         status, message = "failed", str(exc)
     except Exception as exc:     # a bug or an unforeseen library error: this row alone fails
@@ -459,11 +467,18 @@ def one_blas_thread() -> Iterator[None]:
     are the parallel unit of a batch). Without threadpoolctl they agree to ~1e-12.
     """
     controller = _threadpool_controller()
-    if controller is None:
+    if controller is None or _single_threaded(controller):
         yield
         return
     with controller.limit(limits=1, user_api="blas"):
         yield
+
+
+def _single_threaded(controller) -> bool:
+    """Every BLAS already at one thread (a Dask worker, a worker forked under the limit): then
+    the limit is not set again, because setting OpenBLAS's thread count makes it start its
+    threads, which in a freshly forked worker spin ~0.1 s of CPU each before they sleep."""
+    return all(lib.num_threads == 1 for lib in controller.select(user_api="blas").lib_controllers)
 
 
 @functools.lru_cache(maxsize=1)
@@ -605,8 +620,55 @@ class InProcessExecutor:
         pass
 
 
+#: environment variable that overrides :func:`worker_start_method` (fork, forkserver or spawn)
+START_METHOD_ENV = "BEMTRACK_START_METHOD"
+
+
+def worker_start_method() -> str:
+    """How ``--jobs N`` starts its workers: ``$BEMTRACK_START_METHOD`` when set; else ``fork``
+    on Linux while this process runs no other Python thread, else ``forkserver`` (POSIX), else
+    ``spawn``.
+
+    A forked worker starts in milliseconds with everything this process has imported. A
+    forkserver must first import the tracker itself, ~0.6 s of a core after this process's own
+    import and before any row can start, and each of its workers warms up on its first row (~0.1 s
+    more than on the next). Forking is unsafe where another thread may hold a lock the child
+    inherits: Python threads are checked here. The native ones are safe for what a row does:
+    OpenBLAS stops and restarts its idle threads around ``fork`` (pthread_atfork), and OpenCV runs
+    single-threaded in the child of a process that had started its thread pool (what a row
+    wants), but there ``cv2.setNumThreads`` would wait for the parent's threads forever: a row
+    must not call it (docs/architecture.md, "Batch").
+    """
+    methods = multiprocessing.get_all_start_methods()
+    chosen = os.environ.get(START_METHOD_ENV, "").strip()
+    if chosen:
+        if chosen not in methods:
+            raise BemtrackError(f"{START_METHOD_ENV}={chosen}: not a start method here; expected "
+                                f"one of {', '.join(methods)}")
+        return chosen
+    if sys.platform.startswith("linux") and "fork" in methods and threading.active_count() == 1:
+        return "fork"
+    return "forkserver" if "forkserver" in methods else "spawn"
+
+
+def _worker_signals() -> None:
+    """In a worker: SIGTERM kills it, as in a spawned one (a forked worker inherits the CLI's
+    handler, which would unwind it like Ctrl-C instead)."""
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
+@contextlib.contextmanager
+def _quiet_fork_warning() -> Iterator[None]:
+    """Python 3.12+ warns about ``fork`` in a process with native threads (BLAS's);
+    :func:`worker_start_method` forks only without other Python threads (see there)."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", r"This process .* is multi-threaded", DeprecationWarning)
+        yield
+
+
 class ProcessExecutor:
-    """Run the tasks in ``jobs`` local worker processes (forkserver context, else spawn).
+    """Run the tasks in ``jobs`` local worker processes (forked from this one on Linux, else
+    from a forkserver, else spawned; :func:`worker_start_method`).
 
     At most ``jobs`` tasks are in flight, so when a worker dies (BrokenProcessPool) the rows
     that were running are known; each is retried alone in a fresh one-process pool, and recorded
@@ -617,19 +679,27 @@ class ProcessExecutor:
 
     def __init__(self, jobs: int):
         self.jobs = max(1, jobs)
-        # forkserver: workers fork from a clean server that has imported the tracker once, so a
-        # pool starts in a fraction of spawn's time; where it does not exist (Windows), spawn
-        method = "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
-        self.context = multiprocessing.get_context(method)
-        if method == "forkserver":
-            self.context.set_forkserver_preload(["bemtrack_cli.pipeline", "bemtrack_cli.batch"])
-        self.start_method = method
+        self.start_method = worker_start_method()
+
+    @property
+    def context(self):
+        """The multiprocessing context of the next pool (its start method decided now)."""
+        self.start_method = worker_start_method()
+        context = multiprocessing.get_context(self.start_method)
+        if self.start_method == "forkserver":
+            context.set_forkserver_preload(["bemtrack_cli.pipeline", "bemtrack_cli.batch"])
+        return context
 
     def describe(self) -> dict:
         return {"kind": self.kind, "workers": self.jobs, "start_method": self.start_method}
 
     def run(self, tasks: Sequence[RowTask], on_result: ResultFn) -> None:
         pending = collections.deque(tasks)
+        # forked workers inherit one BLAS thread, so they never start (and spin) BLAS threads
+        with one_blas_thread():
+            self._run_all(pending, on_result)
+
+    def _run_all(self, pending: collections.deque, on_result: ResultFn) -> None:
         while pending:
             suspects = self._run_pool(pending, self.jobs, on_result)
             for task in suspects:
@@ -645,7 +715,8 @@ class ProcessExecutor:
         """Run tasks from ``pending`` (consumed) until done or the pool breaks; return the
         tasks that were in flight when it broke (empty when all finished)."""
         in_flight: dict = {}
-        with ProcessPoolExecutor(max_workers=workers, mp_context=self.context) as pool:
+        with ProcessPoolExecutor(max_workers=workers, mp_context=self.context,
+                                 initializer=_worker_signals) as pool, _quiet_fork_warning():
             try:
                 while pending or in_flight:
                     while pending and len(in_flight) < workers:

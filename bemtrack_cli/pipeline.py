@@ -128,10 +128,10 @@ def _owning_run_dir(track):
 
 
 class RunWriter:
-    """Writes a run's contract files frame by frame. Each frame is durable as a whole: its rows
-    go to every CSV unsynced, then :meth:`sync` flushes and fsyncs them all once, before
-    :meth:`write` returns, so state.json (written after) never records a frame whose rows a
-    kill or a power cut could lose."""
+    """Writes a run's contract files frame by frame. A frame's rows go to every CSV unsynced and
+    are flushed; :meth:`sync` fsyncs them all at once, and run_track calls it before every
+    state.json it writes, so state.json never records a frame whose rows a kill or a power cut
+    could lose."""
 
     def __init__(self, run_dir: Path, model: Model, config: Config, append: bool,
                  manifest: rundir.Manifest | None = None, pictures: bool = True,
@@ -170,19 +170,27 @@ class RunWriter:
         if first_error is not None:
             raise first_error
 
+    def _csvs(self) -> tuple[files.CsvWriter, ...]:
+        return (self.poses, self.nodes, self.tractions, self.fiducials, self.contour, self.forces.writer)
+
     def sync(self) -> None:
         """Every row written so far on disk (flush + fsync of each CSV, in one pass)."""
-        files.sync_all((self.poses, self.nodes, self.tractions, self.fiducials, self.contour,
-                        self.forces.writer))
+        files.sync_all(self._csvs())
+
+    def flush(self) -> None:
+        """Every row written so far handed to the OS (a kill of this process loses none)."""
+        for writer in self._csvs():
+            writer.flush()
 
     def write_skipped(self, result: FrameResult) -> None:
-        """An unreadable frame: a poses.csv row saying why, no geometry (durable on return)."""
+        """An unreadable frame: a poses.csv row saying why, no geometry (flushed on return)."""
         self.poses.write_row([result.label, result.file, "", "", "", "", "", 0, False, "", True, 0.0,
-                              0, 0, result.message, False])
+                              0, 0, result.message, False], sync=False)
+        self.poses.flush()
 
     def write(self, result: FrameResult, name: str, image: np.ndarray | None) -> None:
-        """One tracked frame's rows in every CSV, durable when this returns (one fsync per file
-        per frame, not per write), then its overlay queued."""
+        """One tracked frame's rows in every CSV, flushed when this returns (durable at the next
+        :meth:`sync`), then its overlay queued."""
         label = result.label
         self.nodes.write_rows([[label, i, x, y] for i, (x, y) in enumerate(result.nodes_xy)], sync=False)
         self.fiducials.write_rows([[label, i, x, y] for i, (x, y) in enumerate(result.fiducials_xy)],
@@ -207,8 +215,7 @@ class RunWriter:
                               result.timings.get("total", 0.0), result.lost, result.quality,
                               result.n_edges, result.n_rejected, result.message,
                               poor_fit(result, self.min_fit)], sync=False)
-        # the resume guarantee: this frame's rows are on disk before state.json records it
-        self.sync()
+        self.flush()
         if image is not None:
             name = f"{label:03d}.png"
             if self.manifest is not None:
@@ -257,7 +264,7 @@ def run_track(seq: Path, config: Config, run_dir: Path, *, model_path: Path | No
               video: Path | None = None, overrides: Sequence[str] = (),
               progress: Callable[[int, int, FrameResult | None], None] | None = None,
               channel: int | None = None, fail_if_all_lost: bool = True,
-              overlay_thread: bool = True) -> RunSummary:
+              overlay_thread: bool = True, checkpoint_s: float = 0.0) -> RunSummary:
     """`bemtrack track`: :func:`bemtrack_cli.api.track_iter` over one sequence, into RUN_DIR.
 
     Stops with a BemtrackError at the first lost frame when ``track.on_lost`` is ``error`` (its
@@ -265,7 +272,15 @@ def run_track(seq: Path, config: Config, run_dir: Path, *, model_path: Path | No
     it was tracked (every one lost or skipped) unless ``fail_if_all_lost`` is False (a suite
     expects some variants to fail). ``overlay_thread``: draw and write the overlays on a
     background thread (one run alone) or inline (False: a batch row, whose worker already has a
-    core to itself). The lock, the manifest and the sequence guard are :func:`_owning_run_dir`'s."""
+    core to itself).
+
+    ``checkpoint_s``: how often the resume state is made durable. At a checkpoint every CSV is
+    fsynced, then state.json records the frames done and the tracker's state. 0 (the default,
+    `bemtrack track`): after every frame, so a kill loses nothing. Otherwise after the first
+    frame that ends at least ``checkpoint_s`` seconds after the last checkpoint, and at the end
+    or on an error or interrupt: a kill loses up to that much tracking, which ``--resume`` redoes
+    from the last checkpoint (the rows after it are dropped) to the same numbers. The lock, the
+    manifest and the sequence guard are :func:`_owning_run_dir`'s."""
     source = readers.open_sequence(seq, slice_index=slice_index, slice_location=slice_location,
                                    channel=channel)
     positions = readers.parse_frame_spec(frames, source.labels)
@@ -319,11 +334,20 @@ def run_track(seq: Path, config: Config, run_dir: Path, *, model_path: Path | No
         _write_state(run_dir, done, tracker.pose, tracker.coeffs, tracker.settings.edge_offset,
                      flow_from, {**identity, "frame_shape": tracker.frame_shape})
 
+    last_checkpoint, state_is_current = time.perf_counter(), True
+
+    def checkpoint() -> None:
+        """The resume guarantee: the rows on disk first, then state.json records their frames."""
+        nonlocal last_checkpoint, state_is_current
+        writer.sync()
+        save_state()
+        last_checkpoint, state_is_current = time.perf_counter(), True
+
     class RunFolder:
         """The output sink of track_iter: every frame's rows, overlay and resume state."""
 
         def put(self, result: FrameResult, image: np.ndarray | None) -> None:
-            nonlocal flow_from
+            nonlocal flow_from, state_is_current
             if "edge_offset_px" not in run_info:
                 _record_edge_offset(run_info, tracker, config)
             if result.skipped:
@@ -341,13 +365,18 @@ def run_track(seq: Path, config: Config, run_dir: Path, *, model_path: Path | No
                 done.add(result.label)
                 run_info["frames"].append(_frame_record(result, result.file))
             flow_from = None if result.lost else result.label
-            save_state()
+            state_is_current = False
+            if time.perf_counter() - last_checkpoint >= checkpoint_s:
+                checkpoint()
 
     started = time.perf_counter()
 
     def finish(failing: bool) -> None:
         """Close the CSVs and write run.json; while another error is on its way out, a second
         one here (the same full disk) must not hide it."""
+        if not state_is_current:
+            with _unless(failing):
+                checkpoint()
         with _unless(failing):
             writer.close()
         run_info["status"] = "complete" if len(done) + summary.skipped >= len(positions) else "interrupted"

@@ -8,7 +8,8 @@ config's Cauchy measure and with the intensity classifier; all 8 frames) run thr
 ``--jobs 1``, ``--jobs 2`` and a ``distributed.LocalCluster(n_workers=2, threads_per_worker=1)``;
 best wall time of --repeat runs each, executor start included for ``--jobs 2`` (a fresh process
 pool per batch, as the CLI does; the start alone is reported too) and excluded for Dask (an
-existing cluster, warmed up once).
+existing cluster, warmed up once). The same two batches are also timed as ``bemtrack batch``
+commands, each in a fresh process: start-up and imports included, what a user waits for.
 Then the per-task overhead of the Dask path: a 1-frame row submitted alone and waited for,
 minus the same row run in this process (median of --tasks), split into the time the row itself
 took longer on the worker and the submit/schedule/return round trip. Targets on a 2-core
@@ -39,6 +40,8 @@ import importlib
 import logging
 import os
 import statistics
+import subprocess
+import sys
 import tempfile
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -173,6 +176,22 @@ def pool_start_s(workers: int = 2) -> float:
     return time.perf_counter() - started
 
 
+def cli_wall(rows, jobs: int, repeat: int) -> float:
+    """Best wall time (s) of ``bemtrack batch MANIFEST --jobs N`` in a fresh process: what a
+    user waits for, the interpreter's start and imports (and the workers' start) included."""
+    with tempfile.TemporaryDirectory() as out:
+        manifest = Path(out) / "rows.csv"
+        manifest.write_text("name,sequence,config,set\n" + "".join(
+            f"{r.name},{r.sequence},{r.config},{';'.join(r.overrides)}\n" for r in rows))
+        best = float("inf")
+        for k in range(repeat):
+            started = time.perf_counter()
+            subprocess.run([sys.executable, "-m", "bemtrack_cli.cli", "batch", str(manifest), "-o",
+                            str(Path(out) / f"out{k}"), "--jobs", str(jobs), "--quiet"], check=True)
+            best = min(best, time.perf_counter() - started)
+    return best
+
+
 def task_overhead_ms(client, row: batch.BatchRow, n_tasks: int) -> dict[str, float]:
     """Medians (ms) for a 1-frame row run alone, in this process and through Dask: ``local``,
     ``remote`` (submit to result), ``inside`` (the row's own wall time on the worker),
@@ -238,6 +257,10 @@ def main() -> None:
     print(f"--jobs 2          {two:6.2f} s   speed-up {one / two:.2f}x (target >= 1.7x); "
           f"{start:.2f} s of it starting 2 workers, {one / (two - start):.2f}x without; "
           f"{cpu_per_row(results)}, this process {results[0]['here_cpu_s']:.2f} s CPU")
+    cli_one, cli_two = (cli_wall(rows, jobs, args.repeat) for jobs in (1, 2))
+    print(f"  as commands      {cli_one:6.2f} s (--jobs 1) and {cli_two:.2f} s (--jobs 2, workers by "
+          f"{batch.worker_start_method()}): {cli_one / cli_two:.2f}x, Python's start and imports "
+          "included")
     two_bare, _ = best_wall(rows, lambda: batch.make_executor(2), args.repeat, overlays=False)
     print(f"  --no-overlays   {two_bare:6.2f} s   speed-up {bare / two_bare:.2f}x over --jobs 1 "
           "--no-overlays (single-threaded rows)")

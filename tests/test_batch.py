@@ -205,6 +205,61 @@ def test_process_pool_worker_killed_is_retried_or_failed(tmp_path):
     assert results["plain-c"][0]["status"] == results["plain-d"][0]["status"] == "ok"
 
 
+class TermOnceTask(batch_mod.RowTask):
+    """A row whose worker process gets SIGTERM on its first attempt (marker file)."""
+
+    def run(self):
+        marker = Path(self.run_dir + ".attempted")
+        if not marker.exists():
+            marker.touch()
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(5)                 # the signal ends the process before this does
+        return super().run()
+
+
+def test_workers_fork_unless_another_python_thread_runs():
+    """Fork (workers start warm, in milliseconds) only while no other Python thread could hold
+    a lock the child inherits; then the forkserver."""
+    if not sys.platform.startswith("linux"):
+        pytest.skip("fork is the Linux start method")
+    import threading
+    assert batch_mod.worker_start_method() == ("fork" if threading.active_count() == 1 else "forkserver")
+    release = threading.Event()
+    other = threading.Thread(target=release.wait)
+    other.start()
+    try:
+        assert batch_mod.worker_start_method() == "forkserver"
+        assert batch_mod.ProcessExecutor(2).describe()["start_method"] == "forkserver"
+    finally:
+        release.set()
+        other.join()
+
+
+def test_unknown_start_method_is_a_clear_error(manifest6, tmp_path, monkeypatch):
+    monkeypatch.setenv(batch_mod.START_METHOD_ENV, "threads")
+    result = run("batch", manifest6, "-o", tmp_path / "out", "--jobs", "2", expect=1)
+    assert "Error: BEMTRACK_START_METHOD=threads: not a start method here" in result.output
+    assert "forkserver" in result.output and not (tmp_path / "out" / "summary.csv").exists()
+
+
+@pytest.mark.slow
+def test_sigterm_kills_a_forked_worker_as_a_spawned_one(tmp_path):
+    """A worker forked from a process whose SIGTERM handler unwinds (the CLI's) must die on
+    SIGTERM, as a spawned one would: its row is retried, not recorded as an interrupted run."""
+    row = batch_mod.BatchRow("term", str(GRIPPER / "control"), str(GRIPPER_CFG), frames="0")
+
+    def unwind(signum, frame):
+        raise KeyboardInterrupt
+    previous = signal.signal(signal.SIGTERM, unwind)
+    results = {}
+    try:
+        batch_mod.ProcessExecutor(1).run([TermOnceTask(row, str(tmp_path / "term"))],
+                                         lambda t, r, n: results.update({t.row.name: (r, n)}))
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    assert results["term"][0]["status"] == "ok" and results["term"][1] == 2
+
+
 # ----------------------------------------------------------------------------- --resume
 
 @pytest.mark.slow

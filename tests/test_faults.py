@@ -372,6 +372,56 @@ def test_state_json_records_a_frame_only_once_its_rows_are_fsynced(tmp_path, mon
     assert checked == [[0], [0, 1], [0, 1, 2]]
 
 
+def _track_in_process(out: Path, frames: str, checkpoint_s: float, **kwargs) -> None:
+    pipeline.run_track(CONTROL, load_config(GRIPPER_CFG), out, frames=frames, overlays=False,
+                       checkpoint_s=checkpoint_s, **kwargs)
+
+
+@pytest.mark.slow
+def test_checkpoints_every_checkpoint_s_write_the_state_at_the_end(reference, tmp_path, monkeypatch):
+    """A batch row's checkpoint interval: one state.json (after every CSV is fsynced) for a run
+    shorter than the interval, and the same files as a run that checkpoints every frame."""
+    out = tmp_path / "run"
+    recorded = []
+    real_write_state = pipeline._write_state
+    monkeypatch.setattr(pipeline, "_write_state",
+                        lambda run_dir, done, *a, **k: (recorded.append(sorted(done)),
+                                                        real_write_state(run_dir, done, *a, **k)))
+    _track_in_process(out, "0-3", checkpoint_s=1e9)
+    assert recorded == [[0, 1, 2, 3]]
+    same_track(out, reference)
+
+
+@pytest.mark.slow
+def test_a_kill_between_checkpoints_resumes_from_the_last_one_to_the_same_numbers(reference, tmp_path):
+    """Killed after frame 2's rows were written but before a checkpoint recorded it: state.json
+    still says frames 0-1, --resume drops frame 2's rows and tracks 2-3 again, to the numbers
+    of the uninterrupted run."""
+    out = tmp_path / "run"
+    _track_in_process(out, "0-1", checkpoint_s=0.0)
+
+    child = f"""
+import os
+from pathlib import Path
+from bemtrack_cli import pipeline
+from bemtrack_cli.config import load_config
+
+def die_after_frame_2(done, total, result):
+    if result is not None and result.label == 2:
+        os._exit(9)                        # no clean-up: as a kill -9
+
+pipeline.run_track(Path({str(CONTROL)!r}), load_config({str(GRIPPER_CFG)!r}), Path({str(out)!r}),
+                   frames="0-3", overlays=False, checkpoint_s=1e9, resume=True,
+                   progress=die_after_frame_2)
+"""
+    done = subprocess.run([sys.executable, "-c", child], env={**os.environ, "PYTHONPATH": str(REPO)})
+    assert done.returncode == 9
+    assert json.loads((out / "state.json").read_text())["done"] == [0, 1]
+    assert 2 in frames_of(out)                # its rows were flushed before the kill
+    track(CONTROL, out, "--frames", "0-3", "--resume")
+    same_track(out, reference)
+
+
 @pytest.mark.slow
 def test_resume_rebuilds_the_records_of_frames_run_json_never_saw(reference, tmp_path):
     """A SIGKILL leaves run.json as written at the start (no frame records)."""
