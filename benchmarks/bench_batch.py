@@ -1,15 +1,18 @@
 #!/usr/bin/env python
 """`bemtrack batch` throughput: in-process vs 2 local worker processes vs a 2-worker Dask cluster.
 
-    PYTHONPATH=$PWD python benchmarks/bench_batch.py [--repeat 3] [--rows 8]
+    PYTHONPATH=$PWD python benchmarks/bench_batch.py [--repeat 5] [--rows 8]
 
 Eight rows (the bundled gripper sets control, occlusion, spurious, training, each with the
 config's Cauchy measure and with the intensity classifier; all 8 frames) run through
-``--jobs 1``, ``--jobs 2`` and a ``distributed.LocalCluster(n_workers=2, threads_per_worker=1)``;
-best wall time of --repeat runs each, executor start included for ``--jobs 2`` (a fresh process
-pool per batch, as the CLI does; the start alone is reported too) and excluded for Dask (an
-existing cluster, warmed up once). The same two batches are also timed as ``bemtrack batch``
-commands, each in a fresh process: start-up and imports included, what a user waits for.
+``--jobs 1``, ``--jobs 2`` and a ``distributed.LocalCluster(n_workers=2, threads_per_worker=1)``,
+in --repeat rounds of one batch per executor in turn (a slow spell of shared cores then hits
+each alike): the best wall time of each, and speed-ups best/best and per round (median,
+range). Executor start included for ``--jobs 2`` (a fresh process pool per batch, as the CLI
+does; the start alone is reported too) and excluded for Dask (an existing cluster, warmed up
+once; its rounds alternate with --jobs 1 rounds of their own, after the local ones). The
+--jobs 1 and 2 batches are also timed as ``bemtrack batch`` commands, each in a fresh process:
+start-up and imports included, what a user waits for.
 Then the per-task overhead of the Dask path: a 1-frame row submitted alone and waited for,
 minus the same row run in this process (median of --tasks), split into the time the row itself
 took longer on the worker and the submit/schedule/return round trip. Targets on a 2-core
@@ -176,9 +179,10 @@ def pool_start_s(workers: int = 2) -> float:
     return time.perf_counter() - started
 
 
-def cli_wall(rows, jobs: int, repeat: int) -> float:
-    """Best wall time (s) of ``bemtrack batch MANIFEST --jobs N`` in a fresh process: what a
-    user waits for, the interpreter's start and imports (and the workers' start) included."""
+def cli_wall(rows, jobs: int, repeat: int) -> tuple[float, str | None]:
+    """Best wall time (s) of ``bemtrack batch MANIFEST --jobs N`` in a fresh process (what a
+    user waits for, the interpreter's start and imports and the workers' start included), and
+    the start method of its workers (batch.json)."""
     with tempfile.TemporaryDirectory() as out:
         manifest = Path(out) / "rows.csv"
         manifest.write_text("name,sequence,config,set\n" + "".join(
@@ -189,7 +193,8 @@ def cli_wall(rows, jobs: int, repeat: int) -> float:
             subprocess.run([sys.executable, "-m", "bemtrack_cli.cli", "batch", str(manifest), "-o",
                             str(Path(out) / f"out{k}"), "--jobs", str(jobs), "--quiet"], check=True)
             best = min(best, time.perf_counter() - started)
-    return best
+        executor = batch.files.read_json(Path(out) / "out0" / batch.BATCH_FILE)["executor"]
+    return best, executor.get("start_method")
 
 
 def task_overhead_ms(client, row: batch.BatchRow, n_tasks: int) -> dict[str, float]:
@@ -215,9 +220,74 @@ def task_overhead_ms(client, row: batch.BatchRow, n_tasks: int) -> dict[str, flo
     return {**ms, "overhead": ms["remote"] - ms["local"]}
 
 
+def interleaved(rows, executors: dict, repeat: int) -> dict[str, tuple[list[float], list[dict]]]:
+    """``repeat`` rounds of one batch per executor (``name: (make_executor, overlays)``), in
+    turn: ``name: (wall s of each round, the results of its best round)``."""
+    walls: dict[str, list[float]] = {name: [] for name in executors}
+    best: dict[str, tuple[float, list[dict]]] = {}
+    for _ in range(repeat):
+        for name, (make, overlays) in executors.items():
+            wall, results = best_wall(rows, make, 1, overlays=overlays)
+            walls[name].append(wall)
+            if wall < best.get(name, (float("inf"),))[0]:
+                best[name] = (wall, results)
+    return {name: (walls[name], best[name][1]) for name in executors}
+
+
+def speedups(walls: dict, base: str, other: str) -> str:
+    """'best/best B.BBx, per round median M.MMx (L.LL-H.HHx)'."""
+    per_round = [a / b for a, b in zip(walls[base][0], walls[other][0])]
+    return (f"{min(walls[base][0]) / min(walls[other][0]):.2f}x best/best, per round median "
+            f"{statistics.median(per_round):.2f}x ({min(per_round):.2f}-{max(per_round):.2f}x)")
+
+
+def report_local(walls: dict, rows, repeat: int) -> None:
+    """The in-process and --jobs 2 lines: best wall of the rounds, speed-ups, CPU per row."""
+    one, results = min(walls["1"][0]), walls["1"][1]
+    row_cpu = statistics.median(r["cpu_s"] for r in results)
+    frame_ms = statistics.median(r["median_ms"] for r in results)
+    row_s = statistics.median(r["wall_s"] for r in results)
+    frames = statistics.median(r["frames"] for r in results)
+    print(f"best of {repeat} interleaved rounds each:")
+    print(f"--jobs 1          {one:6.2f} s   (median {frame_ms:.1f} ms/frame, {row_s:.2f} s/row, "
+          f"{cpu_per_row(results)}; fixed cost {row_s - frames * frame_ms / 1e3:.2f} s/row)")
+    threaded, threaded_results = min(walls["thread"][0]), walls["thread"][1]
+    print(f"  overlays on a thread {threaded:6.2f} s (as `bemtrack track`; {cpu_per_row(threaded_results)}, "
+          f"{statistics.median(r['cpu_s'] / r['wall_s'] for r in threaded_results):.2f} cores busy)")
+    bare, bare_results = min(walls["1 bare"][0]), walls["1 bare"][1]
+    print(f"  --no-overlays   {bare:6.2f} s   (overlay and picture PNGs: "
+          f"{(one - bare) / len(rows) * 1e3:.0f} ms/row; {cpu_per_row(bare_results)})")
+    # No executor on 2 cores can beat 2 / (cores one row keeps busy): the ceiling printed below
+    # (~2: a batch row draws its overlays inline; on a background thread, as `bemtrack track`
+    # does, a row kept 1.33 cores busy and capped 2 workers at ~1.5x).
+    busy = row_cpu / row_s
+    print(f"  a --jobs 1 row keeps {busy:.2f} cores busy (CPU / wall): 2 workers can give at most "
+          f"{2 / busy:.2f}x")
+    two, results = min(walls["2"][0]), walls["2"][1]
+    start = min(pool_start_s() for _ in range(repeat))
+    print(f"--jobs 2          {two:6.2f} s   speed-up {speedups(walls, '1', '2')} (target >= 1.7x); "
+          f"{start:.2f} s of it starting 2 workers; {cpu_per_row(results)}, this process "
+          f"{results[0]['here_cpu_s']:.2f} s CPU")
+    print(f"  --no-overlays   {min(walls['2 bare'][0]):6.2f} s   speed-up "
+          f"{speedups(walls, '1 bare', '2 bare')} over --jobs 1 --no-overlays")
+    (cli_one, _), (cli_two, method) = (cli_wall(rows, jobs, repeat) for jobs in (1, 2))
+    print(f"  as commands      {cli_one:6.2f} s (--jobs 1) and {cli_two:.2f} s (--jobs 2, workers by "
+          f"{method}): {cli_one / cli_two:.2f}x, Python's start and imports included")
+
+
+def report_dask(walls: dict) -> None:
+    """The Dask lines, against the --jobs 1 rounds run between them."""
+    on_dask, results = min(walls["dask"][0]), walls["dask"][1]
+    print(f"--scheduler (2 w) {on_dask:6.2f} s   speed-up {speedups(walls, '1', 'dask')} over "
+          f"--jobs 1 in {min(walls['1'][0]):.2f} s (target >= 1.6x); {cpu_per_row(results)}, "
+          f"scheduler + nannies + client (this process) {results[0]['here_cpu_s']:.2f} s CPU")
+    print(f"  --no-overlays   {min(walls['dask bare'][0]):6.2f} s   speed-up "
+          f"{speedups(walls, '1 bare', 'dask bare')} over --jobs 1 --no-overlays")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--repeat", type=int, default=5, help="interleaved rounds")
     parser.add_argument("--rows", type=int, default=8)
     parser.add_argument("--tasks", type=int, default=10, help="1-frame tasks for the overhead")
     args = parser.parse_args()
@@ -233,48 +303,26 @@ def main() -> None:
     print(f"one overlay: drawn {ms['draw']:.1f} ms (CPU {ms['draw_cpu']:.1f}), palette + PNG + "
           f"atomic write {ms['write']:.1f} ms (CPU {ms['write_cpu']:.1f}): "
           f"{ms['draw'] + ms['write']:.1f} ms a frame, inline in a batch row")
-    one, results = best_wall(rows, lambda: batch.make_executor(1), args.repeat)
-    row_cpu = statistics.median(r["cpu_s"] for r in results)
-    frame_ms = statistics.median(r["median_ms"] for r in results)
-    row_s = statistics.median(r["wall_s"] for r in results)
-    frames = statistics.median(r["frames"] for r in results)
-    print(f"--jobs 1          {one:6.2f} s   (median {frame_ms:.1f} ms/frame, {row_s:.2f} s/row, "
-          f"{cpu_per_row(results)}; fixed cost {row_s - frames * frame_ms / 1e3:.2f} s/row)")
-    threaded, threaded_results = best_wall(rows, _OnThread, args.repeat)
-    print(f"  overlays on a thread {threaded:6.2f} s (as `bemtrack track`; {cpu_per_row(threaded_results)}, "
-          f"{statistics.median(r['cpu_s'] / r['wall_s'] for r in threaded_results):.2f} cores busy)")
-    bare, bare_results = best_wall(rows, lambda: batch.make_executor(1), args.repeat, overlays=False)
-    print(f"  --no-overlays   {bare:6.2f} s   (overlay and picture PNGs: "
-          f"{(one - bare) / len(rows) * 1e3:.0f} ms/row; {cpu_per_row(bare_results)})")
-    # No executor on 2 cores can beat 2 / (cores one row keeps busy): the ceiling printed below
-    # (~2: a batch row draws its overlays inline; on a background thread, as `bemtrack track`
-    # does, a row kept 1.33 cores busy and capped 2 workers at ~1.5x).
-    busy = row_cpu / row_s
-    print(f"  a --jobs 1 row keeps {busy:.2f} cores busy (CPU / wall): 2 workers can give at most "
-          f"{2 / busy:.2f}x")
-    two, results = best_wall(rows, lambda: batch.make_executor(2), args.repeat)
-    start = min(pool_start_s() for _ in range(args.repeat))
-    print(f"--jobs 2          {two:6.2f} s   speed-up {one / two:.2f}x (target >= 1.7x); "
-          f"{start:.2f} s of it starting 2 workers, {one / (two - start):.2f}x without; "
-          f"{cpu_per_row(results)}, this process {results[0]['here_cpu_s']:.2f} s CPU")
-    cli_one, cli_two = (cli_wall(rows, jobs, args.repeat) for jobs in (1, 2))
-    print(f"  as commands      {cli_one:6.2f} s (--jobs 1) and {cli_two:.2f} s (--jobs 2, workers by "
-          f"{batch.worker_start_method()}): {cli_one / cli_two:.2f}x, Python's start and imports "
-          "included")
-    two_bare, _ = best_wall(rows, lambda: batch.make_executor(2), args.repeat, overlays=False)
-    print(f"  --no-overlays   {two_bare:6.2f} s   speed-up {bare / two_bare:.2f}x over --jobs 1 "
-          "--no-overlays (single-threaded rows)")
+    # rounds of every executor in turn, so that a slow spell of the shared machine hits each
+    # about equally; a speed-up is given per round (same round's --jobs 1) and best/best. The
+    # local executors first, without a Dask client's threads in this process (with them,
+    # --jobs 2 would start its workers from a forkserver instead of forking them, as the
+    # command does).
+    walls = interleaved(rows, {
+        "1": (lambda: batch.make_executor(1), True), "thread": (_OnThread, True),
+        "2": (lambda: batch.make_executor(2), True),
+        "1 bare": (lambda: batch.make_executor(1), False),
+        "2 bare": (lambda: batch.make_executor(2), False)}, args.repeat)
+    report_local(walls, rows, args.repeat)
     with distributed.LocalCluster(processes=True, n_workers=2, threads_per_worker=1,
                                   dashboard_address=":0", silence_logs=logging.ERROR) as cluster:
         dask_executor = batch.DaskExecutor(cluster.scheduler_address)
         best_wall(rows[:2], lambda: _Existing(dask_executor), 1)          # warm the workers
-        on_dask, results = best_wall(rows, lambda: _Existing(dask_executor), args.repeat)
-        print(f"--scheduler (2 w) {on_dask:6.2f} s   speed-up {one / on_dask:.2f}x (target >= 1.6x); "
-              f"{cpu_per_row(results)}, scheduler + nannies + client (this process) "
-              f"{results[0]['here_cpu_s']:.2f} s CPU")
-        dask_bare, _ = best_wall(rows, lambda: _Existing(dask_executor), args.repeat, overlays=False)
-        print(f"  --no-overlays   {dask_bare:6.2f} s   speed-up {bare / dask_bare:.2f}x over --jobs 1 "
-              "--no-overlays")
+        on_dask = interleaved(rows, {
+            "1": (lambda: batch.make_executor(1), True), "dask": (lambda: _Existing(dask_executor), True),
+            "1 bare": (lambda: batch.make_executor(1), False),
+            "dask bare": (lambda: _Existing(dask_executor), False)}, args.repeat)
+        report_dask(on_dask)
         frame_row = batch.BatchRow("one-frame", rows[0].sequence, rows[0].config, frames="0")
         ms = task_overhead_ms(dask_executor.client, frame_row, args.tasks)
         print(f"1-frame row: {ms['local']:.0f} ms in this process, {ms['remote']:.0f} ms through "
@@ -283,6 +331,8 @@ def main() -> None:
               f"{ms['inside_cpu']:.0f} ms there, {ms['local_cpu']:.0f} here), submit/schedule/"
               f"return {ms['remote'] - ms['inside']:.0f} ms")
         dask_executor.close()
+    row_cpu = statistics.median(r["cpu_s"] for r in walls["1"][1])
+    frames = statistics.median(r["frames"] for r in walls["1"][1])
     # CPU of a row = fixed + frames x per-frame, from the 1-frame and the 8-frame rows
     per_frame = (row_cpu - ms["local_cpu"] / 1e3) / (frames - 1)
     print(f"CPU model (this process, every picture): {ms['local_cpu'] / 1e3 - per_frame:.2f} s a "
