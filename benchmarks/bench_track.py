@@ -95,6 +95,7 @@ def track_pass(frames, labels, model, settings, config, writer=None, overlays=Fa
         if writer is not None:
             start = time.perf_counter()
             writer.write(result, f"{label:03d}.png", image if overlays else None)
+            writer.sync()          # the fsyncs of `bemtrack track`'s per-frame checkpoint
             write = time.perf_counter() - start
         rows.append([t["edges"] + t["classify"], t["fit"] + t["flow"], write, floor, cpu_track, cpu_floor])
         results.append(result)
