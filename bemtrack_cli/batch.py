@@ -62,7 +62,7 @@ SUMMARY_COLUMNS = ["name", "status", "frames", "lost", "median_ms", "wall_s", "m
 SUMMARY_FILE, BATCH_FILE = "summary.csv", "batch.json"
 #: a row's resume checkpoints (fsync of its CSVs, then state.json; pipeline.run_track) at most
 #: once a second, and at its end: a killed row redoes up to a second of tracking on --resume.
-#: A checkpoint every frame, as `bemtrack track` makes, is ~7 fsyncs and 6 short-lived threads
+#: A checkpoint every frame, as `bemtrack track` makes, is ~7 fsyncs and 5 short-lived threads
 #: a frame; the 8 rows x 8 frames of benchmarks/bench_batch.py on 2 workers took 1.46 s that
 #: way and 1.19 s this way (best of 5 interleaved runs, 2026-12-15; 2.41 and 2.20 s in-process)
 ROW_CHECKPOINT_S = 1.0
