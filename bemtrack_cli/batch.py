@@ -158,6 +158,20 @@ def load_manifest(path: str | os.PathLike) -> Manifest:
     return Manifest(str(path), tuple(rows), hashlib.sha256(path.read_bytes()).hexdigest())
 
 
+def manifest_csv(rows: Iterable[BatchRow]) -> str:
+    """``rows`` as the text of a manifest CSV (every column; what :func:`load_manifest` reads
+    back to the same rows), e.g. to run them again with ``bemtrack batch``."""
+    buffer = _stdio.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    writer.writerow(COLUMNS)
+    for row in rows:
+        writer.writerow([row.name, row.sequence, row.config, row.frames or "",
+                         "" if row.slice_index is None else row.slice_index,
+                         "" if row.slice_location is None else repr(row.slice_location),
+                         row.model or "", row.classifier or "", ";".join(row.overrides)])
+    return buffer.getvalue()
+
+
 def _read_manifest_rows(path: Path) -> tuple[list[dict], list[str]]:
     """The raw rows (column -> value) and a label for each ('line 3', 'row 2') in messages."""
     kind = MANIFEST_SUFFIXES.get(path.suffix.lower())

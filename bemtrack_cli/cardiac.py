@@ -37,6 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from . import files, readers
+from .batch import BatchRow, RowTask, make_executor, manifest_csv
 from .core import classifier as clf
 from .core.edges import detect_edges
 from .core.evaluate import contour_metrics, distance_to_polygon, polygon_area
@@ -379,21 +380,45 @@ def measure_edge_offset(config, dicom: str | Path, slice_index: int, phase: int)
                                  init_pose(config))
 
 
-def _track_job(job: tuple) -> list[float] | str:
-    """One ``bemtrack track`` of one slice and direction (in a worker process when --jobs > 1);
-    returns the per-frame seconds, or the message of a user error (errors with several
-    arguments do not survive the trip back from a worker process)."""
-    from .config import load_config
-    from .pipeline import run_track
-    dicom, config_path, overrides, run_dir, frames, slice_index, classifier, overlays = job
-    try:
-        config = load_config(config_path, overrides)
-        summary = run_track(Path(dicom), config, Path(run_dir), frames=frames, force=True,
-                            slice_index=slice_index, overlays=overlays, overrides=overrides,
-                            classifier_path=Path(classifier) if classifier else None)
-    except BemtrackError as exc:
-        return str(exc)
-    return summary.frame_seconds
+#: the batch manifest of an evaluation's runs, in its output folder
+MANIFEST_FILE = "manifest.csv"
+
+
+def patient_rows(patient: Patient, config_path: str | Path, slices: Sequence[int],
+                 directions: Sequence[str] = ("bwd",), overrides: Sequence[str] = (),
+                 classifier: str | Path | None = None) -> list[BatchRow]:
+    """A patient's evaluation as batch rows (:class:`bemtrack_cli.batch.BatchRow`): one run per
+    slice and direction, named ``s<K>-<direction>``, from the slice's expert ED contour
+    (:func:`patient_overrides`) through its ED-to-ES phases. :func:`evaluate_patient` runs them
+    through a batch executor; ``batch.manifest_csv`` writes them as a manifest."""
+    return [BatchRow(name=f"s{s}-{d}", sequence=str(Path(patient.dicom).resolve()),
+                     config=str(Path(config_path).resolve()),
+                     frames=",".join(map(str, patient.frames(s, d))), slice_index=s,
+                     classifier=str(Path(classifier).resolve()) if classifier else None,
+                     overrides=tuple(patient_overrides(patient, s) + list(overrides)))
+            for s in slices for d in directions]
+
+
+def _run_rows(rows: Sequence, out: Path, executor, overlays: bool) -> None:
+    """Track ``rows`` into ``out/<name>/`` through ``executor``; a BemtrackError naming every
+    failed run (slice and direction) once all have finished."""
+    tasks = [RowTask(row, str((out / row.name).resolve()), fresh=True, overlays=overlays)
+             for row in rows]
+    failed: list[str] = []
+
+    def on_result(task, result, attempts) -> None:
+        if result["status"] != "ok":
+            s, d = task.row.name[1:].split("-")
+            failed.append(f"slice {s} {d}: {result['message']}")
+    executor.run(tasks, on_result)
+    if failed:
+        raise BemtrackError(failed[0] if len(failed) == 1 else "; ".join(sorted(failed)))
+
+
+def _frame_ms(run_dir: Path) -> list[float]:
+    """Per-frame tracking times (ms) recorded in a run's run.json."""
+    frames = files.read_json(run_dir / "run.json").get("frames", [])
+    return [f["timings_ms"]["total"] for f in frames if "total" in f.get("timings_ms", {})]
 
 
 def _check_contours(patient: Patient, slices: Sequence[int]) -> None:
@@ -407,11 +432,15 @@ def _check_contours(patient: Patient, slices: Sequence[int]) -> None:
 def evaluate_patient(patient: Patient, config_path: str | Path, out: str | Path, *,
                      slices: Sequence[int] | None = None, directions: Sequence[str] = ("bwd",),
                      overrides: Sequence[str] = (), classifier: str | Path | None = None,
-                     jobs: int = 1, overlays: bool = False) -> dict:
+                     jobs: int = 1, overlays: bool = False, executor=None) -> dict:
     """Track every contoured slice (or ``slices``) of a patient from its expert ED contour to ES
     and score it: ``{"rows": [per-slice dict], "frame_ms": [...], "wall_s": float}``.
 
-    Run folders go to ``OUT/s<K>-<direction>``, the truth to ``OUT/s<K>-truth.csv``. Each row
+    The runs are the batch rows of :func:`patient_rows`, written to ``OUT/manifest.csv`` (so
+    that ``bemtrack batch`` can run them again) and run through ``executor`` (from
+    ``batch.make_executor``; default: ``jobs`` local processes, 1 = in this process, as
+    ``bemtrack batch --jobs``). Run folders go to ``OUT/s<K>-<direction>``, the truth to
+    ``OUT/s<K>-truth.csv``. Each row
     has the slice's ED/ES phases and images, the hold-still floor (``hold_mm``, ``hold_dice``),
     the experts' ES/ED area ratio, and per result ``d`` (each direction, plus ``fused`` with
     both) ``d_mm``, ``d_hd``, ``d_dice``, ``d_ratio``, ``d_ed_mm`` and ``d_lost``."""
@@ -431,20 +460,9 @@ def evaluate_patient(patient: Patient, config_path: str | Path, out: str | Path,
         raise InputError(f"{patient.folder}: no slice with expert ED and ES contours")
     _check_contours(patient, slices)
     started = time.perf_counter()
-    jobs_ = {(s, d): (str(patient.dicom), str(config_path),
-                      patient_overrides(patient, s) + list(overrides), str(out / f"s{s}-{d}"),
-                      ",".join(map(str, patient.frames(s, d))), s,
-                      str(classifier) if classifier else None, overlays)
-             for s in slices for d in directions}
-    if jobs > 1:
-        from concurrent.futures import ProcessPoolExecutor
-        with ProcessPoolExecutor(max_workers=jobs) as pool:
-            seconds = dict(zip(jobs_, pool.map(_track_job, jobs_.values())))
-    else:
-        seconds = {key: _track_job(job) for key, job in jobs_.items()}
-    failed = [f"slice {s} {d}: {text}" for (s, d), text in seconds.items() if isinstance(text, str)]
-    if failed:
-        raise BemtrackError(failed[0] if len(failed) == 1 else "; ".join(failed))
+    runs = patient_rows(patient, config_path, slices, directions, overrides, classifier)
+    files.write_text(out / MANIFEST_FILE, manifest_csv(runs))
+    _run_rows(runs, out, executor if executor is not None else make_executor(jobs), overlays)
     suspect = {(s, d): mark_suspect_frames(out / f"s{s}-{d}", patient.dicom, s,
                                             patient.pixel_size_mm)
                for s in slices for d in directions}
@@ -454,8 +472,8 @@ def evaluate_patient(patient: Patient, config_path: str | Path, out: str | Path,
             row[f"{d}_suspect"] = suspect[(row["slice"], d)]
         if "fused_mm" in row:
             row["fused_suspect"] = sum(suspect[(row["slice"], d)] for d in directions)
-    return {"rows": rows, "frame_ms": [t * 1e3 for ts in seconds.values() for t in ts],
-            "wall_s": time.perf_counter() - started}
+    frame_ms = [ms for s in slices for d in directions for ms in _frame_ms(out / f"s{s}-{d}")]
+    return {"rows": rows, "frame_ms": frame_ms, "wall_s": time.perf_counter() - started}
 
 
 def _score_slice(patient: Patient, s: int, out: Path, directions: Sequence[str]) -> dict:

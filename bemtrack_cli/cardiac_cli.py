@@ -19,7 +19,7 @@ from pathlib import Path
 import click
 import numpy as np
 
-from . import cardiac, files
+from . import batch, cardiac, files
 from .config import load_config
 from .core.evaluate import polygon_area
 from .errors import BemtrackError
@@ -103,20 +103,35 @@ def info(patient_dir):
               help="Slices summarised separately (mid-ventricular).")
 @click.option("--classifier", "classifier_path", type=click.Path(dir_okay=False),
               help="Trained clf.npz for classifier.kind: nn (see `cardiac train-classifier`).")
-@click.option("--jobs", default=1, show_default=True, type=click.IntRange(1, 64),
-              help="Parallel tracking processes.")
+@click.option("--jobs", "-j", default=1, show_default=True, type=click.IntRange(min=0),
+              help="Track the slices in N local processes (0 = all cores), as `bemtrack batch`.")
+@click.option("--scheduler", metavar="ADDRESS",
+              help="Track them on a Dask cluster (README, \"Running on a cluster\").")
 @click.option("--overlays", is_flag=True, help="Also write the overlay PNGs of every run.")
 @_user_errors
 def eval_(patient_dir, output, config, overrides, slices, direction, mid, classifier_path, jobs,
-          overlays):
+          scheduler, overlays):
     """Track every contoured slice from its expert ED contour to ES and print the table (ES mean
     contour distance and Hausdorff in mm, Dice, ES/ED area ratio, hold-still floor, suspect
-    frames) and the failure detector's flagged slices, hits and false alarms against 2.5 mm."""
+    frames) and the failure detector's flagged slices, hits and false alarms against 2.5 mm.
+
+    The runs (one per slice and direction) are a batch manifest, OUTPUT/manifest.csv, run
+    through `bemtrack batch`'s executors: --jobs N local processes or --scheduler ADDRESS."""
     patient = cardiac.load_patient(patient_dir)
     out = Path(output)
-    result = cardiac.evaluate_patient(patient, _config_path(config), out, slices=parse_slices(slices),
-                                      directions=_DIRECTIONS[direction], overrides=overrides,
-                                      classifier=classifier_path, jobs=jobs, overlays=overlays)
+    if scheduler and jobs != 1:
+        raise click.UsageError("give either --jobs or --scheduler, not both")
+    executor = batch.make_executor(jobs, scheduler)
+    try:
+        if scheduler:
+            executor.check_workers_read(str(patient.dicom))
+        result = cardiac.evaluate_patient(patient, _config_path(config), out,
+                                          slices=parse_slices(slices),
+                                          directions=_DIRECTIONS[direction], overrides=overrides,
+                                          classifier=classifier_path, overlays=overlays,
+                                          executor=executor)
+    finally:
+        executor.close()
     rows = result["rows"]
     options = f"config: {_config_path(config)}; overrides: {list(overrides) or 'none'}"
     timing = (f"{len(rows)} slice(s) x {len(_DIRECTIONS[direction])} direction(s) in "

@@ -219,6 +219,26 @@ def test_cardiac_eval_scores_slices_from_the_patient_folder_alone(tmp_path):
     assert np.allclose(rows["hold_mm"].astype(float), [3.37, 2.46], atol=0.01)
 
 
+@pytest.mark.slow
+def test_cardiac_eval_is_a_batch_manifest_run_through_the_batch_executors(tmp_path):
+    """The runs of `cardiac eval` are batch rows: OUT/manifest.csv reads back (as `bemtrack
+    batch` reads it) to cardiac.patient_rows, and --jobs 2 gives the table of --jobs 1."""
+    from bemtrack_cli import batch
+    tables = {}
+    for jobs in ("1", "2"):
+        out = tmp_path / f"jobs{jobs}"
+        result = run_cli("cardiac", "eval", DATA, "-o", out, "--slices", "5", "--jobs", jobs)
+        assert result.exit_code == 0, result.output
+        tables[jobs] = (out / "table.csv").read_text()
+    assert tables["1"] == tables["2"]
+    patient = cardiac.load_patient(DATA)
+    config = REPO / "configs" / "lv-sunnybrook.yaml"
+    manifest = batch.load_manifest(tmp_path / "jobs2" / cardiac.MANIFEST_FILE)
+    assert list(manifest.rows) == cardiac.patient_rows(patient, config, [5])
+    assert run_cli("cardiac", "eval", DATA, "-o", tmp_path / "x", "--jobs", "2",
+                   "--scheduler", "tcp://127.0.0.1:1").exit_code == 2   # a usage error
+
+
 def test_fused_contours_average_point_by_point():
     a = {7: np.array([[0.0, 0.0], [2.0, 0.0], [2.0, 2.0]]), 18: np.zeros((3, 2))}
     b = {7: np.array([[2.0, 0.0], [4.0, 0.0], [4.0, 2.0]]), 19: np.zeros((3, 2))}
