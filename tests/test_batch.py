@@ -217,11 +217,12 @@ class TermOnceTask(batch_mod.RowTask):
         return super().run()
 
 
-def test_workers_fork_unless_another_python_thread_runs():
+def test_workers_fork_unless_another_python_thread_runs(monkeypatch):
     """Fork (workers start warm, in milliseconds) only while no other Python thread could hold
     a lock the child inherits; then the forkserver."""
     if not sys.platform.startswith("linux"):
         pytest.skip("fork is the Linux start method")
+    monkeypatch.delenv(batch_mod.START_METHOD_ENV, raising=False)
     import threading
     assert batch_mod.worker_start_method() == ("fork" if threading.active_count() == 1 else "forkserver")
     release = threading.Event()
@@ -243,9 +244,11 @@ def test_unknown_start_method_is_a_clear_error(manifest6, tmp_path, monkeypatch)
 
 
 @pytest.mark.slow
-def test_sigterm_kills_a_forked_worker_as_a_spawned_one(tmp_path):
+def test_sigterm_kills_a_forked_worker_as_a_spawned_one(tmp_path, monkeypatch):
     """A worker forked from a process whose SIGTERM handler unwinds (the CLI's) must die on
     SIGTERM, as a spawned one would: its row is retried, not recorded as an interrupted run."""
+    if sys.platform.startswith("linux"):       # forked even if another test left a thread behind
+        monkeypatch.setenv(batch_mod.START_METHOD_ENV, "fork")
     row = batch_mod.BatchRow("term", str(GRIPPER / "control"), str(GRIPPER_CFG), frames="0")
 
     def unwind(signum, frame):
