@@ -554,7 +554,8 @@ def _run_deferred(suite: Suite, deferred: list, executor: Any, progress: Progres
     tasks, records = [], {}
     for variant, seq, run_dir, classifier, record in deferred:
         row = BatchRow(name=f"{variant.name} / {seq.name}", sequence=str(Path(seq.path).resolve()),
-                       config=str(Path(suite.config).resolve()), overrides=tuple(variant.overrides),
+                       config=str(Path(seq.config or suite.config).resolve()),
+                       overrides=tuple(variant.overrides),
                        classifier=str(Path(classifier).resolve()) if classifier else None)
         tasks.append(RowTask(row, str(Path(run_dir).resolve()), fresh=True))
         records[row.name] = (run_dir, record)

@@ -443,11 +443,16 @@ def test_scheduler_worker_killed_mid_run_is_rescheduled(cluster, tmp_path):
 
 @pytest.mark.slow
 def test_suite_runs_through_the_executor(tmp_path):
-    """`evaluate --suite --jobs 2` tabulates what the sequential suite does (to 1e-12)."""
+    """`evaluate --suite --jobs 2` tabulates what the sequential suite does (to 1e-12), a set's
+    own config included."""
+    import yaml
+    own = yaml.safe_load(GRIPPER_CFG.read_text())
+    own.setdefault("error", {})["scale"] = 3.0             # another Cauchy scale: other numbers
+    (tmp_path / "own.yaml").write_text(yaml.safe_dump(own))
     suite = tmp_path / "suite.yaml"
     suite.write_text(f"config: {GRIPPER_CFG}\n"
                      f"sets:\n  - {{name: control, path: {GRIPPER / 'control'}}}\n"
-                     f"  - {{name: spurious, path: {GRIPPER / 'spurious'}}}\n"
+                     f"  - {{name: spurious, path: {GRIPPER / 'spurious'}, config: own.yaml}}\n"
                      "variants:\n  - {name: CE-C, set: {classifier.kind: none}}\n")
     run("evaluate", "--suite", suite, "-o", tmp_path / "one")
     run("evaluate", "--suite", suite, "-o", tmp_path / "two", "--jobs", "2")
