@@ -632,3 +632,23 @@ def test_a_truth_contour_of_fewer_than_three_distinct_points_is_refused(tmp_path
     path.write_text("\n".join(rows) + "\n")
     with pytest.raises(InputError, match=r"frame 2: truth contour unusable \(polygon needs at least 3 distinct"):
         evaluate_run(run, path)
+
+
+@pytest.mark.parametrize("closed", [True, False])
+def test_distance_to_polyline_pruned_by_midpoints_is_every_pair_exactly(closed):
+    """The k-d tree shortcut gives the very numbers of measuring every segment: points near a
+    dense contour (settled by the nearest midpoints), far ones (the wider and the full fall-back)
+    and a polygon with one long segment (a loose bound)."""
+    from bemtrack_cli.core import geometry
+    rng = np.random.default_rng(7)
+    theta = np.linspace(0, 2 * np.pi, 1500, endpoint=False)
+    dense = np.c_[200 + (100 + 5 * np.sin(5 * theta)) * np.cos(theta), 200 + 100 * np.sin(theta)]
+    long_side = np.vstack([dense[:1200], [[320.0, 420.0]]])
+    near = dense[rng.integers(0, len(dense), 3000)] + rng.normal(0, 1.5, (3000, 2))
+    far = rng.random((2000, 2)) * 800 - 200
+    for polyline in (dense, long_side):
+        a = polyline if closed else polyline[:-1]
+        seg = (np.roll(polyline, -1, axis=0) if closed else polyline[1:]) - a
+        for points in (near, far):
+            every_pair = geometry._distance_to_segments(points, a, seg, np.einsum("ij,ij->i", seg, seg))
+            assert np.array_equal(geometry.distance_to_polyline(points, polyline, closed), every_pair)

@@ -162,19 +162,65 @@ def points_in_polygon(points: np.ndarray, polygon: np.ndarray) -> np.ndarray:
     return inside
 
 
+#: distance_to_polyline measures each point against this many segments, the nearest by their
+#: midpoints, when that is certain to contain the nearest one (else against all of them) ...
+NEAREST_SEGMENTS = 16
+#: ... once there are more point-segment pairs than this (fewer: all pairs at once)
+ALL_PAIRS_UP_TO = 65_536
+
+
 def distance_to_polyline(points: np.ndarray, polyline: np.ndarray, closed: bool = True) -> np.ndarray:
-    """Euclidean distance of each point to a polyline (closed by default), vectorised in chunks."""
+    """Euclidean distance of each point to a polyline (closed by default).
+
+    Exact, and the same numbers as measuring every segment: each point is measured against its
+    :data:`NEAREST_SEGMENTS` segments nearest by midpoint (a k-d tree), which hold the nearest
+    one whenever their best distance is below the k-th midpoint distance minus half the longest
+    segment (no point of another segment can be nearer); the few points where that bound does
+    not settle it are measured against every segment. Scoring a dense truth contour took
+    ~0.1 s a call measuring every pair (the fidelity suite's 12 sets, 56 of its 62 s).
+    """
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
     a = polyline if closed else polyline[:-1]
     b = np.roll(polyline, -1, axis=0) if closed else polyline[1:]
     seg = b - a
     seg_len2 = np.maximum(np.einsum("ij,ij->i", seg, seg), 1e-300)
+    if len(points) * len(a) <= ALL_PAIRS_UP_TO or len(a) <= NEAREST_SEGMENTS:
+        return _distance_to_segments(points, a, seg, seg_len2)
+    from scipy.spatial import cKDTree
+    tree = cKDTree(a + 0.5 * seg)
+    half_longest = 0.5 * np.sqrt(seg_len2.max())
+    out, todo = np.empty(len(points)), np.arange(len(points))
+    # a far point's bound is loose (its k nearest midpoints are all about as far): more of them
+    for k in (NEAREST_SEGMENTS, 16 * NEAREST_SEGMENTS):
+        if k >= len(a) or not todo.size:
+            break
+        by_midpoint, near = tree.query(points[todo], k=k)
+        best = np.sqrt(_squared_distances(points[todo, None, :], a[near], seg[near],
+                                          seg_len2[near]).min(axis=1))
+        # another segment's midpoint is at least by_midpoint[:, -1] away, its points at least
+        # that minus half_longest; the margin keeps the rounding of the bound on the safe side
+        sure = best < by_midpoint[:, -1] - half_longest - 1e-6 * (1.0 + best)
+        out[todo[sure]] = best[sure]
+        todo = todo[~sure]
+    if todo.size:
+        out[todo] = _distance_to_segments(points[todo], a, seg, seg_len2)
+    return out
+
+
+def _squared_distances(p: np.ndarray, a: np.ndarray, seg: np.ndarray, seg_len2: np.ndarray) -> np.ndarray:
+    """Squared distance of points p (..., 1 or k, 2) to segments a + t·seg, t in [0, 1] (..., k, 2)."""
+    t = np.clip(np.einsum("...ij,...ij->...i", p - a, seg) / seg_len2, 0.0, 1.0)
+    return np.sum((p - (a + t[..., None] * seg)) ** 2, axis=-1)
+
+
+def _distance_to_segments(points: np.ndarray, a: np.ndarray, seg: np.ndarray, seg_len2: np.ndarray
+                          ) -> np.ndarray:
+    """Distance of each point to the nearest of all the segments, in chunks of ~2M pairs."""
     out = np.empty(len(points))
     chunk = max(1, 2_000_000 // max(len(a), 1))
     for s in range(0, len(points), chunk):
-        p = points[s:s + chunk, None, :]
-        t = np.clip(np.einsum("pij,ij->pi", p - a[None], seg) / seg_len2, 0.0, 1.0)
-        nearest = a[None] + t[..., None] * seg[None]
-        out[s:s + chunk] = np.sqrt(np.min(np.sum((p - nearest) ** 2, axis=-1), axis=1))
+        squared = _squared_distances(points[s:s + chunk, None, :], a[None], seg[None], seg_len2[None])
+        out[s:s + chunk] = np.sqrt(np.min(squared, axis=1))
     return out
 
 
