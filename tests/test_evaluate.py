@@ -652,3 +652,20 @@ def test_distance_to_polyline_pruned_by_midpoints_is_every_pair_exactly(closed):
         for points in (near, far):
             every_pair = geometry._distance_to_segments(points, a, seg, np.einsum("ij,ij->i", seg, seg))
             assert np.array_equal(geometry.distance_to_polyline(points, polyline, closed), every_pair)
+
+
+def test_crossings_of_nearby_segments_are_those_of_every_pair():
+    """overlap_areas' slab boundaries: the crossings the k-d tree's nearby pairs find are
+    exactly those of every pair, for two dense contours, one with a long chord, and a
+    scribble where every segment is long (all pairs then)."""
+    from bemtrack_cli.core import evaluate
+    rng = np.random.default_rng(3)
+    theta = np.linspace(0, 2 * np.pi, 800, endpoint=False)
+    a = np.c_[200 + (100 + 5 * np.sin(5 * theta)) * np.cos(theta), 200 + 100 * np.sin(theta)]
+    b = np.c_[203 + (98 + 6 * np.sin(5 * theta + 0.4)) * np.cos(theta), 199 + 101 * np.sin(theta)]
+    for first, second in ((a, b), (a, np.vstack([b[:400], [[500.0, 500.0]]])), (rng.random((300, 2)) * 100, b)):
+        starts = np.vstack([first, second])
+        vectors = np.vstack([evaluate._edges(first)[1], evaluate._edges(second)[1]])
+        expected = np.unique(evaluate._all_crossing_xs(starts, vectors))
+        assert len(expected) >= 5
+        assert np.array_equal(np.unique(evaluate._crossing_xs(starts, vectors)), expected)

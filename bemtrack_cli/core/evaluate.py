@@ -99,23 +99,48 @@ def fiducial_errors(pred, truth) -> np.ndarray:
 # ----------------------------------------------------------------------------- areas
 
 def _crossing_xs(starts: np.ndarray, vectors: np.ndarray) -> np.ndarray:
-    """x of every proper crossing between any two of the given segments (self included)."""
+    """x of every proper crossing between any two of the given segments (self included), each
+    crossing once from either segment's side.
+
+    Two segments that cross have midpoints at most the longest segment apart, so only such
+    pairs (a k-d tree's ``query_pairs``) are solved, with the same arithmetic as all pairs:
+    the same numbers (for dense contours a few pairs a segment instead of all of them)."""
+    n = len(starts)
+    if n < 2:
+        return np.empty(0)
+    from scipy.spatial import cKDTree
+    longest = float(np.sqrt(np.einsum("ij,ij->i", vectors, vectors).max()))
+    extent = np.ptp(starts, axis=0)
+    if np.pi * longest ** 2 > float(extent[0] * extent[1]) / 16:   # most pairs would be near
+        return _all_crossing_xs(starts, vectors)
+    pairs = cKDTree(starts + 0.5 * vectors).query_pairs(longest * (1 + 1e-9) + 1e-9,
+                                                        output_type="ndarray")
+    if len(pairs) > n * n // 16:       # long segments: nearly all pairs, cheaper in chunks
+        return _all_crossing_xs(starts, vectors)
+    first = np.concatenate([pairs[:, 0], pairs[:, 1]])
+    second = np.concatenate([pairs[:, 1], pairs[:, 0]])
+    return _crossings(starts[first], vectors[first], starts[second], vectors[second])
+
+
+def _crossings(p: np.ndarray, r: np.ndarray, q: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """x of the proper crossings of segments p + t·r and q + u·s (broadcast against each other)."""
+    denom = r[..., 0] * s[..., 1] - r[..., 1] * s[..., 0]
+    qp = q - p
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = (qp[..., 0] * s[..., 1] - qp[..., 1] * s[..., 0]) / denom
+        u = (qp[..., 0] * r[..., 1] - qp[..., 1] * r[..., 0]) / denom
+    # Strict bounds: crossings at segment ends are vertices, already slab boundaries.
+    hit = (denom != 0) & (t > 0) & (t < 1) & (u > 0) & (u < 1)
+    shape = hit.shape
+    return np.broadcast_to(p[..., 0], shape)[hit] + t[hit] * np.broadcast_to(r[..., 0], shape)[hit]
+
+
+def _all_crossing_xs(starts: np.ndarray, vectors: np.ndarray) -> np.ndarray:
+    """:func:`_crossing_xs` over every pair of segments, in chunks."""
     n = len(starts)
     rows = max(1, _CHUNK_ELEMENTS // n)
-    found = []
-    for lo in range(0, n, rows):
-        p, r = starts[lo:lo + rows, None, :], vectors[lo:lo + rows, None, :]
-        q, s = starts[None], vectors[None]
-        denom = r[..., 0] * s[..., 1] - r[..., 1] * s[..., 0]
-        qp = q - p
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t = (qp[..., 0] * s[..., 1] - qp[..., 1] * s[..., 0]) / denom
-            u = (qp[..., 0] * r[..., 1] - qp[..., 1] * r[..., 0]) / denom
-        # Strict bounds: crossings at segment ends are vertices, already slab boundaries.
-        hit = (denom != 0) & (t > 0) & (t < 1) & (u > 0) & (u < 1)
-        shape = hit.shape
-        found.append(np.broadcast_to(p[..., 0], shape)[hit]
-                     + t[hit] * np.broadcast_to(r[..., 0], shape)[hit])
+    found = [_crossings(starts[lo:lo + rows, None, :], vectors[lo:lo + rows, None, :],
+                        starts[None], vectors[None]) for lo in range(0, n, rows)]
     return np.concatenate(found) if found else np.empty(0)
 
 
