@@ -175,9 +175,10 @@ def distance_to_polyline(points: np.ndarray, polyline: np.ndarray, closed: bool 
     Exact, and the same numbers as measuring every segment: each point is measured against its
     :data:`NEAREST_SEGMENTS` segments nearest by midpoint (a k-d tree), which hold the nearest
     one whenever their best distance is below the k-th midpoint distance minus half the longest
-    segment (no point of another segment can be nearer); the few points where that bound does
-    not settle it are measured against every segment. Scoring a dense truth contour took
-    ~0.1 s a call measuring every pair (the fidelity suite's 12 sets, 56 of its 62 s).
+    segment (no point of another segment can be nearer); points where that bound does not
+    settle it try 16 times as many, then every segment. Measuring every pair took ~0.1 s a call
+    on a dense truth contour: 43 of the 62 s that scoring the fidelity suite's 12 runs took
+    (cProfile, 2026-12-15).
     """
     points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
     a = polyline if closed else polyline[:-1]
