@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from .batch import RowTask
 from .config import load_config
 from .errors import BemtrackError, ConfigError, InputError
 from .files import CsvWriter, read_json, write_json, write_png, write_text
@@ -530,15 +531,16 @@ def run_suite(suite: Suite, out_dir: str | Path, *, track_fn: TrackFn, train_fn:
             else:
                 deferred.append((variant, seq, run_dir, used_classifier, record))
         planned.append((variant, seq, run_dir, reused))
+    scored: dict[Path, EvalResult] = {}
     if deferred:
-        _run_deferred(suite, deferred, executor, progress, len(jobs) - len(deferred), len(jobs))
+        scored = _run_deferred(suite, deferred, executor, progress, len(jobs) - len(deferred),
+                               len(jobs))
     entries = []
     for variant, seq, run_dir, reused in planned:
-        # a truth folder also scores contours (Hausdorff) and, with truth loads, forces, when a
-        # threshold asks for them
-        truth = seq.truth if suite.scores_beyond_fiducials and seq.truth.is_dir() else seq.fiducials
-        result = evaluate_run(run_dir, truth)
-        write_errors(result, run_dir / "errors.csv")
+        result = scored.get(run_dir)
+        if result is None:
+            result = evaluate_run(run_dir, _truth_of(suite, seq))
+            write_errors(result, run_dir / "errors.csv")
         entries.append(SuiteEntry(variant.name, seq.name, run_dir, result, reused))
     if progress is not None:
         progress(len(jobs), len(jobs), "done")
@@ -547,19 +549,49 @@ def run_suite(suite: Suite, out_dir: str | Path, *, track_fn: TrackFn, train_fn:
     return outcome
 
 
+@dataclass(frozen=True)
+class ScoredRowTask(RowTask):
+    """A suite run as a batch row that is also scored where it ran (errors.csv and the
+    EvalResult, returned as ``evaluation``), so that --jobs N and --scheduler score in parallel
+    too. A scoring error leaves ``evaluation`` out: the suite then scores that run itself and
+    reports the error as a sequential suite would."""
+
+    truth: str = ""
+
+    def run(self) -> dict:
+        result = super().run()
+        if result["status"] == "ok":
+            try:
+                evaluation = evaluate_run(self.run_dir, self.truth)
+                write_errors(evaluation, Path(self.run_dir) / "errors.csv")
+            except Exception:  # noqa: BLE001 - scored again, and reported, by run_suite
+                log.debug("%s: scoring in the worker failed", self.row.name, exc_info=True)
+            else:
+                result["evaluation"] = evaluation
+        return result
+
+
+def _truth_of(suite: Suite, seq) -> Path:
+    """What a set's runs are scored against: a truth folder also scores contours (Hausdorff)
+    and, with truth loads, forces, when a threshold asks for them; else the fiducials."""
+    return seq.truth if suite.scores_beyond_fiducials and seq.truth.is_dir() else seq.fiducials
+
+
 def _run_deferred(suite: Suite, deferred: list, executor: Any, progress: ProgressFn | None,
-                  done: int, total: int) -> None:
-    """Run the suite's variant × set runs through a batch executor, as batch rows."""
-    from .batch import BatchRow, RowTask
+                  done: int, total: int) -> dict[Path, EvalResult]:
+    """Run the suite's variant × set runs through a batch executor, as batch rows, each scored
+    where it ran (:class:`ScoredRowTask`); the scores by run folder."""
+    from .batch import BatchRow
     tasks, records = [], {}
     for variant, seq, run_dir, classifier, record in deferred:
         row = BatchRow(name=f"{variant.name} / {seq.name}", sequence=str(Path(seq.path).resolve()),
                        config=str(Path(seq.config or suite.config).resolve()),
                        overrides=tuple(variant.overrides),
                        classifier=str(Path(classifier).resolve()) if classifier else None)
-        tasks.append(RowTask(row, str(Path(run_dir).resolve()), fresh=True))
+        tasks.append(ScoredRowTask(row, str(Path(run_dir).resolve()), fresh=True,
+                                   truth=str(Path(_truth_of(suite, seq)).resolve())))
         records[row.name] = (run_dir, record)
-    failures = []
+    failures, scored = [], {}
 
     def on_result(task, result, attempts) -> None:
         nonlocal done
@@ -567,6 +599,8 @@ def _run_deferred(suite: Suite, deferred: list, executor: Any, progress: Progres
         run_dir, record = records[task.row.name]
         if result["status"] == "ok":
             write_json(run_dir / RUN_RECORD_FILE, record)
+            if result.get("evaluation") is not None:
+                scored[run_dir] = result["evaluation"]
         else:
             failures.append(f"{task.row.name}: {result['message']}")
         if progress is not None:
@@ -575,6 +609,7 @@ def _run_deferred(suite: Suite, deferred: list, executor: Any, progress: Progres
     executor.run(tasks, on_result)
     if failures:
         raise BemtrackError(f"{len(failures)} suite run(s) failed:\n  " + "\n  ".join(failures))
+    return scored
 
 
 def _ensure_classifier(suite: Suite, out_dir: Path, train_fn: TrainFn, force: bool) -> Path:
