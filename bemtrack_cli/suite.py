@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from .batch import RowTask
+from .batch import BatchRow, RowTask
 from .config import load_config
 from .errors import BemtrackError, ConfigError, InputError
 from .files import CsvWriter, read_json, write_json, write_png, write_text
@@ -581,7 +581,6 @@ def _run_deferred(suite: Suite, deferred: list, executor: Any, progress: Progres
                   done: int, total: int) -> dict[Path, EvalResult]:
     """Run the suite's variant × set runs through a batch executor, as batch rows, each scored
     where it ran (:class:`ScoredRowTask`); the scores by run folder."""
-    from .batch import BatchRow
     tasks, records = [], {}
     for variant, seq, run_dir, classifier, record in deferred:
         row = BatchRow(name=f"{variant.name} / {seq.name}", sequence=str(Path(seq.path).resolve()),
