@@ -441,10 +441,8 @@ def test_scheduler_worker_killed_mid_run_is_rescheduled(cluster, tmp_path):
 
 # ----------------------------------------------------------------------------- evaluate --suite
 
-@pytest.mark.slow
-def test_suite_runs_through_the_executor(tmp_path):
-    """`evaluate --suite --jobs 2` tabulates what the sequential suite does (to 1e-12), a set's
-    own config included."""
+def _suite_with_its_own_set_config(tmp_path) -> Path:
+    """A 2-set suite whose second set has its own config (another Cauchy scale)."""
     import yaml
     own = yaml.safe_load(GRIPPER_CFG.read_text())
     own.setdefault("error", {})["scale"] = 3.0             # another Cauchy scale: other numbers
@@ -454,7 +452,26 @@ def test_suite_runs_through_the_executor(tmp_path):
                      f"sets:\n  - {{name: control, path: {GRIPPER / 'control'}}}\n"
                      f"  - {{name: spurious, path: {GRIPPER / 'spurious'}, config: own.yaml}}\n"
                      "variants:\n  - {name: CE-C, set: {classifier.kind: none}}\n")
+    return suite
+
+
+@pytest.mark.slow
+def test_suite_runs_through_the_executor(tmp_path):
+    """`evaluate --suite --jobs 2` tabulates what the sequential suite does (to 1e-12), a set's
+    own config included, each run scored in its worker."""
+    suite = _suite_with_its_own_set_config(tmp_path)
     run("evaluate", "--suite", suite, "-o", tmp_path / "one")
     run("evaluate", "--suite", suite, "-o", tmp_path / "two", "--jobs", "2")
     assert_tables_equal(tmp_path / "one" / "table.csv", tmp_path / "two" / "table.csv")
-    assert (tmp_path / "two" / "runs" / "CE-C" / "spurious" / "errors.csv").is_file()
+    for name in ("control", "spurious"):
+        assert_tables_equal(tmp_path / "one" / "runs" / "CE-C" / name / "errors.csv",
+                            tmp_path / "two" / "runs" / "CE-C" / name / "errors.csv")
+
+
+@pytest.mark.slow
+def test_suite_runs_on_the_dask_cluster(cluster, tmp_path):
+    address, _ = cluster
+    suite = _suite_with_its_own_set_config(tmp_path)
+    run("evaluate", "--suite", suite, "-o", tmp_path / "one")
+    run("evaluate", "--suite", suite, "-o", tmp_path / "dask", "--scheduler", address)
+    assert_tables_equal(tmp_path / "one" / "table.csv", tmp_path / "dask" / "table.csv")
