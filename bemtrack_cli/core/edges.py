@@ -76,10 +76,8 @@ def detect_edges(image: np.ndarray, low: float, high: float, sigma: float = 1.0,
     """Canny edges of a grey image (any numeric range; thresholds are in Sobel-gradient units)."""
     image = image if image.dtype == np.float32 else image.astype(np.float32)
     gx, gy = smoothed_gradients(image, sigma)
-    if _gradients_fit_int16(image):
-        canny = cv2.Canny(gx.astype(np.int16), gy.astype(np.int16), float(low), float(high), L2gradient=True)
-    else:
-        canny = cv2.Canny(_as_int16(gx), _as_int16(gy), float(low), float(high), L2gradient=True)
+    as_int16 = (lambda g: g.astype(np.int16)) if _gradients_fit_int16(image) else _as_int16
+    canny = cv2.Canny(as_int16(gx), as_int16(gy), float(low), float(high), L2gradient=True)
     found = cv2.findNonZero(canny)
     pixels = np.zeros((0, 2), np.int64) if found is None else found.reshape(-1, 2).astype(np.int64)
     at = pixels[:, 1] * gx.shape[1] + pixels[:, 0]
