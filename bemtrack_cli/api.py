@@ -29,6 +29,7 @@ from .core.model import Model
 from .core.track import FrameResult, Tracker, calibrate_edge_offset, template_xy
 from .errors import BadFrameError, InputError
 from .readers import FrameSource
+from .threads import one_blas_thread
 
 log = logging.getLogger(__name__)
 
@@ -152,6 +153,12 @@ def track_iter(frames: FrameInput, config: Config | Mapping | str | os.PathLike,
         degrees), ``contour`` (M, 2), ``nodes`` (2N, 2), ``fiducials`` (F, 2) in image px,
         ``tractions`` (N, 3, 2) in units of E, ``lost``, ``quality``, ``converged``, ``timings``.
 
+    Notes
+    -----
+    Until the iteration ends, BLAS (numpy's, scipy's) runs on one thread, also in the caller's
+    code between frames: the fit's products are small and a second BLAS thread only spins
+    (``bemtrack_cli/threads.py``). Results do not depend on the machine's core count.
+
     Examples
     --------
     >>> import bemtrack_cli as bt
@@ -167,34 +174,37 @@ def track_iter(frames: FrameInput, config: Config | Mapping | str | os.PathLike,
     if tracker is None:
         tracker = new_tracker(config, model, classifier)
     edges_checked = False
-    for position in range(len(source)):
-        label, name = source.labels[position], source.names[position]
-        image = None
-        try:
-            image = source.read(position)
-        except InputError as exc:
-            if policy != "skip":
-                raise
-            result = _skipped(tracker, label, exc.reason if isinstance(exc, BadFrameError) else str(exc))
-        else:
+    # one BLAS thread while tracking: its products here are small, and a second thread only
+    # spins (bemtrack_cli/threads.py); the caller's code between frames runs under it too
+    with one_blas_thread():
+        for position in range(len(source)):
+            label, name = source.labels[position], source.names[position]
+            image = None
             try:
-                if hasattr(tracker.edge_filter, "learn") and tracker.edge_filter.contour is None:
-                    # polarity/profile gates learn on the frame the template was drawn on
-                    tracker.edge_filter.learn(image, template_xy(tracker.model, tracker.pose, tracker.coeffs))
-                if not tracker.edge_offset_known:
-                    _measure_edge_offset(tracker, image, label, config.edges.offset == "auto-points")
-                result = tracker.step(label, image)
-            except BadFrameError as exc:         # e.g. a frame of another size than the first
+                image = source.read(position)
+            except InputError as exc:
                 if policy != "skip":
-                    raise BadFrameError(f"{name}: {exc.reason}", exc.fix) from None
-                image, result = None, _skipped(tracker, label, f"{name}: {exc.reason}")
-        result = dataclasses.replace(result, file=name)
-        if not edges_checked and image is not None:
-            edges_checked = True
-            _warn_on_edge_flood(result, len(tracker.model.template_points), image, config)
-        if output is not None:
-            output.put(result, image)
-        yield result
+                    raise
+                result = _skipped(tracker, label, exc.reason if isinstance(exc, BadFrameError) else str(exc))
+            else:
+                try:
+                    if hasattr(tracker.edge_filter, "learn") and tracker.edge_filter.contour is None:
+                        # polarity/profile gates learn on the frame the template was drawn on
+                        tracker.edge_filter.learn(image, template_xy(tracker.model, tracker.pose, tracker.coeffs))
+                    if not tracker.edge_offset_known:
+                        _measure_edge_offset(tracker, image, label, config.edges.offset == "auto-points")
+                    result = tracker.step(label, image)
+                except BadFrameError as exc:         # e.g. a frame of another size than the first
+                    if policy != "skip":
+                        raise BadFrameError(f"{name}: {exc.reason}", exc.fix) from None
+                    image, result = None, _skipped(tracker, label, f"{name}: {exc.reason}")
+            result = dataclasses.replace(result, file=name)
+            if not edges_checked and image is not None:
+                edges_checked = True
+                _warn_on_edge_flood(result, len(tracker.model.template_points), image, config)
+            if output is not None:
+                output.put(result, image)
+            yield result
 
 
 def track(frames: FrameInput, config: Config | Mapping | str | os.PathLike,

@@ -51,6 +51,7 @@ import yaml
 from . import build, files, pipeline, readers
 from .config import load_config
 from .errors import BemtrackError, ConfigError
+from .threads import one_blas_thread
 from .validate import did_you_mean
 
 log = logging.getLogger(__name__)
@@ -469,42 +470,6 @@ class RowTask:
         with one_blas_thread(), roomy_malloc():
             return run_row(self.row, self.run_dir, resume, force, self.overlays,
                            self.overlay_thread)
-
-
-@contextlib.contextmanager
-def one_blas_thread() -> Iterator[None]:
-    """Run with a single BLAS thread (through threadpoolctl, when installed).
-
-    Dask workers start with one BLAS thread (``OMP_NUM_THREADS=1`` …); a multi-threaded BLAS sums
-    in another order and changes the last bits of the results. Pinning every executor to one
-    thread makes a row's CSVs byte-identical whichever executor ran it (rows, not BLAS calls,
-    are the parallel unit of a batch). Without threadpoolctl they agree to ~1e-12.
-    """
-    controller = _threadpool_controller()
-    if controller is None or _single_threaded(controller):
-        yield
-        return
-    with controller.limit(limits=1, user_api="blas"):
-        yield
-
-
-def _single_threaded(controller) -> bool:
-    """Every BLAS already at one thread (a Dask worker, a worker forked under the limit): then
-    the limit is not set again, because setting OpenBLAS's thread count makes it start its
-    threads, which in a freshly forked worker spin ~0.1 s of CPU each before they sleep."""
-    return all(lib.num_threads == 1 for lib in controller.select(user_api="blas").lib_controllers)
-
-
-@functools.lru_cache(maxsize=1)
-def _threadpool_controller():
-    """One threadpoolctl controller per process (None without threadpoolctl): building one
-    scans the loaded libraries, ~1 ms, which ``threadpool_limits`` would pay on every row.
-    Created at the first row, after this module's imports have loaded numpy's and scipy's BLAS."""
-    try:
-        from threadpoolctl import ThreadpoolController
-    except ImportError:
-        return None
-    return ThreadpoolController()
 
 
 #: glibc mallopt parameters (malloc.h) and the default mmap threshold, 128 KiB

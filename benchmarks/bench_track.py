@@ -39,6 +39,7 @@ import numpy as np
 from bemtrack_cli import build, files, pipeline, readers
 from bemtrack_cli.config import load_config
 from bemtrack_cli.core.track import Tracker
+from bemtrack_cli.threads import one_blas_thread
 
 REPO = Path(__file__).resolve().parents[1]
 CONFIG = REPO / "configs" / "gripper.yaml"
@@ -84,21 +85,22 @@ def track_pass(frames, labels, model, settings, config, writer=None, overlays=Fa
     # the tracker's own frame-to-frame step, as `bemtrack track` runs it (no classifier)
     tracker = Tracker(model, settings, build.init_pose(config))
     rows, results = [], []
-    for label, image in zip(labels, frames):
-        cpu_start = time.process_time()
-        floor = floor_seconds(image, config)
-        cpu_floor = time.process_time() - cpu_start
-        result = tracker.step(label, image)
-        cpu_track = time.process_time() - cpu_start - cpu_floor
-        t = result.timings
-        write = 0.0
-        if writer is not None:
-            start = time.perf_counter()
-            writer.write(result, f"{label:03d}.png", image if overlays else None)
-            writer.sync()          # the fsyncs of `bemtrack track`'s per-frame checkpoint
-            write = time.perf_counter() - start
-        rows.append([t["edges"] + t["classify"], t["fit"] + t["flow"], write, floor, cpu_track, cpu_floor])
-        results.append(result)
+    with one_blas_thread():          # as api.track_iter tracks
+        for label, image in zip(labels, frames):
+            cpu_start = time.process_time()
+            floor = floor_seconds(image, config)
+            cpu_floor = time.process_time() - cpu_start
+            result = tracker.step(label, image)
+            cpu_track = time.process_time() - cpu_start - cpu_floor
+            t = result.timings
+            write = 0.0
+            if writer is not None:
+                start = time.perf_counter()
+                writer.write(result, f"{label:03d}.png", image if overlays else None)
+                writer.sync()          # the fsyncs of `bemtrack track`'s per-frame checkpoint
+                write = time.perf_counter() - start
+            rows.append([t["edges"] + t["classify"], t["fit"] + t["flow"], write, floor, cpu_track, cpu_floor])
+            results.append(result)
     if writer is not None:       # the background overlays still queued belong to this pass
         start = time.perf_counter()
         writer.close()

@@ -111,3 +111,26 @@ def test_the_gripper_example_script(capsys):
     mean_error = example.main()
     assert mean_error == pytest.approx(0.052, abs=0.002)     # the Table 1 CE-C control entry
     assert "mean fiducial error over 8 frames" in capsys.readouterr().out
+
+
+def test_track_iter_holds_blas_at_one_thread_and_gives_it_back():
+    """Frames are tracked with one BLAS thread (bemtrack_cli/threads.py); the caller's limit
+    is restored when the iteration ends, also when it is abandoned part way."""
+    threadpoolctl = pytest.importorskip("threadpoolctl")
+    controller = threadpoolctl.ThreadpoolController()
+    if not controller.select(user_api="blas").lib_controllers:
+        pytest.skip("no BLAS that threadpoolctl can see")
+
+    def blas_threads():
+        return {lib.num_threads for lib in controller.select(user_api="blas").lib_controllers}
+
+    config = bt.load_config(GRIPPER_CFG)
+    with threadpoolctl.threadpool_limits(limits=2, user_api="blas"):
+        seen = [blas_threads() for _ in bt.track_iter(bt.open_sequence(CONTROL, frames="0-1"), config)]
+        assert seen == [{1}, {1}]
+        assert blas_threads() == {2}
+        frames = bt.track_iter(bt.open_sequence(CONTROL, frames="0-3"), config)
+        next(frames)
+        assert blas_threads() == {1}
+        frames.close()
+        assert blas_threads() == {2}
