@@ -277,6 +277,12 @@ class NearestEdgeGrid(NearestEdge):
             first_hi = np.maximum(np.ceil(first[1]).astype(int), [np.ceil(x.max()), np.ceil(y.max())])
             self._build(np.maximum(first_lo, self._lo).astype(int), np.minimum(first_hi, self._hi).astype(int))
 
+    def grow(self) -> None:
+        """Compute the map over the whole region (lo, hi) from now on (a no-op once grown)."""
+        if not self.grown:
+            self.grown = True
+            self._build(self._lo, self._hi)
+
     def _build(self, lo: np.ndarray, hi: np.ndarray) -> None:
         """The label map over the integer box [lo, hi] (x, y, inclusive)."""
         self.origin = lo
@@ -328,10 +334,9 @@ class NearestEdgeGrid(NearestEdge):
         # a query beyond the first box (as unsigned, a negative index is beyond it too): the map
         # of the whole region from now on
         if not self.grown and (ix.view(np.uintp).max() >= self._width or iy.view(np.uintp).max() >= self._height):
-            self.grown = True
             ix += self._origin_x - int(self._lo[0])
             iy += self._origin_y - int(self._lo[1])
-            self._build(self._lo, self._hi)
+            self.grow()
         # ndarray.take: a fraction of the cost of fancy indexing for these small gathers
         index = self._point_of_label.take(self._labels.take(self._clipped_index(ix, iy)))
         # two gathers rather than one of points and normals side by side: contiguous results make

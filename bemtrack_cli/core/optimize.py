@@ -21,6 +21,7 @@ import numpy as np
 from scipy.linalg.lapack import dposv as _dposv
 from scipy.optimize import minimize
 
+from . import fastfit
 from .edges import NearestEdge
 from .error import ErrorMeasure
 from .geometry import Pose
@@ -73,6 +74,8 @@ class TemplateProblem:
         # The last two residual evaluations, newest first: LM re-evaluates an accepted trial point
         # (normal equations, stage and fit ends), and after a rejected trial the point before it.
         self._residual_cache: list[tuple] = []
+        # the same for the compiled pass (core/fastfit.py): (key, n_params, LineTerms)
+        self._terms_cache: list[tuple] = []
         self._reference_key = self._transform_key = None
         # Orientation gate: a template point whose nearest edge runs across it (normals more than
         # max_angle apart) is not matched; it costs ρ(gate_distance²) instead of pulling.
@@ -296,8 +299,12 @@ class TemplateProblem:
         return np.stack([along_normal, along_tangent], axis=1)
 
     def _objective(self, sq: np.ndarray, z: np.ndarray) -> float:
+        return float(np.dot(self.point_weights, self.measure.rho(sq))) + self._prior_cost(z)
+
+    def _prior_cost(self, z: np.ndarray) -> float:
+        """The objective's terms besides the edges: strain energy, the hold, motion targets."""
         c = z[4:]
-        value = float(np.dot(self.point_weights, self.measure.rho(sq)) + self.alpha * np.dot(self.energy * c, c))
+        value = float(self.alpha * np.dot(self.energy * c, c))
         if self.hold is not None:
             value += self.hold.cost(z)
         if self.targets is not None:
@@ -326,9 +333,35 @@ class TemplateProblem:
         g = np.einsum("mik,mi->k", J, self._metric(miss))
         return self.target_weight * H, self.target_weight * g
 
-    def cost(self, z: np.ndarray, edges: NearestEdge) -> float:
+    def cost(self, z: np.ndarray, edges: NearestEdge, n_params: int | None = None) -> float:
+        """The objective at z. With ``n_params`` (the LM stages) the normal equations for that
+        many parameters are prepared in the same pass where the compiled one applies."""
+        terms = self.line_terms(z, edges, n_params)
+        if terms is not None:
+            return terms.data_cost + self._prior_cost(z)
         _, _, sq = self.residuals(z, edges)
         return self._objective(sq, z)
+
+    def squared_distances(self, z: np.ndarray, edges: NearestEdge) -> np.ndarray:
+        """(M,) squared residual distances at z (gate_distance² for unmatched points)."""
+        terms = self.line_terms(z, edges)
+        return terms.sq if terms is not None else self.residuals(z, edges)[2]
+
+    def line_terms(self, z: np.ndarray, edges: NearestEdge, n_params: int | None = None):
+        """The compiled pass's :class:`~bemtrack_cli.core.fastfit.LineTerms` at z for (at least)
+        ``n_params`` parameters, the last two kept; None where it does not apply, or with
+        ``n_params=None`` when none is kept for z."""
+        if self.has_targets or not fastfit.supports(self, edges):
+            return None
+        key = (edges.token, z.tobytes(), self.measure)      # the measure changes when annealing
+        for cached_key, cached_n, cached in self._terms_cache:
+            if cached_key == key and (n_params is None or cached_n >= n_params):
+                return cached
+        if n_params is None:
+            return None
+        terms = fastfit.line_terms(self, edges, z, n_params)
+        self._terms_cache = [(key, n_params, terms), *self._terms_cache[:1]]
+        return terms
 
     def cost_and_gradient(self, z: np.ndarray, edges: NearestEdge):
         r, frame, sq = self.residuals(z, edges)
@@ -395,7 +428,7 @@ def _lm_stage(problem, edges, z, n_active, budget, tol, stats, max_retries: int 
     """
     alpha_diag = np.zeros(n_active)
     alpha_diag[4:] = problem.alpha * problem.energy[:max(0, n_active - 4)]
-    f = problem.cost(z, edges)
+    f = problem.cost(z, edges, n_active)
     stats["evaluations"] += 1
     damping = 1e-4
     for _ in range(budget):
@@ -425,7 +458,7 @@ def _lm_stage(problem, edges, z, n_active, budget, tol, stats, max_retries: int 
             move = float(np.abs(problem.transform(z_new) - moved).max())   # the method: no np.max wrapper
             if move < tol:
                 return z, True          # the next step is below tolerance: done
-            f_new = problem.cost(z_new, edges)
+            f_new = problem.cost(z_new, edges, n_active)
             stats["evaluations"] += 1
             if f_new <= f:
                 z, f = z_new, f_new
@@ -466,6 +499,10 @@ def _normal_equations(problem: TemplateProblem, edges: NearestEdge, z: np.ndarra
     projection directions, so the rows of √W J come out of one Jacobian fill per block. JᵀWr is
     float64 and needs no Jacobian at all (:meth:`TemplateProblem.directional_gradient`).
     """
+    terms = problem.line_terms(z, edges, n_active)
+    if terms is not None:            # the compiled pass (core/fastfit.py) made the rows already
+        rows = terms.rows if terms.rows.shape[1] == n_active else terms.rows[:, :n_active]
+        return gram(rows).astype(np.float64), terms.gradient[:n_active].copy()
     r, frame, sq = problem.residuals(z, edges)
     w = problem.measure.weight(sq) * problem.point_weights
     # each block: the rows' projection directions √w·d as complex numbers, and the rows
@@ -527,7 +564,7 @@ def fit(problem: TemplateProblem, edges: NearestEdge, pose: Pose, coeffs: np.nda
                                 finite_difference=finite_difference)
         else:
             raise ValueError(f"optimizer.method must be 'gn' or 'bfgs', got {method!r}")
-        _, _, sq = problem.residuals(z, edges)
+        sq = problem.squared_distances(z, edges)
         cost = problem.cost(z, edges)
     finally:
         problem.targets, problem.target_metric, problem.target_weight = None, None, 0.0

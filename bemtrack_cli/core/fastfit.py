@@ -1,0 +1,173 @@
+"""The fit's per-point pass compiled with Numba: nearest edge, residual, cost, √W J rows, JᵀWr.
+
+`TemplateProblem` (core/optimize.py) evaluates one trial point of the Levenberg–Marquardt fit as
+a string of numpy calls over the M template points: the nearest-edge lookup in the label map
+(core/edges.py ``NearestEdgeGrid``), the 'line' residuals and their gates
+(``TemplateProblem._residuals_from``, ``_orientation_gate``), the robust cost
+(core/error.py), then for the normal equations the rows of √W J (``_fill_jacobian``) and
+JᵀWr (``directional_gradient``). Each call is a few µs to tens of µs of overhead on ~1000
+points, and together they were most of a frame. :func:`line_terms` does the same arithmetic
+in one compiled loop over the points, point by point, for the default configuration (the
+'line' distance, a label-map nearest edge with normals, the Cauchy or least-squares measure,
+with or without the orientation gate); the numpy code stays the reference and the path for
+every other configuration, and tests/test_fastfit.py holds the two to the same numbers.
+
+The rows are float32, as the numpy path's (JᵀWJ only shapes the step, see
+``optimize._normal_equations``); cost, residuals and JᵀWr are float64. Numba compiles the loop
+on first use and caches it beside this file (``cache=True``); without Numba, or with
+``BEMTRACK_NUMBA=0`` in the environment, :data:`AVAILABLE` is False and the numpy path runs.
+"""
+
+from __future__ import annotations
+
+import functools
+import importlib.util
+import math
+import os
+from dataclasses import dataclass
+
+import numpy as np
+
+#: stands in for absent template normals (no orientation gate): one array type, one compilation
+_NO_NORMALS = np.zeros((0, 2))
+
+#: True when the compiled pass is used (numba installed and not turned off by BEMTRACK_NUMBA=0).
+#: numba itself is imported at the first fit, not with this module (its import takes ~0.5 s).
+AVAILABLE = importlib.util.find_spec("numba") is not None and os.environ.get("BEMTRACK_NUMBA", "1") != "0"
+
+
+@dataclass(frozen=True)
+class LineTerms:
+    """One trial point's data terms (the priors are added by the caller).
+
+    data_cost : Σ wᵢ ρ(dᵢ²) over the template points (point weights wᵢ).
+    rows : (k, n) float32, the rows of √W J: one along the edge normal per matched point, one
+        along the tangent per matched point that slides past its edge point.
+    gradient : (n,) float64, JᵀWr.
+    sq : (M,) float64, the squared residual distances (gate_distance² for unmatched points).
+    """
+
+    data_cost: float
+    rows: np.ndarray
+    gradient: np.ndarray
+    sq: np.ndarray
+
+
+def line_terms(problem, edges, z: np.ndarray, n_params: int) -> LineTerms | None:
+    """The data terms of ``problem`` at ``z`` for the first ``n_params`` parameters, or None
+    when the compiled pass does not cover this problem or field (then use the numpy path)."""
+    if not supports(problem, edges):
+        return None
+    moved = problem.transform(z)
+    rotated = problem._rotated_reference(z)
+    theta, scale = float(z[0]) / problem.radius, float(z[1]) / problem.radius
+    B = problem._B_points[np.dtype(np.float64)]
+    n_points = len(moved)
+    rows = np.empty((2 * n_points, n_params), dtype=np.float32)
+    gradient = np.empty(n_params)
+    sq = np.empty(n_points)
+    lse = problem.measure.kind == "lse"
+    scale_sq = float(problem.measure.scale) ** 2
+    min_cos = -1.0 if problem.min_cos is None else problem.min_cos
+    ref_normals = problem.ref_normals if problem.ref_normals is not None else _NO_NORMALS
+    while True:
+        cost, n_rows = _compiled_line_pass()(moved, rotated, theta, scale, problem.radius, B, edges._labels,
+                                  edges._point_of_label, edges._width, edges._height, edges._origin_x,
+                                  edges._origin_y, edges.grown, edges.points, edges.normals,
+                                  ref_normals, problem.min_cos is not None, min_cos,
+                                  problem.slide_tolerance, problem.gate_distance, problem.gate_sq,
+                                  problem.point_weights, lse, scale_sq, rows, gradient, sq)
+        if n_rows >= 0:
+            return LineTerms(cost, rows[:n_rows], gradient, sq)
+        edges.grow()         # a point beyond the map's first box: the whole region, as nearest() does
+
+
+def supports(problem, edges) -> bool:
+    """True when :func:`line_terms` covers this problem and nearest-edge field."""
+    return (AVAILABLE and problem.distance == "line" and problem.measure.kind in ("cauchy", "lse")
+            and getattr(edges, "_labels", None) is not None and edges.normals is not None
+            and len(edges.points) > 0)
+
+
+def _line_pass_py(moved, rotated, theta, scale, radius, B, labels, point_of_label, width, height,
+                  origin_x, origin_y, grown, points, normals, ref_normals, gated, min_cos, tolerance,
+                  gate, gate_sq, point_weights, lse, scale_sq, rows, gradient, sq):
+    """Per template point i: its nearest edge point p and normal n in the label map, the
+    residual r = (nᵀe, slide(tᵀe)) of e = r'ᵢ − p, its gates, ρ and the weight, and then the
+    rows √w·dᵀ∂r'/∂z (d = n, and d = t when sliding) and w·r·dᵀ∂r'/∂z summed into JᵀWr.
+    Returns (Σ wᵢρᵢ, number of rows), or (0, −1) when a point falls outside a map that has not
+    grown to its whole region yet. The formulas are those of core/optimize.py, per point."""
+    n_params = gradient.shape[0]
+    n_modes = n_params - 4
+    c, s = math.cos(theta), math.sin(theta)
+    for a in range(n_params):
+        gradient[a] = 0.0
+    cost = 0.0
+    n_rows = 0
+    for i in range(moved.shape[0]):
+        x, y = moved[i, 0], moved[i, 1]
+        ix = int(np.rint(x)) - origin_x
+        iy = int(np.rint(y)) - origin_y
+        if not grown and (ix < 0 or ix >= width or iy < 0 or iy >= height):
+            return 0.0, -1
+        ix = min(max(ix, 0), width - 1)
+        iy = min(max(iy, 0), height - 1)
+        edge = point_of_label[labels[iy * width + ix]]
+        nx, ny = normals[edge, 0], normals[edge, 1]
+        ex, ey = x - points[edge, 0], y - points[edge, 1]
+        along_normal = ex * nx + ey * ny          # conj(n)·e = nᵀe + i tᵀe, t = i·n
+        along_tangent = ey * nx - ex * ny
+        off_point = abs(along_tangent)
+        matched = off_point <= gate
+        if gated:                                  # |cos| between R(θ) n_ref and n
+            turned_x = ref_normals[i, 0] * c - ref_normals[i, 1] * s
+            turned_y = ref_normals[i, 0] * s + ref_normals[i, 1] * c
+            matched = matched and abs(turned_x * nx + turned_y * ny) >= min_cos
+        if matched:
+            slide = math.copysign(max(off_point - tolerance, 0.0), along_tangent)
+            d2 = along_normal * along_normal + slide * slide
+        else:
+            slide = 0.0
+            d2 = gate_sq
+        sq[i] = d2
+        weight = point_weights[i]
+        cost += weight * (d2 if lse else math.log1p(0.5 * d2 / scale_sq))
+        if not matched or weight == 0.0:
+            continue
+        w = weight if lse else weight / (2.0 * scale_sq + d2)
+        root_w = math.sqrt(w)
+        rx, ry = rotated[i, 0], rotated[i, 1]
+        for tangent_row in range(2 if off_point > tolerance else 1):
+            if tangent_row:
+                dx, dy, residual = -ny, nx, slide
+            else:
+                dx, dy, residual = nx, ny, along_normal
+            wr = w * residual
+            # conj(R q)·d: the scale row (real part) and the angle row (imaginary part)
+            j_angle = (rx * dy - ry * dx) * scale / radius
+            j_scale = (rx * dx + ry * dy) / radius
+            gradient[0] += wr * j_angle
+            gradient[1] += wr * j_scale
+            gradient[2] += wr * dx
+            gradient[3] += wr * dy
+            rows[n_rows, 0] = root_w * j_angle
+            rows[n_rows, 1] = root_w * j_scale
+            rows[n_rows, 2] = root_w * dx
+            rows[n_rows, 3] = root_w * dy
+            # S Rᵀ d, times the point's (2 × m) mode block
+            local_x = scale * (dx * c + dy * s)
+            local_y = scale * (dy * c - dx * s)
+            for k in range(n_modes):
+                j_mode = B[i, 0, k] * local_x + B[i, 1, k] * local_y
+                gradient[4 + k] += wr * j_mode
+                rows[n_rows, 4 + k] = root_w * j_mode
+            n_rows += 1
+    return cost, n_rows
+
+
+@functools.cache
+def _compiled_line_pass():
+    """:func:`_line_pass_py` compiled (on the first call in a process; from the cache beside this
+    file after the first run)."""
+    import numba
+    return numba.njit(cache=True, nogil=True)(_line_pass_py)

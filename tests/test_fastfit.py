@@ -1,0 +1,122 @@
+"""The compiled per-point pass of the fit (core/fastfit.py) gives the numpy path's numbers."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+from render_helpers import GRIPPER, GRIPPER_FIDUCIALS, render_scene
+
+from bemtrack_cli.build import keep_modes
+from bemtrack_cli.core import bem, fastfit
+from bemtrack_cli.core.edges import NearestEdge, NearestEdgeGrid, detect_edges
+from bemtrack_cli.core.error import ErrorMeasure
+from bemtrack_cli.core.geometry import apply_pose
+from bemtrack_cli.core.mesh import build_mesh
+from bemtrack_cli.core.model import build_model
+from bemtrack_cli.core.optimize import Pose, _normal_equations
+from bemtrack_cli.core.track import Tracker, TrackSettings, make_problem
+
+pytestmark = pytest.mark.skipif(not fastfit.AVAILABLE, reason="numba missing or BEMTRACK_NUMBA=0")
+
+TRUE_POSE = Pose(324.3, 236.8, np.radians(2.0), 1.01)
+
+
+@pytest.fixture(scope="module")
+def model():
+    full = build_model(build_mesh(GRIPPER, 90), bem.Material(2e11, 0.3), fiducials=GRIPPER_FIDUCIALS)
+    return keep_modes(full, 40)
+
+
+@pytest.fixture(scope="module")
+def edges():
+    image = render_scene([(apply_pose(GRIPPER, TRUE_POSE), 60.0)], noise=2.0)
+    return detect_edges(image, 40, 120)
+
+
+def _grid(edges, first=None):
+    lo, hi = edges.points.min(axis=0) - 24, edges.points.max(axis=0) + 24
+    return NearestEdgeGrid(edges.points, edges.normals, lo, hi, first=first)
+
+
+def _numpy_terms(problem, field, z, n):
+    """cost, JᵀWJ, JᵀWr and d² of the numpy path (the compiled pass switched off)."""
+    saved, fastfit.AVAILABLE = fastfit.AVAILABLE, False
+    try:
+        problem._terms_cache = []
+        H, g = _normal_equations(problem, field, z, n)
+        return problem.cost(z, field, n), H, g, problem.squared_distances(z, field)
+    finally:
+        fastfit.AVAILABLE = saved
+
+
+def _compiled_terms(problem, field, z, n):
+    problem._terms_cache = []
+    cost = problem.cost(z, field, n)
+    assert problem._terms_cache, "the compiled pass did not run"
+    H, g = _normal_equations(problem, field, z, n)
+    return cost, H, g, problem.squared_distances(z, field)
+
+
+@pytest.mark.parametrize("case", ["cauchy, gated", "lse, no gate", "corner weights 0", "pose only"])
+def test_compiled_pass_gives_the_numpy_cost_normal_equations_and_distances(model, edges, case):
+    settings = TrackSettings(edge_low=40, edge_high=120, regularization=0.5, corner_clearance=1.0,
+                             max_angle_deg=None if case == "lse, no gate" else 45.0,
+                             measure=ErrorMeasure("lse" if case == "lse, no gate" else "cauchy"))
+    if case != "corner weights 0":
+        settings = dataclasses.replace(settings, corner_clearance=0.0)
+    problem = make_problem(model, settings)
+    rng = np.random.default_rng(7)
+    # off the truth by a few px and a little deformed: matched, sliding and unmatched points
+    z = problem.pack(Pose(322.0, 238.0, np.radians(1.0), 1.0), rng.normal(0, 0.5, model.n_modes))
+    n = 4 if case == "pose only" else len(z)
+    field = _grid(edges)
+    want = _numpy_terms(problem, field, z, n)
+    got = _compiled_terms(problem, field, z, n)
+    assert got[0] == pytest.approx(want[0], rel=1e-12)
+    np.testing.assert_allclose(got[1], want[1], rtol=2e-5, atol=2e-5 * np.abs(want[1]).max())
+    np.testing.assert_allclose(got[2], want[2], rtol=1e-9, atol=1e-9 * np.abs(want[2]).max())
+    np.testing.assert_allclose(got[3], want[3], rtol=1e-12, atol=1e-12)
+    sliding = np.sum((want[3] > 0) & (want[3] < problem.gate_sq))
+    assert 0 < sliding < len(want[3])                   # the case has both kinds of points
+
+
+def test_compiled_pass_grows_a_first_box_map_as_the_numpy_lookup_does(model, edges):
+    settings = TrackSettings(edge_low=40, edge_high=120, corner_clearance=0.0)
+    problem = make_problem(model, settings)
+    z = problem.pack(Pose(330.0, 236.8, np.radians(2.0), 1.01), np.zeros(model.n_modes))  # 6 px right
+    template = problem.transform(z)
+    first = (template.min(axis=0) - 20, template.max(axis=0) - 2)       # the right edge sticks out
+    lazy, whole = _grid(edges, first=first), _grid(edges)
+    assert not lazy.grown
+    got = _compiled_terms(problem, lazy, z, len(z))
+    assert lazy.grown
+    want = _numpy_terms(problem, whole, z, len(z))
+    assert got[0] == pytest.approx(want[0], rel=1e-12)
+    np.testing.assert_allclose(got[3], want[3], rtol=1e-12, atol=1e-12)
+
+
+def test_configurations_it_does_not_cover_take_the_numpy_path(model, edges):
+    problem = make_problem(model, TrackSettings(edge_low=40, edge_high=120))
+    z = problem.pack(TRUE_POSE, np.zeros(model.n_modes))
+    assert fastfit.line_terms(problem, NearestEdge(edges.points, edges.normals), z, 8) is None   # KD-tree
+    point = make_problem(model, TrackSettings(edge_low=40, edge_high=120, distance="point"))
+    assert fastfit.line_terms(point, _grid(edges), z, 8) is None
+
+
+def test_tracking_with_the_compiled_pass_follows_the_numpy_path(model):
+    """The same frames tracked both ways: the same iterations, fiducials equal to 1e-6 px."""
+    poses = [TRUE_POSE, Pose(326.0, 238.0, np.radians(3.0), 1.02), Pose(329.0, 239.5, np.radians(4.5), 1.0)]
+    frames = [render_scene([(apply_pose(GRIPPER, p), 60.0)], noise=2.0) for p in poses]
+    settings = TrackSettings(edge_low=40, edge_high=120, regularization=0.5, max_angle_deg=45.0)
+    runs = {}
+    for compiled in (False, True):
+        saved, fastfit.AVAILABLE = fastfit.AVAILABLE, compiled
+        try:
+            tracker = Tracker(model, settings, Pose(323.0, 237.5, np.radians(1.5), 1.0))
+            runs[compiled] = [tracker.step(k, frame) for k, frame in enumerate(frames)]
+        finally:
+            fastfit.AVAILABLE = saved
+    for numpy_result, compiled_result in zip(runs[False], runs[True]):
+        assert compiled_result.iterations == numpy_result.iterations
+        assert np.abs(compiled_result.fiducials_xy - numpy_result.fiducials_xy).max() < 1e-6
+        assert compiled_result.quality == numpy_result.quality
