@@ -120,3 +120,17 @@ def test_tracking_with_the_compiled_pass_follows_the_numpy_path(model):
         assert compiled_result.iterations == numpy_result.iterations
         assert np.abs(compiled_result.fiducials_xy - numpy_result.fiducials_xy).max() < 1e-6
         assert compiled_result.quality == numpy_result.quality
+
+
+@pytest.mark.parametrize("subpixel", [True, False])
+def test_compiled_edge_refinement_is_the_numpy_one_bit_for_bit(subpixel):
+    from bemtrack_cli.core import edges as edges_mod
+
+    image = render_scene([(apply_pose(GRIPPER, TRUE_POSE), 60.0)], noise=3.0)
+    gx, gy = edges_mod.smoothed_gradients(image.astype(np.float32), 1.0)
+    canny = edges_mod.cv2.Canny(gx.astype(np.int16), gy.astype(np.int16), 40.0, 120.0, L2gradient=True)
+    pixels = edges_mod.cv2.findNonZero(canny).reshape(-1, 2).astype(np.int64)
+    pixels = np.vstack([pixels, [[0, 0], [image.shape[1] - 1, image.shape[0] - 1]]])   # the clipped corners
+    for want, got in zip(edges_mod._refined(pixels, gx, gy, subpixel),
+                         edges_mod._refined_compiled(pixels, gx, gy, subpixel)):
+        assert np.array_equal(want, got)

@@ -9,11 +9,14 @@ any sub-pixel query point is then found exactly with a KD-tree over the edge poi
 from __future__ import annotations
 
 import itertools
+import math
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 from scipy.spatial import cKDTree
+
+from . import fastfit
 
 
 @dataclass(frozen=True, eq=False)
@@ -80,6 +83,17 @@ def detect_edges(image: np.ndarray, low: float, high: float, sigma: float = 1.0,
     canny = cv2.Canny(as_int16(gx), as_int16(gy), float(low), float(high), L2gradient=True)
     found = cv2.findNonZero(canny)
     pixels = np.zeros((0, 2), np.int64) if found is None else found.reshape(-1, 2).astype(np.int64)
+    if fastfit.AVAILABLE and len(pixels):
+        points, normals, magnitude = _refined_compiled(pixels, gx, gy, subpixel)
+    else:
+        points, normals, magnitude = _refined(pixels, gx, gy, subpixel)
+    return EdgeMap(pixels, points, normals, magnitude, tuple(image.shape[:2]))
+
+
+def _refined(pixels: np.ndarray, gx: np.ndarray, gy: np.ndarray, subpixel: bool):
+    """(points, unit normals, gradient magnitude) of the Canny pixels (n, 2): each pixel moved
+    along its gradient to the peak of the magnitude when ``subpixel`` (numpy; the reference of
+    :func:`_refined_compiled`)."""
     at = pixels[:, 1] * gx.shape[1] + pixels[:, 0]
     g = np.column_stack([gx.ravel().take(at), gy.ravel().take(at)]).astype(np.float64)
     magnitude = np.hypot(g[:, 0], g[:, 1])
@@ -87,7 +101,53 @@ def detect_edges(image: np.ndarray, low: float, high: float, sigma: float = 1.0,
     points = pixels.astype(np.float64)
     if subpixel and len(points):
         points = points + _subpixel_offsets(gx, gy, points, normals, magnitude)[:, None] * normals
-    return EdgeMap(pixels, points, normals, magnitude, tuple(image.shape[:2]))
+    return points, normals, magnitude
+
+
+def _refined_compiled(pixels: np.ndarray, gx: np.ndarray, gy: np.ndarray, subpixel: bool):
+    """:func:`_refined` by one compiled loop over the pixels (core/fastfit.py), the same
+    arithmetic in the same order per pixel."""
+    points = np.empty((len(pixels), 2))
+    normals = np.empty((len(pixels), 2))
+    magnitude = np.empty(len(pixels))
+    _compiled_refine()(pixels, gx, gy, subpixel, points, normals, magnitude)
+    return points, normals, magnitude
+
+
+def _refine_py(pixels, gx, gy, subpixel, points, normals, magnitude):
+    """Per pixel, the arithmetic of :func:`_refined` (and of :func:`_subpixel_offsets`,
+    :func:`_bilinear_many` for the two samples at ∓ the normal), in the same order."""
+    rows, cols = gx.shape
+    samples = np.empty(2)
+    for k in range(pixels.shape[0]):
+        x, y = pixels[k, 0], pixels[k, 1]
+        vx, vy = np.float64(gx[y, x]), np.float64(gy[y, x])
+        centre = math.hypot(vx, vy)
+        nx, ny = vx / max(centre, 1e-12), vy / max(centre, 1e-12)
+        magnitude[k] = centre
+        normals[k, 0], normals[k, 1] = nx, ny
+        offset = 0.0
+        if subpixel:
+            for side in range(2):                  # behind (−n), ahead (+n)
+                step = 2.0 * side - 1.0
+                sx = min(max(x + step * nx, 0.0), cols - 1.000001)
+                sy = min(max(y + step * ny, 0.0), rows - 1.000001)
+                x0, y0 = int(math.floor(sx)), int(math.floor(sy))
+                fx, fy = sx - x0, sy - y0
+                left, upper = 1 - fx, 1 - fy
+                top = np.float64(gx[y0, x0]) * left + np.float64(gx[y0, x0 + 1]) * fx
+                bottom = np.float64(gx[y0 + 1, x0]) * left + np.float64(gx[y0 + 1, x0 + 1]) * fx
+                along_x = top * upper + bottom * fy
+                top = np.float64(gy[y0, x0]) * left + np.float64(gy[y0, x0 + 1]) * fx
+                bottom = np.float64(gy[y0 + 1, x0]) * left + np.float64(gy[y0 + 1, x0 + 1]) * fx
+                along_y = top * upper + bottom * fy
+                samples[side] = math.hypot(along_x, along_y)
+            behind, ahead = samples[0], samples[1]
+            curvature = behind - 2.0 * centre + ahead
+            if curvature < 0:
+                offset = min(max(0.5 * (behind - ahead) / curvature, -0.5), 0.5)
+        points[k, 0] = x + offset * nx
+        points[k, 1] = y + offset * ny
 
 
 #: px of image kept around a window so that its edges are those of the whole frame: the
@@ -342,3 +402,6 @@ class NearestEdgeGrid(NearestEdge):
         # two gathers rather than one of points and normals side by side: contiguous results make
         # the fit's arithmetic on them faster than the gather costs
         return self.points.take(index, axis=0), None if self.normals is None else self.normals.take(index, axis=0)
+
+
+_compiled_refine = fastfit.lazy_jit(_refine_py)

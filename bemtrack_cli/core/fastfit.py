@@ -165,9 +165,15 @@ def _line_pass_py(moved, rotated, theta, scale, radius, B, labels, point_of_labe
     return cost, n_rows
 
 
-@functools.cache
-def _compiled_line_pass():
-    """:func:`_line_pass_py` compiled (on the first call in a process; from the cache beside this
-    file after the first run)."""
-    import numba
-    return numba.njit(cache=True, nogil=True)(_line_pass_py)
+def lazy_jit(function):
+    """A zero-argument function that returns ``function`` compiled by numba: compiled on the first
+    call in a process (numba imported then), loaded from the cache beside the source file after
+    the first run. Callers check :data:`AVAILABLE` first."""
+    @functools.cache
+    def compiled():
+        import numba
+        return numba.njit(cache=True, nogil=True)(function)
+    return compiled
+
+
+_compiled_line_pass = lazy_jit(_line_pass_py)

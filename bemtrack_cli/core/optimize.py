@@ -52,6 +52,8 @@ class TemplateProblem:
         n_points = len(self.ref)
         self.B = np.asarray(template_map, dtype=np.float64).reshape(n_points, 2, -1)
         self.B_flat = self.B.reshape(2 * n_points, -1)
+        # (m, 2M): c @ B_flatᵀ walks it row by row, about half the time of B_flat @ c (2124 × 40)
+        self._B_flat_T = np.ascontiguousarray(self.B_flat.T)
         self.Bx = np.ascontiguousarray(self.B[:, 0, :])     # (M, m) x-displacement per mode
         self.By = np.ascontiguousarray(self.B[:, 1, :])
         # The mode matrices transposed, (m, M): Jacobians are filled as (n, rows), one contiguous
@@ -115,7 +117,7 @@ class TemplateProblem:
         # the bytes alone: the coefficients are always float64 vectors of one length here
         key = coeffs.tobytes()
         if self._reference_key != key:
-            self._reference = self.ref + (self.B_flat @ coeffs).reshape(-1, 2)
+            self._reference = self.ref + (coeffs @ self._B_flat_T).reshape(-1, 2)
             self._reference.setflags(write=False)
             self._reference_key = key
         return self._reference
@@ -125,13 +127,12 @@ class TemplateProblem:
         key = z.tobytes()                 # z is always a float64 vector (pack, the solvers)
         if self._transform_key != key:
             q = self.deformed_reference(z[4:])
-            theta, scale = z[0] / self.radius, z[1] / self.radius
-            c, s = np.cos(theta), np.sin(theta)
-            # R q is kept too: the Jacobian and the gradient at z need it
-            self._rotated = q @ np.array([[c, s], [-s, c]])
-            moved = scale * self._rotated
-            # + X as one complex addition: an (M, 2) + (2,) broadcast costs several times more
-            _as_complex(moved)[:] += complex(z[2], z[3])
+            theta, scale = float(z[0]) / self.radius, float(z[1]) / self.radius
+            # R q is kept too: the Jacobian and the gradient at z need it. As complex numbers
+            # R q = q·e^{iθ} and X + S R q is one multiply-add, a fraction of an (M, 2) @ (2, 2)
+            rotated = _as_complex(q) * complex(np.cos(theta), np.sin(theta))
+            self._rotated = rotated.view(np.float64).reshape(-1, 2)
+            moved = (rotated * scale + complex(z[2], z[3])).view(np.float64).reshape(-1, 2)
             moved.setflags(write=False)
             self._transformed = moved
             self._transform_key = key
