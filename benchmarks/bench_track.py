@@ -14,7 +14,8 @@ Everything is measured in one run, so the ratios compare like with like on a loa
 - a dense-template gripper (template.spacing so that ≥ 1000 template points are fitted).
 
 The floor and the tracker alternate frame by frame (the floor of a frame right before the frame
-is tracked), in ``--rounds`` passes over the sequence; each round gives the median over its frames
+is tracked; on the canvas rows the 640×480 frame's floor, the canvas's own is measured apart),
+in ``--rounds`` passes over the sequence; each round gives the median over its frames
 of both and their ratio. Reported: the median over rounds and the minimum over rounds (the figure
 least disturbed by other jobs) of edges + fit and of the floor, the ratio of the medians and of the
 minima, and process CPU time beside wall time. The headline (the issue's two targets) runs the
@@ -74,11 +75,13 @@ def on_canvas(frames, offset):
     return pasted
 
 
-def track_pass(frames, labels, model, settings, config, writer=None, overlays=False, finite_difference=False):
+def track_pass(frames, labels, model, settings, config, writer=None, overlays=False, finite_difference=False,
+               floor_frames=None):
     """One pass over the sequence: per-frame (edges, fit, writing, floor) seconds and the results.
 
     The floor of each frame is measured right before the frame is tracked, so that both see the
-    same machine load (other jobs on a shared machine change it from second to second).
+    same machine load (other jobs on a shared machine change it from second to second); on
+    ``floor_frames`` when given (the canvas rows: the 640×480 frames, see :func:`main`).
     """
     if finite_difference:
         settings = replace(settings, finite_difference=True)
@@ -86,9 +89,9 @@ def track_pass(frames, labels, model, settings, config, writer=None, overlays=Fa
     tracker = Tracker(model, settings, build.init_pose(config))
     rows, results = [], []
     with one_blas_thread():          # as api.track_iter tracks
-        for label, image in zip(labels, frames):
+        for label, image, floor_image in zip(labels, frames, floor_frames or frames):
             cpu_start = time.process_time()
-            floor = floor_seconds(image, config)
+            floor = floor_seconds(floor_image, config)
             cpu_floor = time.process_time() - cpu_start
             result = tracker.step(label, image)
             cpu_track = time.process_time() - cpu_start - cpu_floor
@@ -118,7 +121,7 @@ def round_figures(rows: np.ndarray) -> dict:
             "cpu_track": ms[4], "cpu_floor": ms[5]}
 
 
-def measure(frames, labels, truth, overrides, rounds, write=None, finite_difference=False):
+def measure(frames, labels, truth, overrides, rounds, write=None, finite_difference=False, floor_frames=None):
     """Figures over ``rounds`` passes: per key the median over rounds (ms), ``min_track`` and
     ``min_floor`` (minimum over rounds), ``ratios`` (each round's edges + fit / floor), the
     fiducial error and iterations."""
@@ -132,7 +135,7 @@ def measure(frames, labels, truth, overrides, rounds, write=None, finite_differe
             writer = None if write is None else pipeline.RunWriter(Path(tmp), model, config, append=False,
                                                                    pictures=False)
             rows, results = track_pass(frames, labels, model, settings, config, writer, write == "overlays",
-                                       finite_difference)
+                                       finite_difference, floor_frames)
         passes.append(round_figures(rows))
     figures = {key: float(np.median([f[key] for f in passes])) for key in passes[0]}
     errors = [np.linalg.norm(r.fiducials_xy - truth[r.label], axis=1).mean() for r in results]
@@ -211,12 +214,20 @@ def main() -> None:
          DENSE + canvas_pose, None),
     ]
     figures = {}
+    # The canvas rows alternate with the 640x480 floor, as the other rows do: a 1920x1440 floor (~30 ms
+    # on both cores) before every frame leaves the tracker cold caches that a run does not have (it
+    # made the canvas frames ~35 % slower). The canvas floor is measured on its own, for the table.
+    canvas_floor = [floor_seconds(image, base) * 1e3 for image in canvas for _ in range(args.rounds)]
     for name, seq, seq_truth, overrides, write in rows:
-        f = measure(seq, labels, seq_truth, overrides, args.rounds, write)
+        on_canvas_row = name.startswith(("gripper on", "dense gripper on"))
+        f = measure(seq, labels, seq_truth, overrides, args.rounds, write,
+                    floor_frames=frames if on_canvas_row else None)
         figures[name] = f
         # canvas rows: against the 640x480 floor (the cost must not follow the image)
-        reference = figures["gripper, no outputs"] if name.startswith(("gripper on", "dense gripper on")) else f
+        reference = figures["gripper, no outputs"] if on_canvas_row else f
         floor, min_floor = reference["floor"], reference["min_floor"]
+        if on_canvas_row:
+            f = {**f, "floor": float(np.median(canvas_floor)), "min_floor": float(np.min(canvas_floor))}
         cpu_ratio = f["cpu_track"] / reference["cpu_floor"]
         print(f"{name:38} {f['points']:>6} {f['floor']:>6.2f} {f['min_floor']:>6.2f} {f['edges']:>6.2f} "
               f"{f['fit']:>6.2f} {f['write']:>6.2f} {f['track']:>6.2f} {f['min_track']:>6.2f} "
@@ -241,7 +252,8 @@ def main() -> None:
           f"{large['cpu_track'] / small['cpu_track']:.2f}x, dense {dense_large['cpu_track'] / dense['cpu_track']:.2f}x "
           f"CPU time (target <= 1.3x)")
     print("e+f = edges + fit; x floor = e+f / floor, of the medians and of the minima over rounds (on the "
-          "canvas rows against the 640x480 floor); wall = edges + fit + writing (background overlays "
+          "canvas rows against the 640x480 floor, which they alternate with; their floor column is the "
+          "canvas's own, measured apart); wall = edges + fit + writing (background overlays "
           "drained at the end); cpu x = process CPU time of the whole step over that of the same frames' "
           "floor (robust to other jobs' load; rows without writing)")
     print(f"load average during the run: {' '.join(f'{v:.1f}' for v in os.getloadavg())}")
