@@ -6,21 +6,17 @@ Pure: arrays in, arrays out.
 from __future__ import annotations
 
 import numpy as np
-from scipy.linalg import blas as _blas
 
 
 def gram(A: np.ndarray) -> np.ndarray:
-    """AᵀA (float32 or float64 A of shape (rows, n)) by one BLAS syrk call, symmetrised.
+    """AᵀA (float32 or float64 A of shape (rows, n)) by one BLAS gemm.
 
-    syrk is half the work of a general product. numpy's ``A.T @ A`` is a threaded gemm that waits
-    for a second thread on a loaded 2-core machine; measured here under load for an 806×44
-    float32 JᵀWJ: median 0.38 ms that way, 0.06 ms summed over row blocks, 0.03 ms by syrk.
-    Either memory order of A is used without a copy.
+    The fit calls it under one BLAS thread (bemtrack_cli/threads.py ``one_blas_thread``, held
+    by ``api.track_iter`` and batch rows). Multi-threaded, numpy's ``A.T @ A`` waited for a
+    second thread on a loaded 2-core machine (0.38 ms for an 806×44 float32 JᵀWJ), which is why
+    this was a syrk (half the arithmetic) plus a symmetrising copy; single-threaded the gemm is
+    the faster of the two: 44–46 µs against 79–82 µs for a 1100×44 float32 A (3 runs,
+    2026-12-22). Either memory order of A is used without a copy. The result is symmetric to
+    rounding; its users (Cholesky, eigh) read one triangle.
     """
-    syrk = _blas.ssyrk if A.dtype == np.float32 else _blas.dsyrk
-    upper = syrk(1.0, A, trans=1) if A.flags.f_contiguous else syrk(1.0, A.T, trans=0)
-    # syrk leaves the lower triangle zero: adding the transpose doubles only the diagonal
-    # (cheaper than np.triu's mask for a 44×44 matrix)
-    full = upper + upper.T
-    full.flat[::len(full) + 1] = upper.flat[::len(full) + 1]
-    return full
+    return A.T @ A
