@@ -18,8 +18,10 @@ is tracked; on the canvas rows the 640×480 frame's floor, the canvas's own is m
 in ``--rounds`` passes over the sequence; each round gives the median over its frames
 of both and their ratio. Reported: the median over rounds and the minimum over rounds (the figure
 least disturbed by other jobs) of edges + fit and of the floor, the ratio of the medians and of the
-minima, and process CPU time beside wall time. The headline (the issue's two targets) runs the
-gripper and the dense gripper alternately, round by round, and prints every round's ratio.
+minima, and process CPU time beside wall time. The headline (the issue's targets) runs the
+gripper and the dense gripper, on 640×480 and on the canvas, alternately round by round, and
+prints every round's ratio to the floor and the median over rounds of canvas / 640×480 (two
+figures of the same round, so a change of machine load between the table's rows does not enter).
 Targets (issue 13): edges + fit ≤ 1.0× the floor (overlays off), with default outputs ≤ 1.5×,
 1920×1440 ≤ 1.3× of 640×480. ``--solvers`` adds the older solver comparison (BFGS, KD-tree, the
 paper's configuration).
@@ -150,20 +152,21 @@ def measure(frames, labels, truth, overrides, rounds, write=None, finite_differe
     return figures
 
 
-def headline(frames, labels, configurations, rounds):
-    """Per-round edges + fit / floor of several configurations (name -> overrides, no outputs)
-    whose passes alternate round by round (the order turned every round), so that a burst of
-    other jobs' load falls on all of them alike. Returns name -> list of round figures."""
+def headline(labels, configurations, rounds):
+    """Per-round figures of several configurations (name -> (frames, floor frames, overrides), no
+    outputs) whose passes alternate round by round (the order turned every round), so that a
+    burst of other jobs' load falls on all of them alike. Returns name -> list of round figures."""
     prepared = {}
-    for name, overrides in configurations.items():
+    for name, (frames, floor_frames, overrides) in configurations.items():
         config = load_config(CONFIG, overrides)
-        prepared[name] = (build.model_for_tracking(config, None), build.settings_from_config(config), config)
+        prepared[name] = (frames, floor_frames, build.model_for_tracking(config, None),
+                          build.settings_from_config(config), config)
     figures = {name: [] for name in configurations}
     order = list(configurations)
     for k in range(rounds):
         for name in (order if k % 2 == 0 else order[::-1]):
-            model, settings, config = prepared[name]
-            rows, _ = track_pass(frames, labels, model, settings, config)
+            frames, floor_frames, model, settings, config = prepared[name]
+            rows, _ = track_pass(frames, labels, model, settings, config, floor_frames=floor_frames)
             figures[name].append(round_figures(rows))
     return figures
 
@@ -187,7 +190,7 @@ def main() -> None:
     parser.add_argument("--set", default="control", help="sample set under sample_data/gripper")
     parser.add_argument("--rounds", "--repeat", type=int, default=5, help="passes over the sequence")
     parser.add_argument("--headline-rounds", type=int, default=15,
-                        help="rounds of the gripper / dense gripper headline (alternating)")
+                        help="rounds of the headline (gripper, dense gripper, on 640x480 and the canvas, alternating)")
     parser.add_argument("--solvers", action="store_true", help="also the older solver comparison")
     args = parser.parse_args()
     frames, labels, truth = load_set(args.set)
@@ -234,23 +237,26 @@ def main() -> None:
               f"{f['track'] / floor:>5.2f} {f['min_track'] / min_floor:>5.2f} {f['wall']:>6.2f} "
               f"{cpu_ratio if write is None else float('nan'):>6.2f} {1e3 / f['track']:>5.0f} "
               f"{f['iterations']:>5.0f} {f['error']:>7.3f}")
-    print(f"\nheadline: edges + fit / floor per round, gripper and dense gripper alternating round by round "
-          f"({args.headline_rounds} rounds; wall, CPU time in brackets):")
-    for name, passes in headline(frames, labels, {"gripper": [], "dense gripper": DENSE},
-                                 args.headline_rounds).items():
-        ratios = np.array([f["track"] / f["floor"] for f in passes])
-        cpu = np.array([f["cpu_track"] / f["cpu_floor"] for f in passes])
-        track, floor = min(f["track"] for f in passes), min(f["floor"] for f in passes)
+    print(f"\nheadline: edges + fit / floor per round, the gripper and the dense gripper on 640x480 and on "
+          f"the canvas alternating round by round ({args.headline_rounds} rounds; wall, CPU time in brackets):")
+    passes = headline(labels, {"gripper": (frames, None, []), "dense gripper": (frames, None, DENSE),
+                               "gripper canvas": (canvas, frames, canvas_pose),
+                               "dense canvas": (canvas, frames, DENSE + canvas_pose)}, args.headline_rounds)
+    for name in ("gripper", "dense gripper"):
+        ratios = np.array([f["track"] / f["floor"] for f in passes[name]])
+        cpu = np.array([f["cpu_track"] / f["cpu_floor"] for f in passes[name]])
+        track, floor = min(f["track"] for f in passes[name]), min(f["floor"] for f in passes[name])
         print(f"  {name:14} {' '.join(f'{r:.2f}({c:.2f})' for r, c in zip(ratios, cpu))}")
         print(f"  {'':14} median {np.median(ratios):.2f} (CPU {np.median(cpu):.2f}), {np.sum(ratios <= 1.0)}"
               f"/{len(ratios)} rounds <= 1.0; min over rounds: edges + fit {track:.2f} ms, floor "
               f"{floor:.2f} ms = {track / floor:.2f}x")
-    small, large = figures["gripper, no outputs"], figures[f"gripper on {CANVAS[1]}x{CANVAS[0]} canvas"]
-    dense, dense_large = figures["dense gripper (spacing 0.75)"], figures[f"dense gripper on {CANVAS[1]}x{CANVAS[0]}"]
-    print(f"canvas / 640x480 (edges + fit): gripper {large['track'] / small['track']:.2f}x, "
-          f"dense {dense_large['track'] / dense['track']:.2f}x wall; gripper "
-          f"{large['cpu_track'] / small['cpu_track']:.2f}x, dense {dense_large['cpu_track'] / dense['cpu_track']:.2f}x "
-          f"CPU time (target <= 1.3x)")
+    print(f"canvas {CANVAS[1]}x{CANVAS[0]} / 640x480, edges + fit of the same round (target <= 1.3x):")
+    for name, small in (("gripper canvas", "gripper"), ("dense canvas", "dense gripper")):
+        ratios = np.array([c["track"] / f["track"] for c, f in zip(passes[name], passes[small])])
+        cpu = np.array([c["cpu_track"] / f["cpu_track"] for c, f in zip(passes[name], passes[small])])
+        print(f"  {name:14} median {np.median(ratios):.2f} (CPU {np.median(cpu):.2f}), rounds "
+              f"{ratios.min():.2f}-{ratios.max():.2f}; min over rounds {min(c['track'] for c in passes[name]):.2f} "
+              f"against {min(f['track'] for f in passes[small]):.2f} ms")
     print("e+f = edges + fit; x floor = e+f / floor, of the medians and of the minima over rounds (on the "
           "canvas rows against the 640x480 floor, which they alternate with; their floor column is the "
           "canvas's own, measured apart); wall = edges + fit + writing (background overlays "

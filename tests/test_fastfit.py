@@ -98,9 +98,10 @@ def test_compiled_pass_grows_a_first_box_map_as_the_numpy_lookup_does(model, edg
 def test_configurations_it_does_not_cover_take_the_numpy_path(model, edges):
     problem = make_problem(model, TrackSettings(edge_low=40, edge_high=120))
     z = problem.pack(TRUE_POSE, np.zeros(model.n_modes))
-    assert fastfit.line_terms(problem, NearestEdge(edges.points, edges.normals), z, 8) is None   # KD-tree
+    assert problem.line_terms(z, NearestEdge(edges.points, edges.normals), 8) is None   # KD-tree
     point = make_problem(model, TrackSettings(edge_low=40, edge_high=120, distance="point"))
-    assert fastfit.line_terms(point, _grid(edges), z, 8) is None
+    assert point.line_terms(z, _grid(edges), 8) is None
+    assert problem.line_terms(z, _grid(edges), 8) is not None
 
 
 def test_tracking_with_the_compiled_pass_follows_the_numpy_path(model):

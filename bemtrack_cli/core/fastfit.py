@@ -53,15 +53,13 @@ class LineTerms:
     sq: np.ndarray
 
 
-def line_terms(problem, edges, z: np.ndarray, n_params: int) -> LineTerms | None:
-    """The data terms of ``problem`` at ``z`` for the first ``n_params`` parameters, or None
-    when the compiled pass does not cover this problem or field (then use the numpy path)."""
-    if not supports(problem, edges):
-        return None
+def line_terms(problem, edges, z: np.ndarray, n_params: int) -> LineTerms:
+    """The data terms of ``problem`` at ``z`` for the first ``n_params`` parameters; the caller
+    checks :func:`supports` first (``TemplateProblem.line_terms``)."""
     moved = problem.transform(z)
     rotated = problem._rotated_reference(z)
     theta, scale = float(z[0]) / problem.radius, float(z[1]) / problem.radius
-    B = problem._B_points[np.dtype(np.float64)]
+    B = problem.B
     n_points = len(moved)
     rows = np.empty((2 * n_points, n_params), dtype=np.float32)
     gradient = np.empty(n_params)
