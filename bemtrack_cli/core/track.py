@@ -170,7 +170,10 @@ def make_problem(model: Model, settings: TrackSettings) -> TemplateProblem:
 
 
 def _image_points(pose: Pose, ref_points: np.ndarray) -> np.ndarray:
-    return np.array([pose.x, pose.y]) + pose.scale * ref_points @ rotation(pose.theta).T
+    """X + S R(θ) r for reference points r (M, 2): as complex numbers one multiply-add."""
+    r = np.ascontiguousarray(ref_points, dtype=np.float64).view(np.complex128)[:, 0]
+    turn = pose.scale * complex(np.cos(pose.theta), np.sin(pose.theta))
+    return (r * turn + complex(pose.x, pose.y)).view(np.float64).reshape(-1, 2)
 
 
 def template_xy(model: Model, pose: Pose, coeffs: np.ndarray) -> np.ndarray:
