@@ -24,6 +24,7 @@ import numpy as np
 from . import build, readers
 from .config import Config
 from .config import load_config as _load_config
+from .core import fastfit
 from .core.classifier import MlpWeights
 from .core.model import Model
 from .core.track import FrameResult, Tracker, calibrate_edge_offset, template_xy
@@ -173,6 +174,8 @@ def track_iter(frames: FrameInput, config: Config | Mapping | str | os.PathLike,
     policy = on_bad_frame or config.track.on_bad_frame
     if tracker is None:
         tracker = new_tracker(config, model, classifier)
+    if config.optimizer.compiled == "auto":
+        tracker.use_compiled(fastfit.worth_compiling(len(source), len(tracker.model.template_points)))
     edges_checked = False
     # one BLAS thread while tracking: its products here are small, and a second thread only
     # spins (bemtrack_cli/threads.py); the caller's code between frames runs under it too

@@ -175,7 +175,9 @@ def settings_from_config(config: Config) -> TrackSettings:
         quality_radius=config.track.quality_radius, min_quality=config.track.min_quality,
         # the classifier samples up to `samples` px along each edge normal inside the edge window;
         # None: the blur's own support (core/edges.py window_pad) is the larger
-        band_pad=_band_pad(config))
+        band_pad=_band_pad(config),
+        # 'auto' is decided per run, from its length (api.track_iter)
+        compiled=config.optimizer.compiled != "never")
 
 
 def _band_pad(config: Config) -> float | None:

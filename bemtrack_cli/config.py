@@ -163,6 +163,10 @@ class OptimizerConfig:
     # less than this share of are held to the previous frame's deformation (core/prior.py
     # FrameHold); 0 = off
     hold: float = HOLD_THRESHOLD
+    # the fit's per-point pass compiled with Numba (core/fastfit.py): 'auto' when the run is long
+    # enough to pay for loading it (frames × template points ≥ fastfit.BREAK_EVEN_POINT_FRAMES),
+    # 'always', or 'never' (the numpy code); the results agree to ~1e-6 px
+    compiled: str = "auto"
 
 
 @dataclass(frozen=True)
@@ -805,7 +809,7 @@ def _parse_classifier(root: Section, base_dir: Path) -> ClassifierConfig:
 
 def _parse_optimizer(root: Section) -> OptimizerConfig:
     section = root.sub("optimizer", ("method", "max_iter", "tol", "regularization", "modes", "prior",
-                                     "prior_threshold", "hold"))
+                                     "prior_threshold", "hold", "compiled"))
     loads = root.raw.get("loads") if isinstance(root.raw, Mapping) else None
     declared = isinstance(loads, Mapping) and any(loads.get(k) is not None for k in ("contact", "support"))
     # with declared loads the modes are few (the loaded elements' tractions): keep them all
@@ -819,6 +823,7 @@ def _parse_optimizer(root: Section) -> OptimizerConfig:
         prior=section.choice("prior", OptimizerConfig.prior, ("auto", "energy", "unobserved")),
         prior_threshold=section.number("prior_threshold", OptimizerConfig.prior_threshold, check=open_interval(0, 1)),
         hold=section.number("hold", OptimizerConfig.hold, check=closed_interval(0, 1)),
+        compiled=section.choice("compiled", OptimizerConfig.compiled, ("auto", "always", "never")),
     )
 
 

@@ -3,12 +3,12 @@
 The tracker's linear algebra is small (a 44×44 normal matrix from ~1000 rows, matrix-vector
 products with the (2M, m) mode matrix): a second BLAS thread does not shorten it. What it does is
 spin. OpenBLAS's worker threads busy-wait for the next call, so with its default two threads a
-`bemtrack track` run used two cores' CPU time for one core's work: 8.0–9.3 ms of CPU for
-4.0–4.7 ms of wall per frame on the bundled gripper, against 5.5–6.3 ms with one thread
-(/tmp measurements of 2026-12-22, README "Speed"). On a loaded machine it is worse: a 1102×44
-``ssyrk`` took 74 µs median but 0.6–3.9 ms mean (p99 8–44 ms) with two threads while another
-process ran, and 78–87 µs mean with one. So tracking (``api.track_iter``) and batch rows hold
-BLAS at one thread, through threadpoolctl.
+`bemtrack track` run used two cores' CPU time for one core's work (bundled gripper, least and
+median of 12 passes: 8.0–8.7 ms of CPU a frame for 4.0–4.2 ms of wall; 5.5–6.0 ms of CPU with
+one thread), and the spinning thread took the second core from whatever ran beside it. On a loaded machine it was
+worse: a 1102×44 ``ssyrk`` took 74 µs median but 0.6–3.9 ms mean (p99 8–44 ms) with two threads
+while another process ran, 78–87 µs mean with one (README "Speed", 2026-12-22). So tracking
+(``api.track_iter``) and batch rows hold BLAS at one thread, through threadpoolctl.
 """
 
 from __future__ import annotations

@@ -22,6 +22,9 @@ minima, and process CPU time beside wall time. The headline (the issue's targets
 gripper and the dense gripper, on 640×480 and on the canvas, alternately round by round, and
 prints every round's ratio to the floor and the median over rounds of canvas / 640×480 (two
 figures of the same round, so a change of machine load between the table's rows does not enter).
+The tracker runs with the compiled loops (core/fastfit.py) as a long run does
+(``optimizer.compiled: auto`` uses them from 750 000 point-frames; an 8-frame ``bemtrack track``
+of the gripper runs the numpy code, whose rows are the "numpy fit" ones).
 Targets (issue 13): edges + fit ≤ 1.0× the floor (overlays off), with default outputs ≤ 1.5×,
 1920×1440 ≤ 1.3× of 640×480. ``--solvers`` adds the older solver comparison (BFGS, KD-tree, the
 paper's configuration).
@@ -211,7 +214,9 @@ def main() -> None:
         ("gripper, CSVs (--no-overlays)", frames, truth, [], "csv"),
         ("gripper, CSVs + overlays (default)", frames, truth, [], "overlays"),
         (f"gripper on {CANVAS[1]}x{CANVAS[0]} canvas", canvas, shifted_truth(truth, offset), canvas_pose, None),
+        ("gripper, numpy fit (compiled: never)", frames, truth, ["optimizer.compiled=never"], None),
         ("dense gripper (spacing 0.75)", frames, truth, DENSE, None),
+        ("dense gripper, numpy fit", frames, truth, DENSE + ["optimizer.compiled=never"], None),
         ("dense gripper, default outputs", frames, truth, DENSE, "overlays"),
         (f"dense gripper on {CANVAS[1]}x{CANVAS[0]}", canvas, shifted_truth(truth, offset),
          DENSE + canvas_pose, None),

@@ -155,6 +155,10 @@ optimizer:
   # less than this share (0..1) of are held to the previous frame's deformation (an occluded
   # part stays where it was instead of running to the occluder). 0 = off. Default 0.25.
   hold: 0.25
+  # The fit's inner loop compiled with Numba: auto (when the run is long enough to pay the ~0.9 s
+  # it takes to load: frames x template points >= 750 000) | always | never (numpy). The results
+  # agree to ~1e-6 px. Default auto.
+  compiled: auto
 
 track:
   # A template point counts as supported if an edge lies within this distance, px (> 0). Default 2.

@@ -1,6 +1,9 @@
 """The compiled per-point pass of the fit (core/fastfit.py) gives the numpy path's numbers."""
 
 import dataclasses
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -135,3 +138,31 @@ def test_compiled_edge_refinement_is_the_numpy_one_bit_for_bit(subpixel):
     for want, got in zip(edges_mod._refined(pixels, gx, gy, subpixel),
                          edges_mod._refined_compiled(pixels, gx, gy, subpixel)):
         assert np.array_equal(want, got)
+
+
+def test_a_run_compiles_only_when_it_is_long_enough_to_pay_for_it():
+    """optimizer.compiled: auto compares frames × template points with the break-even; 'always'
+    and 'never' decide alone."""
+    import bemtrack_cli as bt
+    from bemtrack_cli import api
+
+    assert not fastfit.worth_compiling(8, 799)
+    assert fastfit.worth_compiling(1000, 799) and fastfit.worth_compiling(1, fastfit.BREAK_EVEN_POINT_FRAMES)
+    control = Path(__file__).resolve().parents[1] / "sample_data" / "gripper" / "control"
+    config_path = control.parents[2] / "configs" / "gripper.yaml"
+    for choice, want in (("auto", False), ("always", True), ("never", False)):
+        config = bt.load_config(config_path, [f"optimizer.compiled={choice}"])
+        tracker = api.new_tracker(config)
+        results = list(bt.track_iter(bt.open_sequence(control, frames="0-1"), config, tracker=tracker))
+        assert tracker.problem.compiled is want and tracker.settings.compiled is want
+        assert not any(r.lost for r in results)
+
+
+def test_a_short_run_does_not_load_numba():
+    """Loading the compiled code costs ~0.9 s a process: an 8-frame run must not pay it."""
+    repo = Path(__file__).resolve().parents[1]
+    code = ("import sys, bemtrack_cli as bt; "
+            f"list(bt.track_iter(bt.open_sequence({str(repo / 'sample_data/gripper/control')!r}), "
+            f"bt.load_config({str(repo / 'configs/gripper.yaml')!r}))); print('numba' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
+    assert out.stdout.strip() == "False", out.stderr

@@ -75,15 +75,18 @@ def _bilinear_many(fields, xy: np.ndarray) -> list[np.ndarray]:
 
 
 def detect_edges(image: np.ndarray, low: float, high: float, sigma: float = 1.0,
-                 subpixel: bool = True) -> EdgeMap:
-    """Canny edges of a grey image (any numeric range; thresholds are in Sobel-gradient units)."""
+                 subpixel: bool = True, *, compiled: bool = False) -> EdgeMap:
+    """Canny edges of a grey image (any numeric range; thresholds are in Sobel-gradient units).
+
+    ``compiled``: the sub-pixel step by the compiled loop when Numba is there, the same points bit
+    for bit (the tracker's choice, ``TrackSettings.compiled``; False does not load Numba)."""
     image = image if image.dtype == np.float32 else image.astype(np.float32)
     gx, gy = smoothed_gradients(image, sigma)
     as_int16 = (lambda g: g.astype(np.int16)) if _gradients_fit_int16(image) else _as_int16
     canny = cv2.Canny(as_int16(gx), as_int16(gy), float(low), float(high), L2gradient=True)
     found = cv2.findNonZero(canny)
     pixels = np.zeros((0, 2), np.int64) if found is None else found.reshape(-1, 2).astype(np.int64)
-    if fastfit.AVAILABLE and len(pixels):
+    if compiled and fastfit.AVAILABLE and len(pixels):
         points, normals, magnitude = _refined_compiled(pixels, gx, gy, subpixel)
     else:
         points, normals, magnitude = _refined(pixels, gx, gy, subpixel)
@@ -196,7 +199,7 @@ def window_box(lo: np.ndarray, hi: np.ndarray, shape: tuple[int, int], pad: floa
 
 
 def detect_edges_in(image: np.ndarray, box: tuple[int, int, int, int], low: float, high: float,
-                    sigma: float = 1.0, subpixel: bool = True) -> EdgeMap:
+                    sigma: float = 1.0, subpixel: bool = True, *, compiled: bool = False) -> EdgeMap:
     """Canny edges of one window of ``image``, in image coordinates.
 
     Only the window is converted, blurred, differentiated and thresholded, so the cost follows
@@ -221,7 +224,7 @@ def detect_edges_in(image: np.ndarray, box: tuple[int, int, int, int], low: floa
         Edges of the window with pixels and points in image coordinates and ``shape`` the frame's.
     """
     x0, y0, x1, y1 = box
-    local = detect_edges(image[y0:y1, x0:x1], low, high, sigma, subpixel)
+    local = detect_edges(image[y0:y1, x0:x1], low, high, sigma, subpixel, compiled=compiled)
     origin = np.array([x0, y0])
     return EdgeMap(local.pixels + origin, local.points + origin, local.normals, local.magnitude,
                    tuple(image.shape[:2]))

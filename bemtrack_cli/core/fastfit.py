@@ -36,6 +36,20 @@ _NO_NORMALS = np.zeros((0, 2))
 AVAILABLE = importlib.util.find_spec("numba") is not None and os.environ.get("BEMTRACK_NUMBA", "1") != "0"
 
 
+#: point-frames (template points × frames of a run) from which the compiled loops pay for their
+#: one-off cost: importing Numba and loading the compiled code take ~0.9 s a process (0.2–0.3 s
+#: import, 0.4 s Numba's set-up, 0.25–0.3 s loading the cached code), and they save ~1.25 µs a
+#: template point a frame (1.0 ms a frame for the 799-point gripper, 1.3 ms for 1062 points;
+#: measured 2026-12-22, README "Speed"). Below it a run is faster on the numpy code.
+BREAK_EVEN_POINT_FRAMES = 750_000
+
+
+def worth_compiling(n_frames: int, n_points: int) -> bool:
+    """True when a run of ``n_frames`` frames of an ``n_points`` template is long enough for the
+    compiled loops to save more than they cost to load (``optimizer.compiled: auto``)."""
+    return AVAILABLE and n_frames * n_points >= BREAK_EVEN_POINT_FRAMES
+
+
 @dataclass(frozen=True)
 class LineTerms:
     """One trial point's data terms (the priors are added by the caller).

@@ -101,6 +101,8 @@ class TemplateProblem:
         # pose-only stage of each fit; ``fit`` clears it. None = no hold (the default).
         self.frame_prior = None
         self.hold = None
+        # the compiled per-point pass where it applies (core/fastfit.py); False = numpy only
+        self.compiled = True
 
     # --- parameter packing ---
     def pack(self, pose: Pose, coeffs: np.ndarray) -> np.ndarray:
@@ -352,7 +354,7 @@ class TemplateProblem:
         """The compiled pass's :class:`~bemtrack_cli.core.fastfit.LineTerms` at z for (at least)
         ``n_params`` parameters, the last two kept; None where it does not apply, or with
         ``n_params=None`` when none is kept for z."""
-        if self.has_targets or not fastfit.supports(self, edges):
+        if not self.compiled or self.has_targets or not fastfit.supports(self, edges):
             return None
         key = (edges.token, z.tobytes(), self.measure)      # the measure changes when annealing
         for cached_key, cached_n, cached in self._terms_cache:

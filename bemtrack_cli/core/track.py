@@ -84,6 +84,10 @@ class TrackSettings:
     # FrameHold): the share-of-observability threshold below which a direction is held to the
     # previous frame's deformation; 0 = off. Meaningful with the 'unobserved' prior only.
     hold: float = 0.0
+    # The fit's per-point pass and the sub-pixel step compiled (core/fastfit.py) when Numba is
+    # there; False = the numpy code (the same numbers to rounding). `optimizer.compiled: auto`
+    # decides per run (api.track_iter, fastfit.worth_compiling).
+    compiled: bool = True
 
 
 # classifier hook: (image, edges) -> boolean keep mask
@@ -166,6 +170,7 @@ def make_problem(model: Model, settings: TrackSettings) -> TemplateProblem:
                               point_weights=corner_weights(model, settings.corner_clearance))
     if settings.hold > 0:
         problem.frame_prior = FrameHold(model, normals, settings.hold, radius=settings.gate)
+    problem.compiled = settings.compiled
     return problem
 
 
@@ -295,6 +300,11 @@ class Tracker:
         self.problem = make_problem(model, settings)
         self.edge_offset_known = True   # False: measure it on the first frame (edges.offset: auto)
 
+    def use_compiled(self, compiled: bool) -> None:
+        """Fit (and refine edges) with the compiled loops or the numpy code from now on."""
+        self.settings = dataclasses.replace(self.settings, compiled=bool(compiled))
+        self.problem.compiled = self.settings.compiled
+
     def use_edge_offset(self, offset: float | tuple) -> None:
         """Track with this edge offset from now on (e.g. one measured on the first frame)."""
         self.settings = dataclasses.replace(self.settings, edge_offset=offset)
@@ -390,10 +400,10 @@ def _band_edges(image: np.ndarray, box, template: np.ndarray, settings: TrackSet
     keep mask, computed on the window's pixels only."""
     low, high, sigma, subpixel = settings.edge_low, settings.edge_high, settings.edge_sigma, settings.subpixel
     if box is None:
-        edges = detect_edges(image, low, high, sigma, subpixel)
+        edges = detect_edges(image, low, high, sigma, subpixel, compiled=settings.compiled)
         window, origin = image, np.zeros(2)
     else:
-        edges = detect_edges_in(image, box, low, high, sigma, subpixel)
+        edges = detect_edges_in(image, box, low, high, sigma, subpixel, compiled=settings.compiled)
         # only the ROI's edges: those are the whole frame's, the window's rim may not be
         edges = edges.subset(_roi_edges(edges, template, settings.roi_margin + 1.0))
         x0, y0, x1, y1 = box
