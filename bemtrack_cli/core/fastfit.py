@@ -38,9 +38,10 @@ AVAILABLE = importlib.util.find_spec("numba") is not None and os.environ.get("BE
 
 #: point-frames (template points × frames of a run) from which the compiled loops pay for their
 #: one-off cost: importing Numba and loading the compiled code take ~0.9 s a process (0.2–0.3 s
-#: import, 0.4 s Numba's set-up, 0.25–0.3 s loading the cached code), and they save ~1.25 µs a
-#: template point a frame (1.0 ms a frame for the 799-point gripper, 1.3 ms for 1062 points;
-#: measured 2026-12-22, README "Speed"). Below it a run is faster on the numpy code.
+#: import, 0.4 s Numba's set-up, 0.25–0.3 s loading the cached code), and they save 1–1.8 µs a
+#: template point a frame (0.5–1.0 ms a frame for the 799-point gripper, 1.3–1.8 ms for 1062
+#: points; measured 2026-12-22, README "Speed"): ~0.9 s / 1.25 µs. Below it the numpy code is
+#: the faster run.
 BREAK_EVEN_POINT_FRAMES = 750_000
 
 
