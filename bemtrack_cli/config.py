@@ -783,16 +783,18 @@ def _parse_error(root: Section) -> ErrorConfig:
 def _parse_classifier(root: Section, base_dir: Path) -> ClassifierConfig:
     section = root.sub("classifier", ("kind", "samples", "intensity", "threshold", "model",
                                       "hidden"))
-    kind = section.choice("kind", ClassifierConfig.kind, ("none", "intensity", "nn", "polarity", "profile"))
+    kind = section.choice("kind", ClassifierConfig.kind, ("none", "intensity", "nn", "polarity", "profile",
+                                                          "interior"))
     intensity = section.number("intensity", None, nullable=True)
     threshold = section.number("threshold", None, check=greater(0), nullable=True)
     if kind == "intensity":
         for key, value in (("intensity", intensity), ("threshold", threshold)):
             if value is None:
                 section.problem(key, "required when classifier.kind is 'intensity'")
-    if kind == "profile" and threshold is None:
-        section.problem("threshold", "required when classifier.kind is 'profile' (the largest RMS "
-                        "profile difference kept, in units of the first frame's contrast, e.g. 0.5)")
+    if kind in ("profile", "interior") and threshold is None:
+        section.problem("threshold", f"required when classifier.kind is {kind!r} (the largest RMS "
+                        "profile difference kept, in units of the first frame's contrast, e.g. "
+                        f"{0.5 if kind == 'profile' else 0.1})")
     return ClassifierConfig(
         kind=kind,
         samples=section.integer("samples", ClassifierConfig.samples, check=integer_range(1, 50)),

@@ -188,8 +188,8 @@ BAD_KEYS = [
     ({"error.measure": "LSE"}, "error.measure: must be one of 'lse', 'cauchy', got 'LSE'"),
     ({"error.measure": 3}, "error.measure: must be one of 'lse', 'cauchy', got 3"),
     ({"classifier.kind": "nnc"},
-     "classifier.kind: must be one of 'none', 'intensity', 'nn', 'polarity', 'profile', got 'nnc' "
-     "(did you mean 'nn'?)"),
+     "classifier.kind: must be one of 'none', 'intensity', 'nn', 'polarity', 'profile', 'interior', "
+     "got 'nnc' (did you mean 'nn'?)"),
     ({"optimizer.method": "lbfgs"},
      "optimizer.method: must be one of 'gn', 'bfgs', got 'lbfgs' (did you mean 'bfgs'?)"),
     ({"track.on_bad_frame": "skipp"},

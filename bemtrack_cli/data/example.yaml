@@ -115,15 +115,17 @@ error:
   flow_window: 5
 
 classifier:
-  # Edge classifier rejecting spurious edges: none | intensity | nn (neural network). Default none.
+  # Edge classifier rejecting spurious edges: none | intensity | nn (neural network) | polarity |
+  # profile | interior (gates learned from the first frame, core/polarity.py). Default none.
   kind: none
   # Intensity samples per side along the edge normal (integer 1..50). Default 5.
   samples: 5
   # Intensity classifier: the object's expected intensity C (gray level). Default null;
   # required when kind is intensity.
   intensity: null
-  # Intensity classifier: tolerance H on |intensity - C| (> 0). Default null; required when
-  # kind is intensity.
+  # Intensity classifier: tolerance H on |intensity - C| (> 0); profile/interior gates: the
+  # largest RMS profile difference kept, in units of the first frame's contrast. Default null;
+  # required when kind is intensity, profile or interior.
   threshold: null
   # NN classifier: path of the trained classifier (clf.npz), written by `bemtrack
   # train-classifier`. Default null.
