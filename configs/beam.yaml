@@ -22,6 +22,10 @@ edges: {low: 40, high: 120, sigma: 1.0}
 error:
   measure: cauchy
 
+classifier:                # only edges with the body's own interior on their inner side
+  kind: interior           # (core/polarity.py): drops clutter lying along the boundary
+  threshold: 0.1           # RMS / first-frame contrast; measured in configs/fidelity.yaml
+
 loads:
   contact: [[1, 2]]        # the tip face
   support: [[3, 0]]        # the clamped end

@@ -23,6 +23,10 @@ edges: {low: 40, high: 120, sigma: 1.0}
 error:
   measure: cauchy
 
+classifier:                # only edges with the body's own interior on their inner side
+  kind: interior           # (core/polarity.py): drops clutter lying along the boundary
+  threshold: 0.1           # RMS / first-frame contrast; measured in configs/fidelity.yaml
+
 loads:
   contact: [[0, 1]]        # the indenter touches the top face
   support: [[2, 3]]        # clamped bottom face
