@@ -5,11 +5,16 @@
 # Each set is tracked with its body's own config (sets[].config); loads.contact/support are
 # declared there (the support clamped, loads.clamp), so optimizer.prior 'auto' is 'unobserved'.
 # Thresholds are set only where the current prior meets the issue's targets (measured; see
-# README "Forces"): block control and spurious, beam control, cell-push control's mean,
-# cell-aspiration spurious, the cells' contours and forces. The occlusion sets are not yet
-# tracked within the issue's 0.6 px; their limits below are regression guards just above what
-# the per-frame prior (optimizer.hold, core/prior.py FrameHold) measures today (block 1.67,
-# cell-push 0.94, cell-aspiration 2.01, beam 0.81 px). The other spurious sets carry no limit.
+# README "Forces"): block control and spurious, beam control and spurious, cell-push control's
+# mean, cell-aspiration spurious, the cells' contours and forces. The spurious sets are tracked
+# with the interior gate of the body configs (classifier.kind interior, threshold 0.1,
+# core/polarity.py): without it block 0.341, cell-push 1.136, cell-aspiration 0.567, beam
+# 1.648 px; with it 0.224, 0.875, 0.554, 0.256 (controls unchanged). cell-push spurious carries
+# no limit: its error is the round cell's rotation about its centre (0.5-1.9 deg; with that
+# rotation removed 0.17 px), which its outline does not fix, not clutter left in the fit. The
+# occlusion sets are not yet tracked within the issue's 0.6 px; their limits below are
+# regression guards just above what the per-frame prior (optimizer.hold, core/prior.py
+# FrameHold) measures today (block 1.64, cell-push 0.90, cell-aspiration 1.93, beam 0.76 px).
 
 config: block.yaml                  # base config (each set names its own)
 
@@ -42,6 +47,7 @@ thresholds:                         # metric limits (evaluate summary keys) per 
     block-spurious: {fiducial_mean_px: 0.6}
     cell-aspiration-spurious: {fiducial_mean_px: 0.6}
     beam-control: {fiducial_mean_px: 0.3, fiducial_max_px: 1.0, hausdorff_max_px: 1.5}
+    beam-spurious: {fiducial_mean_px: 0.6}
     block-occlusion: {fiducial_mean_px: 2.0}
     cell-push-occlusion: {fiducial_mean_px: 1.1}
     cell-aspiration-occlusion: {fiducial_mean_px: 2.3}

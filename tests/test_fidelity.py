@@ -467,3 +467,23 @@ def test_the_aspirated_cell_is_fitted_to_convergence(aspiration_set, tmp_path):
     assert summary["force_error_contact_last"] <= 0.05
     assert summary["force_error_contact_loaded_max"] <= 0.10
 
+
+
+@pytest.fixture(scope="module")
+def beam_spurious_set(tmp_path_factory):
+    return synthetic_set(tmp_path_factory, "beam", "spurious")
+
+
+@pytest.mark.slow
+def test_the_interior_gate_keeps_the_beam_off_the_clutter_along_it(beam_spurious_set, tmp_path):
+    """configs/beam.yaml's interior gate (core/polarity.py): the clutter lying along the thin
+    beam (fibres, wires under and beside it, same polarity and orientation as its faces) pulls
+    the ungated fit onto it from frame 3 on (1.648 px mean, Hausdorff 13.7 px, measured); with
+    the gate 0.256 px, Hausdorff 1.16 px."""
+    beam = BLOCK.with_name("beam.yaml")
+    gated = track_and_evaluate(beam_spurious_set, beam, tmp_path / "gated")["summary"]
+    plain = track_and_evaluate(beam_spurious_set, beam, tmp_path / "plain",
+                               "classifier.kind=none")["summary"]
+    assert gated["fiducial_mean_px"] <= 0.6
+    assert gated["hausdorff_max_px"] <= 2.0
+    assert plain["fiducial_mean_px"] > 1.0 and plain["hausdorff_max_px"] > 5.0

@@ -125,11 +125,17 @@ def block_spurious_set(tmp_path_factory):
 @pytest.mark.slow
 def test_a_clamped_support_keeps_clutter_from_sliding_the_block(block_spurious_set, tmp_path):
     """Clutter under the block's faces slides them along themselves when the support may deform:
-    2.90 px mean fiducial error with loads.clamp=false, 0.39 px clamped (measured)."""
-    clamped = _run(block_spurious_set, CONFIGS / "block.yaml", tmp_path / "clamped")
-    free = _run(block_spurious_set, CONFIGS / "block.yaml", tmp_path / "free", "loads.clamp=false")
+    without the interior edge gate (classifier.kind=none) 2.92 px mean fiducial error with
+    loads.clamp=false, 0.34 px clamped (measured). The gate of configs/block.yaml
+    (core/polarity.py) drops most of that clutter: 0.29 px unclamped, 0.22 px clamped."""
+    config = CONFIGS / "block.yaml"
+    clamped = _run(block_spurious_set, config, tmp_path / "clamped", "classifier.kind=none")
+    free = _run(block_spurious_set, config, tmp_path / "free", "classifier.kind=none",
+                "loads.clamp=false")
     assert clamped["fiducial_mean_px"] <= 0.6
     assert free["fiducial_mean_px"] > 1.5
+    gated_free = _run(block_spurious_set, config, tmp_path / "gated", "loads.clamp=false")
+    assert gated_free["fiducial_mean_px"] <= 0.6
 
 
 # --------------------------------------------------------------------------- weak directions
