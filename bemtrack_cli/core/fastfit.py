@@ -13,9 +13,13 @@ with or without the orientation gate); the numpy code stays the reference and th
 every other configuration, and tests/test_fastfit.py holds the two to the same numbers.
 
 The rows are float32, as the numpy path's (JᵀWJ only shapes the step, see
-``optimize._normal_equations``); cost, residuals and JᵀWr are float64. Numba compiles the loop
-on first use and caches it beside this file (``cache=True``); without Numba, or with
-``BEMTRACK_NUMBA=0`` in the environment, :data:`AVAILABLE` is False and the numpy path runs.
+``optimize._normal_equations``); cost, residuals and JᵀWr are float64. core/edges.py compiles
+its sub-pixel step with :func:`lazy_jit` too. Numba compiles a loop on first use and caches it
+beside its source file (``cache=True``). Importing Numba and loading that code cost ~0.9 s a
+process, so a run uses the loops only when it is long enough to win that back
+(``TrackSettings.compiled``, decided per run by ``optimizer.compiled: auto`` and
+:func:`worth_compiling`). Without Numba, or with ``BEMTRACK_NUMBA=0`` in the environment,
+:data:`AVAILABLE` is False and the numpy code runs.
 """
 
 from __future__ import annotations
@@ -32,7 +36,7 @@ import numpy as np
 _NO_NORMALS = np.zeros((0, 2))
 
 #: True when the compiled pass is used (numba installed and not turned off by BEMTRACK_NUMBA=0).
-#: numba itself is imported at the first fit, not with this module (its import takes ~0.5 s).
+#: numba itself is imported at the first compiled call, not with this module.
 AVAILABLE = importlib.util.find_spec("numba") is not None and os.environ.get("BEMTRACK_NUMBA", "1") != "0"
 
 
@@ -83,13 +87,14 @@ def line_terms(problem, edges, z: np.ndarray, n_params: int) -> LineTerms:
     scale_sq = float(problem.measure.scale) ** 2
     min_cos = -1.0 if problem.min_cos is None else problem.min_cos
     ref_normals = problem.ref_normals if problem.ref_normals is not None else _NO_NORMALS
-    while True:
-        cost, n_rows = _compiled_line_pass()(moved, rotated, theta, scale, problem.radius, B, edges._labels,
-                                  edges._point_of_label, edges._width, edges._height, edges._origin_x,
-                                  edges._origin_y, edges.grown, edges.points, edges.normals,
-                                  ref_normals, problem.min_cos is not None, min_cos,
-                                  problem.slide_tolerance, problem.gate_distance, problem.gate_sq,
-                                  problem.point_weights, lse, scale_sq, rows, gradient, sq)
+    line_pass = _compiled_line_pass()
+    while True:      # the label map of edges.NearestEdgeGrid, read as its nearest() reads it
+        cost, n_rows = line_pass(moved, rotated, theta, scale, problem.radius, B, edges._labels,
+                                 edges._point_of_label, edges._width, edges._height, edges._origin_x,
+                                 edges._origin_y, edges.grown, edges.points, edges.normals,
+                                 ref_normals, problem.min_cos is not None, min_cos,
+                                 problem.slide_tolerance, problem.gate_distance, problem.gate_sq,
+                                 problem.point_weights, lse, scale_sq, rows, gradient, sq)
         if n_rows >= 0:
             return LineTerms(cost, rows[:n_rows], gradient, sq)
         edges.grow()         # a point beyond the map's first box: the whole region, as nearest() does
