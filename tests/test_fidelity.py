@@ -468,7 +468,6 @@ def test_the_aspirated_cell_is_fitted_to_convergence(aspiration_set, tmp_path):
     assert summary["force_error_contact_loaded_max"] <= 0.10
 
 
-
 @pytest.fixture(scope="module")
 def beam_spurious_set(tmp_path_factory):
     return synthetic_set(tmp_path_factory, "beam", "spurious")
