@@ -79,8 +79,12 @@ def test_compiled_pass_gives_the_numpy_cost_normal_equations_and_distances(model
     np.testing.assert_allclose(got[1], want[1], rtol=2e-5, atol=2e-5 * np.abs(want[1]).max())
     np.testing.assert_allclose(got[2], want[2], rtol=1e-9, atol=1e-9 * np.abs(want[2]).max())
     np.testing.assert_allclose(got[3], want[3], rtol=1e-12, atol=1e-12)
-    sliding = np.sum((want[3] > 0) & (want[3] < problem.gate_sq))
-    assert 0 < sliding < len(want[3])                   # the case has both kinds of points
+    # the case exercises every branch: matched and unmatched points, and tangent rows for the
+    # matched points that slide past their edge point (more rows than matched points)
+    matched = int(np.sum(want[3] < problem.gate_sq))
+    rows = problem.line_terms(z, field, n).rows
+    assert 0 < matched < len(want[3])
+    assert matched < len(rows) if case != "corner weights 0" else len(rows) > 0
 
 
 def test_compiled_pass_grows_a_first_box_map_as_the_numpy_lookup_does(model, edges):

@@ -153,6 +153,9 @@ def _refine_py(pixels, gx, gy, subpixel, points, normals, magnitude):
         points[k, 1] = y + offset * ny
 
 
+_compiled_refine = fastfit.lazy_jit(_refine_py)
+
+
 #: px of image kept around a window so that its edges are those of the whole frame: the
 #: Gaussian (σ = 1: 4 px radius), Sobel (1), non-maximum suppression (1) and the sub-pixel
 #: samples (±1 px along the normal, bilinear) all read pixels within 8 px of an edge pixel.
@@ -405,6 +408,3 @@ class NearestEdgeGrid(NearestEdge):
         # two gathers rather than one of points and normals side by side: contiguous results make
         # the fit's arithmetic on them faster than the gather costs
         return self.points.take(index, axis=0), None if self.normals is None else self.normals.take(index, axis=0)
-
-
-_compiled_refine = fastfit.lazy_jit(_refine_py)
