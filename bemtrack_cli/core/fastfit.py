@@ -78,7 +78,7 @@ def line_terms(problem, edges, z: np.ndarray, n_params: int) -> LineTerms:
     moved = problem.transform(z)
     rotated = problem._rotated_reference(z)
     theta, scale = float(z[0]) / problem.radius, float(z[1]) / problem.radius
-    B = problem.B
+    B = problem.mode_blocks32          # (M, 2, m) float32: the rows' and JᵀWr's mode columns
     n_points = len(moved)
     rows = np.empty((2 * n_points, n_params), dtype=np.float32)
     gradient = np.empty(n_params)
@@ -114,12 +114,20 @@ def _line_pass_py(moved, rotated, theta, scale, radius, B, labels, point_of_labe
     residual r = (nᵀe, slide(tᵀe)) of e = r'ᵢ − p, its gates, ρ and the weight, and then the
     rows √w·dᵀ∂r'/∂z (d = n, and d = t when sliding) and w·r·dᵀ∂r'/∂z summed into JᵀWr.
     Returns (Σ wᵢρᵢ, number of rows), or (0, −1) when a point falls outside a map that has not
-    grown to its whole region yet. The formulas are those of core/optimize.py, per point."""
+    grown to its whole region yet. The formulas are those of core/optimize.py, per point.
+
+    The mode blocks B (M, 2, m) are float32, as the numpy path's for JᵀWJ: half the bytes of
+    float64, so that they stay in a core's cache between the calls of a fit (680 KB as float64
+    for 1062 points and 40 modes, more than the 512 KB L2 of the machine in README "Speed").
+    JᵀWr sums them in float64 and differs from the numpy path's by ~1e-9 of its size, far below
+    what moves the fit's end point (tests/test_fastfit.py).
+    """
     n_params = gradient.shape[0]
     n_modes = n_params - 4
     c, s = math.cos(theta), math.sin(theta)
     for a in range(n_params):
         gradient[a] = 0.0
+    g_angle = g_scale = g_x = g_y = 0.0        # the pose part of JᵀWr, in registers
     cost = 0.0
     n_rows = 0
     for i in range(moved.shape[0]):
@@ -155,6 +163,8 @@ def _line_pass_py(moved, rotated, theta, scale, radius, B, labels, point_of_labe
         w = weight if lse else weight / (2.0 * scale_sq + d2)
         root_w = math.sqrt(w)
         rx, ry = rotated[i, 0], rotated[i, 1]
+        # w·r·S Rᵀd summed over the point's rows: its mode part of JᵀWr is Bᵢᵀ times that
+        local_wx = local_wy = 0.0
         for tangent_row in range(2 if off_point > tolerance else 1):
             if tangent_row:
                 dx, dy, residual = -ny, nx, slide
@@ -164,10 +174,10 @@ def _line_pass_py(moved, rotated, theta, scale, radius, B, labels, point_of_labe
             # conj(R q)·d: the scale row (real part) and the angle row (imaginary part)
             j_angle = (rx * dy - ry * dx) * scale / radius
             j_scale = (rx * dx + ry * dy) / radius
-            gradient[0] += wr * j_angle
-            gradient[1] += wr * j_scale
-            gradient[2] += wr * dx
-            gradient[3] += wr * dy
+            g_angle += wr * j_angle
+            g_scale += wr * j_scale
+            g_x += wr * dx
+            g_y += wr * dy
             rows[n_rows, 0] = root_w * j_angle
             rows[n_rows, 1] = root_w * j_scale
             rows[n_rows, 2] = root_w * dx
@@ -175,11 +185,18 @@ def _line_pass_py(moved, rotated, theta, scale, radius, B, labels, point_of_labe
             # S Rᵀ d, times the point's (2 × m) mode block
             local_x = scale * (dx * c + dy * s)
             local_y = scale * (dy * c - dx * s)
+            local_wx += wr * local_x
+            local_wy += wr * local_y
+            root_x, root_y = np.float32(root_w * local_x), np.float32(root_w * local_y)
             for k in range(n_modes):
-                j_mode = B[i, 0, k] * local_x + B[i, 1, k] * local_y
-                gradient[4 + k] += wr * j_mode
-                rows[n_rows, 4 + k] = root_w * j_mode
+                rows[n_rows, 4 + k] = B[i, 0, k] * root_x + B[i, 1, k] * root_y
             n_rows += 1
+        for k in range(n_modes):
+            gradient[4 + k] += local_wx * B[i, 0, k] + local_wy * B[i, 1, k]
+    gradient[0] = g_angle
+    gradient[1] = g_scale
+    gradient[2] = g_x
+    gradient[3] = g_y
     return cost, n_rows
 
 

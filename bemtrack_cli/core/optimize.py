@@ -66,6 +66,7 @@ class TemplateProblem:
         self._ByT[np.dtype(np.float32)] = self._ByT[np.dtype(np.float64)].astype(np.float32)
         # per point (M, 2, m), for Jacobian rows of a few points (one contiguous gather)
         self._B_points = {np.dtype(np.float64): self.B, np.dtype(np.float32): self.B.astype(np.float32)}
+        self.mode_blocks32 = self._B_points[np.dtype(np.float32)]   # core/fastfit.py's pass
         self.energy = np.asarray(mode_energy, dtype=np.float64)
         self.measure = measure
         self.alpha = float(regularization)
