@@ -110,11 +110,17 @@ def keep_modes(model: Model, n_modes: int | None) -> Model:
     if n_modes is None or n_modes >= model.n_modes:
         return model
     n_points, n_fid = len(model.template_points), len(model.fiducials)
+    # contiguous copies, not column slices: every frame multiplies each of these by the
+    # coefficients (core/track.py frame_geometry), and a strided matrix-vector product costs
+    # ~1.5× a contiguous one
+    def kept(matrix):
+        return np.ascontiguousarray(matrix[:, :n_modes])
+
     return dataclasses.replace(
-        model, modes=model.modes[:, :n_modes], mode_tractions=model.mode_tractions[:, :n_modes],
-        mode_energy=model.mode_energy[:n_modes],
-        template_map=model.template_map.reshape(2 * n_points, -1)[:, :n_modes],
-        fiducial_map=model.fiducial_map.reshape(2 * n_fid, -1)[:, :n_modes] if n_fid
+        model, modes=kept(model.modes), mode_tractions=kept(model.mode_tractions),
+        mode_energy=model.mode_energy[:n_modes].copy(),
+        template_map=kept(model.template_map.reshape(2 * n_points, -1)),
+        fiducial_map=kept(model.fiducial_map.reshape(2 * n_fid, -1)) if n_fid
         else np.zeros((0, n_modes)))
 
 

@@ -13,6 +13,7 @@ from bemtrack_cli.core.edges import (
     WINDOW_PAD,
     detect_edges,
     detect_edges_in,
+    gaussian_blur,
     window_box,
     window_pad,
 )
@@ -54,6 +55,21 @@ def test_window_pad_holds_the_blur_kernel_radius_plus_four(sigma):
     radius = int(np.flatnonzero(blurred[40]).max()) - 40
     assert window_pad(sigma) == radius + 4
     assert window_pad(1.0) == 8
+
+
+@pytest.mark.parametrize("sigma", [0.5, 1.0, 1.3, 2.0, 3.3])
+@pytest.mark.parametrize("shape", [(228, 480), (9, 9), (2, 50), (1, 50), (50, 1)])
+def test_gaussian_blur_is_cv2_gaussian_blur(sigma, shape):
+    """The separable blur of the edge step gives GaussianBlur's pixels: bit for bit on the
+    OpenCV this was measured on, and to float32 rounding on any build (a build whose GaussianBlur
+    takes another path, e.g. IPP, may round differently)."""
+    image = (np.random.default_rng(3).random(shape) * 255).astype(np.float32)
+    want = cv2.GaussianBlur(image, (0, 0), sigmaX=sigma, sigmaY=sigma, borderType=cv2.BORDER_REPLICATE)
+    got = gaussian_blur(image, sigma)
+    assert got.dtype == np.float32 and got.shape == image.shape
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-4)
+    if cv2.__version__.startswith("5.1") and min(shape) > 1:
+        np.testing.assert_array_equal(got, want)
 
 
 def _tracker_band(sigma, pad=None):

@@ -14,7 +14,7 @@ from bemtrack_cli.core.geometry import apply_pose
 from bemtrack_cli.core.mesh import build_mesh
 from bemtrack_cli.core.model import build_model
 from bemtrack_cli.core.optimize import Pose, TemplateProblem, _normal_equations
-from bemtrack_cli.core.track import Tracker, TrackSettings, make_problem, track_one
+from bemtrack_cli.core.track import Tracker, TrackSettings, make_problem, template_xy, track_one
 
 TRUE_POSE = Pose(324.3, 236.8, np.radians(2.0), 1.01)
 
@@ -227,6 +227,22 @@ def test_frame_without_edges_is_lost_not_an_exception(model):
     assert result.lost and not result.converged
     assert "no edges" in result.message
     assert result.fiducials_xy.shape == (6, 2)
+
+
+def test_tracker_starts_each_frame_from_the_kept_solutions_template(model):
+    """The template a frame's band and gates start from is the last good result's (kept, not
+    recomputed): equal to the template of the kept pose and deformation, not changed by what the
+    caller does with the result, and the kept one again after a lost frame."""
+    tracker = Tracker(model, _settings(), Pose(320.0, 240.0, 0.0, 1.0))
+    first = tracker.step(0, _frame())
+    np.testing.assert_array_equal(tracker.template(), template_xy(model, tracker.pose, tracker.coeffs))
+    kept = tracker.template().copy()
+    first.template_xy[:] = 0.0                  # the caller's array, not the tracker's
+    lost = tracker.step(1, np.full((480, 640), 128.0))
+    assert lost.lost and not first.lost
+    np.testing.assert_array_equal(tracker.template(), kept)
+    tracker.pose = Pose(300.0, 240.0, 0.0, 1.0)   # a solution set from outside is not stale
+    np.testing.assert_array_equal(tracker.template(), template_xy(model, tracker.pose, tracker.coeffs))
 
 
 def test_tracker_that_loses_the_object_says_so(model):

@@ -299,6 +299,7 @@ class Tracker:
         self.settings = settings
         self.problem = make_problem(model, settings)
         self.edge_offset_known = True   # False: measure it on the first frame (edges.offset: auto)
+        self._template = (None, None)   # (key, template points) of the kept solution
 
     def use_compiled(self, compiled: bool) -> None:
         """Fit (and refine edges) with the compiled loops or the numpy code from now on."""
@@ -314,15 +315,26 @@ class Tracker:
     def step(self, label: int, image: np.ndarray) -> FrameResult:
         """Track one frame; a frame of another size than the first is a BadFrameError."""
         self._check_size(image, label)
+        template = self.template()
         if hasattr(self.edge_filter, "follow"):   # polarity/profile gates: the current contour
-            self.edge_filter.follow(template_xy(self.model, self.pose, self.coeffs))
+            self.edge_filter.follow(template)
         result = track_one(image, label, self.model, self.problem, self.settings, self.pose,
-                           self.coeffs, self.edge_filter, self.previous_image)
+                           self.coeffs, self.edge_filter, self.previous_image, template=template)
         if result.lost:
             self.previous_image = None     # the kept solution is an older frame's: no flow from it
         else:
             self.pose, self.coeffs, self.previous_image = result.pose, result.coeffs, image
+            # a copy: the result is the caller's to change
+            self._template = ((self.pose, id(self.coeffs)), result.template_xy.copy())
         return result
+
+    def template(self) -> np.ndarray:
+        """The kept solution's template points in the image (M, 2): the last good result's,
+        without computing them again (a (2M × m) product per frame)."""
+        key = (self.pose, id(self.coeffs))
+        if self._template[0] != key:
+            self._template = (key, template_xy(self.model, self.pose, self.coeffs))
+        return self._template[1]
 
     def skip(self, label: int, reason: str) -> FrameResult:
         """Record an unreadable frame: a lost result at the kept solution, no flow across it."""
@@ -337,7 +349,7 @@ class Tracker:
     def _check_size(self, image: np.ndarray, label: int) -> None:
         shape = tuple(np.shape(image)[:2])
         if self.frame_shape is None:
-            check_template_fits(template_xy(self.model, self.pose, self.coeffs), shape)
+            check_template_fits(self.template(), shape)
             self.frame_shape = shape
         elif shape != self.frame_shape:
             rows, cols = shape
@@ -364,11 +376,13 @@ def check_template_fits(template: np.ndarray, shape: tuple) -> None:
 def track_one(image: np.ndarray, label: int, model: Model, problem: TemplateProblem,
               settings: TrackSettings, pose: Pose, coeffs: np.ndarray,
               edge_filter: EdgeFilter | None = None,
-              previous_image: np.ndarray | None = None) -> FrameResult:
+              previous_image: np.ndarray | None = None, *,
+              template: np.ndarray | None = None) -> FrameResult:
     """Fit one frame starting from (pose, coeffs), the solution on ``previous_image`` if given
-    (with ``settings.flow_weight`` > 0 the optical flow from it adds motion targets)."""
+    (with ``settings.flow_weight`` > 0 the optical flow from it adds motion targets).
+    ``template``: that solution's template points in the image, if known."""
     t0 = time.perf_counter()
-    template = template_xy(model, pose, coeffs)
+    template = template_xy(model, pose, coeffs) if template is None else template
     box = _band_box(template, image.shape, settings)
     if box is not None:
         result = _track_edges(image, box, label, model, problem, settings, pose, coeffs, template,
