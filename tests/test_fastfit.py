@@ -111,6 +111,26 @@ def test_configurations_it_does_not_cover_take_the_numpy_path(model, edges):
     assert problem.line_terms(z, _grid(edges), 8) is not None
 
 
+def test_compiled_transform_is_the_numpy_one(model):
+    """A new deformation goes through the compiled pass (q, R q, X + S R q); a new pose of the
+    same deformation through numpy's rotation. Both give the numpy path's points to rounding."""
+    problem = make_problem(model, TrackSettings(edge_low=40, edge_high=120))
+    z = problem.pack(TRUE_POSE, np.random.default_rng(2).normal(0, 2.0, model.n_modes))
+    turned = z.copy()
+    turned[[0, 2]] += [0.3, 1.5]
+    got = [problem.transform(z).copy(), problem._rotated_reference(z).copy(), problem.transform(turned).copy()]
+    assert problem._reference_key == z[4:].tobytes()
+    saved, fastfit.AVAILABLE = fastfit.AVAILABLE, False
+    try:
+        numpy_problem = make_problem(model, TrackSettings(edge_low=40, edge_high=120))
+        want = [numpy_problem.transform(z), numpy_problem._rotated_reference(z), numpy_problem.transform(turned)]
+    finally:
+        fastfit.AVAILABLE = saved
+    for a, b in zip(got, want):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-10)
+    assert np.abs(got[0] - problem.ref).max() > 1.0        # a deformation that moves points
+
+
 def test_tracking_with_the_compiled_pass_follows_the_numpy_path(model):
     """The same frames tracked both ways: the same iterations, fiducials equal to 1e-6 px."""
     poses = [TRUE_POSE, Pose(326.0, 238.0, np.radians(3.0), 1.02), Pose(329.0, 239.5, np.radians(4.5), 1.0)]

@@ -200,15 +200,46 @@ def _line_pass_py(moved, rotated, theta, scale, radius, B, labels, point_of_labe
     return cost, n_rows
 
 
-def lazy_jit(function):
+def transform(problem, coeffs: np.ndarray, theta: float, scale: float, x: float, y: float):
+    """(q, R q, X + S R q) of ``problem``'s template, q = ref + B c (each (M, 2) float64), in one
+    compiled pass over the points (``TemplateProblem.transform``)."""
+    deformed, rotated, moved = (np.empty_like(problem.ref) for _ in range(3))
+    _compiled_transform()(problem.ref, problem.B, np.ascontiguousarray(coeffs, dtype=np.float64),
+                          math.cos(theta), math.sin(theta), scale, x, y, deformed, rotated, moved)
+    return deformed, rotated, moved
+
+
+def _transform_py(ref, B, coeffs, cos_t, sin_t, scale, x, y, deformed, rotated, moved):
+    """Per template point: q = ref + B c, R q and X + S R q, the arithmetic of
+    ``TemplateProblem.deformed_reference`` and ``transform`` (B c summed in another order:
+    the same to ~1e-15 px)."""
+    for i in range(ref.shape[0]):
+        qx = 0.0
+        qy = 0.0
+        for k in range(coeffs.shape[0]):
+            qx += B[i, 0, k] * coeffs[k]
+            qy += B[i, 1, k] * coeffs[k]
+        qx += ref[i, 0]
+        qy += ref[i, 1]
+        deformed[i, 0], deformed[i, 1] = qx, qy
+        rx, ry = qx * cos_t - qy * sin_t, qx * sin_t + qy * cos_t
+        rotated[i, 0], rotated[i, 1] = rx, ry
+        moved[i, 0], moved[i, 1] = rx * scale + x, ry * scale + y
+
+
+def lazy_jit(function, reassociate: bool = False):
     """A zero-argument function that returns ``function`` compiled by numba: compiled on the first
     call in a process (numba imported then), loaded from the cache beside the source file after
-    the first run. Callers check :data:`AVAILABLE` first."""
+    the first run. Callers check :data:`AVAILABLE` first. ``reassociate``: the compiler may
+    reorder sums (LLVM's reassoc and contract flags, nothing about NaN or infinities), which
+    turns a per-point sum over the modes into vector arithmetic."""
     @functools.cache
     def compiled():
         import numba
-        return numba.njit(cache=True, nogil=True)(function)
+        fastmath = {"reassoc", "contract"} if reassociate else False
+        return numba.njit(cache=True, nogil=True, fastmath=fastmath)(function)
     return compiled
 
 
 _compiled_line_pass = lazy_jit(_line_pass_py)
+_compiled_transform = lazy_jit(_transform_py, reassociate=True)

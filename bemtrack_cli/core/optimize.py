@@ -129,13 +129,22 @@ class TemplateProblem:
         """Template points in the image, X + S R(θ) q (M, 2); the last result is kept."""
         key = z.tobytes()                 # z is always a float64 vector (pack, the solvers)
         if self._transform_key != key:
-            q = self.deformed_reference(z[4:])
             theta, scale = float(z[0]) / self.radius, float(z[1]) / self.radius
-            # R q is kept too: the Jacobian and the gradient at z need it. As complex numbers
-            # R q = q·e^{iθ} and X + S R q is one multiply-add, a fraction of an (M, 2) @ (2, 2)
-            rotated = _as_complex(q) * complex(np.cos(theta), np.sin(theta))
-            self._rotated = rotated.view(np.float64).reshape(-1, 2)
-            moved = (rotated * scale + complex(z[2], z[3])).view(np.float64).reshape(-1, 2)
+            coeffs = z[4:]
+            if self.compiled and fastfit.AVAILABLE and coeffs.tobytes() != self._reference_key:
+                # a new deformation: deformed, rotated and moved in one compiled pass (core/
+                # fastfit.py), about half the numpy steps' time for 1000 points
+                q, rotated, moved = fastfit.transform(self, coeffs, theta, scale, float(z[2]), float(z[3]))
+                q.setflags(write=False)
+                self._reference, self._reference_key = q, coeffs.tobytes()
+                self._rotated = rotated
+            else:
+                q = self.deformed_reference(coeffs)
+                # R q is kept too: the Jacobian and the gradient at z need it. As complex numbers
+                # R q = q·e^{iθ} and X + S R q is one multiply-add, a fraction of an (M, 2) @ (2, 2)
+                rotated = _as_complex(q) * complex(np.cos(theta), np.sin(theta))
+                self._rotated = rotated.view(np.float64).reshape(-1, 2)
+                moved = (rotated * scale + complex(z[2], z[3])).view(np.float64).reshape(-1, 2)
             moved.setflags(write=False)
             self._transformed = moved
             self._transform_key = key
