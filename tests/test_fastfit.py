@@ -111,6 +111,43 @@ def test_configurations_it_does_not_cover_take_the_numpy_path(model, edges):
     assert problem.line_terms(z, _grid(edges), 8) is not None
 
 
+@pytest.mark.parametrize("first_box", [False, True])
+def test_compiled_pose_stage_is_the_numpy_stage(model, edges, monkeypatch, first_box):
+    """The pose-only stage as one compiled call (fastfit.pose_stage) takes the numpy stage's
+    steps: the same end point, iterations, evaluations and stop. With a first-box map (only the
+    left part's edges, the template 5 px left of them) the template walks out of the map's first
+    box during the stage: the map grows at a trial, and the stage goes on from that trial as
+    the numpy one does."""
+    from bemtrack_cli.core import optimize
+
+    problem = make_problem(model, TrackSettings(edge_low=40, edge_high=120, corner_clearance=0.0))
+    z0 = problem.pack(Pose(TRUE_POSE.x - 5.0, TRUE_POSE.y, TRUE_POSE.theta, TRUE_POSE.scale),
+                      np.zeros(model.n_modes))
+    template = problem.transform(z0).copy()
+    left = edges.points[:, 0] < np.median(edges.points[:, 0])
+    points, normals = edges.points[left], edges.normals[left]
+    lo = np.minimum(points.min(axis=0), template.min(axis=0)) - 24
+    hi = np.maximum(points.max(axis=0), template.max(axis=0)) + 24
+    first = (template.min(axis=0) - 2, template.max(axis=0) + 2) if first_box else None
+    compiled_stage = fastfit.pose_stage
+    runs = {}
+    for name in ("numpy", "compiled"):
+        monkeypatch.setattr(fastfit, "pose_stage",
+                            compiled_stage if name == "compiled" else lambda *args, **kwargs: None)
+        field = NearestEdgeGrid(points, normals, lo, hi, first=first)
+        grown_at_start = field.grown
+        problem._terms_cache, problem._residual_cache = [], []
+        stats = {"iterations": 0, "evaluations": 0}
+        z, converged = optimize._lm_stage(problem, field, z0.copy(), 4, 5, 0.05, stats)
+        runs[name] = (z, converged, stats, grown_at_start, field.grown)
+    numpy_run, compiled_run = runs["numpy"], runs["compiled"]
+    np.testing.assert_allclose(compiled_run[0], numpy_run[0], rtol=0, atol=1e-10)
+    assert compiled_run[1:] == numpy_run[1:]
+    z, _, stats, grown_at_start, grown = numpy_run
+    assert stats["iterations"] >= 2 and z[2] - z0[2] > 4.0          # it moved most of the 5 px back
+    assert grown_at_start == (not first_box) and grown
+
+
 def test_compiled_transform_is_the_numpy_one(model):
     """A new deformation goes through the compiled pass (q, R q, X + S R q); a new pose of the
     same deformation through numpy's rotation. Both give the numpy path's points to rounding."""

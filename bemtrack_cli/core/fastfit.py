@@ -32,6 +32,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .linalg import gram
+
 #: stands in for absent template normals (no orientation gate): one array type, one compilation
 _NO_NORMALS = np.zeros((0, 2))
 
@@ -78,26 +80,71 @@ def line_terms(problem, edges, z: np.ndarray, n_params: int) -> LineTerms:
     moved = problem.transform(z)
     rotated = problem._rotated_reference(z)
     theta, scale = float(z[0]) / problem.radius, float(z[1]) / problem.radius
-    B = problem.mode_blocks32          # (M, 2, m) float32: the rows' and JᵀWr's mode columns
-    n_points = len(moved)
-    rows = np.empty((2 * n_points, n_params), dtype=np.float32)
-    gradient = np.empty(n_params)
-    sq = np.empty(n_points)
-    lse = problem.measure.kind == "lse"
-    scale_sq = float(problem.measure.scale) ** 2
-    min_cos = -1.0 if problem.min_cos is None else problem.min_cos
-    ref_normals = problem.ref_normals if problem.ref_normals is not None else _NO_NORMALS
+    rows, gradient, sq = _outputs(len(moved), n_params)
     line_pass = _compiled_line_pass()
-    while True:      # the label map of edges.NearestEdgeGrid, read as its nearest() reads it
-        cost, n_rows = line_pass(moved, rotated, theta, scale, problem.radius, B, edges._labels,
-                                 edges._point_of_label, edges._width, edges._height, edges._origin_x,
-                                 edges._origin_y, edges.grown, edges.points, edges.normals,
-                                 ref_normals, problem.min_cos is not None, min_cos,
-                                 problem.slide_tolerance, problem.gate_distance, problem.gate_sq,
-                                 problem.point_weights, lse, scale_sq, rows, gradient, sq)
+    while True:
+        cost, n_rows = line_pass(moved, rotated, theta, scale, problem.radius,
+                                 *_pass_inputs(problem, edges), rows, gradient, sq)
         if n_rows >= 0:
             return LineTerms(cost, rows[:n_rows], gradient, sq)
         edges.grow()         # a point beyond the map's first box: the whole region, as nearest() does
+
+
+def _outputs(n_points: int, n_params: int):
+    """Empty (rows, JᵀWr, d²) for the pass: at most two rows per point."""
+    return np.empty((2 * n_points, n_params), dtype=np.float32), np.empty(n_params), np.empty(n_points)
+
+
+def _pass_inputs(problem, edges) -> tuple:
+    """What the pass reads besides the points and the pose, in its argument order: the float32
+    mode blocks, the label map of edges.NearestEdgeGrid (read as its nearest() reads it), the
+    edge points and normals, the gates and the robust measure."""
+    min_cos = -1.0 if problem.min_cos is None else problem.min_cos
+    ref_normals = problem.ref_normals if problem.ref_normals is not None else _NO_NORMALS
+    return (problem.mode_blocks32, edges._labels, edges._point_of_label, edges._width, edges._height,
+            edges._origin_x, edges._origin_y, edges.grown, edges.points, edges.normals, ref_normals,
+            problem.min_cos is not None, min_cos, problem.slide_tolerance, problem.gate_distance,
+            problem.gate_sq, problem.point_weights, problem.measure.kind == "lse",
+            float(problem.measure.scale) ** 2)
+
+
+def pose_stage(problem, edges, z: np.ndarray, budget: int, tol: float, stats: dict,
+               max_retries: int, stall_move: float):
+    """``optimize._lm_stage`` on the four pose parameters, compiled: (z, converged), or None
+    where it does not apply (then the numpy stage runs).
+
+    The pose-only stage takes 3–4 Levenberg–Marquardt iterations a frame. Each is a pass over
+    the points (as :func:`line_terms`) and a 4 × 4 solve, and in Python its steps around them
+    cost as much as the pass itself; here the whole stage is one compiled call. The same
+    iteration as the numpy stage: the same damping schedule, stops and counts, JᵀWJ from the
+    same product; only the 4 × 4 system is solved by a Cholesky factorisation of its own (the
+    same step to ~1e-16). The deformation does not change in this stage, so neither do the
+    priors: their cost at z is added to every trial's.
+    """
+    if not (problem.compiled and not problem.has_targets and problem.hold is None
+            and supports(problem, edges)):
+        return None
+    z = np.array(z, dtype=np.float64)
+    problem.transform(z)                            # q of this deformation, kept by the problem
+    deformed = problem._reference
+    n_points = len(deformed)
+    work = (*_outputs(n_points, 4),                  # rows, JᵀWr, d²
+            *(np.empty((n_points, 2)) for _ in range(2)), np.empty(4),   # moved, rotated; trial z
+            *(np.empty((n_points, 2)) for _ in range(2)),                # the trial's points
+            np.empty((4, 4)), np.empty(4), np.empty((4, 4)), np.empty(4),  # H, g, A, step
+            np.zeros(3), np.zeros(4, dtype=np.int64))                    # state, counters
+    counters = work[-1]
+    stage = _compiled_pose_stage()
+    prior = problem._prior_cost(z)
+    while True:
+        status = stage(deformed, z, budget, tol, max_retries, stall_move, prior, problem.radius,
+                       *_pass_inputs(problem, edges), *work)
+        if status >= 0:
+            break
+        edges.grow()      # a point beyond the map's first box: the whole region, as nearest() does
+    stats["iterations"] += int(counters[1])
+    stats["evaluations"] += int(counters[3])
+    return z, bool(status)
 
 
 def supports(problem, edges) -> bool:
@@ -227,6 +274,142 @@ def _transform_py(ref, B, coeffs, cos_t, sin_t, scale, x, y, deformed, rotated, 
         moved[i, 0], moved[i, 1] = rx * scale + x, ry * scale + y
 
 
+def _pose_stage_py(deformed, z, budget, tol, max_retries, stall_move, prior, radius, B, labels,
+                   point_of_label, width, height, origin_x, origin_y, grown, points, normals,
+                   ref_normals, gated, min_cos, tolerance, gate, gate_sq, point_weights, lse,
+                   scale_sq, rows, gradient, sq, moved, rotated, trial, trial_moved, trial_rotated,
+                   H, g, A, step, state, counters):
+    """The loop of ``optimize._lm_stage`` for n_active = 4 around the per-point pass, z updated
+    in place. Returns 1 (converged) or 0 (the budget ran out), with the iterations and
+    evaluations in ``counters[1]``, ``counters[3]``; or −1 when a point falls beyond a map
+    that has not grown: the caller grows it and calls again with the same arrays, and the stage
+    goes on from the evaluation that stopped, as ``line_terms`` does in the numpy stage (the
+    grown map may break a tie between two edge pixels otherwise, so the stage does not start
+    over). ``state`` holds (cost, damping, move) and ``counters`` (phase, iterations, retry,
+    evaluations) across such calls; phase 1 = resume at the trial in ``trial``."""
+    resume = counters[0] == 1
+    n_rows = 0
+    if not resume:
+        _rotate_nb(deformed, z, radius, rotated, moved)
+        cost, n_rows = _line_pass_nb(moved, rotated, z[0] / radius, z[1] / radius, radius, B, labels,
+                                     point_of_label, width, height, origin_x, origin_y, grown,
+                                     points, normals, ref_normals, gated, min_cos, tolerance, gate,
+                                     gate_sq, point_weights, lse, scale_sq, rows, gradient, sq)
+        if n_rows < 0:
+            return -1                  # phase 0: this evaluation again
+        state[0], state[1] = cost + prior, 1e-4
+        counters[1], counters[3] = 0, 1
+    f, damping = state[0], state[1]
+    while True:
+        if not resume:
+            if counters[1] >= budget:
+                return 0
+            counters[1] += 1
+            # JᵀWJ by the numpy stage's own float32 product (core/linalg.py gram), bit for bit:
+            # a float64 sum here moved the fit by ~1e-6 px, enough to tip an occluded frame into
+            # another minimum (CE-C+IntC occlusion, Table 1: 0.798 -> 0.715 px)
+            with _objmode_nb():
+                _gram_into(rows, n_rows, H)
+            g[:] = gradient
+            counters[2] = 0
+        accepted = False
+        while counters[2] < max_retries:
+            if resume:
+                move = state[2]
+                resume = False
+            else:
+                for a in range(4):
+                    for b in range(4):
+                        A[a, b] = H[a, b]
+                    A[a, a] += damping * (H[a, a] + 1e-9)
+                if not _cholesky_solve4_nb(A, g, step):
+                    damping *= 10
+                    counters[2] += 1
+                    continue
+                for a in range(4):
+                    trial[a] = z[a] - step[a]
+                _rotate_nb(deformed, trial, radius, trial_rotated, trial_moved)
+                move = 0.0
+                for i in range(moved.shape[0]):
+                    move = max(move, abs(trial_moved[i, 0] - moved[i, 0]),
+                               abs(trial_moved[i, 1] - moved[i, 1]))
+                if move < tol:
+                    return 1               # the next step is below tolerance: done
+            cost, n_rows_trial = _line_pass_nb(
+                trial_moved, trial_rotated, trial[0] / radius, trial[1] / radius, radius, B, labels,
+                point_of_label, width, height, origin_x, origin_y, grown, points, normals,
+                ref_normals, gated, min_cos, tolerance, gate, gate_sq, point_weights, lse, scale_sq,
+                rows, gradient, sq)
+            if n_rows_trial < 0:
+                state[0], state[1], state[2] = f, damping, move
+                counters[0] = 1
+                return -1
+            counters[3] += 1
+            if cost + prior <= f:
+                f = cost + prior
+                z[:4] = trial[:4]
+                moved[:] = trial_moved
+                rotated[:] = trial_rotated
+                n_rows = n_rows_trial
+                damping = max(damping / 3.0, 1e-7)
+                accepted = True
+                break
+            if move < stall_move:
+                return 1                   # a tiny step that raises the cost: a local minimum
+            damping *= 4.0
+            counters[2] += 1
+        if not accepted:
+            return 1                       # no damped step lowers the cost: a local minimum
+
+
+def _rotate(deformed, z, radius, rotated, moved):
+    """R(θ) q and X + S R(θ) q of the deformed reference q for the pose in z (the arithmetic of
+    ``TemplateProblem.transform`` as complex numbers)."""
+    theta, scale = z[0] / radius, z[1] / radius
+    c, s = math.cos(theta), math.sin(theta)
+    for i in range(deformed.shape[0]):
+        qx, qy = deformed[i, 0], deformed[i, 1]
+        rx, ry = qx * c - qy * s, qx * s + qy * c
+        rotated[i, 0], rotated[i, 1] = rx, ry
+        moved[i, 0], moved[i, 1] = rx * scale + z[2], ry * scale + z[3]
+
+
+def _gram_into(rows, n_rows, H):
+    """H = RᵀR (float64) of the first n_rows rows of R, as ``optimize._normal_equations``
+    computes it (called from compiled code through numba's object mode)."""
+    H[:, :] = gram(rows[:n_rows])
+
+
+def _cholesky_solve4(A, b, x):
+    """x = A⁻¹b for a symmetric positive definite 4 × 4 A (overwritten by its Cholesky factor);
+    False when A is not positive definite (LAPACK's dposv: info > 0)."""
+    n = 4
+    for j in range(n):
+        d = A[j, j]
+        for k in range(j):
+            d -= A[j, k] * A[j, k]
+        if not d > 0.0:
+            return False
+        d = math.sqrt(d)
+        A[j, j] = d
+        for i in range(j + 1, n):
+            v = A[i, j]
+            for k in range(j):
+                v -= A[i, k] * A[j, k]
+            A[i, j] = v / d
+    for i in range(n):                       # L y = b
+        v = b[i]
+        for k in range(i):
+            v -= A[i, k] * x[k]
+        x[i] = v / A[i, i]
+    for i in range(n - 1, -1, -1):           # Lᵀ x = y
+        v = x[i]
+        for k in range(i + 1, n):
+            v -= A[k, i] * x[k]
+        x[i] = v / A[i, i]
+    return True
+
+
 def lazy_jit(function, reassociate: bool = False):
     """A zero-argument function that returns ``function`` compiled by numba: compiled on the first
     call in a process (numba imported then), loaded from the cache beside the source file after
@@ -243,3 +426,20 @@ def lazy_jit(function, reassociate: bool = False):
 
 _compiled_line_pass = lazy_jit(_line_pass_py)
 _compiled_transform = lazy_jit(_transform_py, reassociate=True)
+
+#: the compiled functions the compiled pose stage calls, by these global names (numba resolves
+#: them when it compiles the stage); None until :func:`_compiled_pose_stage` runs
+_line_pass_nb = _rotate_nb = _cholesky_solve4_nb = _objmode_nb = None
+
+
+@functools.cache
+def _compiled_pose_stage():
+    """:func:`_pose_stage_py` compiled, with the pass and the small helpers it calls."""
+    import numba
+    global _line_pass_nb, _rotate_nb, _cholesky_solve4_nb, _objmode_nb
+    jit = numba.njit(cache=True, nogil=True)
+    _line_pass_nb = _compiled_line_pass()
+    _rotate_nb, _cholesky_solve4_nb = jit(_rotate), jit(_cholesky_solve4)
+    _objmode_nb = numba.objmode
+    # the object-mode block takes the GIL, so the stage does not release it
+    return numba.njit(cache=True)(_pose_stage_py)

@@ -439,6 +439,10 @@ def _lm_stage(problem, edges, z, n_active, budget, tol, stats, max_retries: int 
     before spending an edge query on it), or no damped step lowers
     the cost any more (or a step below ``STALL_MOVE`` px raises it).
     """
+    if n_active == 4:               # the pose-only stage: one compiled call where it applies
+        done = fastfit.pose_stage(problem, edges, z, budget, tol, stats, max_retries, STALL_MOVE)
+        if done is not None:
+            return done
     alpha_diag = np.zeros(n_active)
     alpha_diag[4:] = problem.alpha * problem.energy[:max(0, n_active - 4)]
     f = problem.cost(z, edges, n_active)
