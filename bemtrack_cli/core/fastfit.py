@@ -172,6 +172,7 @@ def _line_pass_py(moved, rotated, theta, scale, radius, B, labels, point_of_labe
     n_params = gradient.shape[0]
     n_modes = n_params - 4
     c, s = math.cos(theta), math.sin(theta)
+    sc, ms = scale * c, scale * -s              # S e^{−iθ}
     for a in range(n_params):
         gradient[a] = 0.0
     g_angle = g_scale = g_x = g_y = 0.0        # the pose part of JᵀWr, in registers
@@ -234,7 +235,10 @@ def _line_pass_py(moved, rotated, theta, scale, radius, B, labels, point_of_labe
             local_y = scale * (dy * c - dx * s)
             local_wx += wr * local_x
             local_wy += wr * local_y
-            root_x, root_y = np.float32(root_w * local_x), np.float32(root_w * local_y)
+            # √w S Rᵀd as optimize._fill_jacobian forms it, (√w d)·(S e^{−iθ}) as complex
+            # numbers, so that the float32 rows are the numpy path's
+            a, b = dx * root_w, dy * root_w
+            root_x, root_y = np.float32(a * sc - b * ms), np.float32(a * ms + b * sc)
             for k in range(n_modes):
                 rows[n_rows, 4 + k] = B[i, 0, k] * root_x + B[i, 1, k] * root_y
             n_rows += 1
