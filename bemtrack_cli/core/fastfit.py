@@ -11,15 +11,21 @@ in one compiled loop over the points, point by point, for the default configurat
 'line' distance, a label-map nearest edge with normals, the Cauchy or least-squares measure,
 with or without the orientation gate); the numpy code stays the reference and the path for
 every other configuration, and tests/test_fastfit.py holds the two to the same numbers.
+Around it: :func:`transform` moves a newly deformed template in one pass, and
+:func:`pose_stage` runs the whole pose-only LM stage (3–4 iterations a frame) as one call.
 
 The rows are float32, as the numpy path's (JᵀWJ only shapes the step, see
 ``optimize._normal_equations``); cost, residuals and JᵀWr are float64. core/edges.py compiles
 its sub-pixel step with :func:`lazy_jit` too. Numba compiles a loop on first use and caches it
-beside its source file (``cache=True``). Importing Numba and loading that code cost ~0.9 s a
-process, so a run uses the loops only when it is long enough to win that back
-(``TrackSettings.compiled``, decided per run by ``optimizer.compiled: auto`` and
-:func:`worth_compiling`). Without Numba, or with ``BEMTRACK_NUMBA=0`` in the environment,
-:data:`AVAILABLE` is False and the numpy code runs.
+beside its source file (``cache=True``). Importing Numba and loading that code cost ~0.5 s a
+process (compiling them, the first time after an install, ~10 s), so a run uses the loops only
+when it is long enough to win that back (``TrackSettings.compiled``, decided per run by
+``optimizer.compiled: auto`` and :func:`worth_compiling`). Without Numba, or with
+``BEMTRACK_NUMBA=0`` in the environment, :data:`AVAILABLE` is False and the numpy code runs.
+
+The same numbers "to rounding" means on a well-posed fit: the two paths sum in different orders
+(JᵀWr, JᵀWJ's rows), and a nearly free fit can turn that 1e-16 into another end point (README
+"Speed": one Sunnybrook slice's edge-offset calibration).
 """
 
 from __future__ import annotations
@@ -43,11 +49,12 @@ AVAILABLE = importlib.util.find_spec("numba") is not None and os.environ.get("BE
 
 
 #: point-frames (template points × frames of a run) from which the compiled loops pay for their
-#: one-off cost: importing Numba and loading the compiled code take ~0.9 s a process (0.2–0.3 s
-#: import, 0.4 s Numba's set-up, 0.25–0.3 s loading the cached code), and they save 1–1.8 µs a
-#: template point a frame (0.5–1.0 ms a frame for the 799-point gripper, 1.3–1.8 ms for 1062
-#: points; measured 2026-12-22, README "Speed"): ~0.9 s / 1.25 µs. Below it the numpy code is
-#: the faster run.
+#: one-off cost. Measured 2026-12-22 (README "Speed"): loading Numba and the cached
+#: code costs ~0.5 s a process (an 8-frame run 0.77–1.02 s against 0.31–0.39 s), and the loops
+#: save 1.6–2.3 µs a template point a frame (the gripper 4.05 → 2.44 ms, the dense gripper
+#: 5.20 → 2.83 ms in one bench_track run): break-even ~250 000. The threshold is kept at three
+#: times that, for slower disks and for the first run after an install, which compiles the
+#: loops (~10 s).
 BREAK_EVEN_POINT_FRAMES = 750_000
 
 
