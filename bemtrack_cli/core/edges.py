@@ -53,8 +53,8 @@ def gaussian_blur(image: np.ndarray, sigma: float) -> np.ndarray:
     """cv2.GaussianBlur(image, (0, 0), σ) of a float32 image (replicated border), as the
     separable filter it is: cv2.sepFilter2D with GaussianBlur's own kernel (its size
     round(8σ + 1) | 1 for float images) gives the same pixels bit for bit and took 136 µs
-    against 210 µs for a 228 × 480 window (σ = 1, OpenCV 5.1; tests/test_edges.py checks the
-    equality). A single row or column goes to GaussianBlur itself, which treats it apart."""
+    against 210 µs for a 228 × 480 window (σ = 1, OpenCV 5.1; tests/test_speed_band.py checks
+    the equality). A single row or column goes to GaussianBlur itself, which treats it apart."""
     if min(image.shape[:2]) < 2:
         return cv2.GaussianBlur(image, (0, 0), sigmaX=sigma, sigmaY=sigma, borderType=cv2.BORDER_REPLICATE)
     kernel = _gaussian_kernel(float(sigma))

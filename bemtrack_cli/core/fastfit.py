@@ -174,7 +174,7 @@ def _line_pass_py(moved, rotated, theta, scale, radius, B, labels, point_of_labe
     float64, so that they stay in a core's cache between the calls of a fit (680 KB as float64
     for 1062 points and 40 modes, more than the 512 KB L2 of the machine in README "Speed").
     JᵀWr sums them in float64 and differs from the numpy path's by ~1e-9 of its size, far below
-    what moves the fit's end point (tests/test_fastfit.py).
+    what moves a well-posed fit's end point (tests/test_fastfit.py).
     """
     n_params = gradient.shape[0]
     n_modes = n_params - 4
@@ -316,9 +316,10 @@ def _pose_stage_py(deformed, z, budget, tol, max_retries, stall_move, prior, rad
             if counters[1] >= budget:
                 return 0
             counters[1] += 1
-            # JᵀWJ by the numpy stage's own float32 product (core/linalg.py gram), bit for bit:
-            # a float64 sum here moved the fit by ~1e-6 px, enough to tip an occluded frame into
-            # another minimum (CE-C+IntC occlusion, Table 1: 0.798 -> 0.715 px)
+            # JᵀWJ by the numpy stage's own float32 product (core/linalg.py gram) of the same
+            # rows, so bit for bit its H: a float64 sum of its own moved the stage's end point by
+            # ~1e-6 px on the gripper's occlusion set, the kind of difference an occluded frame
+            # can turn into another minimum
             with _objmode_nb():
                 _gram_into(rows, n_rows, H)
             g[:] = gradient

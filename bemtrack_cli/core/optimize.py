@@ -132,8 +132,8 @@ class TemplateProblem:
             theta, scale = float(z[0]) / self.radius, float(z[1]) / self.radius
             coeffs = z[4:]
             if self.compiled and fastfit.AVAILABLE and coeffs.tobytes() != self._reference_key:
-                # a new deformation: deformed, rotated and moved in one compiled pass (core/
-                # fastfit.py), about half the numpy steps' time for 1000 points
+                # a new deformation: deformed, rotated and moved in one compiled pass
+                # (core/fastfit.py), about half the numpy steps' time for 1000 points
                 q, rotated, moved = fastfit.transform(self, coeffs, theta, scale, float(z[2]), float(z[3]))
                 q.setflags(write=False)
                 self._reference, self._reference_key = q, coeffs.tobytes()

@@ -325,13 +325,13 @@ class Tracker:
         else:
             self.pose, self.coeffs, self.previous_image = result.pose, result.coeffs, image
             # a copy: the result is the caller's to change
-            self._template = ((self.pose, id(self.coeffs)), result.template_xy.copy())
+            self._template = ((self.pose, self.coeffs.tobytes()), result.template_xy.copy())
         return result
 
     def template(self) -> np.ndarray:
         """The kept solution's template points in the image (M, 2): the last good result's,
         without computing them again (a (2M × m) product per frame)."""
-        key = (self.pose, id(self.coeffs))
+        key = (self.pose, np.asarray(self.coeffs, dtype=np.float64).tobytes())
         if self._template[0] != key:
             self._template = (key, template_xy(self.model, self.pose, self.coeffs))
         return self._template[1]
