@@ -157,9 +157,9 @@ optimizer:
   # less than this share (0..1) of are held to the previous frame's deformation (an occluded
   # part stays where it was instead of running to the occluder). 0 = off. Default 0.25.
   hold: 0.25
-  # The fit's inner loop compiled with Numba: auto (when the run is long enough to pay the ~0.9 s
-  # it takes to load: frames x template points >= 750 000) | always | never (numpy). The results
-  # agree to ~1e-6 px. Default auto.
+  # The fit's inner loop compiled with Numba: auto (when the run is long enough to pay the ~0.5 s
+  # it takes to load, ~10 s the first time after an install: frames x template points >= 750 000)
+  # | always | never (numpy). The results agree to ~1e-6 px on a well-posed fit. Default auto.
   compiled: auto
 
 track:
