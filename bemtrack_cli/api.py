@@ -27,7 +27,7 @@ from .config import load_config as _load_config
 from .core import fastfit
 from .core.classifier import MlpWeights
 from .core.model import Model
-from .core.track import FrameResult, Tracker, calibrate_edge_offset, template_xy
+from .core.track import FrameResult, Tracker, calibrate_edge_offset
 from .errors import BadFrameError, InputError
 from .readers import FrameSource
 from .threads import one_blas_thread
@@ -193,7 +193,7 @@ def track_iter(frames: FrameInput, config: Config | Mapping | str | os.PathLike,
                 try:
                     if hasattr(tracker.edge_filter, "learn") and tracker.edge_filter.contour is None:
                         # polarity/profile gates learn on the frame the template was drawn on
-                        tracker.edge_filter.learn(image, template_xy(tracker.model, tracker.pose, tracker.coeffs))
+                        tracker.edge_filter.learn(image, tracker.template())
                     if not tracker.edge_offset_known:
                         _measure_edge_offset(tracker, image, label, config.edges.offset == "auto-points")
                     result = tracker.step(label, image)

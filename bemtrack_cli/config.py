@@ -165,7 +165,7 @@ class OptimizerConfig:
     hold: float = HOLD_THRESHOLD
     # the fit's per-point pass compiled with Numba (core/fastfit.py): 'auto' when the run is long
     # enough to pay for loading it (frames × template points ≥ fastfit.BREAK_EVEN_POINT_FRAMES),
-    # 'always', or 'never' (the numpy code); the results agree to ~1e-6 px
+    # 'always', or 'never' (the numpy code); the results agree to ~1e-6 px on a well-posed fit
     compiled: str = "auto"
 
 

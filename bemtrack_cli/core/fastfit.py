@@ -218,7 +218,7 @@ def _line_pass_py(moved, rotated, theta, scale, radius, B, labels, point_of_labe
         w = weight if lse else weight / (2.0 * scale_sq + d2)
         root_w = math.sqrt(w)
         rx, ry = rotated[i, 0], rotated[i, 1]
-        # w·r·S Rᵀd summed over the point's rows: its mode part of JᵀWr is Bᵢᵀ times that
+        # w r S Rᵀd summed over the point's rows: its mode part of JᵀWr is Bᵢᵀ times that
         local_wx = local_wy = 0.0
         for tangent_row in range(2 if off_point > tolerance else 1):
             if tangent_row:
@@ -237,15 +237,14 @@ def _line_pass_py(moved, rotated, theta, scale, radius, B, labels, point_of_labe
             rows[n_rows, 1] = root_w * j_scale
             rows[n_rows, 2] = root_w * dx
             rows[n_rows, 3] = root_w * dy
-            # S Rᵀ d, times the point's (2 × m) mode block
-            local_x = scale * (dx * c + dy * s)
-            local_y = scale * (dy * c - dx * s)
-            local_wx += wr * local_x
-            local_wy += wr * local_y
-            # √w S Rᵀd as optimize._fill_jacobian forms it, (√w d)·(S e^{−iθ}) as complex
-            # numbers, so that the float32 rows are the numpy path's
+            # √w S Rᵀd, times the point's (2 × m) mode block: formed as optimize._fill_jacobian
+            # does, (√w d)·(S e^{−iθ}) as complex numbers, so that the float32 rows are the
+            # numpy path's; w r S Rᵀd (its share of JᵀWr) is √w r times the same
             a, b = dx * root_w, dy * root_w
-            root_x, root_y = np.float32(a * sc - b * ms), np.float32(a * ms + b * sc)
+            local_x, local_y = a * sc - b * ms, a * ms + b * sc
+            local_wx += root_w * residual * local_x
+            local_wy += root_w * residual * local_y
+            root_x, root_y = np.float32(local_x), np.float32(local_y)
             for k in range(n_modes):
                 rows[n_rows, 4 + k] = B[i, 0, k] * root_x + B[i, 1, k] * root_y
             n_rows += 1
