@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from . import force_scoring
-from .core.evaluate import contour_metrics, fiducial_errors, self_crossing
+from .core.evaluate import contour_metrics, fiducial_errors, self_crossing, shape_errors
 from .errors import InputError
 from .files import CsvWriter, read_csv_columns, read_json
 from .readers import parse_frame_spec
@@ -40,7 +40,9 @@ class EvalResult:
     """Per-frame metrics of one run (``rows``, in ``columns`` order) and their ``summary``.
 
     Row keys: ``frame``, ``lost``; with fiducial truth ``fiducial_mean_px``,
-    ``fiducial_max_px`` (and ``_mm``); with contour truth ``contour_mean_px``,
+    ``fiducial_max_px``, ``fiducial_shape_px`` (the mean after the best similarity per frame:
+    the shape's error apart from where the body is placed; core/evaluate.py ``shape_errors``)
+    (and ``_mm``); with contour truth ``contour_mean_px``,
     ``hausdorff_px``, ``dice``, ``area_px2``, ``truth_area_px2`` (and ``_mm``/``_mm2``).
     ``summary["fiducial_mean_px"]`` is the mean over every fiducial of every frame (the
     paper's Table 1 entry).  Missing values are NaN (e.g. a lost frame with no contour).
@@ -104,9 +106,10 @@ def evaluate_run(run_dir: str | Path, truth_path: str | Path, *,
     truth_files: dict[str, Path] = {}
     if truth.fiducials is not None:
         truth_files["fiducials"] = truth.fiducials
-        all_errors = _score_fiducials(run_dir, truth.fiducials, selected, rows, pixel_size)
+        all_errors, all_shape = _score_fiducials(run_dir, truth.fiducials, selected, rows,
+                                                 pixel_size)
         columns += _fiducial_columns(pixel_size)
-        summary.update(_fiducial_summary(all_errors, pixel_size))
+        summary.update(_fiducial_summary(all_errors, all_shape, pixel_size))
     if truth.contour is not None:
         truth_files["contour"] = truth.contour
         _score_contours(run_dir, truth.contour, selected, rows, pixel_size)
@@ -254,13 +257,14 @@ def _recorded_pixel_size(run_dir: Path) -> float | None:
 # ----------------------------------------------------------------------------- fiducials
 
 def _fiducial_columns(pixel_size: float | None) -> list[str]:
-    columns = ["fiducial_mean_px", "fiducial_max_px"]
-    return columns + (["fiducial_mean_mm", "fiducial_max_mm"] if pixel_size else [])
+    columns = ["fiducial_mean_px", "fiducial_max_px", "fiducial_shape_px"]
+    return columns + (["fiducial_mean_mm", "fiducial_max_mm", "fiducial_shape_mm"] if pixel_size else [])
 
 
 def _score_fiducials(run_dir: Path, truth_path: Path, selected: Sequence[int],
-                     rows: list[dict], pixel_size: float | None) -> np.ndarray:
-    """Fill the fiducial columns of ``rows``; returns every fiducial error (for the mean)."""
+                     rows: list[dict], pixel_size: float | None) -> tuple[np.ndarray, np.ndarray]:
+    """Fill the fiducial columns of ``rows``; returns every fiducial error and every shape error
+    (for the means)."""
     run_path = run_dir / FIDUCIALS_FILE
     if not run_path.is_file():
         raise InputError(f"{run_path}: not found (the run has no fiducials to compare with "
@@ -270,7 +274,7 @@ def _score_fiducials(run_dir: Path, truth_path: Path, selected: Sequence[int],
                     lambda m: f"{_frame_list(m)} of {run_dir} have no truth in {truth_path}")
     _require_frames(selected, predicted,
                     lambda m: f"{run_path}: no fiducials for {_frame_list(m)}")
-    collected = []
+    collected, collected_shape = [], []
     for row in rows:
         frame = row["frame"]
         run_ids, run_xy = predicted[frame]
@@ -278,27 +282,33 @@ def _score_fiducials(run_dir: Path, truth_path: Path, selected: Sequence[int],
         if not np.array_equal(run_ids, truth_ids):
             raise InputError(f"frame {frame}: fiducial ids {_id_list(run_ids)} in {run_path} "
                              f"differ from {_id_list(truth_ids)} in {truth_path}")
-        errors = fiducial_errors(run_xy, truth_xy)
+        errors, shape = fiducial_errors(run_xy, truth_xy), shape_errors(run_xy, truth_xy)
         collected.append(errors)
+        collected_shape.append(shape)
         row["fiducial_mean_px"] = _nanmean(errors)
         row["fiducial_max_px"] = _nanmax(errors)
+        row["fiducial_shape_px"] = _nanmean(shape)
         if pixel_size:
-            row["fiducial_mean_mm"] = row["fiducial_mean_px"] * pixel_size
-            row["fiducial_max_mm"] = row["fiducial_max_px"] * pixel_size
-    return np.concatenate(collected) if collected else np.empty(0)
+            for unit in ("mean", "max", "shape"):
+                row[f"fiducial_{unit}_mm"] = row[f"fiducial_{unit}_px"] * pixel_size
+    if not collected:
+        return np.empty(0), np.empty(0)
+    return np.concatenate(collected), np.concatenate(collected_shape)
 
 
 def _id_list(ids: np.ndarray) -> str:
     return _frame_list(ids.tolist(), prefix=False) or "(none)"
 
 
-def _fiducial_summary(errors: np.ndarray, pixel_size: float | None) -> dict[str, Any]:
+def _fiducial_summary(errors: np.ndarray, shape: np.ndarray, pixel_size: float | None
+                      ) -> dict[str, Any]:
     summary = {"fiducial_mean_px": _nanmean(errors), "fiducial_max_px": _nanmax(errors),
+               "fiducial_shape_px": _nanmean(shape),
                "fiducials_scored": int(np.isfinite(errors).sum()),
                "fiducials_unscored": int((~np.isfinite(errors)).sum())}
     if pixel_size:
-        summary["fiducial_mean_mm"] = summary["fiducial_mean_px"] * pixel_size
-        summary["fiducial_max_mm"] = summary["fiducial_max_px"] * pixel_size
+        for unit in ("mean", "max", "shape"):
+            summary[f"fiducial_{unit}_mm"] = summary[f"fiducial_{unit}_px"] * pixel_size
     return summary
 
 
@@ -402,9 +412,11 @@ def write_errors(result: EvalResult, out_path: str | Path) -> Path:
 
 _TABLE_COLUMNS = [  # (row key, header, number format)
     ("fiducial_mean_px", "fid px", "{:.3f}"), ("fiducial_max_px", "fid max", "{:.3f}"),
+    ("fiducial_shape_px", "shape px", "{:.3f}"),
     ("contour_mean_px", "contour px", "{:.3f}"), ("hausdorff_px", "hausdorff", "{:.3f}"),
     ("dice", "dice", "{:.4f}")]
 _SUMMARY_OF = {"fiducial_mean_px": "fiducial_mean_px", "fiducial_max_px": "fiducial_max_px",
+               "fiducial_shape_px": "fiducial_shape_px",
                "contour_mean_px": "contour_mean_px", "hausdorff_px": "hausdorff_max_px",
                "dice": "dice_mean"}
 

@@ -19,6 +19,7 @@ from bemtrack_cli.core.evaluate import (
     fiducial_errors,
     overlap_areas,
     polygon_area,
+    shape_errors,
 )
 from bemtrack_cli.errors import BemtrackError, ConfigError, InputError
 from bemtrack_cli.scoring import evaluate_run, format_table, write_errors
@@ -52,6 +53,51 @@ def test_fiducial_errors_are_euclidean_and_keep_nan():
     assert math.isnan(errors[2])
     with pytest.raises(ValueError, match="both be"):
         fiducial_errors(pred[:2], truth)
+
+
+def _similarity(points, scale, degrees, shift):
+    turn = np.deg2rad(degrees)
+    rotation = np.array([[np.cos(turn), -np.sin(turn)], [np.sin(turn), np.cos(turn)]])
+    return scale * points @ rotation.T + shift
+
+
+@pytest.mark.parametrize("scale, degrees, shift", [(1.0, 0.0, (4.0, -2.0)), (1.07, 33.0, (0.0, 0.0)),
+                                                   (0.5, -170.0, (-30.0, 12.0))])
+def test_shape_errors_ignore_the_placement_and_keep_the_shape(scale, degrees, shift):
+    # Corners q = 10(±1 ± i) about their centre, stretched along x and squeezed along y by ε:
+    # p = q + ε·conj(q). With Σ q² = 0 on this square the best a in a·p ≈ q is 1 / (1 + ε²), and
+    # each corner is left |a p − q| = ε |q| / √(1 + ε²) off (the diagonal corners' u² = ±i).
+    corners = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]]) * 10.0 + (50.0, 20.0)
+    eps = 0.03
+    local = corners - corners.mean(axis=0)
+    stretched = corners.mean(axis=0) + local * [1 + eps, 1 - eps]
+    moved = _similarity(stretched, scale, degrees, shift)
+    expected = eps * 10.0 * np.sqrt(2) / np.sqrt(1 + eps**2)
+    np.testing.assert_allclose(shape_errors(moved, corners), expected, rtol=1e-12)
+    np.testing.assert_allclose(shape_errors(_similarity(corners, scale, degrees, shift), corners),
+                               0.0, atol=1e-12)
+    if (scale, degrees) != (1.0, 0.0):
+        assert fiducial_errors(moved, corners).min() > 1.0     # placed wrong, shaped right
+
+
+def test_shape_errors_never_exceed_the_raw_errors_in_mean_square():
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        truth = rng.uniform(0, 100, (7, 2))
+        pred = truth + rng.normal(0, 2, (7, 2))
+        assert np.mean(shape_errors(pred, truth) ** 2) <= np.mean(fiducial_errors(pred, truth) ** 2)
+
+
+def test_shape_errors_leave_out_nan_rows_and_need_three_points():
+    truth = np.array([[0.0, 0.0], [10.0, 0.0], [0.0, 10.0], [10.0, 10.0]])
+    pred = truth + 5.0
+    pred[1] = np.nan
+    errors = shape_errors(pred, truth)
+    assert math.isnan(errors[1])
+    np.testing.assert_allclose(errors[[0, 2, 3]], 0.0, atol=1e-12)
+    assert np.isnan(shape_errors(pred[:3], truth[:3])).all()   # two usable points: no measure
+    with pytest.raises(ValueError, match="both be"):
+        shape_errors(pred[:2], truth)
 
 
 @pytest.mark.parametrize("shift", [0.5, 3.0, 7.5])
@@ -189,6 +235,8 @@ def test_fiducial_error_of_a_hand_made_run(tmp_path, truth):
     result = evaluate_run(run, truth / "fiducials.csv")
     assert result.frames == list(range(8))
     assert result.summary["fiducial_mean_px"] == pytest.approx(0.5)
+    assert result.summary["fiducial_shape_px"] == pytest.approx(0.0, abs=1e-9)   # a shift only
+    assert result.rows[2]["fiducial_shape_px"] == pytest.approx(0.0, abs=1e-9)
     assert result.summary["lost_frames"] == 1
     assert [row["lost"] for row in result.rows] == [f == 5 for f in range(8)]
     assert "contour_mean_px" not in result.columns          # fiducials file only
@@ -225,7 +273,8 @@ def test_outputs_errors_csv_table_and_json(tmp_path, truth):
     with open(path, newline="") as fh:
         rows = list(csv.DictReader(fh))
     assert len(rows) == 8 and rows[1]["lost"] == "true"
-    assert list(rows[0])[:4] == ["frame", "lost", "fiducial_mean_px", "fiducial_max_px"]
+    assert list(rows[0])[:5] == ["frame", "lost", "fiducial_mean_px", "fiducial_max_px",
+                                 "fiducial_shape_px"]
     assert float(rows[0]["fiducial_mean_px"]) == pytest.approx(0.5)
     text = format_table(result)
     assert "0.500" in text and "yes" in text and text.splitlines()[-1].lstrip().startswith("all")

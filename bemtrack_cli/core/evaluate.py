@@ -7,6 +7,8 @@ may run either way round.
 Accuracy of each metric (documented because tests and users compare against closed forms):
 
 * ``fiducial_errors``: exact Euclidean distances; a NaN point gives a NaN error.
+* ``shape_errors``: the same distances after the least-squares similarity (shift, rotation,
+  scale) that takes the prediction onto the truth, in closed form (exact up to rounding).
 * Contour distances: each polygon's boundary is cut into pieces no longer than ``spacing``
   (default 0.25 px) and the distance from a sample to the *other* polygon is the exact
   point-to-polyline distance (to its original segments, not to samples).  Directed means are
@@ -28,7 +30,7 @@ import numpy as np
 from . import geometry
 from .geometry import signed_area as polygon_area  # one shoelace area, re-exported for scoring
 
-__all__ = ["DEFAULT_SPACING", "fiducial_errors", "contour_metrics", "polygon_area",
+__all__ = ["DEFAULT_SPACING", "fiducial_errors", "shape_errors", "contour_metrics", "polygon_area",
            "boundary_samples", "distance_to_polygon", "overlap_areas"]
 
 #: Boundary sampling step for contour distances, px.
@@ -94,6 +96,52 @@ def fiducial_errors(pred, truth) -> np.ndarray:
         raise ValueError(f"pred and truth must both be (n, 2), got {pred.shape} and "
                          f"{truth.shape}")
     return np.linalg.norm(pred - truth, axis=1)
+
+
+def shape_errors(pred, truth) -> np.ndarray:
+    """Fiducial errors once the whole prediction is placed best on the truth: the distances
+    left after the least-squares similarity (shift, rotation, scale) from ``pred`` to ``truth``.
+
+    They measure the shape alone, not where the body is: tractions and forces come from the
+    deformation, which a misplaced body (a round cell turned about its centre, an occluded body
+    shifted as a whole) can still have right. Rows with a NaN in either array are left out of
+    the fit and get NaN; with fewer than three usable rows every error is NaN (two points fit
+    any similarity exactly).
+
+    Parameters
+    ----------
+    pred, truth : (n, 2) array_like
+        Matching points, (x, y) px.
+
+    Returns
+    -------
+    (n,) ndarray
+        Distances in px. Their mean square never exceeds that of :func:`fiducial_errors` (the
+        similarity includes the identity); one point's may.
+
+    Examples
+    --------
+    >>> truth = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 5.0], [0.0, 5.0]])
+    >>> turned = 3.0 + truth @ np.array([[0.0, 2.0], [-2.0, 0.0]])   # turned 90°, doubled, moved
+    >>> np.round(shape_errors(turned, truth), 12)
+    array([0., 0., 0., 0.])
+    """
+    pred = np.asarray(pred, dtype=np.float64)
+    truth = np.asarray(truth, dtype=np.float64)
+    fiducial_errors(pred, truth)                       # the same shape checks
+    usable = np.isfinite(pred).all(axis=1) & np.isfinite(truth).all(axis=1)
+    errors = np.full(len(pred), np.nan)
+    if usable.sum() < 3:
+        return errors
+    # As complex numbers the similarity is q ↦ a q + b; least squares in closed form about the
+    # centroids: a = Σ conj(p̃) t̃ / Σ |p̃|²
+    p = pred[usable, 0] + 1j * pred[usable, 1]
+    t = truth[usable, 0] + 1j * truth[usable, 1]
+    p_centred, t_centred = p - p.mean(), t - t.mean()
+    spread = np.vdot(p_centred, p_centred).real
+    a = np.vdot(p_centred, t_centred) / spread if spread > 0 else 0.0
+    errors[usable] = np.abs(a * p_centred - t_centred)
+    return errors
 
 
 # ----------------------------------------------------------------------------- areas
