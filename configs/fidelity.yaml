@@ -15,6 +15,10 @@
 # occlusion sets are not yet tracked within the issue's 0.6 px; their limits below are
 # regression guards just above what the per-frame prior (optimizer.hold, core/prior.py
 # FrameHold) measures today (block 1.64, cell-push 0.90, cell-aspiration 1.93, beam 0.76 px).
+# fiducial_shape_px (the error left after the best similarity per frame, core/evaluate.py
+# shape_errors) guards the shape where the mean is the body's placement: measured 0.552, 0.194,
+# 0.295, 0.388 on the occlusion sets, 0.080 on cell-push spurious, 0.021 / 0.017 on the cells'
+# controls.
 
 config: block.yaml                  # base config (each set names its own)
 
@@ -40,15 +44,17 @@ thresholds:                         # metric limits (evaluate summary keys) per 
     block-control: {fiducial_mean_px: 0.3, fiducial_max_px: 1.0, hausdorff_max_px: 1.5,
                     force_error_contact_last: 0.05, force_error_contact_loaded_max: 0.10,
                     force_unloaded_max_frac: 0.05}
-    cell-push-control: {fiducial_mean_px: 0.3, hausdorff_max_px: 1.5, force_error_contact_last: 0.05,
+    cell-push-control: {fiducial_mean_px: 0.3, fiducial_shape_px: 0.05, hausdorff_max_px: 1.5,
+                        force_error_contact_last: 0.05,
                         force_error_contact_loaded_max: 0.10, force_error_support_last: 0.05}
-    cell-aspiration-control: {hausdorff_max_px: 1.5, force_error_contact_last: 0.05,
+    cell-aspiration-control: {fiducial_shape_px: 0.05, hausdorff_max_px: 1.5, force_error_contact_last: 0.05,
                               force_error_contact_loaded_max: 0.10, force_error_support_last: 0.05}
     block-spurious: {fiducial_mean_px: 0.6}
     cell-aspiration-spurious: {fiducial_mean_px: 0.6}
     beam-control: {fiducial_mean_px: 0.3, fiducial_max_px: 1.0, hausdorff_max_px: 1.5}
     beam-spurious: {fiducial_mean_px: 0.6}
-    block-occlusion: {fiducial_mean_px: 2.0}
-    cell-push-occlusion: {fiducial_mean_px: 1.1}
-    cell-aspiration-occlusion: {fiducial_mean_px: 2.3}
-    beam-occlusion: {fiducial_mean_px: 1.0}
+    cell-push-spurious: {fiducial_shape_px: 0.15}
+    block-occlusion: {fiducial_mean_px: 2.0, fiducial_shape_px: 0.6}
+    cell-push-occlusion: {fiducial_mean_px: 1.1, fiducial_shape_px: 0.25}
+    cell-aspiration-occlusion: {fiducial_mean_px: 2.3, fiducial_shape_px: 0.35}
+    beam-occlusion: {fiducial_mean_px: 1.0, fiducial_shape_px: 0.45}
