@@ -178,12 +178,25 @@ def settings_from_config(config: Config) -> TrackSettings:
         method=config.optimizer.method, max_iter=config.optimizer.max_iter, tol=config.optimizer.tol,
         regularization=config.optimizer.regularization,   # per template point, as in the config
         hold=config.optimizer.hold if prior_kind(config) == "unobserved" else 0.0,
+        occlusion=config.optimizer.occlusion, contact_elements=_contact_elements(config),
         quality_radius=config.track.quality_radius, min_quality=config.track.min_quality,
         # the classifier samples up to `samples` px along each edge normal inside the edge window;
         # None: the blur's own support (core/edges.py window_pad) is the larger
         band_pad=_band_pad(config),
         # 'auto' is decided per run, from its length (api.track_iter)
         compiled=config.optimizer.compiled != "never")
+
+
+def _contact_elements(config: Config) -> tuple | None:
+    """The elements loads.contact covers (as the modes' traction mask counts them), for the
+    hold's choice of how to predict a covered part; None = no loads declared, they may act
+    anywhere."""
+    if not config.loads.declared or prior_kind(config) != "unobserved":
+        return None
+    if not config.loads.contact:
+        return ()
+    coverage = forces.element_coverage(mesh_from_config(config), config.loads.contact)
+    return tuple(int(e) for e in np.flatnonzero(coverage > 0.5))
 
 
 def _band_pad(config: Config) -> float | None:

@@ -163,6 +163,10 @@ class OptimizerConfig:
     # less than this share of are held to the previous frame's deformation (core/prior.py
     # FrameHold); 0 = off
     hold: float = HOLD_THRESHOLD
+    # with the hold: a template point whose inner band departs from the first frame's interior
+    # by more than this share of its contrast is covered (core/occlusion.py): out of the fit, and
+    # the hold decides how its part is predicted (core/prior.py FrameHold); 0 = off
+    occlusion: float = _TRACK.occlusion
     # the fit's per-point pass compiled with Numba (core/fastfit.py): 'auto' when the run is long
     # enough to pay for loading it (frames × template points ≥ fastfit.BREAK_EVEN_POINT_FRAMES),
     # 'always', or 'never' (the numpy code); the results agree to ~1e-6 px on a well-posed fit
@@ -811,7 +815,7 @@ def _parse_classifier(root: Section, base_dir: Path) -> ClassifierConfig:
 
 def _parse_optimizer(root: Section) -> OptimizerConfig:
     section = root.sub("optimizer", ("method", "max_iter", "tol", "regularization", "modes", "prior",
-                                     "prior_threshold", "hold", "compiled"))
+                                     "prior_threshold", "hold", "occlusion", "compiled"))
     loads = root.raw.get("loads") if isinstance(root.raw, Mapping) else None
     declared = isinstance(loads, Mapping) and any(loads.get(k) is not None for k in ("contact", "support"))
     # with declared loads the modes are few (the loaded elements' tractions): keep them all
@@ -825,6 +829,7 @@ def _parse_optimizer(root: Section) -> OptimizerConfig:
         prior=section.choice("prior", OptimizerConfig.prior, ("auto", "energy", "unobserved")),
         prior_threshold=section.number("prior_threshold", OptimizerConfig.prior_threshold, check=open_interval(0, 1)),
         hold=section.number("hold", OptimizerConfig.hold, check=closed_interval(0, 1)),
+        occlusion=section.number("occlusion", OptimizerConfig.occlusion, check=closed_interval(0, 1)),
         compiled=section.choice("compiled", OptimizerConfig.compiled, ("auto", "always", "never")),
     )
 

@@ -157,6 +157,13 @@ optimizer:
   # less than this share (0..1) of are held to the previous frame's deformation (an occluded
   # part stays where it was instead of running to the occluder). 0 = off. Default 0.25.
   hold: 0.25
+  # With the hold: a template point whose band just inside the contour (on the previous frame)
+  # differs from the first frame's interior by more than this share (0..1) of the first frame's
+  # contrast is covered by an occluder and left out of the fit. A covered stretch holding none of
+  # loads.contact follows from the visible loads (least strain energy); one where loads may act
+  # is held to the previous frame. Runs under 5 % of the outline are ignored. 0 = off.
+  # Default 0.25.
+  occlusion: 0.25
   # The fit's inner loop compiled with Numba: auto (when the run is long enough to pay the ~0.5 s
   # it takes to load, ~10 s the first time after an install: frames x template points >= 750 000)
   # | always | never (numpy). The results agree to ~1e-6 px on a well-posed fit. Default auto.

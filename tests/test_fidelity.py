@@ -435,12 +435,33 @@ def block_occlusion_set(tmp_path_factory):
 @pytest.mark.slow
 def test_the_occluded_face_does_not_drift(block_occlusion_set, tmp_path):
     """Fails when the occluded part's drift comes back: without the per-frame hold the hidden face
-    runs to the occluder's edge (22.0 px mean fiducial error, measured), with it 1.67 px."""
+    runs to the occluder's edge (22.0 px mean fiducial error, measured), with it 1.349 px. The
+    occluder covers part of the indented face, where loads may act, so the covered part is held
+    (core/prior.py FrameHold); completed by the least strain energy instead it was 3.6 px."""
     held = _track(block_occlusion_set, tmp_path / "held")["summary"]
     free = _track(block_occlusion_set, tmp_path / "free", "optimizer.hold=0")["summary"]
-    assert held["fiducial_mean_px"] <= 2.0
+    assert held["fiducial_mean_px"] <= 1.5
     assert held["hausdorff_max_px"] <= 7.0
     assert free["fiducial_mean_px"] > 10.0
+
+
+@pytest.fixture(scope="module")
+def beam_occlusion_set(tmp_path_factory):
+    return synthetic_set(tmp_path_factory, "beam", "occlusion")
+
+
+@pytest.mark.slow
+def test_a_covered_support_follows_the_visible_loads(beam_occlusion_set, tmp_path):
+    """The occluder covers the beam's clamped root, which carries no unknown load. Found in the
+    image (core/occlusion.py), left out of the fit and completed by the least strain energy, it
+    gives 0.140 px (measured); without the test (optimizer.occlusion=0) the root is held to the
+    previous frame, its error grows with the load, 0.758 px."""
+    beam = BLOCK.with_name("beam.yaml")
+    found = track_and_evaluate(beam_occlusion_set, beam, tmp_path / "found")["summary"]
+    held = track_and_evaluate(beam_occlusion_set, beam, tmp_path / "held",
+                              "optimizer.occlusion=0")["summary"]
+    assert found["fiducial_mean_px"] <= 0.3 and found["fiducial_shape_px"] <= 0.1
+    assert held["fiducial_mean_px"] > 0.6
 
 
 @pytest.fixture(scope="module")

@@ -102,6 +102,11 @@ class TemplateProblem:
         # pose-only stage of each fit; ``fit`` clears it. None = no hold (the default).
         self.frame_prior = None
         self.hold = None
+        # (M,) bool, the template points an occluder covers this frame (core/occlusion.py; set by
+        # the tracker, which takes them out of point_weights for the fit), or None; full_weights:
+        # point_weights with them, which the hold's observability counts
+        self.covered = None
+        self.full_weights = None
         # the compiled per-point pass where it applies (core/fastfit.py); False = numpy only
         self.compiled = True
 

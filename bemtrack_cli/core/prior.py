@@ -115,10 +115,24 @@ class FrameHold:
     — each hidden point held as if it were matched where it was, only along what the visible
     points cannot see. Held on the change, not on c itself, so it does not shrink a deformation;
     with every point visible no direction is held and the fit is the static prior's.
+
+    Points the tracker found covered by an occluder (``problem.covered``, core/occlusion.py) are
+    out of the fit and have visibility 0. How their part is predicted depends on the loads:
+
+    * none of them on ``contact_elements`` (where loads may act): the covered part carries no
+      unknown load, so its shape follows from the visible loads through the model. It is left
+      out of O as well: nothing is held there, and the directions only it would pin are
+      completed by the weak-direction energy below (the least strain energy). Beam occlusion,
+      whose clamped root is covered: 0.758 → 0.140 px; the cells 0.904 → 0.678 and
+      1.932 → 0.790 (README "Forces").
+    * some on it: the loads there are unknown and the covered part is held as above (block
+      occlusion, which covers part of the indented face: 1.642 → 1.349 px; completed by energy
+      instead it was 3.6 px, its scale shrinking 1 % a frame).
     """
 
     def __init__(self, model: Model, normals: np.ndarray, threshold: float = HOLD_THRESHOLD,
-                 weight: float = 1.0, radius: float = 3.0, weak_threshold: float = WEAK_THRESHOLD):
+                 weight: float = 1.0, radius: float = 3.0, weak_threshold: float = WEAK_THRESHOLD,
+                 contact_elements: np.ndarray | None = None):
         free = np.flatnonzero(np.asarray(model.mode_energy) == 0.0)
         self.columns = np.concatenate([np.arange(4), 4 + free])     # pose + free modes in z
         self.normals = np.asarray(normals, dtype=np.float64)
@@ -126,6 +140,10 @@ class FrameHold:
         self.weight = float(weight)
         self.radius_sq = float(radius) ** 2
         self.weak_threshold = float(weak_threshold)
+        # template points where loads may act (all of them when that is not declared)
+        elements = np.asarray(model.template_element)
+        self.contact_points = np.ones(len(elements), bool) if contact_elements is None \
+            else np.isin(elements, contact_elements)
         self._mode_cache = None          # (N, √w n, key) of :meth:`_mode_rows`
         self._mode_rows_gram = None
         # the free modes' (conditional) strain energy, in the units of mode_energy (λ = K / E):
@@ -202,15 +220,18 @@ class FrameHold:
         _, frame, sq = problem.residuals(z, edges)
         matched = np.ones(len(sq), bool) if frame is None else frame[3]
         visibility = matched / (1.0 + sq / self.radius_sq)
+        weights = self.observed_weights(problem)
+        if problem.covered is not None:
+            visibility = visibility * ~problem.covered
         # O_vis ⪰ (min_i v_i) O over the points that count, so every share μ is at least the
         # smallest visibility: with all of them above the threshold nothing can be held, and the
         # hold's eigen-decomposition is skipped (the control sets' usual frame).
-        counted = problem.point_weights > 0
+        counted = weights > 0
         hidden = counted.any() and visibility[counted].min() < self.threshold
         if not hidden and self.weak_threshold <= 0:
             problem.hold = None
             return
-        J_pose, J_modes = self.jacobian(problem, z)
+        J_pose, J_modes = self.jacobian(problem, z, weights)
         seen = self.observability_gram(J_pose, J_modes, z[1] / problem.radius)
         if not hidden and self._surely_no_weak(seen):
             problem.hold = None          # the block's control frames (k = 35): no eigh at all
@@ -227,15 +248,24 @@ class FrameHold:
             terms.append((self.columns, weak, np.zeros(len(z))))
         problem.hold = Hold(terms) if terms else None
 
-    def jacobian(self, problem, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def observed_weights(self, problem) -> np.ndarray:
+        """The point weights O is summed with: the fit's, without the covered points, when
+        none of them lies where loads may act; otherwise with them (see the class docstring)."""
+        covered = problem.covered
+        if covered is None or problem.full_weights is None or not (covered & self.contact_points).any():
+            return problem.point_weights
+        return problem.full_weights
+
+    def jacobian(self, problem, z: np.ndarray, weights: np.ndarray | None = None
+                 ) -> tuple[np.ndarray, np.ndarray]:
         """The normal-motion rows J = [J_pose | J_modes] (M, 4) and (M, free) at z, each row
         scaled by √(corner weight).
 
         The image normal of point i is R(θ) n_i, so its motion per mode is S (R n_i)ᵀ R B_i =
         S n_iᵀ B_i: the free-mode block is the scale times a matrix fixed per model and weights
         (kept; recomputing it was an eighth to a fifth of this update). Only the pose block depends
-        on θ and the deformation."""
-        N, weighted_normals, _ = self._mode_rows(problem)
+        on θ and the deformation. ``weights``: the point weights (default the problem's)."""
+        N, weighted_normals, _ = self._mode_rows(problem, weights)
         c, s = np.cos(z[0] / problem.radius), np.sin(z[0] / problem.radius)
         J_pose = problem.directional_jacobian(z, weighted_normals @ np.array([[c, s], [-s, c]]), 4)
         return J_pose, (z[1] / problem.radius) * N
@@ -250,15 +280,17 @@ class FrameHold:
         G[4:, 4:] = scale**2 * self._mode_rows_gram
         return G
 
-    def _mode_rows(self, problem) -> tuple[np.ndarray, np.ndarray, tuple]:
+    def _mode_rows(self, problem, weights: np.ndarray | None = None
+                   ) -> tuple[np.ndarray, np.ndarray, tuple]:
         """(N, √w_i n_i, key): N (M, free) = √w_i n_iᵀ B_i over the free modes, for
         ``problem``'s template map and corner weights, and the weighted reference normals (M, 2)
         whose rotation gives the pose rows; computed once per problem (again if its weights
         change). Also sets NᵀN."""
-        key = (id(problem), problem.point_weights.tobytes())
+        weights = problem.point_weights if weights is None else weights
+        key = (id(problem), weights.tobytes())
         if self._mode_cache is None or self._mode_cache[2] != key:
             free = self.columns[4:] - 4
-            root_w = np.sqrt(problem.point_weights)[:, None]
+            root_w = np.sqrt(weights)[:, None]
             N = root_w * (self.normals[:, :1] * problem.Bx[:, free] + self.normals[:, 1:] * problem.By[:, free])
             self._mode_cache = (N, self.normals * root_w, key)
             self._mode_rows_gram = gram(N) if N.shape[1] else np.zeros((0, 0))

@@ -35,6 +35,7 @@ from .flow import flow_at
 from .geometry import rotation
 from .mesh import element_geometry
 from .model import Model
+from .occlusion import COVERED_TOLERANCE, covered_points, interior_reference
 from .optimize import FitResult, Pose, TemplateProblem, fit
 from .prior import FrameHold
 
@@ -84,6 +85,12 @@ class TrackSettings:
     # FrameHold): the share-of-observability threshold below which a direction is held to the
     # previous frame's deformation; 0 = off. Meaningful with the 'unobserved' prior only.
     hold: float = 0.0
+    # With the hold: the share of the first frame's interior contrast by which a template point's
+    # inner band may change before the point counts as covered (core/occlusion.py); 0 = off.
+    occlusion: float = COVERED_TOLERANCE
+    # Elements where loads may act (loads.contact), which decide how the hold predicts a covered
+    # part (core/prior.py FrameHold); None = loads may act anywhere.
+    contact_elements: tuple | None = None
     # The fit's per-point pass and the sub-pixel step compiled (core/fastfit.py) when Numba is
     # there; False = the numpy code (the same numbers to rounding). `optimizer.compiled: auto`
     # decides per run (api.track_iter, fastfit.worth_compiling).
@@ -169,7 +176,9 @@ def make_problem(model: Model, settings: TrackSettings) -> TemplateProblem:
                               gate_distance=settings.gate,
                               point_weights=corner_weights(model, settings.corner_clearance))
     if settings.hold > 0:
-        problem.frame_prior = FrameHold(model, normals, settings.hold, radius=settings.gate)
+        contact = None if settings.contact_elements is None else np.asarray(settings.contact_elements, int)
+        problem.frame_prior = FrameHold(model, normals, settings.hold, radius=settings.gate,
+                                        contact_elements=contact)
     problem.compiled = settings.compiled
     return problem
 
@@ -300,6 +309,7 @@ class Tracker:
         self.problem = make_problem(model, settings)
         self.edge_offset_known = True   # False: measure it on the first frame (edges.offset: auto)
         self._template = (None, None)   # (key, template points) of the kept solution
+        self._interior = None           # (level, contrast) of the first frame, for covered points
 
     def use_compiled(self, compiled: bool) -> None:
         """Fit (and refine edges) with the compiled loops or the numpy code from now on."""
@@ -318,8 +328,18 @@ class Tracker:
         template = self.template()
         if hasattr(self.edge_filter, "follow"):   # polarity/profile gates: the current contour
             self.edge_filter.follow(template)
-        result = track_one(image, label, self.model, self.problem, self.settings, self.pose,
-                           self.coeffs, self.edge_filter, self.previous_image, template=template)
+        fitted_weights = self.problem.point_weights
+        covered = self.covered(image, template)
+        if covered is not None:
+            # covered points leave the fit; the hold still counts them (core/prior.py FrameHold)
+            self.problem.covered, self.problem.full_weights = covered, fitted_weights
+            self.problem.point_weights = fitted_weights * ~covered
+        try:
+            result = track_one(image, label, self.model, self.problem, self.settings, self.pose,
+                               self.coeffs, self.edge_filter, self.previous_image, template=template)
+        finally:
+            self.problem.point_weights = fitted_weights
+            self.problem.covered = self.problem.full_weights = None
         if result.lost:
             self.previous_image = None     # the kept solution is an older frame's: no flow from it
         else:
@@ -327,6 +347,20 @@ class Tracker:
             # a copy: the result is the caller's to change
             self._template = ((self.pose, self.coeffs.tobytes()), result.template_xy.copy())
         return result
+
+    def covered(self, image: np.ndarray, template: np.ndarray) -> np.ndarray | None:
+        """The template points an occluder covers (core/occlusion.py), or None when the test is
+        off (no hold, or ``settings.occlusion`` 0) or covers nothing.
+
+        Read on the kept solution over the image it belongs to (this frame's own image before
+        the first solution): the first frame teaches the interior's level."""
+        if self.settings.hold <= 0 or self.settings.occlusion <= 0:
+            return None
+        source = image if self.previous_image is None else self.previous_image
+        if self._interior is None:
+            self._interior = interior_reference(source, template)
+        covered = covered_points(source, template, self._interior, self.settings.occlusion)
+        return covered if covered.any() else None
 
     def template(self) -> np.ndarray:
         """The kept solution's template points in the image (M, 2): the last good result's,
