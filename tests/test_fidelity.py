@@ -435,12 +435,13 @@ def block_occlusion_set(tmp_path_factory):
 @pytest.mark.slow
 def test_the_occluded_face_does_not_drift(block_occlusion_set, tmp_path):
     """Fails when the occluded part's drift comes back: without the per-frame hold the hidden face
-    runs to the occluder's edge (22.0 px mean fiducial error, measured), with it 1.349 px. The
+    runs to the occluder's edge (22.0 px mean fiducial error, measured), with it 1.197 px. The
     occluder covers part of the indented face, where loads may act, so the covered part is held
-    (core/prior.py FrameHold); completed by the least strain energy instead it was 3.6 px."""
+    with the scale (core/prior.py FrameHold): 1.349 px without the scale term; completed by the
+    least strain energy instead it was 3.6 px."""
     held = _track(block_occlusion_set, tmp_path / "held")["summary"]
     free = _track(block_occlusion_set, tmp_path / "free", "optimizer.hold=0")["summary"]
-    assert held["fiducial_mean_px"] <= 1.5
+    assert held["fiducial_mean_px"] <= 1.3
     assert held["hausdorff_max_px"] <= 7.0
     assert free["fiducial_mean_px"] > 10.0
 

@@ -137,3 +137,18 @@ def test_the_hold_counts_covered_points_only_where_loads_may_act():
     assert hold.observed_weights(on_contact) is full
     none = SimpleNamespace(covered=None, point_weights=fitted, full_weights=None)
     assert hold.observed_weights(none) is fitted
+
+
+def test_the_scale_is_held_with_the_stiffness_of_the_points_that_do_not_see_it():
+    """|F_sᵀ Δz|² = Σ_i (1 − v_i) J_i1² Δz_1²: only the scale column, only the unseen share."""
+    from bemtrack_cli.core.prior import FrameHold
+    hold = FrameHold.__new__(FrameHold)
+    hold.columns = np.arange(6)
+    rng = np.random.default_rng(5)
+    J = rng.normal(size=(9, 6))
+    visibility = np.array([1.0, 1.0, 0.0, 0.0, 0.5, 1.0, 0.2, 1.0, 1.0])
+    F = hold.scale_factor(J, visibility)
+    for dz in rng.normal(size=(3, 6)):
+        want = float(np.sum((1.0 - visibility) * J[:, 1] ** 2)) * dz[1] ** 2
+        assert float(np.sum((F.T @ dz) ** 2)) == pytest.approx(want, rel=1e-12)
+    assert not hold.scale_factor(J, np.ones(9)).any()              # all seen: nothing held

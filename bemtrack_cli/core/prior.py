@@ -127,7 +127,11 @@ class FrameHold:
       1.932 → 0.790 (README "Forces").
     * some on it: the loads there are unknown and the covered part is held as above (block
       occlusion, which covers part of the indented face: 1.642 → 1.349 px; completed by energy
-      instead it was 3.6 px, its scale shrinking 1 % a frame).
+      instead it was 3.6 px, its scale shrinking 1 % a frame). The pose scale is then held to
+      the previous frame's as well, with the stiffness the covered points give it,
+      Σ_i (1 − v_i) (∂(n_iᵀ r'_i)/∂S)² (:meth:`scale_factor`): the covered part is where the
+      body's length shows, and the fitted scale shrank 0.5 % a frame (block occlusion
+      1.349 → 1.197 px, better on all five draws of README "Forces").
     """
 
     def __init__(self, model: Model, normals: np.ndarray, threshold: float = HOLD_THRESHOLD,
@@ -243,10 +247,21 @@ class FrameHold:
             F = self.factor(J, visibility, eig)
             if F.size:
                 terms.append((self.columns, F, self.centre(J, visibility, z, start)))
+            if problem.covered is not None and start is not None:
+                terms.append((self.columns, self.scale_factor(J, visibility),
+                              np.array(start, dtype=np.float64)))
         weak = self.weak_factor(eig, problem.alpha)
         if weak.size:
             terms.append((self.columns, weak, np.zeros(len(z))))
         problem.hold = Hold(terms) if terms else None
+
+    def scale_factor(self, J: np.ndarray, visibility: np.ndarray) -> np.ndarray:
+        """F_s (k, 1): the scale held with the stiffness of the points that do not see it,
+        |F_sᵀ Δz|² = Σ_i (1 − v_i) J_i1² Δz_1² (J's column 1 is the scale's normal motion, its
+        rows scaled by √(point weight), so points that do not count add nothing)."""
+        F = np.zeros((len(self.columns), 1))
+        F[1, 0] = np.sqrt(float(np.clip(1.0 - visibility, 0.0, 1.0) @ J[:, 1] ** 2))
+        return F
 
     def observed_weights(self, problem) -> np.ndarray:
         """The point weights O is summed with: the fit's, without the covered points, when
