@@ -12,8 +12,9 @@ frames are tracked with the body's config (configs/<body>.yaml, loads declared) 
 - ``energy``: the regularization prior, the strain energy on every mode (``optimizer.prior=energy``).
 
 The figure is the median over frames of the CPU time of the fit (``core.track.fit``: the solver,
-the hold's update included; edge detection and the nearest-edge field are the same for all three
-and left out), each frame's least over --repeat passes that interleave the priors. CPU time with
+the hold's update included) plus the covered-point test that comes with the hold
+(``Tracker.covered``, core/occlusion.py); edge detection and the nearest-edge field are the same
+for all three and left out, each frame's least over --repeat passes that interleave the priors. CPU time with
 BLAS on one thread, because wall-clock medians on a shared 2-core machine moved by ±40 % between
 identical passes (measured while writing this); the least over passes, because CPU time too grew
 by up to 30 % between identical passes at load 5–6 on the 2 cores (18:54, 2026-12-15). Target (issue 11):
@@ -96,18 +97,19 @@ class HoldClock:
 
 
 def one_pass(frames, labels, config) -> tuple[np.ndarray, np.ndarray]:
-    """Fit CPU seconds and iterations of each frame of one tracking pass (every fit call of a
-    frame summed, retries included)."""
+    """Fit CPU seconds (with the covered-point test) and iterations of each frame of one
+    tracking pass (every fit call of a frame summed, retries included)."""
     model = build.model_for_tracking(config, None)
     tracker = Tracker(model, build.settings_from_config(config), build.init_pose(config))
     timed, original = CpuTimedFit(track.fit), track.fit
     track.fit = timed
+    tracker.covered = covered = CpuTimedFit(tracker.covered)      # this tracker's own, an attribute
     seconds, iterations = [], []
     try:
         for label, image in zip(labels, frames):
-            calls = len(timed.seconds)
+            calls, tests = len(timed.seconds), len(covered.seconds)
             iterations.append(tracker.step(label, image).iterations)
-            seconds.append(sum(timed.seconds[calls:]))
+            seconds.append(sum(timed.seconds[calls:]) + sum(covered.seconds[tests:]))
     finally:
         track.fit = original
     return np.array(seconds), np.array(iterations, dtype=float)
