@@ -152,3 +152,17 @@ def test_the_scale_is_held_with_the_stiffness_of_the_points_that_do_not_see_it()
         want = float(np.sum((1.0 - visibility) * J[:, 1] ** 2)) * dz[1] ** 2
         assert float(np.sum((F.T @ dz) ** 2)) == pytest.approx(want, rel=1e-12)
     assert not hold.scale_factor(J, np.ones(9)).any()              # all seen: nothing held
+
+
+def test_an_interior_that_changed_as_a_whole_covers_nothing():
+    """A lighting drift or bleaching moves the whole interior off the first frame's level: the
+    test then reports nothing rather than leave the fit without points."""
+    template_image = np.full((480, 640), BACKGROUND)
+    template_image[185:295, 240:400] = BODY
+    tracker = _block_tracker()
+    template = tracker.template()
+    assert tracker.covered(template_image, template) is None       # frame 0 teaches the level
+    brighter = template_image.copy()
+    brighter[185:295, 240:400] = BODY + 0.5 * (BACKGROUND - BODY)   # every point's band moves
+    assert covered_points(brighter, template, tracker._interior).all()
+    assert tracker.covered(brighter, template) is None

@@ -24,9 +24,9 @@ from .polarity import band_profiles
 __all__ = ["COVERED_TOLERANCE", "interior_reference", "covered_points"]
 
 #: Change of the inner band, in units of the first frame's contrast, above which a point counts
-#: as covered (``optimizer.occlusion``). The synthetic occluders lie at 0.5 of the contrast
-#: (grey 130 between a body at 60 and a background at 200); chosen on the fidelity occlusion
-#: sets (README "Forces").
+#: as covered (``optimizer.occlusion``). Set before measuring, halfway to the synthetic
+#: occluders' 0.5 of the contrast (grey 130 between a body at 60 and a background at 200); the
+#: round cells' occlusion sets are sensitive to it (README "Forces": 0.15 and 0.40 measured).
 COVERED_TOLERANCE = 0.25
 
 

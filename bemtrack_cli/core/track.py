@@ -353,14 +353,17 @@ class Tracker:
         off (no hold, or ``settings.occlusion`` 0) or covers nothing.
 
         Read on the kept solution over the image it belongs to (this frame's own image before
-        the first solution): the first frame teaches the interior's level."""
+        the first solution): the first frame teaches the interior's level. When more than
+        :data:`MAX_COVERED` of the outline would be covered, the test says nothing (None): the
+        interior as a whole changed (a lighting drift, bleaching) or the kept solution is off
+        the body, and a fit on the rest would have too little to stand on."""
         if self.settings.hold <= 0 or self.settings.occlusion <= 0:
             return None
         source = image if self.previous_image is None else self.previous_image
         if self._interior is None:
             self._interior = interior_reference(source, template)
         covered = covered_points(source, template, self._interior, self.settings.occlusion)
-        return covered if covered.any() else None
+        return covered if covered.any() and covered.mean() <= MAX_COVERED else None
 
     def template(self) -> np.ndarray:
         """The kept solution's template points in the image (M, 2): the last good result's,
@@ -389,6 +392,11 @@ class Tracker:
             rows, cols = shape
             raise BadFrameError(f"frame {label} is {cols}x{rows} px, the sequence's frames are "
                                 f"{self.frame_shape[1]}x{self.frame_shape[0]}", "resize it or remove it")
+
+
+#: The largest share of the outline :meth:`Tracker.covered` reports covered (the occlusion sets'
+#: occluders cover 32–38 %); above it the test is taken to be wrong and nothing is covered.
+MAX_COVERED = 0.75
 
 
 #: How many frame widths (heights) the template may span at the start pose: beyond that the
