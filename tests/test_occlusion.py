@@ -166,3 +166,21 @@ def test_an_interior_that_changed_as_a_whole_covers_nothing():
     brighter[185:295, 240:400] = BODY + 0.5 * (BACKGROUND - BODY)   # every point's band moves
     assert covered_points(brighter, template, tracker._interior).all()
     assert tracker.covered(brighter, template) is None
+
+
+def test_after_a_frame_with_every_point_seen_the_next_test_is_skipped():
+    """The test reads the last frame; a fit that saw every point there and had none covered
+    leaves nothing to find, so the next frame skips it (its cost on the control sets)."""
+    import cv2
+    image = np.full((480, 640), BACKGROUND)
+    image[185:295, 240:400] = BODY
+    image = cv2.GaussianBlur(image, (0, 0), 1.0)          # a blurred edge, as the sets draw it
+    tracker = _block_tracker()
+    result = tracker.step(0, image)
+    assert not result.lost and tracker.problem.frame_prior.saw_hidden is False
+    covered_image = image.copy()
+    covered_image[:, :300] = OCCLUDER
+    tracker.previous_image = covered_image     # the test reads the kept solution's own image
+    assert tracker.covered(covered_image, tracker.template()) is None        # skipped
+    tracker._look_for_cover = True
+    assert tracker.covered(covered_image, tracker.template()) is not None    # would find it

@@ -148,6 +148,7 @@ class FrameHold:
         elements = np.asarray(model.template_element)
         self.contact_points = np.ones(len(elements), bool) if contact_elements is None \
             else np.isin(elements, contact_elements)
+        self.saw_hidden = True           # the last update found a point this frame does not see
         self._mode_cache = None          # (N, √w n, key) of :meth:`_mode_rows`
         self._mode_rows_gram = None
         # the free modes' (conditional) strain energy, in the units of mode_energy (λ = K / E):
@@ -232,6 +233,7 @@ class FrameHold:
         # hold's eigen-decomposition is skipped (the control sets' usual frame).
         counted = weights > 0
         hidden = counted.any() and visibility[counted].min() < self.threshold
+        self.saw_hidden = bool(hidden)   # for the tracker's covered-point test of the next frame
         if not hidden and self.weak_threshold <= 0:
             problem.hold = None
             return

@@ -310,6 +310,7 @@ class Tracker:
         self.edge_offset_known = True   # False: measure it on the first frame (edges.offset: auto)
         self._template = (None, None)   # (key, template points) of the kept solution
         self._interior = None           # (level, contrast) of the first frame, for covered points
+        self._look_for_cover = True     # whether the last frame leaves anything to cover
 
     def use_compiled(self, compiled: bool) -> None:
         """Fit (and refine edges) with the compiled loops or the numpy code from now on."""
@@ -340,6 +341,9 @@ class Tracker:
         finally:
             self.problem.point_weights = fitted_weights
             self.problem.covered = self.problem.full_weights = None
+        # The next frame's test reads this frame: an occluder over the body leaves points
+        # without an edge (the hold's hidden ones) or covered ones; with neither, it is skipped.
+        self._look_for_cover = covered is not None or getattr(self.problem.frame_prior, "saw_hidden", True)
         if result.lost:
             self.previous_image = None     # the kept solution is an older frame's: no flow from it
         else:
@@ -356,8 +360,10 @@ class Tracker:
         the first solution): the first frame teaches the interior's level. When more than
         :data:`MAX_COVERED` of the outline would be covered, the test says nothing (None): the
         interior as a whole changed (a lighting drift, bleaching) or the kept solution is off
-        the body, and a fit on the rest would have too little to stand on."""
-        if self.settings.hold <= 0 or self.settings.occlusion <= 0:
+        the body, and a fit on the rest would have too little to stand on. Skipped after a
+        frame whose fit saw every point and had none covered (the control sets' frames): the
+        test reads that frame, and an occluder over it would have hidden some."""
+        if self.settings.hold <= 0 or self.settings.occlusion <= 0 or not self._look_for_cover:
             return None
         source = image if self.previous_image is None else self.previous_image
         if self._interior is None:
