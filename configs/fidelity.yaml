@@ -15,12 +15,12 @@
 # occlusion sets: the points an occluder covers are found in the image (optimizer.occlusion,
 # core/occlusion.py) and left out of the fit; where they hold no declared contact their part
 # follows from the visible loads, otherwise the per-frame hold keeps it (core/prior.py
-# FrameHold). Beam occlusion meets the issue's 0.6 px; the others not yet, and their limits are
-# regression guards just above today's block 1.197, cell-push 0.678, cell-aspiration 0.790,
-# beam 0.140 px (before the covered-point test 1.64, 0.90, 1.93, 0.76).
+# FrameHold). Beam and cell-push occlusion meet the issue's 0.6 px; block and cell-aspiration
+# not yet, and their limits are regression guards just above today's 1.197 and 0.608 px (before
+# the covered-point test block 1.64, cell-push 0.90, cell-aspiration 1.93, beam 0.76).
 # fiducial_shape_px (the error left after the best similarity per frame, core/evaluate.py
-# shape_errors) guards the shape where the mean is the body's placement: measured 0.392, 0.064,
-# 0.051, 0.044 on the occlusion sets, 0.080 on cell-push spurious, 0.021 / 0.017 on the cells'
+# shape_errors) guards the shape where the mean is the body's placement: measured 0.392, 0.067,
+# 0.046, 0.044 on the occlusion sets, 0.080 on cell-push spurious, 0.021 / 0.017 on the cells'
 # controls.
 
 config: block.yaml                  # base config (each set names its own)
@@ -58,7 +58,7 @@ thresholds:                         # metric limits (evaluate summary keys) per 
     beam-spurious: {fiducial_mean_px: 0.6}
     cell-push-spurious: {fiducial_shape_px: 0.15}
     block-occlusion: {fiducial_mean_px: 1.3, fiducial_shape_px: 0.45}
-    cell-push-occlusion: {fiducial_mean_px: 0.8, fiducial_shape_px: 0.1, force_error_contact_last: 0.05}
-    cell-aspiration-occlusion: {fiducial_mean_px: 0.9, fiducial_shape_px: 0.1,
+    cell-push-occlusion: {fiducial_mean_px: 0.6, fiducial_shape_px: 0.1, force_error_contact_last: 0.05}
+    cell-aspiration-occlusion: {fiducial_mean_px: 0.7, fiducial_shape_px: 0.1,
                                 force_error_contact_last: 0.05}
     beam-occlusion: {fiducial_mean_px: 0.3, fiducial_shape_px: 0.1, hausdorff_max_px: 1.5}

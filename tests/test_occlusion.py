@@ -184,3 +184,19 @@ def test_after_a_frame_with_every_point_seen_the_next_test_is_skipped():
     assert tracker.covered(covered_image, tracker.template()) is None        # skipped
     tracker._look_for_cover = True
     assert tracker.covered(covered_image, tracker.template()) is not None    # would find it
+
+
+def test_under_an_occluder_the_weak_directions_pose_part_is_held_at_the_threshold_stiffness():
+    """|F_pᵀ Δz|² = τ μ_max Σ_j (v_j,poseᵀ Δz_pose)² over the weak eigenvectors v_j of O; the
+    mode parts are left to the weak-direction energy."""
+    from bemtrack_cli.core.prior import FrameHold
+    hold = FrameHold.__new__(FrameHold)
+    hold.columns, hold.weak_threshold = np.arange(7), 3e-4
+    rng = np.random.default_rng(9)
+    V, _ = np.linalg.qr(rng.normal(size=(7, 7)))
+    mu = np.array([1e-9, 2e-5, 1e-4, 5e-2, 0.3, 0.7, 1.0])       # three below 3e-4 × 1.0
+    F = hold.weak_pose_factor((mu, V))
+    assert F.shape == (7, 3) and not F[4:].any()
+    for dz in rng.normal(size=(3, 7)):
+        want = 3e-4 * sum(float(V[:4, j] @ dz[:4]) ** 2 for j in range(3))
+        assert float(np.sum((F.T @ dz) ** 2)) == pytest.approx(want, rel=1e-12)

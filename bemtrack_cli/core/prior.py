@@ -122,9 +122,10 @@ class FrameHold:
     * none of them on ``contact_elements`` (where loads may act): the covered part carries no
       unknown load, so its shape follows from the visible loads through the model. It is left
       out of O as well: nothing is held there, and the directions only it would pin are
-      completed by the weak-direction energy below (the least strain energy). Beam occlusion,
-      whose clamped root is covered: 0.758 → 0.140 px; the cells 0.904 → 0.678 and
-      1.932 → 0.790 (README "Forces").
+      completed by the weak-direction energy below (the least strain energy), their pose part
+      held to where the fit started (:meth:`weak_pose_factor`). Beam occlusion, whose clamped
+      root is covered: 0.758 → 0.139 px; the cells 0.904 → 0.569 and 1.932 → 0.608 (README
+      "Forces").
     * some on it: the loads there are unknown and the covered part is held as above (block
       occlusion, which covers part of the indented face: 1.642 → 1.349 px; completed by energy
       instead it was 3.6 px, its scale shrinking 1 % a frame). The pose scale is then held to
@@ -199,6 +200,19 @@ class FrameHold:
         F[4:] = scaled @ (U[:, keep] / np.sqrt(w[keep])) * np.sqrt(alpha)
         return F
 
+    def weak_pose_factor(self, eig) -> np.ndarray:
+        """F_p (k, p): under an occluder, the pose part of the weak directions held to where the
+        fit started, as stiff as the outline would have to see a direction to count it seen:
+        |F_pᵀ Δz|² = τ μ_max Σ_j (v_j,poseᵀ Δz_pose)² (τ ``weak_threshold``, v_j the weak
+        eigenvectors of O). The weak-direction energy leaves their pose part free; with the
+        covered side gone a round cell's turn then drifts (cell-push occlusion 0.678 → 0.569 px
+        with this term; README "Forces")."""
+        mu, V = eig
+        weak = self._weak(mu)
+        F = np.zeros((len(self.columns), int(weak.sum())))
+        F[:4] = V[:4, weak] * np.sqrt(self.weak_threshold * mu.max())
+        return F
+
     def _weak(self, mu: np.ndarray) -> np.ndarray:
         """Which eigenvalues of O are weak: below ``weak_threshold`` × the largest."""
         return mu < self.weak_threshold * mu.max()
@@ -255,6 +269,9 @@ class FrameHold:
         weak = self.weak_factor(eig, problem.alpha)
         if weak.size:
             terms.append((self.columns, weak, np.zeros(len(z))))
+            if problem.covered is not None and start is not None:
+                terms.append((self.columns, self.weak_pose_factor(eig),
+                              np.array(start, dtype=np.float64)))
         problem.hold = Hold(terms) if terms else None
 
     def scale_factor(self, J: np.ndarray, visibility: np.ndarray) -> np.ndarray:
