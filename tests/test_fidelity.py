@@ -466,6 +466,24 @@ def test_a_covered_support_follows_the_visible_loads(beam_occlusion_set, tmp_pat
 
 
 @pytest.fixture(scope="module")
+def cell_push_occlusion_set(tmp_path_factory):
+    return synthetic_set(tmp_path_factory, "cell-push", "occlusion")
+
+
+@pytest.mark.slow
+def test_a_covered_round_cell_keeps_its_turn(cell_push_occlusion_set, tmp_path):
+    """The occluder covers the clamped side of the round cell. Left out of the fit, with the pose
+    part of the weak directions (its turn) held to the previous frame, it gives 0.569 px
+    (measured; 0.678 without that hold); without the covered-point test 0.904 px."""
+    cell = BLOCK.with_name("cell-push.yaml")
+    found = track_and_evaluate(cell_push_occlusion_set, cell, tmp_path / "found")["summary"]
+    plain = track_and_evaluate(cell_push_occlusion_set, cell, tmp_path / "plain",
+                               "optimizer.occlusion=0")["summary"]
+    assert found["fiducial_mean_px"] <= 0.6 and found["fiducial_shape_px"] <= 0.1
+    assert plain["fiducial_mean_px"] > 0.8
+
+
+@pytest.fixture(scope="module")
 def aspiration_set(tmp_path_factory):
     return synthetic_set(tmp_path_factory, "cell-aspiration", "control")
 
