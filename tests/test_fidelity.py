@@ -446,41 +446,29 @@ def test_the_occluded_face_does_not_drift(block_occlusion_set, tmp_path):
     assert free["fiducial_mean_px"] > 10.0
 
 
-@pytest.fixture(scope="module")
-def beam_occlusion_set(tmp_path_factory):
-    return synthetic_set(tmp_path_factory, "beam", "occlusion")
+# body, with the covered-point test at most, without it (optimizer.occlusion=0) more than (px)
+COVERED_CASES = {
+    # the occluder covers the beam's clamped root, which carries no unknown load: left out of
+    # the fit and completed by the least strain energy, 0.139 px (measured); without the test the
+    # root is held to the previous frame and its error grows with the load, 0.758 px
+    "beam": (0.3, 0.6),
+    # the clamped side of the round cell: with the pose part of the weak directions (its turn)
+    # held to the previous frame 0.569 px (0.678 without that hold); without the test 0.904 px
+    "cell-push": (0.6, 0.8),
+}
 
 
 @pytest.mark.slow
-def test_a_covered_support_follows_the_visible_loads(beam_occlusion_set, tmp_path):
-    """The occluder covers the beam's clamped root, which carries no unknown load. Found in the
-    image (core/occlusion.py), left out of the fit and completed by the least strain energy, it
-    gives 0.140 px (measured); without the test (optimizer.occlusion=0) the root is held to the
-    previous frame, its error grows with the load, 0.758 px."""
-    beam = BLOCK.with_name("beam.yaml")
-    found = track_and_evaluate(beam_occlusion_set, beam, tmp_path / "found")["summary"]
-    held = track_and_evaluate(beam_occlusion_set, beam, tmp_path / "held",
-                              "optimizer.occlusion=0")["summary"]
-    assert found["fiducial_mean_px"] <= 0.3 and found["fiducial_shape_px"] <= 0.1
-    assert held["fiducial_mean_px"] > 0.6
-
-
-@pytest.fixture(scope="module")
-def cell_push_occlusion_set(tmp_path_factory):
-    return synthetic_set(tmp_path_factory, "cell-push", "occlusion")
-
-
-@pytest.mark.slow
-def test_a_covered_round_cell_keeps_its_turn(cell_push_occlusion_set, tmp_path):
-    """The occluder covers the clamped side of the round cell. Left out of the fit, with the pose
-    part of the weak directions (its turn) held to the previous frame, it gives 0.569 px
-    (measured; 0.678 without that hold); without the covered-point test 0.904 px."""
-    cell = BLOCK.with_name("cell-push.yaml")
-    found = track_and_evaluate(cell_push_occlusion_set, cell, tmp_path / "found")["summary"]
-    plain = track_and_evaluate(cell_push_occlusion_set, cell, tmp_path / "plain",
-                               "optimizer.occlusion=0")["summary"]
-    assert found["fiducial_mean_px"] <= 0.6 and found["fiducial_shape_px"] <= 0.1
-    assert plain["fiducial_mean_px"] > 0.8
+@pytest.mark.parametrize("body", sorted(COVERED_CASES))
+def test_a_covered_part_without_loads_follows_the_visible_ones(body, tmp_path_factory, tmp_path):
+    """core/occlusion.py with core/prior.py FrameHold on the occlusion sets (COVERED_CASES)."""
+    found_max, plain_min = COVERED_CASES[body]
+    folder = synthetic_set(tmp_path_factory, body, "occlusion")
+    config = BLOCK.with_name(f"{body}.yaml")
+    found = track_and_evaluate(folder, config, tmp_path / "found")["summary"]
+    plain = track_and_evaluate(folder, config, tmp_path / "plain", "optimizer.occlusion=0")["summary"]
+    assert found["fiducial_mean_px"] <= found_max and found["fiducial_shape_px"] <= 0.1
+    assert plain["fiducial_mean_px"] > plain_min
 
 
 @pytest.fixture(scope="module")
