@@ -150,6 +150,7 @@ class FrameHold:
         self.contact_points = np.ones(len(elements), bool) if contact_elements is None \
             else np.isin(elements, contact_elements)
         self.saw_hidden = True           # the last update found a point this frame does not see
+        self.had_weak = False            # the last update found weak directions (see update)
         self._mode_cache = None          # (N, √w n, key) of :meth:`_mode_rows`
         self._mode_rows_gram = None
         # the free modes' (conditional) strain energy, in the units of mode_energy (λ = K / E):
@@ -253,7 +254,10 @@ class FrameHold:
             return
         J_pose, J_modes = self.jacobian(problem, z, weights)
         seen = self.observability_gram(J_pose, J_modes, z[1] / problem.radius)
-        if not hidden and self._surely_no_weak(seen):
+        # The proof is tried only after a frame without weak directions: after one with them it
+        # fails (a dented cell keeps its weak direction from frame to frame) and only adds its
+        # Cholesky (~60 µs) to the eigh. Either way the eigenvalues decide the same terms.
+        if not hidden and not self.had_weak and self._surely_no_weak(seen):
             problem.hold = None          # the block's control frames (k = 35): no eigh at all
             return
         eig = np.linalg.eigh(seen)
@@ -267,6 +271,7 @@ class FrameHold:
                 terms.append((self.columns, self.scale_factor(J, visibility),
                               np.array(start, dtype=np.float64)))
         weak = self.weak_factor(eig, problem.alpha)
+        self.had_weak = bool(weak.size)
         if weak.size:
             terms.append((self.columns, weak, np.zeros(len(z))))
             if problem.covered is not None and start is not None:
@@ -360,38 +365,41 @@ class Hold:
     """The per-frame hold as ``problem.hold`` carries it: a sum of terms |Fᵀ (z − z_c)|², each
     over some columns of z (the hold itself, the weak directions).
 
-    ``terms``: (columns, F, centre) per term, centre a full parameter vector. F is fixed for the
-    whole fit while ``optimize._lm_stage`` asks for the terms at every iteration, so the summed
-    half Hessian F Fᵀ is kept per active size (rebuilding it each time cost ~40 µs of an
-    iteration's ~250 µs on the occlusion sets, benchmarks/bench_prior.py).
+    ``terms``: (columns, F, centre) per term, centre a full parameter vector. The terms are fixed
+    for the whole fit while ``optimize._lm_stage`` asks for them at every iteration, so they are
+    joined once into one matrix G (len(z), Σp) with the F's on their columns' rows and zeros
+    elsewhere, and b = Gᵀ z_c per column block: the offsets are then Gᵀ z − b, one product per
+    call instead of a loop over terms (~30 µs a call on the fidelity sets with two or three terms,
+    ~0.4 ms a frame; benchmarks/bench_prior.py). The half Hessian G Gᵀ on the first n_active
+    parameters is kept per n_active.
     """
 
     def __init__(self, terms):
         self.terms = [(np.asarray(columns), F, centre) for columns, F, centre in terms]
-        self._held = [centre[columns] for columns, _, centre in self.terms]    # z_c on the columns
+        size = len(self.terms[0][2]) if self.terms else 0
+        blocks, held = [], []
+        for columns, F, centre in self.terms:
+            block = np.zeros((size, F.shape[1]))
+            block[columns] = F
+            blocks.append(block)
+            held.append(F.T @ centre[columns])
+        self._joined = np.hstack(blocks) if blocks else np.zeros((size, 0))
+        self._held = np.concatenate(held) if held else np.zeros(0)
         self._hessians: dict[int, np.ndarray] = {}
 
-    def _offsets(self, z: np.ndarray):
-        """(columns, F, Fᵀ Δz) per term, Δz = z − z_c on the term's columns."""
-        return [(columns, F, F.T @ (z[columns] - held))
-                for (columns, F, _), held in zip(self.terms, self._held)]
+    def _offsets(self, z: np.ndarray) -> np.ndarray:
+        """Gᵀ z − b: every term's Fᵀ Δz, Δz = z − z_c on its columns, one after the other."""
+        return self._joined.T @ z - self._held
 
     def cost(self, z: np.ndarray) -> float:
         """Σ |Fᵀ (z − z_c)|² over the terms."""
-        return float(sum(a @ a for _, _, a in self._offsets(z)))
+        a = self._offsets(z)
+        return float(a @ a)
 
     def normal_terms(self, z: np.ndarray, n_active: int) -> tuple[np.ndarray, np.ndarray]:
         """The half Hessian Σ F Fᵀ and half gradient Σ F Fᵀ Δz on the first n_active parameters,
         as ``optimize._lm_stage`` adds them to JᵀWJ and JᵀWr (z: the full parameter vector)."""
+        kept = self._joined[:n_active]
         if n_active not in self._hessians:
-            H = np.zeros((n_active, n_active))
-            for columns, F, _ in self.terms:
-                keep = columns < n_active
-                F_kept = F[keep]             # F_kept @ F_kept.T: numpy's symmetric (syrk) product
-                H[np.ix_(columns[keep], columns[keep])] += F_kept @ F_kept.T
-            self._hessians[n_active] = H
-        g = np.zeros(n_active)
-        for columns, F, a in self._offsets(z):
-            keep = columns < n_active
-            g[columns[keep]] += F[keep] @ a
-        return self._hessians[n_active].copy(), g
+            self._hessians[n_active] = kept @ kept.T     # numpy's symmetric (syrk) product
+        return self._hessians[n_active].copy(), kept @ self._offsets(z)
