@@ -179,6 +179,7 @@ def settings_from_config(config: Config) -> TrackSettings:
         regularization=config.optimizer.regularization,   # per template point, as in the config
         hold=config.optimizer.hold if prior_kind(config) == "unobserved" else 0.0,
         occlusion=config.optimizer.occlusion, contact_elements=_contact_elements(config),
+        load_prior=config.optimizer.load_prior,
         quality_radius=config.track.quality_radius, min_quality=config.track.min_quality,
         # the classifier samples up to `samples` px along each edge normal inside the edge window;
         # None: the blur's own support (core/edges.py window_pad) is the larger

@@ -167,6 +167,10 @@ class OptimizerConfig:
     # by more than this share of its contrast is covered (core/occlusion.py): out of the fit, and
     # the hold decides how its part is predicted (core/prior.py FrameHold); 0 = off
     occlusion: float = _TRACK.occlusion
+    # with declared loads.contact: the contact-traction prior's strength κ (core/prior.py
+    # load_prior), the smallest load that explains the outline; the softest way of loading the
+    # contact gets κ times what the edges see of it. 0 = off (chosen on the beam; README "Forces")
+    load_prior: float = _TRACK.load_prior
     # the fit's per-point pass compiled with Numba (core/fastfit.py): 'auto' when the run is long
     # enough to pay for loading it (frames × template points ≥ fastfit.BREAK_EVEN_POINT_FRAMES),
     # 'always', or 'never' (the numpy code); the results agree to ~1e-6 px on a well-posed fit
@@ -815,7 +819,7 @@ def _parse_classifier(root: Section, base_dir: Path) -> ClassifierConfig:
 
 def _parse_optimizer(root: Section) -> OptimizerConfig:
     section = root.sub("optimizer", ("method", "max_iter", "tol", "regularization", "modes", "prior",
-                                     "prior_threshold", "hold", "occlusion", "compiled"))
+                                     "prior_threshold", "hold", "occlusion", "load_prior", "compiled"))
     loads = root.raw.get("loads") if isinstance(root.raw, Mapping) else None
     declared = isinstance(loads, Mapping) and any(loads.get(k) is not None for k in ("contact", "support"))
     # with declared loads the modes are few (the loaded elements' tractions): keep them all
@@ -830,6 +834,7 @@ def _parse_optimizer(root: Section) -> OptimizerConfig:
         prior_threshold=section.number("prior_threshold", OptimizerConfig.prior_threshold, check=open_interval(0, 1)),
         hold=section.number("hold", OptimizerConfig.hold, check=closed_interval(0, 1)),
         occlusion=section.number("occlusion", OptimizerConfig.occlusion, check=closed_interval(0, 1)),
+        load_prior=section.number("load_prior", OptimizerConfig.load_prior, check=closed_interval(0, 1)),
         compiled=section.choice("compiled", OptimizerConfig.compiled, ("auto", "always", "never")),
     )
 

@@ -300,13 +300,18 @@ def equilibrium_basis(P: np.ndarray) -> np.ndarray:
     return Q[:, P.shape[1]:]
 
 
-def traction_displacement_mass(mesh: Mesh, n_gauss: int = 8) -> np.ndarray:
-    """M (6N, 4N) with tᵀ M u = ∫ t·u dΓ for interpolated t and u (twice the strain energy)."""
+def element_mass(mesh: Mesh, n_gauss: int = 8) -> np.ndarray:
+    """(N, 3, 3) per element: ∫ φ_b φ_c dΓ of its quadratic shape functions."""
     g, w = gauss_legendre(n_gauss)
     en = mesh.nodes[mesh.elements]
     _, jac, _ = element_geometry(en[:, None], np.broadcast_to(g, (len(en), len(g))))
     shp = shape_functions(g)
-    mass = np.einsum("eq,qb,qc->ebc", jac * w, shp, shp)       # (N, 3, 3)
+    return np.einsum("eq,qb,qc->ebc", jac * w, shp, shp)
+
+
+def traction_displacement_mass(mesh: Mesh, n_gauss: int = 8) -> np.ndarray:
+    """M (6N, 4N) with tᵀ M u = ∫ t·u dΓ for interpolated t and u (twice the strain energy)."""
+    mass = element_mass(mesh, n_gauss)                          # (N, 3, 3)
     n_el, n_nodes = mesh.n_elements, len(mesh.nodes)
     M = np.zeros((n_el, 3, 2, n_nodes, 2))
     e_idx = np.arange(n_el)

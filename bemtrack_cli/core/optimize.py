@@ -102,6 +102,9 @@ class TemplateProblem:
         # pose-only stage of each fit; ``fit`` clears it. None = no hold (the default).
         self.frame_prior = None
         self.hold = None
+        # Static contact-traction prior (core/prior.py load_prior), a Hold-like term on the
+        # modes for the whole run; None = off (the default)
+        self.load_prior = None
         # (M,) bool, the template points an occluder covers this frame (core/occlusion.py; set by
         # the tracker, which takes them out of point_weights for the fit), or None; full_weights:
         # point_weights with them, which the hold's observability counts
@@ -325,6 +328,8 @@ class TemplateProblem:
         value = float(self.alpha * np.dot(self.energy * c, c))
         if self.hold is not None:
             value += self.hold.cost(z)
+        if self.load_prior is not None:
+            value += self.load_prior.cost(z)
         if self.targets is not None:
             miss = self.transform(z) - self.targets
             value += self.target_weight * float(np.einsum("ij,ij->", miss, self._metric(miss)))
@@ -386,8 +391,9 @@ class TemplateProblem:
         w = self.measure.weight(sq) * self.point_weights
         grad = 2.0 * self.directional_gradient(z, w[:, None] * self.in_image_axes(r, frame))
         grad[4:] += 2.0 * self.alpha * self.energy * z[4:]
-        if self.hold is not None:
-            grad += 2.0 * self.hold.normal_terms(z, len(z))[1]
+        for term in (self.hold, self.load_prior):
+            if term is not None:
+                grad += 2.0 * term.normal_terms(z, len(z))[1]
         if self.has_targets:
             grad += 2.0 * self.target_terms(z, len(z))[1]
         return self._objective(sq, z), grad
@@ -458,10 +464,11 @@ def _lm_stage(problem, edges, z, n_active, budget, tol, stats, max_retries: int 
         H, g = _normal_equations(problem, edges, z, n_active)
         _diagonal(H)[:] += alpha_diag
         g += alpha_diag * z[:n_active]
-        if problem.hold is not None:
-            H_hold, g_hold = problem.hold.normal_terms(z, n_active)
-            H += H_hold
-            g += g_hold
+        for term in (problem.hold, problem.load_prior):
+            if term is not None:
+                H_term, g_term = term.normal_terms(z, n_active)
+                H += H_term
+                g += g_term
         if problem.has_targets:               # edges only (the default): nothing to add
             H_target, g_target = problem.target_terms(z, n_active)
             H += H_target

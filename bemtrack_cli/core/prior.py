@@ -20,13 +20,15 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+from scipy.linalg import eigh as _generalized_eigh
 from scipy.linalg.lapack import dpotrf as _dpotrf
 
 from . import bem
 from .linalg import gram
 from .model import Model
 
-__all__ = ["HOLD_THRESHOLD", "FrameHold", "Hold", "in_mode_basis", "observability", "unobserved_prior"]
+__all__ = ["HOLD_THRESHOLD", "FrameHold", "Hold", "contact_traction_gram", "in_mode_basis", "load_prior",
+           "observability", "unobserved_prior"]
 
 
 def observability(template_map: np.ndarray, normals: np.ndarray) -> np.ndarray:
@@ -79,6 +81,51 @@ def unobserved_prior(model: Model, normals: np.ndarray, threshold: float = 1e-2,
     rotation = np.hstack([(Vo - Vu @ completion) @ Ro, Vu @ Ru])
     weights = np.concatenate([observed_weight * np.maximum(ko, 0.0), np.maximum(ku, 0.0)])
     return in_mode_basis(model, rotation, weights), int(unobserved.sum())
+
+def contact_traction_gram(model: Model, contact_elements) -> np.ndarray:
+    """G (m, m) with cᵀ G c = ∫ |t(c)|² dΓ over the contact elements: the squared traction (units
+    of E², times px) that the mode coefficients c put where loads may act."""
+    mesh = model.mesh
+    tractions = np.asarray(model.mode_tractions).reshape(mesh.n_elements, 3, 2, -1)
+    elements = np.asarray(contact_elements, dtype=int)
+    if not elements.size:
+        return np.zeros((tractions.shape[-1],) * 2)
+    mass = bem.element_mass(mesh)[elements]                         # (n, 3, 3)
+    T = tractions[elements]                                         # (n, 3, 2, m)
+    G = np.einsum("ebc,ebkm,eckn->mn", mass, T, T)
+    return 0.5 * (G + G.T)
+
+
+def load_prior(model: Model, normals: np.ndarray, contact_elements, strength: float) -> Hold | None:
+    """The contact-traction prior κ/r₀ · ∫_contact |t(c)|² dΓ as a :class:`Hold` term, or None.
+
+    Some loads barely move the outline: a thin beam's axial pull (~3000 units of force per
+    0.05 px of stretch on the beam set) or a self-balanced pair at a corner. The edges pin their
+    displacement to a few hundredths of a pixel and leave the load itself to the noise (beam
+    control: the tip force 52 % off with its outline at 0.13 px). Tikhonov regularisation of the
+    contact traction, as in traction force microscopy, picks the smallest load that explains
+    what is seen. Its weight is set from the model, not tuned per body: with O the observability
+    of the modes (:func:`observability`) and G the contact traction Gram, r₀ is the smallest
+    generalized eigenvalue of G v = r O v on the range of G, the squared traction per squared
+    normal displacement of the softest way of loading the contact. β = κ / r₀ gives that
+    softest load a prior κ times what the edges see of it (a relative bias of ~κ), and a load
+    r/r₀ times stiffer κ r/r₀ times: held to zero where r/r₀ ≫ 1/κ (the beam's axial modes,
+    r/r₀ ≥ 2e4). ``strength`` κ: 0 = off (README "Forces").
+    """
+    if strength <= 0 or contact_elements is None:
+        return None
+    G = contact_traction_gram(model, contact_elements)
+    g, U = np.linalg.eigh(G)
+    if not g.size or g.max() <= 0:
+        return None
+    loaded = U[:, g > 1e-12 * g.max()]                    # directions that load the contact
+    seen = observability(model.template_map, normals)
+    seen = 0.5 * (seen + seen.T) + 1e-6 * np.abs(seen).max() * np.eye(len(seen))
+    r0 = _generalized_eigh(loaded.T @ G @ loaded, loaded.T @ seen @ loaded, eigvals_only=True).min()
+    F = np.zeros((4 + len(G), len(G)))
+    F[4:] = U * np.sqrt(np.clip(g, 0.0, None) * strength / r0)
+    return Hold([(np.arange(4 + len(G)), F, np.zeros(4 + len(G)))])
+
 
 #: FrameHold's default threshold (``optimizer.hold``): chosen on block/occlusion (README "Forces").
 HOLD_THRESHOLD = 0.25

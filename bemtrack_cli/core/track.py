@@ -37,7 +37,7 @@ from .mesh import element_geometry
 from .model import Model
 from .occlusion import COVERED_TOLERANCE, covered_points, interior_reference
 from .optimize import FitResult, Pose, TemplateProblem, fit
-from .prior import FrameHold
+from .prior import FrameHold, load_prior
 
 
 @dataclass(frozen=True)
@@ -91,6 +91,9 @@ class TrackSettings:
     # Elements where loads may act (loads.contact), which decide how the hold predicts a covered
     # part (core/prior.py FrameHold); None = loads may act anywhere.
     contact_elements: tuple | None = None
+    # The contact-traction prior's strength κ (core/prior.py load_prior; needs contact_elements);
+    # 0 = off.
+    load_prior: float = 0.0
     # The fit's per-point pass and the sub-pixel step compiled (core/fastfit.py) when Numba is
     # there; False = the numpy code (the same numbers to rounding). `optimizer.compiled: auto`
     # decides per run (api.track_iter, fastfit.worth_compiling).
@@ -179,6 +182,7 @@ def make_problem(model: Model, settings: TrackSettings) -> TemplateProblem:
         contact = None if settings.contact_elements is None else np.asarray(settings.contact_elements, int)
         problem.frame_prior = FrameHold(model, normals, settings.hold, radius=settings.gate,
                                         contact_elements=contact)
+    problem.load_prior = load_prior(model, normals, settings.contact_elements, settings.load_prior)
     problem.compiled = settings.compiled
     return problem
 
