@@ -164,6 +164,13 @@ optimizer:
   # is held to the previous frame. Runs under 5 % of the outline are ignored. 0 = off.
   # Default 0.25.
   occlusion: 0.25
+  # With loads.contact declared: a prior on the contact traction itself, the smallest load that
+  # explains the outline (0 <= load_prior <= 1). The softest way of loading the contact gets this
+  # share of what the edges see of it, a load r times stiffer r times that: loads that barely
+  # move the outline (a thin beam's axial pull) are held to zero. 0 = off. Chosen on the beam
+  # (configs/beam.yaml sets 1e-4; tip force 52 % -> 12 % off); on round cells it did not help
+  # (README "Forces"). Default 0.
+  load_prior: 0
   # The fit's inner loop compiled with Numba: auto (when the run is long enough to pay the ~0.5 s
   # it takes to load, ~10 s the first time after an install: frames x template points >= 750 000)
   # | always | never (numpy). The results agree to ~1e-6 px on a well-posed fit. Default auto.
