@@ -179,7 +179,7 @@ def settings_from_config(config: Config) -> TrackSettings:
         regularization=config.optimizer.regularization,   # per template point, as in the config
         hold=config.optimizer.hold if prior_kind(config) == "unobserved" else 0.0,
         occlusion=config.optimizer.occlusion, contact_elements=_contact_elements(config),
-        load_prior=config.optimizer.load_prior,
+        load_prior=config.optimizer.load_prior, load_elements=_load_elements(config),
         quality_radius=config.track.quality_radius, min_quality=config.track.min_quality,
         # the classifier samples up to `samples` px along each edge normal inside the edge window;
         # None: the blur's own support (core/edges.py window_pad) is the larger
@@ -196,6 +196,15 @@ def _contact_elements(config: Config) -> tuple | None:
         return None
     if not config.loads.contact:
         return ()
+    coverage = forces.element_coverage(mesh_from_config(config), config.loads.contact)
+    return tuple(int(e) for e in np.flatnonzero(coverage > 0.5))
+
+
+def _load_elements(config: Config) -> tuple | None:
+    """The elements loads.contact covers, for the contact-traction prior (optimizer.load_prior;
+    with either prior), or None when it is off."""
+    if not config.optimizer.load_prior or not config.loads.contact:
+        return None
     coverage = forces.element_coverage(mesh_from_config(config), config.loads.contact)
     return tuple(int(e) for e in np.flatnonzero(coverage > 0.5))
 

@@ -822,6 +822,10 @@ def _parse_optimizer(root: Section) -> OptimizerConfig:
                                      "prior_threshold", "hold", "occlusion", "load_prior", "compiled"))
     loads = root.raw.get("loads") if isinstance(root.raw, Mapping) else None
     declared = isinstance(loads, Mapping) and any(loads.get(k) is not None for k in ("contact", "support"))
+    load_prior = section.number("load_prior", OptimizerConfig.load_prior, check=closed_interval(0, 1))
+    if load_prior and not (isinstance(loads, Mapping) and loads.get("contact") is not None):
+        section.problem("load_prior", "acts on the contact traction: declare where loads act "
+                                      "(loads.contact) or set it to 0")
     # with declared loads the modes are few (the loaded elements' tractions): keep them all
     default_modes = None if declared else OptimizerConfig.modes
     return OptimizerConfig(
@@ -834,7 +838,7 @@ def _parse_optimizer(root: Section) -> OptimizerConfig:
         prior_threshold=section.number("prior_threshold", OptimizerConfig.prior_threshold, check=open_interval(0, 1)),
         hold=section.number("hold", OptimizerConfig.hold, check=closed_interval(0, 1)),
         occlusion=section.number("occlusion", OptimizerConfig.occlusion, check=closed_interval(0, 1)),
-        load_prior=section.number("load_prior", OptimizerConfig.load_prior, check=closed_interval(0, 1)),
+        load_prior=load_prior,
         compiled=section.choice("compiled", OptimizerConfig.compiled, ("auto", "always", "never")),
     )
 

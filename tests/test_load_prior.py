@@ -9,11 +9,14 @@ import pytest
 from fidelity_helpers import synthetic_set, track_and_evaluate
 from scipy.linalg import eigh
 
+from bemtrack_cli import build
+from bemtrack_cli.config import load_config
 from bemtrack_cli.core import bem, forces, prior
 from bemtrack_cli.core.mesh import build_mesh, element_geometry, shape_functions
 from bemtrack_cli.core.model import build_model
 from bemtrack_cli.core.quadrature import gauss_legendre
 from bemtrack_cli.core.track import template_normals
+from bemtrack_cli.errors import ConfigError
 
 BEAM_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "beam.yaml"
 BEAM = np.array([[-150, -10], [150, -10], [150, 10], [-150, 10]], float)
@@ -89,3 +92,20 @@ def test_the_beams_tip_force_with_and_without_the_load_prior(beam_set, tmp_path)
     assert on["force_error_contact_last"] <= 0.15 and on["force_error_contact_loaded_max"] <= 0.15
     assert off["force_error_contact_last"] > 0.3
     assert on["fiducial_mean_px"] <= 0.15 and off["fiducial_mean_px"] <= 0.15
+
+
+def test_the_key_needs_declared_contact_and_names_it():
+    with pytest.raises(ConfigError) as error:
+        load_config(BEAM_CONFIG, ["loads.contact=null", "optimizer.load_prior=1e-4"])
+    assert "optimizer.load_prior" in str(error.value) and "loads.contact" in str(error.value)
+    with pytest.raises(ConfigError, match="optimizer.load_prior"):
+        load_config(BEAM_CONFIG, ["optimizer.load_prior=2"])
+
+
+def test_the_settings_carry_the_tip_face_elements_with_either_prior():
+    """configs/beam.yaml: the tip face is elements 30 and 31 of 64 (two 10 px elements); the
+    contact elements reach the tracker with the energy prior too (the hold's do not)."""
+    for overrides in ([], ["optimizer.prior=energy"]):
+        settings = build.settings_from_config(load_config(BEAM_CONFIG, overrides))
+        assert settings.load_prior == 1e-4 and settings.load_elements == (30, 31)
+    assert build.settings_from_config(load_config(BEAM_CONFIG, ["optimizer.load_prior=0"])).load_elements is None

@@ -91,9 +91,10 @@ class TrackSettings:
     # Elements where loads may act (loads.contact), which decide how the hold predicts a covered
     # part (core/prior.py FrameHold); None = loads may act anywhere.
     contact_elements: tuple | None = None
-    # The contact-traction prior's strength κ (core/prior.py load_prior; needs contact_elements);
-    # 0 = off.
+    # The contact-traction prior's strength κ and the elements it integrates over (loads.contact;
+    # core/prior.py load_prior); 0 or None = off.
     load_prior: float = 0.0
+    load_elements: tuple | None = None
     # The fit's per-point pass and the sub-pixel step compiled (core/fastfit.py) when Numba is
     # there; False = the numpy code (the same numbers to rounding). `optimizer.compiled: auto`
     # decides per run (api.track_iter, fastfit.worth_compiling).
@@ -182,7 +183,7 @@ def make_problem(model: Model, settings: TrackSettings) -> TemplateProblem:
         contact = None if settings.contact_elements is None else np.asarray(settings.contact_elements, int)
         problem.frame_prior = FrameHold(model, normals, settings.hold, radius=settings.gate,
                                         contact_elements=contact)
-    problem.load_prior = load_prior(model, normals, settings.contact_elements, settings.load_prior)
+    problem.load_prior = load_prior(model, normals, settings.load_elements, settings.load_prior)
     problem.compiled = settings.compiled
     return problem
 
