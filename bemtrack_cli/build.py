@@ -180,6 +180,7 @@ def settings_from_config(config: Config) -> TrackSettings:
         hold=config.optimizer.hold if prior_kind(config) == "unobserved" else 0.0,
         occlusion=config.optimizer.occlusion, contact_elements=_contact_elements(config),
         load_prior=config.optimizer.load_prior, load_elements=_load_elements(config),
+        support_nodes=_support_nodes(config),
         quality_radius=config.track.quality_radius, min_quality=config.track.min_quality,
         # the classifier samples up to `samples` px along each edge normal inside the edge window;
         # None: the blur's own support (core/edges.py window_pad) is the larger
@@ -207,6 +208,14 @@ def _load_elements(config: Config) -> tuple | None:
         return None
     coverage = forces.element_coverage(mesh_from_config(config), config.loads.contact)
     return tuple(int(e) for e in np.flatnonzero(coverage > 0.5))
+
+
+def _support_nodes(config: Config) -> tuple | None:
+    """The mesh nodes of a clamped loads.support, whose axes the loads are reported in
+    (core/forces.py support_rotation), or None without a clamp."""
+    if not (config.loads.support and config.loads.clamp):
+        return None
+    return tuple(int(n) for n in forces.region_nodes(mesh_from_config(config), config.loads.support))
 
 
 def _band_pad(config: Config) -> float | None:

@@ -5,7 +5,11 @@ per contour edge between corners (core/forces.py ``default_regions``). Per frame
 the fit (reference axes, units of E) are integrated over each region with the element shape
 functions and Jacobians, then put in image axes and lengths (rotation θ, scale S):
 
-    F_image = S R(θ) ∫ t dΓ_ref,    M = S² ∫ (x t_y − y t_x) dΓ_ref   (about the pose point X)
+    F_image = S R(θ + ω) ∫ t dΓ_ref,    M = S² ∫ (x t_y − y t_x) dΓ_ref   (about the pose point X)
+
+with ω the rotation of a clamped support in the fit's displacement (``FrameResult.axes_turn``,
+core/forces.py ``support_rotation``; 0 without a clamped ``loads.support``): the loads act in
+the body's own axes, which are the support's, not those of the pose (the whole boundary's).
 
 Units: N and N·m when ``material.thickness`` (mm) and ``material.pixel_size`` (mm/px) are both
 set, otherwise units of E·px (force per unit thickness) and E·px².
@@ -68,17 +72,19 @@ class ForceWriter:
                 "force_per_E_px": self.force_factor, "moment_per_E_px2": self.moment_factor,
                 "moment_about": "the image point of the reference origin (pose x, y); M = x fy - y fx"}
 
-    def frame_rows(self, label: int, pose, coeffs: np.ndarray) -> list[list]:
+    def frame_rows(self, label: int, pose, coeffs: np.ndarray, turn: float = 0.0) -> list[list]:
+        """Rows of one frame; ``turn`` is ω, the body's axes turned from the pose's (rad)."""
         traction_ref = self.model.mode_tractions @ coeffs
         resultant = forces.resultants(self.operators, traction_ref)            # (R, 3)
-        force = pose.scale * resultant[:, :2] @ rotation(pose.theta).T * self.force_factor
+        force = pose.scale * resultant[:, :2] @ rotation(pose.theta + turn).T * self.force_factor
         moment = pose.scale ** 2 * resultant[:, 2] * self.moment_factor
         return [[label, name, fx, fy, m] for (name, _), (fx, fy), m in zip(self.regions, force, moment)]
 
     def write(self, result, sync: bool = True) -> None:
         """forces.csv rows of one frame; ``sync=False`` leaves the fsync to the caller
         (:meth:`bemtrack_cli.pipeline.RunWriter.sync`, once per frame for all files)."""
-        self.writer.write_rows(self.frame_rows(result.label, result.pose, result.coeffs), sync=sync)
+        rows = self.frame_rows(result.label, result.pose, result.coeffs, result.axes_turn)
+        self.writer.write_rows(rows, sync=sync)
 
     def close(self, plot: bool = True) -> None:
         self.writer.close()

@@ -45,7 +45,7 @@ RUN_FILES = (*FRAME_CSVS, "forces.png", "summary.png", "run.json", "state.json",
 
 POSE_COLUMNS = ["frame", "file", "x", "y", "rotation_deg", "scale", "cost", "iterations",
                 "converged", "seconds", "lost", "quality", "n_edges", "n_rejected", "message",
-                "poor_fit"]
+                "poor_fit", "body_rotation_deg"]
 
 
 def poor_fit(result: FrameResult, min_fit: float) -> bool:
@@ -185,7 +185,7 @@ class RunWriter:
     def write_skipped(self, result: FrameResult) -> None:
         """An unreadable frame: a poses.csv row saying why, no geometry (flushed on return)."""
         self.poses.write_row([result.label, result.file, "", "", "", "", "", 0, False, "", True, 0.0,
-                              0, 0, result.message, False], sync=False)
+                              0, 0, result.message, False, ""], sync=False)
         self.poses.flush()
 
     def write(self, result: FrameResult, name: str, image: np.ndarray | None) -> None:
@@ -214,7 +214,8 @@ class RunWriter:
                               result.pose.scale, result.cost, result.iterations, result.converged,
                               result.timings.get("total", 0.0), result.lost, result.quality,
                               result.n_edges, result.n_rejected, result.message,
-                              poor_fit(result, self.min_fit)], sync=False)
+                              poor_fit(result, self.min_fit),
+                              np.degrees(result.pose.theta + result.axes_turn)], sync=False)
         self.flush()
         if image is not None:
             name = f"{label:03d}.png"

@@ -87,6 +87,44 @@ def test_the_built_model_is_clamped_unless_told_not_to():
         assert (_non_rigid_part(model, nodes) < 1e-9) == clamped
 
 
+def test_support_rotation_is_the_supports_rigid_rotation(block_loaded):
+    """ω is exact for any rigid motion of the support nodes, about any pivot."""
+    nodes = block_loaded.mesh.nodes[forces.region_nodes(block_loaded.mesh, [(2, 3)])]
+    omega, shift, pivot = 0.03, np.array([1.5, -2.0]), np.array([7.0, 40.0])
+    arm = nodes - pivot
+    u = shift + omega * np.stack([-arm[:, 1], arm[:, 0]], axis=1)
+    assert forces.support_rotation(nodes, u) == pytest.approx(omega, rel=1e-12)
+    assert forces.support_rotation(nodes, np.broadcast_to(shift, u.shape)) == pytest.approx(0, abs=1e-15)
+
+
+def test_loads_are_reported_in_the_clamped_supports_axes(tmp_path):
+    """A clamped fit carries its support's rotation ω in u (the modes are orthogonal to the whole
+    boundary's rigid motions), so its pose turns by ω less than the body. The tractions and
+    forces are turned by θ + ω: the same fit reports the same image-axes loads whichever way
+    the turn is split between pose and modes (without it the beam's tip force came out turned
+    by 6°, 0.116 of the truth off; README "Forces")."""
+    from bemtrack_cli.core.geometry import Pose, rotation
+    from bemtrack_cli.core.track import frame_geometry
+    from bemtrack_cli.forces_out import ForceWriter
+
+    config = load_config(CONFIGS / "block.yaml", ["mesh.nodes=40", "forces.regions=[[0, 1]]"])
+    model = build.build_model_from_config(config)
+    settings = build.settings_from_config(config)
+    assert settings.support_nodes == tuple(forces.region_nodes(model.mesh, config.loads.support))
+    coeffs = np.zeros(model.n_modes)
+    coeffs[:3] = [4.0, -2.0, 1.0]
+    pose = Pose(0.0, 0.0, 0.2, 1.0)
+    *_, tractions, omega = frame_geometry(model, pose, coeffs, settings.support_nodes)
+    *_, tractions_pose, zero = frame_geometry(model, pose, coeffs)
+    assert abs(omega) > 1e-3 and zero == 0.0                    # the case this is about
+    np.testing.assert_allclose(tractions, tractions_pose @ rotation(omega).T, atol=1e-12)
+    writer = ForceWriter(tmp_path, model, config, append=False)
+    row = writer.frame_rows(0, Pose(0.0, 0.0, 0.2 - omega, 1.0), coeffs, omega)[0]
+    writer.close(plot=False)
+    resultant = forces.resultants(writer.operators, model.mode_tractions @ coeffs)[0]
+    np.testing.assert_allclose(row[2:4], rotation(0.2) @ resultant[:2], rtol=1e-12)
+
+
 def test_the_prior_is_the_energy_conditional_on_the_observed_part(block_loaded):
     """In the rotated basis the strain energy splits exactly into observed (prior weight 0) and
     unobserved columns, with no cross term: each observed mode carries its minimum-energy

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import csv
+import json
 from pathlib import Path
 
 import numpy as np
@@ -84,14 +86,23 @@ def beam_set(tmp_path_factory):
 
 @pytest.mark.slow
 def test_the_beams_tip_force_with_and_without_the_load_prior(beam_set, tmp_path):
-    """beam control (seed 0): the tip force at the last frame is 0.116 of the truth off with
-    configs/beam.yaml's optimizer.load_prior, 0.515 without (measured); the outline is the same,
-    0.129 / 0.127 px mean fiducial error."""
+    """beam control (seed 0): the tip force at the last frame is 0.014 of the truth off with
+    configs/beam.yaml's optimizer.load_prior (at most 0.040 on the loaded frames), 0.619 without
+    (measured); the outline is the same, 0.129 / 0.127 px mean fiducial error. The issue's
+    targets: 0.05 at the last frame, 0.10 on every frame with a quarter of the peak load."""
     on = track_and_evaluate(beam_set, BEAM_CONFIG, tmp_path / "on")["summary"]
     off = track_and_evaluate(beam_set, BEAM_CONFIG, tmp_path / "off", "optimizer.load_prior=0")["summary"]
-    assert on["force_error_contact_last"] <= 0.15 and on["force_error_contact_loaded_max"] <= 0.15
+    assert on["force_error_contact_last"] <= 0.05 and on["force_error_contact_loaded_max"] <= 0.10
     assert off["force_error_contact_last"] > 0.3
     assert on["fiducial_mean_px"] <= 0.15 and off["fiducial_mean_px"] <= 0.15
+    # the body's own rotation is the clamped support's (rotation_deg + ω): within 0.04° of the
+    # truth's pose on every frame (measured), while the pose's own turns 5.4° at the last
+    truth = [p["rotation_deg"] for p in json.loads((beam_set / "truth.json").read_text())["poses"]]
+    with open(tmp_path / "on" / "poses.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    body = np.array([float(r["body_rotation_deg"]) for r in rows])
+    np.testing.assert_allclose(body, truth, atol=0.1)
+    assert float(rows[-1]["rotation_deg"]) - truth[-1] > 3.0
 
 
 def test_the_key_needs_declared_contact_and_names_it():

@@ -29,7 +29,8 @@ from .prior import in_mode_basis
 Range = tuple[int, int]
 
 __all__ = ["range_arcs", "element_coverage", "traction_dof_mask", "region_operator",
-           "region_operators", "default_regions", "resultants", "region_nodes", "clamp_modes"]
+           "region_operators", "default_regions", "resultants", "region_nodes", "clamp_modes",
+           "support_rotation"]
 
 
 def _element_arclength(mesh: Mesh) -> np.ndarray:
@@ -222,3 +223,22 @@ def clamp_modes(model: Model, support: Sequence[Range], rel_tol: float = 1e-9) -
     stiffness = kept.T @ (np.asarray(model.mode_energy)[:, None] * kept)
     energy, rotation = np.linalg.eigh(0.5 * (stiffness + stiffness.T))
     return in_mode_basis(model, kept @ rotation, energy)
+
+
+
+def support_rotation(ref_nodes: np.ndarray, displacement: np.ndarray) -> float:
+    """The rotation (rad) of a clamped support in the fit's displacement: ω of the body's axes.
+
+    ``ref_nodes`` (n, 2) are the support's mesh nodes (:func:`region_nodes`), ``displacement``
+    (n, 2) theirs. The modes are orthogonal to the rigid motions of the whole boundary
+    (:func:`clamp_modes`), so a clamped body's u carries the support's rigid motion, and the pose
+    is that of the whole boundary, not of the support. The body's own axes, the ones its loads
+    are defined in, are the support's: turned by θ + ω in the image. ω is the least-squares small
+    rotation of the nodes about their centroid, ω = Σ (x̃ u_y − ỹ u_x) / Σ (x̃² + ỹ²), exact for
+    a rigid u there (the clamp makes it rigid). On configs/beam.yaml's control set the pose turns
+    5.4° at the last frame against the truth's −0.5°: without ω the tip force came out turned by
+    6° (README "Forces").
+    """
+    centred = ref_nodes - ref_nodes.mean(axis=0)
+    u = np.asarray(displacement, dtype=np.float64)
+    return float(np.sum(centred[:, 0] * u[:, 1] - centred[:, 1] * u[:, 0]) / np.sum(centred ** 2))

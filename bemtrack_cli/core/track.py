@@ -32,6 +32,7 @@ from .edges import (
 from .error import ErrorMeasure
 from .errors import BadFrameError, BemtrackError
 from .flow import flow_at
+from .forces import support_rotation
 from .geometry import rotation
 from .mesh import element_geometry
 from .model import Model
@@ -95,6 +96,9 @@ class TrackSettings:
     # core/prior.py load_prior); 0 or None = off.
     load_prior: float = 0.0
     load_elements: tuple | None = None
+    # Mesh nodes of a clamped support (loads.support with loads.clamp): tractions and forces are
+    # reported in its axes, turned by θ + ω (core/forces.py support_rotation); None = the pose's.
+    support_nodes: tuple | None = None
     # The fit's per-point pass and the sub-pixel step compiled (core/fastfit.py) when Numba is
     # there; False = the numpy code (the same numbers to rounding). `optimizer.compiled: auto`
     # decides per run (api.track_iter, fastfit.worth_compiling).
@@ -127,6 +131,9 @@ class FrameResult:
     timings: dict = field(default_factory=dict)
     file: str = ""           # where the frame came from (file name, 'page 3', ...), if known
     skipped: bool = False    # an unreadable frame, recorded and not tracked
+    # rad: ω, the body's own axes (a clamped support's) turned from the pose's; loads are
+    # reported in image axes turned by θ + ω (core/forces.py support_rotation). 0 = unclamped.
+    axes_turn: float = 0.0
 
     # The public names (bemtrack_cli.FrameResult): frame index and image-px geometry.
     @property
@@ -201,14 +208,23 @@ def template_xy(model: Model, pose: Pose, coeffs: np.ndarray) -> np.ndarray:
     return _image_points(pose, model.template_points + (model.template_map @ coeffs).reshape(n_pts, 2))
 
 
-def frame_geometry(model: Model, pose: Pose, coeffs: np.ndarray):
-    """Deformed template, nodes and fiducials in image coordinates; tractions in image axes."""
+def frame_geometry(model: Model, pose: Pose, coeffs: np.ndarray, support_nodes: tuple | None = None):
+    """Deformed template, nodes and fiducials in image coordinates; tractions in image axes, and
+    ω (rad), the turn of the body's axes from the pose's (0 without ``support_nodes``).
+
+    The tractions are turned by θ + ω: with a clamped support the body's axes are the support's
+    (core/forces.py support_rotation), not the pose's."""
     template = template_xy(model, pose, coeffs)
-    nodes = _image_points(pose, model.mesh.nodes + (model.modes @ coeffs).reshape(-1, 2))
+    displacement = (model.modes @ coeffs).reshape(-1, 2)
+    nodes = _image_points(pose, model.mesh.nodes + displacement)
     fiducials = _image_points(pose, model.fiducials + (model.fiducial_map @ coeffs).reshape(-1, 2)) \
         if len(model.fiducials) else np.zeros((0, 2))
-    tractions = (model.mode_tractions @ coeffs).reshape(-1, 3, 2) @ rotation(pose.theta).T
-    return template, nodes, fiducials, tractions
+    turn = 0.0
+    if support_nodes:
+        held = np.asarray(support_nodes, dtype=np.intp)
+        turn = support_rotation(model.mesh.nodes[held], displacement[held])
+    tractions = (model.mode_tractions @ coeffs).reshape(-1, 3, 2) @ rotation(pose.theta + turn).T
+    return template, nodes, fiducials, tractions, turn
 
 
 def _edge_field(edges: EdgeMap, usable: np.ndarray, template: np.ndarray, settings: TrackSettings):
@@ -387,12 +403,13 @@ class Tracker:
     def skip(self, label: int, reason: str) -> FrameResult:
         """Record an unreadable frame: a lost result at the kept solution, no flow across it."""
         self.previous_image = None
-        template, nodes, fiducials, tractions = frame_geometry(self.model, self.pose, self.coeffs)
+        template, nodes, fiducials, tractions, turn = frame_geometry(
+            self.model, self.pose, self.coeffs, self.settings.support_nodes)
         return FrameResult(label=label, pose=self.pose, coeffs=self.coeffs.copy(), cost=float("nan"),
                            iterations=0, converged=False, lost=True, quality=0.0,
                            message=f"skipped: {reason}", template_xy=template, nodes_xy=nodes,
                            fiducials_xy=fiducials, tractions=tractions, n_edges=0, n_rejected=0,
-                           skipped=True)
+                           skipped=True, axes_turn=turn)
 
     def _check_size(self, image: np.ndarray, label: int) -> None:
         shape = tuple(np.shape(image)[:2])
@@ -502,7 +519,7 @@ def _track_edges(image, box, label, model, problem, settings, pose, coeffs, temp
         return _lost_result(label, model, pose, coeffs, len(edges), int((~keep).sum()), kept, rejected,
                             "lost: no edges near the template" if len(edges) else "lost: no edges in frame",
                             {"edges": t_edges - t0, "classify": t_classify - t_edges, "flow": 0.0,
-                             "fit": 0.0})
+                             "fit": 0.0}, settings.support_nodes)
     t_flow = time.perf_counter()
     targets, metric = motion_targets(problem, pose, coeffs, previous_image, image, settings)
     flow_seconds = time.perf_counter() - t_flow
@@ -517,11 +534,12 @@ def _track_edges(image, box, label, model, problem, settings, pose, coeffs, temp
     lost = quality < settings.min_quality
     message = result.message if not lost else (
         f"lost: only {quality:.0%} of template points within {settings.quality_radius:g} px of an edge")
-    template, nodes, fiducials, tractions = frame_geometry(model, result.pose, result.coeffs)
+    template, nodes, fiducials, tractions, turn = frame_geometry(model, result.pose, result.coeffs,
+                                                                 settings.support_nodes)
     return FrameResult(label=label, pose=result.pose, coeffs=result.coeffs, cost=result.cost,
                        iterations=result.iterations, converged=result.converged, lost=lost,
                        quality=quality, message=message, template_xy=template, nodes_xy=nodes,
-                       fiducials_xy=fiducials, tractions=tractions, n_edges=len(edges),
+                       fiducials_xy=fiducials, tractions=tractions, axes_turn=turn, n_edges=len(edges),
                        n_rejected=int((~keep).sum()), kept_edges=kept, rejected_edges=rejected,
                        timings={"edges": t_edges - t0, "classify": t_classify - t_edges,
                                 "flow": flow_seconds, "fit": t_fit - t_classify - flow_seconds,
@@ -543,10 +561,11 @@ def motion_targets(problem: TemplateProblem, pose: Pose, coeffs: np.ndarray,
     return start + moved, confidence
 
 
-def _lost_result(label, model, pose, coeffs, n_edges, n_rejected, kept, rejected, message, timings):
-    template, nodes, fiducials, tractions = frame_geometry(model, pose, coeffs)
+def _lost_result(label, model, pose, coeffs, n_edges, n_rejected, kept, rejected, message, timings,
+                 support_nodes=None):
+    template, nodes, fiducials, tractions, turn = frame_geometry(model, pose, coeffs, support_nodes)
     return FrameResult(label=label, pose=pose, coeffs=np.array(coeffs), cost=float("nan"), iterations=0,
                        converged=False, lost=True, quality=0.0, message=message, template_xy=template,
                        nodes_xy=nodes, fiducials_xy=fiducials, tractions=tractions, n_edges=n_edges,
                        n_rejected=n_rejected, kept_edges=kept, rejected_edges=rejected,
-                       timings={**timings, "total": sum(timings.values())})
+                       timings={**timings, "total": sum(timings.values())}, axes_turn=turn)
