@@ -32,6 +32,6 @@ loads:
 
 optimizer:                 # the smallest tip load that explains the outline (core/prior.py
   load_prior: 1.0e-4       # load_prior): a thin beam's axial load barely moves it; tip force
-                           # error at the last frame 0.515 -> 0.116 (README "Forces")
+                           # error at the last frame 0.619 -> 0.014 (README "Forces")
 
 fiducials: [[-100, 0], [-50, 0], [0, 0], [50, 0], [100, 0], [145, 0], [150, 0]]

@@ -168,7 +168,7 @@ optimizer:
   # explains the outline (0 <= load_prior <= 1). The softest way of loading the contact gets this
   # share of what the edges see of it, a load r times stiffer r times that: loads that barely
   # move the outline (a thin beam's axial pull) are held to zero. 0 = off. Chosen on the beam
-  # (configs/beam.yaml sets 1e-4; tip force 52 % -> 12 % off); on round cells it did not help
+  # (configs/beam.yaml sets 1e-4; tip force 62 % -> 1.4 % off); on round cells it did not help
   # (README "Forces"). Default 0.
   load_prior: 0
   # The fit's inner loop compiled with Numba: auto (when the run is long enough to pay the ~0.5 s

@@ -19,9 +19,11 @@
 # not yet, and their limits are regression guards just above today's 1.197 and 0.608 px (before
 # the covered-point test block 1.64, cell-push 0.90, cell-aspiration 1.93, beam 0.76).
 # The beam's config sets optimizer.load_prior (core/prior.py load_prior, the smallest tip load
-# that explains the outline): its tip force at the last frame 0.116 / 0.180 / 0.181 of the truth
-# off on control / occlusion / spurious (0.515 / 1.129 / 16.6 without); its limits here are set
-# just above those (beam-occlusion's Hausdorff 1.339 -> 1.671 px with it, its guard 1.8).
+# that explains the outline), and forces.csv is in the clamped support's axes (core/forces.py
+# support_turn): its tip force at the last frame 0.014 / 0.157 / 0.087 of the truth off on
+# control / occlusion / spurious (0.619 without the prior; 0.116 / 0.180 / 0.181 in the pose's
+# axes); control meets the issue's 5 % / 10 %, the others' limits are guards just above
+# (beam-occlusion's Hausdorff 1.339 -> 1.671 px with the prior, its guard 1.8).
 # fiducial_shape_px (the error left after the best similarity per frame, core/evaluate.py
 # shape_errors) guards the shape where the mean is the body's placement: measured 0.392, 0.067,
 # 0.046, 0.044 on the occlusion sets, 0.080 on cell-push spurious, 0.021 / 0.017 on the cells'
@@ -59,12 +61,12 @@ thresholds:                         # metric limits (evaluate summary keys) per 
     block-spurious: {fiducial_mean_px: 0.6}
     cell-aspiration-spurious: {fiducial_mean_px: 0.6}
     beam-control: {fiducial_mean_px: 0.3, fiducial_max_px: 1.0, hausdorff_max_px: 1.5,
-                   force_error_contact_last: 0.15, force_error_contact_loaded_max: 0.15}
-    beam-spurious: {fiducial_mean_px: 0.6, force_error_contact_last: 0.25}
+                   force_error_contact_last: 0.05, force_error_contact_loaded_max: 0.10}
+    beam-spurious: {fiducial_mean_px: 0.6, force_error_contact_last: 0.12}
     cell-push-spurious: {fiducial_shape_px: 0.15}
     block-occlusion: {fiducial_mean_px: 1.3, fiducial_shape_px: 0.45}
     cell-push-occlusion: {fiducial_mean_px: 0.6, fiducial_shape_px: 0.1, force_error_contact_last: 0.05}
     cell-aspiration-occlusion: {fiducial_mean_px: 0.7, fiducial_shape_px: 0.1,
                                 force_error_contact_last: 0.05}
     beam-occlusion: {fiducial_mean_px: 0.3, fiducial_shape_px: 0.1, hausdorff_max_px: 1.8,
-                     force_error_contact_last: 0.2}
+                     force_error_contact_last: 0.18}
