@@ -118,12 +118,15 @@ def load_prior(model: Model, normals: np.ndarray, contact_elements, strength: fl
     g, U = np.linalg.eigh(G)
     if not g.size or g.max() <= 0:
         return None
-    loaded = U[:, g > 1e-12 * g.max()]                    # directions that load the contact
+    loads = g > 1e-12 * g.max()
+    loaded = U[:, loads]                                  # directions that load the contact
     seen = observability(model.template_map, normals)
     seen = 0.5 * (seen + seen.T) + 1e-6 * np.abs(seen).max() * np.eye(len(seen))
     r0 = _generalized_eigh(loaded.T @ G @ loaded, loaded.T @ seen @ loaded, eigvals_only=True).min()
-    F = np.zeros((4 + len(G), len(G)))
-    F[4:] = U * np.sqrt(np.clip(g, 0.0, None) * strength / r0)
+    # only the loading directions: G's rank is that of the contact tractions (10 of the beam's
+    # 124 modes), and the others' columns would be zeros in every product of every iteration
+    F = np.zeros((4 + len(G), int(loads.sum())))
+    F[4:] = loaded * np.sqrt(g[loads] * strength / r0)
     return Hold([(np.arange(4 + len(G)), F, np.zeros(4 + len(G)))])
 
 
