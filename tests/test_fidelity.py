@@ -446,15 +446,20 @@ def test_the_occluded_face_does_not_drift(block_occlusion_set, tmp_path):
     assert free["fiducial_mean_px"] > 10.0
 
 
-# body, with the covered-point test at most, without it (optimizer.occlusion=0) more than (px)
+# body, with the covered-point test at most, without it (optimizer.occlusion=0) more than (px;
+# None: not checked)
 COVERED_CASES = {
     # the occluder covers the beam's clamped root, which carries no unknown load: left out of
     # the fit and completed by the least strain energy, 0.139 px (measured); without the test the
     # root is held to the previous frame and its error grows with the load, 0.758 px
     "beam": (0.3, 0.6),
     # the clamped side of the round cell: with the pose part of the weak directions (its turn)
-    # held to the previous frame 0.569 px (0.678 without that hold); without the test 0.904 px
-    "cell-push": (0.6, 0.8),
+    # held to the previous frame 0.565 px (0.678 without that hold). Without the test 0.904 px
+    # before the first-frame hold of the unseen turn (core/prior.py init_pose_factor), 0.586
+    # with it: on this draw the test's gain went. On the other four (make_fidelity_data.py
+    # --seed 1..4) without → with the test: 0.870 / 1.457 / 1.199 / 1.083 → 0.400 / 0.175 /
+    # 0.583 / 0.350 px (measured), so no lower limit here
+    "cell-push": (0.6, None),
 }
 
 
@@ -466,9 +471,10 @@ def test_a_covered_part_without_loads_follows_the_visible_ones(body, tmp_path_fa
     folder = synthetic_set(tmp_path_factory, body, "occlusion")
     config = BLOCK.with_name(f"{body}.yaml")
     found = track_and_evaluate(folder, config, tmp_path / "found")["summary"]
-    plain = track_and_evaluate(folder, config, tmp_path / "plain", "optimizer.occlusion=0")["summary"]
     assert found["fiducial_mean_px"] <= found_max and found["fiducial_shape_px"] <= 0.1
-    assert plain["fiducial_mean_px"] > plain_min
+    if plain_min is not None:
+        plain = track_and_evaluate(folder, config, tmp_path / "plain", "optimizer.occlusion=0")["summary"]
+        assert plain["fiducial_mean_px"] > plain_min
 
 
 @pytest.fixture(scope="module")

@@ -262,7 +262,8 @@ def cell_push_set(tmp_path_factory):
 @pytest.mark.slow
 def test_a_round_cells_rotation_is_pinned_by_its_dent(cell_push_set, tmp_path, monkeypatch):
     """Measured: cell-push control 0.277 px mean fiducial error with the weak-direction energy,
-    0.399 px without it (its error then a rotation of up to 1.4°)."""
+    0.399 px without it (its error then a rotation of up to 1.4°); with the first-frame hold of
+    the unseen turn (core/prior.py init_pose_factor) 0.115 and 0.395 px."""
     with_weak = _run(cell_push_set, CONFIGS / "cell-push.yaml", tmp_path / "weak")
     monkeypatch.setattr(prior.FrameHold, "weak_factor",
                         lambda self, eig, alpha: np.zeros((len(self.columns), 0)))
@@ -270,3 +271,36 @@ def test_a_round_cells_rotation_is_pinned_by_its_dent(cell_push_set, tmp_path, m
     assert with_weak["fiducial_mean_px"] <= 0.3
     assert without["fiducial_mean_px"] > 0.35
     assert with_weak["hausdorff_max_px"] <= 1.5
+
+
+def test_the_first_frame_keeps_the_init_pose_where_the_outline_sees_nothing():
+    """On the first frame the pose part of the directions O does not see at all (eigenvalue
+    below NULL_THRESHOLD × the largest) is held to the start, INIT_HOLD μ_max (v_poseᵀ Δz)²;
+    a merely weak direction (1e-5) is left to the weak-direction energy, and the modes stay free."""
+    hold = _weak_hold([1.0, 4.0])
+    d = np.array([0.6, 0.0, 0.0, 0.0, 0.48, 0.64])             # rotation + two modes, unit length
+    others = np.linalg.svd(np.eye(6) - np.outer(d, d))[0][:, :5]
+    V = np.column_stack([d, others])
+    mu_max = 5.0
+    F = hold.init_pose_factor((np.array([1e-9, 1.0, 2.0, 3.0, 4.0, mu_max]), V))
+    assert F.shape == (6, 1) and np.all(F[4:] == 0.0)
+    rng = np.random.default_rng(5)
+    for _ in range(5):
+        dz = rng.normal(size=6)
+        expected = prior.INIT_HOLD * mu_max * (d[:4] @ dz[:4]) ** 2
+        assert float(np.sum((F.T @ dz) ** 2)) == pytest.approx(expected, rel=1e-12)
+    weak_only = np.array([1e-5 * mu_max, 1.0, 2.0, 3.0, 4.0, mu_max])
+    assert hold.init_pose_factor((weak_only, V)).shape[1] == 0
+
+
+@pytest.mark.slow
+def test_a_round_cells_first_frame_keeps_its_initial_turn(cell_push_set, tmp_path, monkeypatch):
+    """cell-push control (seed 0): 0.115 px mean, 0.449 px max fiducial error with the
+    first-frame hold of the unseen turn; 0.277 / 1.267 px without it (measured), when the edge
+    noise turned the undented circle on frame 0 and later frames kept a turn of up to 1°."""
+    held = _run(cell_push_set, CONFIGS / "cell-push.yaml", tmp_path / "held")
+    monkeypatch.setattr(prior.FrameHold, "init_pose_factor",
+                        lambda self, eig: np.zeros((len(self.columns), 0)))
+    free = _run(cell_push_set, CONFIGS / "cell-push.yaml", tmp_path / "free")
+    assert held["fiducial_mean_px"] <= 0.2 and held["fiducial_max_px"] <= 1.0
+    assert free["fiducial_mean_px"] > 0.25 and free["fiducial_max_px"] > 1.0

@@ -110,6 +110,10 @@ class TemplateProblem:
         # point_weights with them, which the hold's observability counts
         self.covered = None
         self.full_weights = None
+        # True while the fit starts from the configured initial pose (no frame kept yet; set by
+        # the tracker): the hold then keeps what the outline cannot see there (core/prior.py
+        # FrameHold.init_pose_factor)
+        self.from_init = False
         # the compiled per-point pass where it applies (core/fastfit.py); False = numpy only
         self.compiled = True
 

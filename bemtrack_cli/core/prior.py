@@ -27,8 +27,9 @@ from . import bem
 from .linalg import gram
 from .model import Model
 
-__all__ = ["HOLD_THRESHOLD", "FrameHold", "Hold", "contact_traction_gram", "in_mode_basis", "load_prior",
-           "observability", "unobserved_prior"]
+__all__ = ["HOLD_THRESHOLD", "INIT_HOLD", "NULL_THRESHOLD", "FrameHold", "Hold",
+           "contact_traction_gram", "in_mode_basis", "load_prior", "observability",
+           "unobserved_prior"]
 
 
 def observability(template_map: np.ndarray, normals: np.ndarray) -> np.ndarray:
@@ -137,6 +138,14 @@ HOLD_THRESHOLD = 0.25
 #: On cell-push the rotation's direction is at 1e-9..2e-5 and three more lie at 1.2e-4..2.5e-4;
 #: those three carry the gain (5e-5, the rotation's alone: 0.378 px against 0.277).
 WEAK_THRESHOLD = 3e-4
+#: Directions of pose + free modes that the outline does not see at all (eigenvalue of O below
+#: this × the largest): an undented circle's turn, at 1e-9 and below. Their pose part is held to
+#: the configured initial pose on the first frame (:meth:`FrameHold.init_pose_factor`).
+NULL_THRESHOLD = 1e-6
+#: How stiffly (× the largest eigenvalue of O): as if 3 % as well seen as the best-seen
+#: direction, 100 × WEAK_THRESHOLD. Chosen on cell-push (seed 0, 1e-6 / 100×), checked on
+#: cell-aspiration and the other four draws (README "Forces").
+INIT_HOLD = 3e-2
 
 
 class FrameHold:
@@ -264,6 +273,24 @@ class FrameHold:
         F[:4] = V[:4, weak] * np.sqrt(self.weak_threshold * mu.max())
         return F
 
+    def init_pose_factor(self, eig) -> np.ndarray:
+        """F_0 (k, p): on the first frame (the fit starts from the configured initial pose), the
+        pose part of the directions the outline does not see at all held there:
+        |F_0ᵀ Δz|² = INIT_HOLD μ_max Σ_j (v_j,poseᵀ Δz_pose)², v_j the eigenvectors of O below
+        NULL_THRESHOLD × its largest.
+
+        An undented circle's turn is such a direction: any rotation fits its outline equally, and
+        the edge noise turned the cells 0.1–0.4° on their first frame (cell-push spurious
+        −0.42°, truth 0), a turn that later frames, whose dent sees it only weakly, kept. The
+        initial pose is the user's statement of where the body is; later frames start from the
+        previous one, and there the turn is left to the weak-direction energy. Cell-push control
+        0.277 → 0.115 px, spurious 0.875 → 0.820 px (README "Forces")."""
+        mu, V = eig
+        null = mu < NULL_THRESHOLD * mu.max()
+        F = np.zeros((len(self.columns), int(null.sum())))
+        F[:4] = V[:4, null] * np.sqrt(INIT_HOLD * mu.max())
+        return F
+
     def _weak(self, mu: np.ndarray) -> np.ndarray:
         """Which eigenvalues of O are weak: below ``weak_threshold`` × the largest."""
         return mu < self.weak_threshold * mu.max()
@@ -322,6 +349,10 @@ class FrameHold:
                               np.array(start, dtype=np.float64)))
         weak = self.weak_factor(eig, problem.alpha)
         self.had_weak = bool(weak.size)
+        if getattr(problem, "from_init", False) and start is not None:
+            unseen = self.init_pose_factor(eig)
+            if unseen.size:
+                terms.append((self.columns, unseen, np.array(start, dtype=np.float64)))
         if weak.size:
             terms.append((self.columns, weak, np.zeros(len(z))))
             if problem.covered is not None and start is not None:

@@ -332,6 +332,7 @@ class Tracker:
         self._template = (None, None)   # (key, template points) of the kept solution
         self._interior = None           # (level, contrast) of the first frame, for covered points
         self._look_for_cover = True     # whether the last frame leaves anything to cover
+        self._from_init = coeffs is None  # no frame kept yet: fits start from the configured pose
 
     def use_compiled(self, compiled: bool) -> None:
         """Fit (and refine edges) with the compiled loops or the numpy code from now on."""
@@ -356,12 +357,14 @@ class Tracker:
             # covered points leave the fit; the hold still counts them (core/prior.py FrameHold)
             self.problem.covered, self.problem.full_weights = covered, fitted_weights
             self.problem.point_weights = fitted_weights * ~covered
+        self.problem.from_init = self._from_init
         try:
             result = track_one(image, label, self.model, self.problem, self.settings, self.pose,
                                self.coeffs, self.edge_filter, self.previous_image, template=template)
         finally:
             self.problem.point_weights = fitted_weights
             self.problem.covered = self.problem.full_weights = None
+            self.problem.from_init = False
         # The next frame's test reads this frame: an occluder over the body leaves points
         # without an edge (the hold's hidden ones) or covered ones; with neither, it is skipped.
         self._look_for_cover = covered is not None or getattr(self.problem.frame_prior, "saw_hidden", True)
@@ -369,6 +372,7 @@ class Tracker:
             self.previous_image = None     # the kept solution is an older frame's: no flow from it
         else:
             self.pose, self.coeffs, self.previous_image = result.pose, result.coeffs, image
+            self._from_init = False
             # a copy: the result is the caller's to change
             self._template = ((self.pose, self.coeffs.tobytes()), result.template_xy.copy())
         return result
