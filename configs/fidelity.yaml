@@ -6,21 +6,23 @@
 # declared there (the support clamped, loads.clamp), so optimizer.prior 'auto' is 'unobserved'.
 # Thresholds are set only where the current prior meets the issue's targets (measured; see
 # README "Forces"): block control and spurious, beam control and spurious, cell-push control's
-# mean, cell-aspiration spurious, the cells' contours and forces. The spurious sets are tracked
+# mean and max, cell-aspiration spurious, the cells' contours and forces. The spurious sets are tracked
 # with the interior gate of the body configs (classifier.kind interior, threshold 0.1,
 # core/polarity.py): without it block 0.341, cell-push 1.136, cell-aspiration 0.567, beam
-# 1.648 px; with it 0.224, 0.875, 0.554, 0.256 (controls unchanged). cell-push spurious carries
-# no limit: its error is the round cell's rotation about its centre (0.5-1.9 deg; with that
-# rotation removed 0.17 px), which its outline does not fix, not clutter left in the fit. The
+# 1.648 px; with it 0.224, 0.875, 0.554, 0.256 (controls unchanged; 0.820 on cell-push with the
+# first-frame hold of the unseen turn, core/prior.py init_pose_factor). cell-push spurious
+# carries no limit: its error is the round cell's rotation about its centre (0.5-1.9 deg; with
+# that rotation removed 0.17 px), which its outline does not fix, not clutter left in the fit. The
 # occlusion sets: the points an occluder covers are found in the image (optimizer.occlusion,
 # core/occlusion.py) and left out of the fit; where they hold no declared contact their part
 # follows from the visible loads, otherwise the per-frame hold keeps it (core/prior.py
-# FrameHold). Beam and cell-push occlusion meet the issue's 0.6 px; block and cell-aspiration
-# not yet, and their limits are regression guards just above today's 1.197 and 0.608 px (before
-# the covered-point test block 1.64, cell-push 0.90, cell-aspiration 1.93, beam 0.76).
+# FrameHold). Beam and both cells' occlusion meet the issue's 0.6 px (cell-aspiration 0.608 ->
+# 0.504 px with the first-frame hold); block not yet, and its limit is a regression guard just
+# above today's 1.197 px (before the covered-point test block 1.64, cell-push 0.90,
+# cell-aspiration 1.93, beam 0.76).
 # The beam's config sets optimizer.load_prior (core/prior.py load_prior, the smallest tip load
 # that explains the outline), and forces.csv is in the clamped support's axes (core/forces.py
-# support_turn): its tip force at the last frame 0.014 / 0.157 / 0.087 of the truth off on
+# support_rotation): its tip force at the last frame 0.014 / 0.157 / 0.087 of the truth off on
 # control / occlusion / spurious (0.619 without the prior; 0.116 / 0.180 / 0.181 in the pose's
 # axes); control meets the issue's 5 % / 10 %, the others' limits are guards just above
 # (beam-occlusion's Hausdorff 1.339 -> 1.671 px with the prior, its guard 1.8).
@@ -53,7 +55,8 @@ thresholds:                         # metric limits (evaluate summary keys) per 
     block-control: {fiducial_mean_px: 0.3, fiducial_max_px: 1.0, hausdorff_max_px: 1.5,
                     force_error_contact_last: 0.05, force_error_contact_loaded_max: 0.10,
                     force_unloaded_max_frac: 0.05}
-    cell-push-control: {fiducial_mean_px: 0.3, fiducial_shape_px: 0.05, hausdorff_max_px: 1.5,
+    cell-push-control: {fiducial_mean_px: 0.3, fiducial_max_px: 1.0, fiducial_shape_px: 0.05,
+                        hausdorff_max_px: 1.5,
                         force_error_contact_last: 0.05,
                         force_error_contact_loaded_max: 0.10, force_error_support_last: 0.05}
     cell-aspiration-control: {fiducial_shape_px: 0.05, hausdorff_max_px: 1.5, force_error_contact_last: 0.05,
@@ -66,7 +69,7 @@ thresholds:                         # metric limits (evaluate summary keys) per 
     cell-push-spurious: {fiducial_shape_px: 0.15}
     block-occlusion: {fiducial_mean_px: 1.3, fiducial_shape_px: 0.45}
     cell-push-occlusion: {fiducial_mean_px: 0.6, fiducial_shape_px: 0.1, force_error_contact_last: 0.05}
-    cell-aspiration-occlusion: {fiducial_mean_px: 0.7, fiducial_shape_px: 0.1,
+    cell-aspiration-occlusion: {fiducial_mean_px: 0.6, fiducial_shape_px: 0.1,
                                 force_error_contact_last: 0.05}
     beam-occlusion: {fiducial_mean_px: 0.3, fiducial_shape_px: 0.1, hausdorff_max_px: 1.8,
                      force_error_contact_last: 0.18}
