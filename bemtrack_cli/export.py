@@ -113,7 +113,7 @@ def wide_table(run_dir: Path) -> tuple[list[str], list[list]]:
     """One row per frame of poses.csv, with fiducial x/y and force columns appended."""
     poses = read_run_table(run_dir, "poses")
     pose_columns = [c for c in ("frame", "x", "y", "rotation_deg", "scale", "cost", "iterations",
-                                "converged", "lost", "quality") if c in poses]
+                                "converged", "lost", "quality", "body_rotation_deg") if c in poses]
     header = list(pose_columns)
     extra: dict[int, dict[str, float]] = {}
     fiducials = read_run_table(run_dir, "fiducials")

@@ -89,6 +89,7 @@ def test_wide_csv_has_one_row_per_frame(run_dir, tmp_path):
     assert float(rows[1]["fiducial5_x"]) == fiducials["x"][pick][0]
     poses = table(run_dir / "poses.csv")
     assert float(rows[2]["rotation_deg"]) == poses["rotation_deg"][2]
+    assert float(rows[2]["body_rotation_deg"]) == poses["body_rotation_deg"][2]
     to_stdout = invoke("export", run_dir, "--to", "csv", "-o", "-")
     assert to_stdout.stdout == (tmp_path / "wide.csv").read_text()
 
