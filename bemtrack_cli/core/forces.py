@@ -225,7 +225,6 @@ def clamp_modes(model: Model, support: Sequence[Range], rel_tol: float = 1e-9) -
     return in_mode_basis(model, kept @ rotation, energy)
 
 
-
 def support_rotation(ref_nodes: np.ndarray, displacement: np.ndarray) -> float:
     """The rotation (rad) of a clamped support in the fit's displacement: ω of the body's axes.
 
