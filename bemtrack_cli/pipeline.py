@@ -333,7 +333,8 @@ def run_track(seq: Path, config: Config, run_dir: Path, *, model_path: Path | No
 
     def save_state():
         _write_state(run_dir, done, tracker.pose, tracker.coeffs, tracker.settings.edge_offset,
-                     flow_from, {**identity, "frame_shape": tracker.frame_shape})
+                     flow_from, {**identity, "frame_shape": tracker.frame_shape},
+                     from_init=tracker.from_init)
 
     last_checkpoint, state_is_current = time.perf_counter(), True
 
@@ -448,7 +449,8 @@ def _resumed_tracker_state(state: dict | None) -> dict:
         return {}
     shape = state.get("frame_shape")
     return {"init": Pose(*state["pose"]), "coeffs": np.asarray(state["coeffs"], float),
-            "frame_shape": tuple(shape) if shape else None}
+            "frame_shape": tuple(shape) if shape else None,
+            "from_init": bool(state.get("from_init", False))}
 
 
 def _record_edge_offset(run_info: dict, tracker, config: Config) -> None:
@@ -635,15 +637,17 @@ def _stopped_before_first_frame(run_dir: Path) -> bool:
 
 
 def _write_state(run_dir: Path, done: set, pose: Pose, coeffs: np.ndarray, edge_offset,
-                 flow_from=None, identity: dict | None = None) -> None:
+                 flow_from=None, identity: dict | None = None, from_init: bool = False) -> None:
     """The last good solution after every frame, so --resume continues exactly where it stopped
     (flow_from: the frame label that solution belongs to, None after a lost or skipped frame;
-    identity: the config digest and sequence, which a resume must match)."""
+    identity: the config digest and sequence, which a resume must match; from_init: no frame
+    kept yet, so the next fit starts from the configured pose, core/track.py Tracker)."""
     offset = list(edge_offset) if isinstance(edge_offset, tuple) else edge_offset
     files.write_json(run_dir / "state.json", {**(identity or {}),
                                            "done": sorted(done), "pose": list(dataclasses.astuple(pose)),
                                            "flow_from": flow_from,
-                                           "coeffs": coeffs.tolist(), "edge_offset": offset})
+                                           "coeffs": coeffs.tolist(), "edge_offset": offset,
+                                           "from_init": bool(from_init)})
 
 
 def _frame_record(result: FrameResult, name: str) -> dict:

@@ -292,3 +292,23 @@ def test_edge_offset_tracks_a_boundary_drawn_outside_the_edge():
 def _track_all(frames, tracker):
     """Each (label, image) tracked in turn from the previous solution."""
     return [tracker.step(label, image) for label, image in frames]
+
+
+def test_the_tracker_knows_whether_it_still_starts_from_the_init(model, tmp_path):
+    """Tracker.from_init (the first-frame hold of core/prior.py init_pose_factor): True until a
+    frame is kept; a lost frame keeps it; a resumed run restores what state.json recorded."""
+    from bemtrack_cli.files import read_json
+    from bemtrack_cli.pipeline import _resumed_tracker_state, _write_state
+
+    tracker = Tracker(model, _settings(), TRUE_POSE)
+    assert tracker.from_init
+    blank = np.full_like(_frame(), 200.0)
+    assert tracker.step(0, blank).lost and tracker.from_init
+    assert not tracker.step(1, _frame()).lost and not tracker.from_init
+    assert not Tracker(model, _settings(), TRUE_POSE, coeffs=np.zeros(model.n_modes)).from_init
+    for at_init in (True, False):
+        _write_state(tmp_path, {0}, TRUE_POSE, np.zeros(model.n_modes), 0.0, from_init=at_init)
+        state = _resumed_tracker_state(read_json(tmp_path / "state.json"))
+        assert Tracker(model, _settings(), **state).from_init is at_init
+    older = {"pose": list(dataclasses.astuple(TRUE_POSE)), "coeffs": [0.0] * model.n_modes}
+    assert Tracker(model, _settings(), **_resumed_tracker_state(older)).from_init is False

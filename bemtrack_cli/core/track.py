@@ -319,7 +319,8 @@ class Tracker:
 
     def __init__(self, model: Model, settings: TrackSettings, init: Pose,
                  edge_filter: EdgeFilter | None = None, coeffs: np.ndarray | None = None,
-                 previous_image: np.ndarray | None = None, frame_shape: tuple | None = None):
+                 previous_image: np.ndarray | None = None, frame_shape: tuple | None = None,
+                 from_init: bool | None = None):
         self.model = model
         self.edge_filter = edge_filter
         self.pose = init
@@ -332,7 +333,9 @@ class Tracker:
         self._template = (None, None)   # (key, template points) of the kept solution
         self._interior = None           # (level, contrast) of the first frame, for covered points
         self._look_for_cover = True     # whether the last frame leaves anything to cover
-        self._from_init = coeffs is None  # no frame kept yet: fits start from the configured pose
+        # no frame kept yet: fits start from the configured pose (None: when no coeffs are given;
+        # a resumed run passes what its state recorded)
+        self.from_init = coeffs is None if from_init is None else bool(from_init)
 
     def use_compiled(self, compiled: bool) -> None:
         """Fit (and refine edges) with the compiled loops or the numpy code from now on."""
@@ -357,7 +360,7 @@ class Tracker:
             # covered points leave the fit; the hold still counts them (core/prior.py FrameHold)
             self.problem.covered, self.problem.full_weights = covered, fitted_weights
             self.problem.point_weights = fitted_weights * ~covered
-        self.problem.from_init = self._from_init
+        self.problem.from_init = self.from_init
         try:
             result = track_one(image, label, self.model, self.problem, self.settings, self.pose,
                                self.coeffs, self.edge_filter, self.previous_image, template=template)
@@ -372,7 +375,7 @@ class Tracker:
             self.previous_image = None     # the kept solution is an older frame's: no flow from it
         else:
             self.pose, self.coeffs, self.previous_image = result.pose, result.coeffs, image
-            self._from_init = False
+            self.from_init = False
             # a copy: the result is the caller's to change
             self._template = ((self.pose, self.coeffs.tobytes()), result.template_xy.copy())
         return result
