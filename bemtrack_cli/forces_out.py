@@ -63,6 +63,10 @@ class ForceWriter:
         self.operators = forces.region_operators(model.mesh, self.regions,
                                                  whole_elements=config.loads.declared)
         self.force_factor, self.moment_factor, self.force_unit, self.moment_unit = unit_factors(config)
+        # which axes fx, fy are turned with (FrameResult.axes_turn is 0 without a clamped support)
+        self.axes = ("the clamped loads.support's: image axes turned by rotation_deg + omega "
+                     "(poses.csv body_rotation_deg)" if config.loads.support and config.loads.clamp
+                     else "the pose's: image axes turned by poses.csv rotation_deg")
         self.writer = files.CsvWriter(run_dir / FORCES_CSV, COLUMNS, append=append)
 
     def describe(self) -> dict:
@@ -70,7 +74,8 @@ class ForceWriter:
         return {"regions": {name: [list(r) for r in ranges] for name, ranges in self.regions},
                 "force_unit": self.force_unit, "moment_unit": self.moment_unit,
                 "force_per_E_px": self.force_factor, "moment_per_E_px2": self.moment_factor,
-                "moment_about": "the image point of the reference origin (pose x, y); M = x fy - y fx"}
+                "moment_about": "the image point of the reference origin (pose x, y); M = x fy - y fx",
+                "body_axes": self.axes}
 
     def frame_rows(self, label: int, pose, coeffs: np.ndarray, turn: float = 0.0) -> list[list]:
         """Rows of one frame; ``turn`` is ω, the body's axes turned from the pose's (rad)."""

@@ -121,6 +121,12 @@ def test_loads_are_reported_in_the_clamped_supports_axes(tmp_path):
     writer = ForceWriter(tmp_path, model, config, append=False)
     row = writer.frame_rows(0, Pose(0.0, 0.0, 0.2 - omega, 1.0), coeffs, omega)[0]
     writer.close(plot=False)
+    assert "body_rotation_deg" in writer.describe()["body_axes"]        # run.json says which
+    unclamped = load_config(CONFIGS / "block.yaml", ["mesh.nodes=40", "loads.clamp=false"])
+    assert build.settings_from_config(unclamped).support_nodes is None
+    other = ForceWriter(tmp_path / "unclamped", model, unclamped, append=False)
+    other.close(plot=False)
+    assert "pose's" in other.describe()["body_axes"]
     resultant = forces.resultants(writer.operators, model.mode_tractions @ coeffs)[0]
     np.testing.assert_allclose(row[2:4], rotation(0.2) @ resultant[:2], rtol=1e-12)
 
