@@ -166,6 +166,8 @@ def mesh_preview_image(mesh: Mesh) -> np.ndarray:
 
 
 def settings_from_config(config: Config) -> TrackSettings:
+    # where loads act, on the mesh (built once here; only declared loads need it)
+    mesh = mesh_from_config(config) if config.loads.declared else None
     return TrackSettings(
         edge_low=config.edges.low, edge_high=config.edges.high, edge_sigma=config.edges.sigma,
         subpixel=config.edges.subpixel, nearest=config.edges.nearest,
@@ -178,9 +180,9 @@ def settings_from_config(config: Config) -> TrackSettings:
         method=config.optimizer.method, max_iter=config.optimizer.max_iter, tol=config.optimizer.tol,
         regularization=config.optimizer.regularization,   # per template point, as in the config
         hold=config.optimizer.hold if prior_kind(config) == "unobserved" else 0.0,
-        occlusion=config.optimizer.occlusion, contact_elements=_contact_elements(config),
-        load_prior=config.optimizer.load_prior, load_elements=_load_elements(config),
-        support_nodes=_support_nodes(config),
+        occlusion=config.optimizer.occlusion, contact_elements=_contact_elements(config, mesh),
+        load_prior=config.optimizer.load_prior, load_elements=_load_elements(config, mesh),
+        support_nodes=_support_nodes(config, mesh),
         quality_radius=config.track.quality_radius, min_quality=config.track.min_quality,
         # the classifier samples up to `samples` px along each edge normal inside the edge window;
         # None: the blur's own support (core/edges.py window_pad) is the larger
@@ -189,33 +191,33 @@ def settings_from_config(config: Config) -> TrackSettings:
         compiled=config.optimizer.compiled != "never")
 
 
-def _contact_elements(config: Config) -> tuple | None:
-    """The elements loads.contact covers (as the modes' traction mask counts them), for the
-    hold's choice of how to predict a covered part; None = no loads declared, they may act
-    anywhere."""
+def _covered_elements(mesh: Mesh, ranges) -> tuple:
+    """The elements the vertex ranges cover, as the modes' traction mask counts them."""
+    return tuple(int(e) for e in np.flatnonzero(forces.element_coverage(mesh, ranges) > 0.5))
+
+
+def _contact_elements(config: Config, mesh: Mesh | None) -> tuple | None:
+    """The elements loads.contact covers, for the hold's choice of how to predict a covered
+    part; None = no loads declared, they may act anywhere."""
     if not config.loads.declared or prior_kind(config) != "unobserved":
         return None
-    if not config.loads.contact:
-        return ()
-    coverage = forces.element_coverage(mesh_from_config(config), config.loads.contact)
-    return tuple(int(e) for e in np.flatnonzero(coverage > 0.5))
+    return _covered_elements(mesh, config.loads.contact) if config.loads.contact else ()
 
 
-def _load_elements(config: Config) -> tuple | None:
+def _load_elements(config: Config, mesh: Mesh | None) -> tuple | None:
     """The elements loads.contact covers, for the contact-traction prior (optimizer.load_prior;
     with either prior), or None when it is off."""
     if not config.optimizer.load_prior or not config.loads.contact:
         return None
-    coverage = forces.element_coverage(mesh_from_config(config), config.loads.contact)
-    return tuple(int(e) for e in np.flatnonzero(coverage > 0.5))
+    return _covered_elements(mesh, config.loads.contact)
 
 
-def _support_nodes(config: Config) -> tuple | None:
+def _support_nodes(config: Config, mesh: Mesh | None) -> tuple | None:
     """The mesh nodes of a clamped loads.support, whose axes the loads are reported in
     (core/forces.py support_rotation), or None without a clamp."""
     if not (config.loads.support and config.loads.clamp):
         return None
-    return tuple(int(n) for n in forces.region_nodes(mesh_from_config(config), config.loads.support))
+    return tuple(int(n) for n in forces.region_nodes(mesh, config.loads.support))
 
 
 def _band_pad(config: Config) -> float | None:
