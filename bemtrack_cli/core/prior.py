@@ -83,6 +83,7 @@ def unobserved_prior(model: Model, normals: np.ndarray, threshold: float = 1e-2,
     weights = np.concatenate([observed_weight * np.maximum(ko, 0.0), np.maximum(ku, 0.0)])
     return in_mode_basis(model, rotation, weights), int(unobserved.sum())
 
+
 def contact_traction_gram(model: Model, contact_elements) -> np.ndarray:
     """G (m, m) with cᵀ G c = ∫ |t(c)|² dΓ over the contact elements: the squared traction (units
     of E², times px) that the mode coefficients c put where loads may act."""
@@ -103,7 +104,7 @@ def load_prior(model: Model, normals: np.ndarray, contact_elements, strength: fl
     Some loads barely move the outline: a thin beam's axial pull (~3000 units of force per
     0.05 px of stretch on the beam set) or a self-balanced pair at a corner. The edges pin their
     displacement to a few hundredths of a pixel and leave the load itself to the noise (beam
-    control: the tip force 52 % off with its outline at 0.13 px). Tikhonov regularisation of the
+    control: the tip force 62 % off with its outline at 0.13 px). Tikhonov regularisation of the
     contact traction, as in traction force microscopy, picks the smallest load that explains
     what is seen. Its weight is set from the model, not tuned per body: with O the observability
     of the modes (:func:`observability`) and G the contact traction Gram, r₀ is the smallest
@@ -119,15 +120,12 @@ def load_prior(model: Model, normals: np.ndarray, contact_elements, strength: fl
     g, U = np.linalg.eigh(G)
     if not g.size or g.max() <= 0:
         return None
-    loads = g > 1e-12 * g.max()
-    loaded = U[:, loads]                                  # directions that load the contact
+    loaded = U[:, g > 1e-12 * g.max()]                    # directions that load the contact
     seen = observability(model.template_map, normals)
     seen = 0.5 * (seen + seen.T) + 1e-6 * np.abs(seen).max() * np.eye(len(seen))
     r0 = _generalized_eigh(loaded.T @ G @ loaded, loaded.T @ seen @ loaded, eigvals_only=True).min()
-    # only the loading directions: G's rank is that of the contact tractions (10 of the beam's
-    # 124 modes), and the others' columns would be zeros in every product of every iteration
-    F = np.zeros((4 + len(G), int(loads.sum())))
-    F[4:] = loaded * np.sqrt(g[loads] * strength / r0)
+    F = np.zeros((4 + len(G), len(G)))
+    F[4:] = U * np.sqrt(np.clip(g, 0.0, None) * strength / r0)
     return Hold([(np.arange(4 + len(G)), F, np.zeros(4 + len(G)))])
 
 
@@ -268,10 +266,7 @@ class FrameHold:
         covered side gone a round cell's turn then drifts (cell-push occlusion 0.678 → 0.569 px
         with this term; README "Forces")."""
         mu, V = eig
-        weak = self._weak(mu)
-        F = np.zeros((len(self.columns), int(weak.sum())))
-        F[:4] = V[:4, weak] * np.sqrt(self.weak_threshold * mu.max())
-        return F
+        return self._pose_part(V[:, self._weak(mu)], self.weak_threshold * mu.max())
 
     def init_pose_factor(self, eig) -> np.ndarray:
         """F_0 (k, p): on the first frame (the fit starts from the configured initial pose), the
@@ -280,15 +275,19 @@ class FrameHold:
         NULL_THRESHOLD × its largest.
 
         An undented circle's turn is such a direction: any rotation fits its outline equally, and
-        the edge noise turned the cells 0.1–0.4° on their first frame (cell-push spurious
+        the edge noise turned the cells 0.07–0.42° on their first frame (cell-push spurious
         −0.42°, truth 0), a turn that later frames, whose dent sees it only weakly, kept. The
         initial pose is the user's statement of where the body is; later frames start from the
         previous one, and there the turn is left to the weak-direction energy. Cell-push control
         0.277 → 0.115 px, spurious 0.875 → 0.820 px (README "Forces")."""
         mu, V = eig
-        null = mu < NULL_THRESHOLD * mu.max()
-        F = np.zeros((len(self.columns), int(null.sum())))
-        F[:4] = V[:4, null] * np.sqrt(INIT_HOLD * mu.max())
+        return self._pose_part(V[:, mu < NULL_THRESHOLD * mu.max()], INIT_HOLD * mu.max())
+
+    def _pose_part(self, directions: np.ndarray, stiffness: float) -> np.ndarray:
+        """F (k, p) with |Fᵀ Δz|² = stiffness Σ_j (v_j,poseᵀ Δz_pose)² over the ``directions``
+        (k, p) of pose + free modes: their pose part held, their modes left free."""
+        F = np.zeros((len(self.columns), directions.shape[1]))
+        F[:4] = directions[:4] * np.sqrt(stiffness)
         return F
 
     def _weak(self, mu: np.ndarray) -> np.ndarray:
@@ -349,7 +348,7 @@ class FrameHold:
                               np.array(start, dtype=np.float64)))
         weak = self.weak_factor(eig, problem.alpha)
         self.had_weak = bool(weak.size)
-        if getattr(problem, "from_init", False) and start is not None:
+        if problem.from_init and start is not None:
             unseen = self.init_pose_factor(eig)
             if unseen.size:
                 terms.append((self.columns, unseen, np.array(start, dtype=np.float64)))
