@@ -17,7 +17,8 @@
 # core/occlusion.py) and left out of the fit; where they hold no declared contact their part
 # follows from the visible loads, otherwise the per-frame hold keeps it (core/prior.py
 # FrameHold). Beam and both cells' occlusion meet the issue's 0.6 px (cell-aspiration 0.608 ->
-# 0.504 px with the first-frame hold); block not yet, and its limit is a regression guard just
+# 0.504 px with the first-frame hold, 0.406 with the restart under an occluder, core/prior.py
+# weak_restart; cell-push 0.565 -> 0.265); block not yet, and its limit is a regression guard just
 # above today's 1.197 px (before the covered-point test block 1.64, cell-push 0.90,
 # cell-aspiration 1.93, beam 0.76).
 # The beam's config sets optimizer.load_prior (core/prior.py load_prior, the smallest tip load
@@ -27,8 +28,8 @@
 # axes); control meets the issue's 5 % / 10 %, the others' limits are guards just above
 # (beam-occlusion's Hausdorff 1.339 -> 1.671 px with the prior, its guard 1.8).
 # fiducial_shape_px (the error left after the best similarity per frame, core/evaluate.py
-# shape_errors) guards the shape where the mean is the body's placement: measured 0.392, 0.067,
-# 0.046, 0.044 on the occlusion sets, 0.080 on cell-push spurious, 0.021 / 0.017 on the cells'
+# shape_errors) guards the shape where the mean is the body's placement: measured 0.392, 0.074,
+# 0.041, 0.069 on the occlusion sets, 0.080 on cell-push spurious, 0.021 / 0.017 on the cells'
 # controls.
 
 config: block.yaml                  # base config (each set names its own)

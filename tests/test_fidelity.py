@@ -454,7 +454,8 @@ COVERED_CASES = {
     # root is held to the previous frame and its error grows with the load, 0.758 px
     "beam": (0.3, 0.6),
     # the clamped side of the round cell: with the pose part of the weak directions (its turn)
-    # held to the previous frame 0.565 px (0.678 without that hold). Without the test 0.904 px
+    # held to the previous frame 0.565 px (0.678 without that hold; 0.265 with the full stage
+    # restarted from that turn, core/prior.py weak_restart). Without the test 0.904 px
     # before the first-frame hold of the unseen turn (core/prior.py init_pose_factor), 0.586
     # with it: on this draw the test's gain went. On the other four (make_fidelity_data.py
     # --seed 1..4) without → with the test: 0.870 / 1.457 / 1.199 / 1.083 → 0.400 / 0.175 /

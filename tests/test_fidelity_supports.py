@@ -299,6 +299,53 @@ def test_the_first_frame_keeps_the_init_pose_where_the_outline_sees_nothing():
     assert hold.init_pose_factor((weak_only, V)).shape[1] == 0
 
 
+def test_under_an_occluder_the_full_stage_restarts_from_the_last_turn():
+    """weak_restart takes back the pose-only stage's move along the weak directions of O (and
+    only that): their coordinates become the start's, every other one stays the stage's, and the
+    outline's normal motion is unchanged up to what those directions move it."""
+    hold = _weak_hold([1.0, 4.0], threshold=1e-3)
+    rng = np.random.default_rng(9)
+    V = np.linalg.qr(rng.normal(size=(6, 6)))[0]
+    mu = np.array([1e-7, 2e-4, 0.3, 0.5, 0.8, 1.0])            # two weak directions
+    start = rng.normal(size=8)                                 # two penalised modes after the free ones
+    z = start.copy()
+    z[:4] += rng.normal(size=4)                                 # the pose-only stage moved the pose
+    restarted = hold.weak_restart((mu, V), z, start)
+    weak, seen = V[:, :2], V[:, 2:]
+    np.testing.assert_allclose(weak.T @ restarted[:6], weak.T @ start[:6], atol=1e-12)
+    np.testing.assert_allclose(seen.T @ restarted[:6], seen.T @ z[:6], atol=1e-12)
+    np.testing.assert_array_equal(restarted[6:], z[6:])        # outside pose + free: untouched
+    assert not np.shares_memory(restarted, z)
+    # J with JᵀJ = O: the normal motion changes by |J Δ|² = Σ_weak μ (v_wᵀ Δ)², here ≤ 2e-4 |Δ|²
+    J = (V * np.sqrt(mu)) @ V.T
+    change = J @ (restarted[:6] - z[:6])
+    assert change @ change <= 2e-4 * np.sum((restarted - z) ** 2) + 1e-15
+    # without a weak direction nothing moves
+    none_weak = np.array([0.2, 0.3, 0.4, 0.5, 0.8, 1.0])
+    np.testing.assert_array_equal(hold.weak_restart((none_weak, V), z, start), z)
+
+
+@pytest.fixture(scope="module")
+def aspiration_occlusion_seed4(tmp_path_factory):
+    from bemtrack_cli.synth_cmd import write_synthetic_set
+    folder = tmp_path_factory.mktemp("fidelity") / "cell-aspiration-occlusion-4"
+    write_synthetic_set("cell-aspiration", "occlusion", folder, seed=4)
+    return folder
+
+
+@pytest.mark.slow
+def test_a_covered_cells_turn_does_not_drift(aspiration_occlusion_seed4, tmp_path, monkeypatch):
+    """cell-aspiration occlusion, seed 4 (its clamped side covered): 0.277 px mean fiducial
+    error with the full stage restarted from the last turn (core/prior.py weak_restart);
+    1.510 px without, the turn drifting to 4.6° off by the last frame (measured)."""
+    config = CONFIGS / "cell-aspiration.yaml"
+    restarted = track_and_evaluate(aspiration_occlusion_seed4, config, tmp_path / "restart")["summary"]
+    monkeypatch.setattr(prior.FrameHold, "weak_restart", lambda self, eig, z, start: z)
+    drifting = track_and_evaluate(aspiration_occlusion_seed4, config, tmp_path / "drift")["summary"]
+    assert restarted["fiducial_mean_px"] <= 0.4 and restarted["fiducial_shape_px"] <= 0.1
+    assert drifting["fiducial_mean_px"] > 1.0
+
+
 @pytest.mark.slow
 def test_a_round_cells_first_frame_keeps_its_initial_turn(cell_push_set, tmp_path, monkeypatch):
     """cell-push control (seed 0): 0.115 px mean, 0.449 px max fiducial error with the

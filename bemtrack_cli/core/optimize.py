@@ -440,8 +440,9 @@ def fit_gauss_newton(problem: TemplateProblem, edges: NearestEdge, z0: np.ndarra
             z, converged = _lm_stage(problem, edges, z, n_active, budget, stage_tol, stats)
             stats["converged"] = converged
             # pose aligned: which directions this frame cannot see, held to where the fit started
+            # (and, under an occluder, where the full stage starts: FrameHold.weak_restart)
             if n_active == 4 and problem.frame_prior is not None:
-                problem.frame_prior.update(problem, edges, z, start=z0)
+                z = problem.frame_prior.update(problem, edges, z, start=z0)
     problem.measure = final
     stats["message"] = "converged" if stats["converged"] else f"no convergence in {max_iter} iterations"
     return z, stats

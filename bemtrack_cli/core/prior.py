@@ -190,6 +190,9 @@ class FrameHold:
       Σ_i (1 − v_i) (∂(n_iᵀ r'_i)/∂S)² (:meth:`scale_factor`): the covered part is where the
       body's length shows, and the fitted scale shrank 0.5 % a frame (block occlusion
       1.349 → 1.197 px, better on all five draws of README "Forces").
+
+    Under an occluder the full stage also starts from the previous frame's values along the weak
+    directions (:meth:`weak_restart`; the value :meth:`update` returns).
     """
 
     def __init__(self, model: Model, normals: np.ndarray, threshold: float = HOLD_THRESHOLD,
@@ -268,6 +271,30 @@ class FrameHold:
         mu, V = eig
         return self._pose_part(V[:, self._weak(mu)], self.weak_threshold * mu.max())
 
+    def weak_restart(self, eig, z: np.ndarray, start: np.ndarray) -> np.ndarray:
+        """Under an occluder: ``z`` with its move from ``start`` along the weak directions of O
+        taken back, z' = z − V_w V_wᵀ (z − start) on pose + free modes (V_w the eigenvectors of
+        O below ``weak_threshold`` × its largest), where the full stage then starts.
+
+        The pose-only stage fits the previous frame's shape to this frame's outline. Along a weak
+        direction (a round cell's turn with its dent or tongue shifted back along the outline)
+        the outline barely changes, so that stage's move there comes from how the shape has
+        changed since the last frame, not from a turn. The full stage's cost is nearly flat
+        there, so the fit ends near where it starts, and with the clamped side covered nothing
+        else pins the turn: it drifted the same way frame after frame. On cell-aspiration
+        occlusion (seed 4) the turn was 4.6° off at the last frame, the mean error 1.51 px; from
+        the restart it is 0.28 px. Over five draws: cell-aspiration occlusion 0.82 → 0.44 px,
+        cell-push occlusion 0.42 → 0.34 px (README "Forces"). The restart moves z only along
+        the weak directions, so the outline stays the pose-only stage's to first order. On
+        every frame, not only under an occluder, it lost the pose-only stage's real turn on
+        cell-push control (0.115 → 0.226 px), so it is used only under an occluder."""
+        mu, V = eig
+        weak = V[:, self._weak(mu)]
+        restarted = np.array(z, dtype=np.float64)
+        moved = (restarted - np.asarray(start, dtype=np.float64))[self.columns]
+        restarted[self.columns] -= weak @ (weak.T @ moved)
+        return restarted
+
     def init_pose_factor(self, eig) -> np.ndarray:
         """F_0 (k, p): on the first frame (the fit starts from the configured initial pose), the
         pose part of the directions the outline does not see at all held there:
@@ -308,8 +335,9 @@ class FrameHold:
         _, info = _dpotrf(shifted, lower=0, clean=0, overwrite_a=1)
         return info == 0
 
-    def update(self, problem, edges, z: np.ndarray, start: np.ndarray | None = None) -> None:
-        """Set ``problem.hold`` for this fit: a :class:`Hold`, or None if nothing is held.
+    def update(self, problem, edges, z: np.ndarray, start: np.ndarray | None = None) -> np.ndarray:
+        """Set ``problem.hold`` for this fit (a :class:`Hold`, or None if nothing is held) and
+        return where the full stage starts: ``z``, or under an occluder :meth:`weak_restart`.
 
         ``z``: the parameters after the pose-only stage; ``start``: where the fit started (the
         previous frame's solution; None = ``z``). The centre is :meth:`centre`."""
@@ -327,7 +355,7 @@ class FrameHold:
         self.saw_hidden = bool(hidden)   # for the tracker's covered-point test of the next frame
         if not hidden and self.weak_threshold <= 0:
             problem.hold = None
-            return
+            return z
         J_pose, J_modes = self.jacobian(problem, z, weights)
         seen = self.observability_gram(J_pose, J_modes, z[1] / problem.radius)
         # The proof is tried only after a frame without weak directions: after one with them it
@@ -335,7 +363,7 @@ class FrameHold:
         # Cholesky (~60 µs) to the eigh. Either way the eigenvalues decide the same terms.
         if not hidden and not self.had_weak and self._surely_no_weak(seen):
             problem.hold = None          # the block's control frames (k = 35): no eigh at all
-            return
+            return z
         eig = np.linalg.eigh(seen)
         terms = []
         if hidden:
@@ -357,7 +385,9 @@ class FrameHold:
             if problem.covered is not None and start is not None:
                 terms.append((self.columns, self.weak_pose_factor(eig),
                               np.array(start, dtype=np.float64)))
+                z = self.weak_restart(eig, z, start)
         problem.hold = Hold(terms) if terms else None
+        return z
 
     def scale_factor(self, J: np.ndarray, visibility: np.ndarray) -> np.ndarray:
         """F_s (k, 1): the scale held with the stiffness of the points that do not see it,
