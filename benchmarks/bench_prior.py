@@ -23,6 +23,9 @@ since a prior that fits in fewer iterations is cheaper per frame even when each 
 and so is ``per iter.``: hold/energy of the fit CPU time summed over the frames divided by the
 iterations — the cost of the prior's own work (the hold's update, its terms in
 every iteration) apart from how many iterations the fit takes; ``--own`` times that work itself.
+``frame ms h/e`` and ``frame h/e``: the whole frame (``Tracker.step``: edge detection, the
+nearest-edge field, the fit and the frame's geometry), median over frames of the least over
+passes, hold and energy, and their ratio: what a frame of a run costs with each prior.
 """
 
 from __future__ import annotations
@@ -96,23 +99,26 @@ class HoldClock:
             setattr(owner, name, function)
 
 
-def one_pass(frames, labels, config) -> tuple[np.ndarray, np.ndarray]:
-    """Fit CPU seconds (with the covered-point test) and iterations of each frame of one
-    tracking pass (every fit call of a frame summed, retries included)."""
+def one_pass(frames, labels, config) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Fit CPU seconds (with the covered-point test), iterations and whole-frame CPU seconds
+    (``Tracker.step``: edges, nearest-edge field, fit, geometry) of each frame of one tracking
+    pass (every fit call of a frame summed, retries included)."""
     model = build.model_for_tracking(config, None)
     tracker = Tracker(model, build.settings_from_config(config), build.init_pose(config))
     timed, original = CpuTimedFit(track.fit), track.fit
     track.fit = timed
     tracker.covered = covered = CpuTimedFit(tracker.covered)      # this tracker's own, an attribute
-    seconds, iterations = [], []
+    seconds, iterations, whole = [], [], []
     try:
         for label, image in zip(labels, frames):
             calls, tests = len(timed.seconds), len(covered.seconds)
+            start = time.process_time()
             iterations.append(tracker.step(label, image).iterations)
+            whole.append(time.process_time() - start)
             seconds.append(sum(timed.seconds[calls:]) + sum(covered.seconds[tests:]))
     finally:
         track.fit = original
-    return np.array(seconds), np.array(iterations, dtype=float)
+    return np.array(seconds), np.array(iterations, dtype=float), np.array(whole)
 
 
 def bench_set(folder: Path, body: str, repeat: int, own: bool = False) -> dict:
@@ -129,11 +135,13 @@ def bench_set(folder: Path, body: str, repeat: int, own: bool = False) -> dict:
     configs = {name: load_config(REPO / "configs" / f"{body}.yaml", overrides)
                for name, overrides in PRIORS.items()}
     timings = {name: [] for name in PRIORS}
+    frame_timings = {name: [] for name in PRIORS}
     iterations = {}
     for _ in range(repeat):
         for name, config in configs.items():
-            seconds, iters = one_pass(frames, labels, config)
+            seconds, iters, whole = one_pass(frames, labels, config)
             timings[name].append(seconds)
+            frame_timings[name].append(whole)
             iterations[name] = iters
     result = {}
     if own:             # separate passes: the clock's own calls would add to the figures above
@@ -146,7 +154,8 @@ def bench_set(folder: Path, body: str, repeat: int, own: bool = False) -> dict:
     for name, passes in timings.items():
         least = np.min(passes, axis=0)                    # per frame, over the passes
         result[name] = (float(np.median(least)), float(np.mean(iterations[name])),
-                        float(least.sum() / iterations[name].sum()))
+                        float(least.sum() / iterations[name].sum()),
+                        float(np.median(np.min(frame_timings[name], axis=0))))
     return result
 
 
@@ -159,7 +168,8 @@ def main(argv=None) -> int:
                         help="also time the hold's own code per frame (extra passes)")
     args = parser.parse_args(argv)
     print(f"{'set':26s} " + " ".join(f"{name + ' ms':>14s}" for name in PRIORS)
-          + f" {'hold/energy':>12s} {'per iter.':>10s}  iterations (hold/unobserved/energy)")
+          + f" {'hold/energy':>12s} {'per iter.':>10s} {'frame ms h/e':>14s} {'frame h/e':>10s}"
+          "  iterations (hold/unobserved/energy)")
     with tempfile.TemporaryDirectory() as tmp:
         for body in args.bodies:
             for set_name in args.sets:
@@ -167,11 +177,14 @@ def main(argv=None) -> int:
                 write_synthetic_set(body, set_name, folder)
                 result = bench_set(folder, body, args.repeat, args.own)
                 own = f"  own {1e3 * result.pop('own'):.2f} ms" if args.own else ""
-                ms = {name: 1e3 * seconds for name, (seconds, _, _) in result.items()}
+                ms = {name: 1e3 * seconds for name, (seconds, _, _, _) in result.items()}
+                frame_ms = {name: 1e3 * result[name][3] for name in PRIORS}
                 iters = "/".join(f"{result[name][1]:.1f}" for name in PRIORS)
                 per_iteration = result["hold"][2] / result["energy"][2]
+                frames = f"{frame_ms['hold']:6.1f}/{frame_ms['energy']:<6.1f}"
                 print(f"{body + '/' + set_name:26s} " + " ".join(f"{ms[name]:14.1f}" for name in PRIORS)
-                      + f" {ms['hold'] / ms['energy']:12.2f} {per_iteration:10.2f}  {iters}{own}", flush=True)
+                      + f" {ms['hold'] / ms['energy']:12.2f} {per_iteration:10.2f} {frames:>14s}"
+                      f" {frame_ms['hold'] / frame_ms['energy']:10.2f}  {iters}{own}", flush=True)
     return 0
 
 

@@ -246,7 +246,8 @@ class FrameHold:
         dented, so it is found per frame. With H the mode parts of those directions and E the
         free modes' energy, the penalty α cᵀ E H (Hᵀ E H)⁻¹ Hᵀ E c picks, among outlines that
         look alike, the one with the least strain energy (a pipette's symmetric push); the pose
-        parts stay free. Zero when no direction is that weak (the block, the beam).
+        parts stay free. Zero when no direction is that weak (the block's frames; the beam has two
+        such directions on every frame, its axial stretch among them).
         """
         mu, V = eig
         weak = self._weak(mu)
@@ -341,8 +342,7 @@ class FrameHold:
 
         ``z``: the parameters after the pose-only stage; ``start``: where the fit started (the
         previous frame's solution; None = ``z``). The centre is :meth:`centre`."""
-        _, frame, sq = problem.residuals(z, edges)
-        matched = np.ones(len(sq), bool) if frame is None else frame[3]
+        matched, sq = self._matches(problem, edges, z)
         visibility = matched / (1.0 + sq / self.radius_sq)
         weights = self.observed_weights(problem)
         if problem.covered is not None:
@@ -388,6 +388,21 @@ class FrameHold:
                 z = self.weak_restart(eig, z, start)
         problem.hold = Hold(terms) if terms else None
         return z
+
+    @staticmethod
+    def _matches(problem, edges, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(matched (M,), squared distances (M,)) at z, the gates of ``TemplateProblem``.
+
+        Where the compiled pass applies, from the pass the full stage's first iteration would
+        make at z anyway (all parameters; ``TemplateProblem.line_terms`` keeps it, so that
+        iteration reuses it): unmatched points carry exactly gate_distance² there, and a matched
+        point lands on that float only by chance. This saves the numpy residuals, 0.15–0.2 ms a
+        frame (benchmarks/bench_prior.py). Elsewhere ``TemplateProblem.residuals``."""
+        terms = problem.line_terms(z, edges, len(z))
+        if terms is not None:
+            return terms.sq != problem.gate_sq, terms.sq
+        _, frame, sq = problem.residuals(z, edges)
+        return (np.ones(len(sq), bool) if frame is None else frame[3]), sq
 
     def scale_factor(self, J: np.ndarray, visibility: np.ndarray) -> np.ndarray:
         """F_s (k, 1): the scale held with the stiffness of the points that do not see it,
