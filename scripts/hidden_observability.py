@@ -5,14 +5,16 @@
 
 For the undeformed template of a config, the fit's Gauss–Newton normal matrix over pose + all
 modes is built from the normal motion of each template point (edges see only that), with the
-config's prior on the penalised modes (α λ_j on the diagonal, as core/optimize.py adds it), the
-contact-traction prior when ``optimizer.load_prior`` is on, and the fit's point weights. The
+config's prior on the penalised modes (α λ_j on the diagonal, as core/optimize.py adds it),
+the contact-traction prior when ``optimizer.load_prior`` is on, and the fit's point weights.
+Its inverse gives the standard deviation of each pose parameter per unit of edge noise (1 px
+RMS, independent per point): for the whole outline, then with the points whose reference x is
+below each ``--hide-below`` value (px, template frame) left out, as an occluder over the left
+of the body would leave them. The free modes carry no prior, so a direction that only the
+hidden points see shows up as a large deviation; ``scale info`` is the share of the scale's
+information (1 / variance) the visible points keep. Linear, at the undeformed shape. The
 per-frame hold (core/prior.py FrameHold) is left out: this is what the edges and the static
-priors pin before any frame is held to the last. Its inverse gives the standard deviation of each pose parameter per
-unit of edge noise (1 px RMS, independent per point): the whole outline, then with the points
-whose reference x is below each ``--hide-below`` value (px, template frame) left out, as an
-occluder over the left of the body would. The free modes carry no prior, so a direction that
-only the hidden points see shows up as a large deviation. Linear, at the undeformed shape.
+priors pin by themselves, before anything is held to the previous frame's value.
 """
 
 from __future__ import annotations

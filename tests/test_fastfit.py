@@ -229,28 +229,37 @@ def test_a_short_run_does_not_load_numba():
     assert out.stdout.strip() == "False", out.stderr
 
 
-def test_the_hold_reads_the_numpy_gates_from_the_compiled_pass(model, edges):
+@pytest.mark.parametrize("max_angle_deg", [45.0, None])
+def test_the_hold_reads_the_numpy_gates_from_the_compiled_pass(model, edges, monkeypatch,
+                                                                max_angle_deg):
     """FrameHold._matches takes matched points and distances from the compiled pass (unmatched
-    points carry exactly gate_distance² there) and leaves that pass for the full stage's first
-    iteration; they are the numpy residuals' gates and distances."""
+    points carry exactly gate_distance² there), with and without the orientation gate; they are
+    the numpy residuals' gates and distances, and the full stage's first cost at the same z
+    makes no second pass."""
     from bemtrack_cli.core.prior import FrameHold
-    settings = TrackSettings(edge_low=40, edge_high=120, regularization=0.5, max_angle_deg=45.0)
+    settings = TrackSettings(edge_low=40, edge_high=120, regularization=0.5,
+                             max_angle_deg=max_angle_deg)
     problem = make_problem(model, settings)
     rng = np.random.default_rng(3)
     z = problem.pack(Pose(322.0, 238.0, np.radians(1.0), 1.0), rng.normal(0, 0.5, model.n_modes))
     field = _grid(edges)
-    problem._terms_cache = []
+    problem._terms_cache, problem._residual_cache = [], []
+    passes = []
+    counted = fastfit.line_terms
+    monkeypatch.setattr(fastfit, "line_terms", lambda *args: passes.append(1) or counted(*args))
     matched, sq = FrameHold._matches(problem, field, z)
-    assert problem.line_terms(z, field) is not None          # kept for the full stage
+    problem.cost(z, field, len(z))                           # the full stage's first evaluation
+    assert len(passes) == 1
     _, frame, want_sq = problem.residuals(z, field)
     np.testing.assert_array_equal(matched, frame[3])
     assert 0 < matched.sum() < len(matched)
     np.testing.assert_allclose(sq, want_sq, rtol=1e-12, atol=1e-12)
-    saved, fastfit.AVAILABLE = fastfit.AVAILABLE, False      # the numpy path gives the same
+    saved, fastfit.AVAILABLE = fastfit.AVAILABLE, False      # the numpy path, from scratch
     try:
-        problem._terms_cache = []
+        problem._terms_cache, problem._residual_cache = [], []
         numpy_matched, numpy_sq = FrameHold._matches(problem, field, z)
     finally:
         fastfit.AVAILABLE = saved
+    assert len(passes) == 1
     np.testing.assert_array_equal(numpy_matched, matched)
-    np.testing.assert_array_equal(numpy_sq, want_sq)
+    np.testing.assert_allclose(numpy_sq, sq, rtol=1e-12, atol=1e-12)

@@ -304,25 +304,54 @@ def test_under_an_occluder_the_full_stage_restarts_from_the_last_turn():
     only that): their coordinates become the start's, every other one stays the stage's, and the
     outline's normal motion is unchanged up to what those directions move it."""
     hold = _weak_hold([1.0, 4.0], threshold=1e-3)
+    hold.columns = np.array([0, 1, 2, 3, 5, 7])                 # pose + the free modes 1 and 3
+    columns, others = hold.columns, np.array([4, 6, 8])         # the penalised modes 0, 2, 4
     rng = np.random.default_rng(9)
     V = np.linalg.qr(rng.normal(size=(6, 6)))[0]
     mu = np.array([1e-7, 2e-4, 0.3, 0.5, 0.8, 1.0])            # two weak directions
-    start = rng.normal(size=8)                                 # two penalised modes after the free ones
-    z = start.copy()
-    z[:4] += rng.normal(size=4)                                 # the pose-only stage moved the pose
+    start = rng.normal(size=9)
+    z = start + rng.normal(size=9)                              # moved everywhere
     restarted = hold.weak_restart((mu, V), z, start)
     weak, seen = V[:, :2], V[:, 2:]
-    np.testing.assert_allclose(weak.T @ restarted[:6], weak.T @ start[:6], atol=1e-12)
-    np.testing.assert_allclose(seen.T @ restarted[:6], seen.T @ z[:6], atol=1e-12)
-    np.testing.assert_array_equal(restarted[6:], z[6:])        # outside pose + free: untouched
+    np.testing.assert_allclose(weak.T @ restarted[columns], weak.T @ start[columns], atol=1e-12)
+    np.testing.assert_allclose(seen.T @ restarted[columns], seen.T @ z[columns], atol=1e-12)
+    np.testing.assert_array_equal(restarted[others], z[others])  # outside pose + free: z's
     assert not np.shares_memory(restarted, z)
     # J with JᵀJ = O: the normal motion changes by |J Δ|² = Σ_weak μ (v_wᵀ Δ)², here ≤ 2e-4 |Δ|²
     J = (V * np.sqrt(mu)) @ V.T
-    change = J @ (restarted[:6] - z[:6])
+    change = J @ (restarted - z)[columns]
     assert change @ change <= 2e-4 * np.sum((restarted - z) ** 2) + 1e-15
     # without a weak direction nothing moves
     none_weak = np.array([0.2, 0.3, 0.4, 0.5, 0.8, 1.0])
     np.testing.assert_array_equal(hold.weak_restart((none_weak, V), z, start), z)
+
+
+def test_the_restart_applies_only_under_an_occluder():
+    """FrameHold.update returns the pose-only stage's z itself without covered points, and
+    under an occluder the restarted point, which takes the turn back towards the fit's start."""
+    from bemtrack_cli.core.edges import NearestEdge
+    from bemtrack_cli.core.geometry import Pose
+    from bemtrack_cli.core.track import make_problem, template_xy
+    config = load_config(CONFIGS / "cell-push.yaml")
+    model = build.model_for_tracking(config, None)
+    problem = make_problem(model, build.settings_from_config(config))
+    coeffs = np.zeros(model.n_modes)
+    coeffs[np.flatnonzero(model.mode_energy == 0)[0]] = 6.0     # a deformed cell
+    pose = Pose(320.0, 240.0, 0.0, 1.0)
+    z = problem.pack(pose, coeffs)
+    points = template_xy(model, pose, coeffs)
+    edges = NearestEdge(points, template_normals(model))
+    start = z.copy()
+    start[0] -= 0.5                                             # the last frame's turn, 0.4° off
+    assert problem.frame_prior.update(problem, edges, z, start=start) is z
+    assert problem.frame_prior.had_weak                         # weak directions, no cover
+    covered = points[:, 0] < 290.0                              # the clamped side
+    problem.covered, problem.full_weights = covered, problem.point_weights
+    problem.point_weights = problem.full_weights * ~covered
+    restarted = problem.frame_prior.update(problem, edges, z, start=start)
+    assert restarted is not z and np.abs(restarted - z).max() > 1e-3
+    assert abs(restarted[0] - start[0]) < abs(z[0] - start[0])  # turned back towards the start
+    np.testing.assert_array_equal(problem.frame_prior.update(problem, edges, z, start=z), z)
 
 
 @pytest.fixture(scope="module")

@@ -191,8 +191,9 @@ class FrameHold:
       body's length shows, and the fitted scale shrank 0.5 % a frame (block occlusion
       1.349 → 1.197 px, better on all five draws of README "Forces").
 
-    Under an occluder the full stage also starts from the previous frame's values along the weak
-    directions (:meth:`weak_restart`; the value :meth:`update` returns).
+    Under an occluder, on a frame with weak directions (a weak-direction energy term), the full
+    stage also starts from the previous frame's values along them (:meth:`weak_restart`; the
+    value :meth:`update` returns).
     """
 
     def __init__(self, model: Model, normals: np.ndarray, threshold: float = HOLD_THRESHOLD,
@@ -338,7 +339,8 @@ class FrameHold:
 
     def update(self, problem, edges, z: np.ndarray, start: np.ndarray | None = None) -> np.ndarray:
         """Set ``problem.hold`` for this fit (a :class:`Hold`, or None if nothing is held) and
-        return where the full stage starts: ``z``, or under an occluder :meth:`weak_restart`.
+        return where the full stage starts: ``z`` itself, or, under an occluder on a frame with
+        a weak-direction term and a ``start``, :meth:`weak_restart`'s point (a new array).
 
         ``z``: the parameters after the pose-only stage; ``start``: where the fit started (the
         previous frame's solution; None = ``z``). The centre is :meth:`centre`."""
@@ -393,11 +395,13 @@ class FrameHold:
     def _matches(problem, edges, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(matched (M,), squared distances (M,)) at z, the gates of ``TemplateProblem``.
 
-        Where the compiled pass applies, from the pass the full stage's first iteration would
-        make at z anyway (all parameters; ``TemplateProblem.line_terms`` keeps it, so that
-        iteration reuses it): unmatched points carry exactly gate_distance² there, and a matched
-        point lands on that float only by chance. This saves the numpy residuals, 0.15–0.2 ms a
-        frame (benchmarks/bench_prior.py). Elsewhere ``TemplateProblem.residuals``."""
+        Where the compiled pass applies, from the pass the full stage's first iteration makes
+        at z (all parameters; ``TemplateProblem.line_terms`` keeps it, so that iteration reuses
+        it, except on a frame where :meth:`weak_restart` moves z): unmatched points carry exactly
+        gate_distance² there, and a matched point lands on that float only by chance. This
+        saves the numpy residuals: 0.09–0.11 ms a call on the block, cell-push and beam control
+        frames, against 0.04–0.05 ms for the pass (CPU time, one thread). Elsewhere
+        ``TemplateProblem.residuals``."""
         terms = problem.line_terms(z, edges, len(z))
         if terms is not None:
             return terms.sq != problem.gate_sq, terms.sq
