@@ -226,7 +226,7 @@ def new_tracker(config: Config, model: Model | str | os.PathLike | None = None,
     ``model``: a full model (as :func:`build_model` returns), a model.npz path, or None to build
     one; ``model_ready``: it is already restricted to the kept modes in the prior's basis
     (``build.model_for_tracking``). ``state`` (``init``, ``coeffs``, ``previous_image``,
-    ``frame_shape``, ``from_init``) resumes a run."""
+    ``frame_shape`` and ``Tracker.carried``'s keys) resumes a run."""
     if model is None or isinstance(model, (str, os.PathLike)):
         model = build.model_for_tracking(config, Path(model) if model is not None else None)
     elif not model_ready:

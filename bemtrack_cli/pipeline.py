@@ -334,7 +334,7 @@ def run_track(seq: Path, config: Config, run_dir: Path, *, model_path: Path | No
     def save_state():
         _write_state(run_dir, done, tracker.pose, tracker.coeffs, tracker.settings.edge_offset,
                      flow_from, {**identity, "frame_shape": tracker.frame_shape},
-                     from_init=tracker.from_init)
+                     carried=tracker.carried())
 
     last_checkpoint, state_is_current = time.perf_counter(), True
 
@@ -448,9 +448,13 @@ def _resumed_tracker_state(state: dict | None) -> dict:
     if state is None:
         return {}
     shape = state.get("frame_shape")
+    trend, interior = state.get("trend"), state.get("interior")
     return {"init": Pose(*state["pose"]), "coeffs": np.asarray(state["coeffs"], float),
             "frame_shape": tuple(shape) if shape else None,
-            "from_init": bool(state.get("from_init", False))}
+            "from_init": bool(state.get("from_init", False)),
+            "trend": None if trend is None else np.asarray(trend, float),
+            "interior": None if interior is None else tuple(float(v) for v in interior),
+            "look_for_cover": bool(state.get("look_for_cover", True))}
 
 
 def _record_edge_offset(run_info: dict, tracker, config: Config) -> None:
@@ -588,8 +592,10 @@ def _record_from_pose_row(frame: int, row: dict) -> dict:
 
 def _resumed_previous_image(source, flow_from, settings: TrackSettings):
     """On --resume, the image of the frame the saved solution belongs to (state.json flow_from),
-    when flow needs it, so that a resumed run tracks exactly as an uninterrupted one."""
-    if settings.flow_weight <= 0 or flow_from is None or flow_from not in source.labels:
+    when flow or the covered-point test (which reads the kept solution over its own image) needs
+    it, so that a resumed run tracks exactly as an uninterrupted one."""
+    needed = settings.flow_weight > 0 or (settings.hold > 0 and settings.occlusion > 0)
+    if not needed or flow_from is None or flow_from not in source.labels:
         return None
     try:
         return source.read(source.labels.index(flow_from))
@@ -620,6 +626,12 @@ def _resume_state(run_dir: Path, model: Model, identity: dict) -> dict | None:
     if len(state["coeffs"]) != model.n_modes:
         raise BemtrackError(f"{run_dir}: cannot resume: it was tracked with {len(state['coeffs'])} "
                             f"modes, the config now keeps {model.n_modes}; use --force to start again")
+    for key, size in (("trend", model.n_modes), ("interior", 2)):
+        value = state.get(key)
+        if value is not None and (not isinstance(value, list) or len(value) != size
+                                  or not all(isinstance(v, (int, float)) for v in value)):
+            raise BemtrackError(f"{run_dir / 'state.json'}: {key} is not a list of {size} numbers "
+                                "(a damaged resume state); use --force to start again")
     return state
 
 
@@ -637,17 +649,18 @@ def _stopped_before_first_frame(run_dir: Path) -> bool:
 
 
 def _write_state(run_dir: Path, done: set, pose: Pose, coeffs: np.ndarray, edge_offset,
-                 flow_from=None, identity: dict | None = None, from_init: bool = False) -> None:
+                 flow_from=None, identity: dict | None = None, carried: dict | None = None) -> None:
     """The last good solution after every frame, so --resume continues exactly where it stopped
     (flow_from: the frame label that solution belongs to, None after a lost or skipped frame;
-    identity: the config digest and sequence, which a resume must match; from_init: no frame
-    kept yet, so the next fit starts from the configured pose, core/track.py Tracker)."""
+    identity: the config digest and sequence, which a resume must match; carried: the rest the
+    next fit depends on, core/track.py ``Tracker.carried``: no frame kept yet, the modes' last
+    change, the first frame's interior level, whether to look for an occluder)."""
     offset = list(edge_offset) if isinstance(edge_offset, tuple) else edge_offset
     files.write_json(run_dir / "state.json", {**(identity or {}),
                                            "done": sorted(done), "pose": list(dataclasses.astuple(pose)),
                                            "flow_from": flow_from,
                                            "coeffs": coeffs.tolist(), "edge_offset": offset,
-                                           "from_init": bool(from_init)})
+                                           **(carried or {})})
 
 
 def _frame_record(result: FrameResult, name: str) -> dict:

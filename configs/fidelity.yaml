@@ -18,8 +18,9 @@
 # follows from the visible loads, otherwise the per-frame hold keeps it (core/prior.py
 # FrameHold). Beam and both cells' occlusion meet the issue's 0.6 px (cell-aspiration 0.608 ->
 # 0.504 px with the first-frame hold, 0.406 with the restart under an occluder, core/prior.py
-# weak_restart; cell-push 0.565 -> 0.265); block not yet, and its limit is a regression guard just
-# above today's 1.197 px (before the covered-point test block 1.64, cell-push 0.90,
+# weak_restart; cell-push 0.565 -> 0.265); block not yet (0.951 px with the hold following the
+# modes' last change, core/track.py Tracker.trend; 1.197 before), and its limit is a regression
+# guard above that (before the covered-point test block 1.64, cell-push 0.90,
 # cell-aspiration 1.93, beam 0.76).
 # The beam's config sets optimizer.load_prior (core/prior.py load_prior, the smallest tip load
 # that explains the outline), and forces.csv is in the clamped support's axes (core/forces.py
@@ -28,7 +29,7 @@
 # axes); control meets the issue's 5 % / 10 %, the others' limits are guards just above
 # (beam-occlusion's Hausdorff 1.339 -> 1.671 px with the prior, its guard 1.8).
 # fiducial_shape_px (the error left after the best similarity per frame, core/evaluate.py
-# shape_errors) guards the shape where the mean is the body's placement: measured 0.392, 0.074,
+# shape_errors) guards the shape where the mean is the body's placement: measured 0.336, 0.074,
 # 0.041, 0.069 on the occlusion sets, 0.080 on cell-push spurious, 0.021 / 0.017 on the cells'
 # controls.
 
@@ -68,7 +69,7 @@ thresholds:                         # metric limits (evaluate summary keys) per 
                    force_error_contact_last: 0.05, force_error_contact_loaded_max: 0.10}
     beam-spurious: {fiducial_mean_px: 0.6, force_error_contact_last: 0.12}
     cell-push-spurious: {fiducial_shape_px: 0.15}
-    block-occlusion: {fiducial_mean_px: 1.3, fiducial_shape_px: 0.45}
+    block-occlusion: {fiducial_mean_px: 1.05, fiducial_shape_px: 0.4}
     cell-push-occlusion: {fiducial_mean_px: 0.6, fiducial_shape_px: 0.1, force_error_contact_last: 0.05}
     cell-aspiration-occlusion: {fiducial_mean_px: 0.6, fiducial_shape_px: 0.1,
                                 force_error_contact_last: 0.05}

@@ -433,17 +433,48 @@ def block_occlusion_set(tmp_path_factory):
 
 
 @pytest.mark.slow
-def test_the_occluded_face_does_not_drift(block_occlusion_set, tmp_path):
+def test_the_occluded_face_does_not_drift(block_occlusion_set, tmp_path, monkeypatch):
     """Fails when the occluded part's drift comes back: without the per-frame hold the hidden face
-    runs to the occluder's edge (22.0 px mean fiducial error, measured), with it 1.197 px. The
+    runs to the occluder's edge (22.0 px mean fiducial error, measured), with it 0.951 px. The
     occluder covers part of the indented face, where loads may act, so the covered part is held
     with the scale (core/prior.py FrameHold): 1.349 px without the scale term; completed by the
-    least strain energy instead it was 3.6 px."""
+    least strain energy instead it was 3.6 px. The hold follows the modes' last change
+    (Tracker.trend, FrameHold.centre): 1.197 px when it is held to the last frame's shape."""
     held = _track(block_occlusion_set, tmp_path / "held")["summary"]
     free = _track(block_occlusion_set, tmp_path / "free", "optimizer.hold=0")["summary"]
-    assert held["fiducial_mean_px"] <= 1.3
-    assert held["hausdorff_max_px"] <= 7.0
+    assert held["fiducial_mean_px"] <= 1.05
+    assert held["hausdorff_max_px"] <= 5.0
     assert free["fiducial_mean_px"] > 10.0
+    from bemtrack_cli.core import prior
+    centre = prior.FrameHold.centre
+    monkeypatch.setattr(prior.FrameHold, "centre",
+                        lambda self, J, v, z, start, trend=None: centre(self, J, v, z, start))
+    still = _track(block_occlusion_set, tmp_path / "still")["summary"]
+    assert still["fiducial_mean_px"] > 1.1
+
+
+@pytest.mark.slow
+def test_a_resumed_occluded_run_follows_the_same_trend(block_occlusion_set, tmp_path):
+    """state.json carries Tracker.trend: a block occlusion run stopped after 4 frames and resumed
+    tracks as the uninterrupted one."""
+    from bemtrack_cli import pipeline
+    straight, stopped = tmp_path / "straight", tmp_path / "stopped"
+    _track(block_occlusion_set, straight)
+    config = load_config(BLOCK)
+
+    def stop(done, total, result):
+        if done == 4:
+            raise KeyboardInterrupt
+    with pytest.raises(KeyboardInterrupt):
+        pipeline.run_track(block_occlusion_set, config, stopped, progress=stop, overlays=False)
+    result = CliRunner().invoke(main, ["track", str(block_occlusion_set), "--config", str(BLOCK),
+                                       "-o", str(stopped), "--resume", "-q", "--no-overlays"])
+    assert result.exit_code == 0, result.output
+
+    def fiducials(run: Path) -> np.ndarray:
+        return np.array([[float(r["x"]), float(r["y"])] for r in csv.DictReader(open(run / "fiducials.csv"))])
+    assert len(fiducials(stopped)) == len(fiducials(straight))
+    np.testing.assert_allclose(fiducials(stopped), fiducials(straight), atol=1e-9)
 
 
 # body, with the covered-point test at most, without it (optimizer.occlusion=0) more than (px;

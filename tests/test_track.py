@@ -307,8 +307,51 @@ def test_the_tracker_knows_whether_it_still_starts_from_the_init(model, tmp_path
     assert not tracker.step(1, _frame()).lost and not tracker.from_init
     assert not Tracker(model, _settings(), TRUE_POSE, coeffs=np.zeros(model.n_modes)).from_init
     for at_init in (True, False):
-        _write_state(tmp_path, {0}, TRUE_POSE, np.zeros(model.n_modes), 0.0, from_init=at_init)
+        _write_state(tmp_path, {0}, TRUE_POSE, np.zeros(model.n_modes), 0.0,
+                     carried={"from_init": at_init})
         state = _resumed_tracker_state(read_json(tmp_path / "state.json"))
         assert Tracker(model, _settings(), **state).from_init is at_init
     older = {"pose": list(dataclasses.astuple(TRUE_POSE)), "coeffs": [0.0] * model.n_modes}
     assert Tracker(model, _settings(), **_resumed_tracker_state(older)).from_init is False
+
+
+def test_the_tracker_keeps_the_modes_last_change(model, tmp_path):
+    """Tracker.trend (the hold of a covered loaded part follows it, core/prior.py
+    FrameHold.centre): None until a frame is kept, then that frame's change of the modes; None
+    again after a lost or skipped frame; a resumed run restores what state.json recorded, an
+    older state file reads as None and a damaged one is refused with one line."""
+    from bemtrack_cli.errors import BemtrackError
+    from bemtrack_cli.files import read_json
+    from bemtrack_cli.pipeline import _resume_state, _resumed_tracker_state, _write_state
+
+    start = np.full(model.n_modes, 0.25)
+    tracker = Tracker(model, _settings(), TRUE_POSE, coeffs=start)
+    assert tracker.trend is None
+    kept = tracker.step(0, _frame())
+    assert not kept.lost
+    np.testing.assert_allclose(tracker.trend, kept.coeffs - start)
+    assert tracker.step(1, np.full_like(_frame(), 200.0)).lost and tracker.trend is None
+    tracker.step(2, _frame())
+    assert tracker.trend is not None
+    tracker.skip(3, "unreadable")
+    assert tracker.trend is None
+    trend = np.linspace(-1.0, 1.0, model.n_modes)
+    for saved in (trend, None):
+        carried = Tracker(model, _settings(), TRUE_POSE, trend=saved).carried()
+        _write_state(tmp_path, {0}, TRUE_POSE, np.zeros(model.n_modes), 0.0, carried=carried)
+        state = read_json(tmp_path / "state.json")
+        restored = Tracker(model, _settings(), **_resumed_tracker_state(state)).trend
+        assert (restored is None) if saved is None else np.array_equal(restored, trend)
+    older = {"pose": list(dataclasses.astuple(TRUE_POSE)), "coeffs": [0.0] * model.n_modes}
+    assert Tracker(model, _settings(), **_resumed_tracker_state(older)).trend is None
+    # the covered-point test's first-frame level and whether it looks, through state.json
+    carried = Tracker(model, _settings(), TRUE_POSE, interior=(60.0, 140.0),
+                      look_for_cover=False).carried()
+    _write_state(tmp_path, {0}, TRUE_POSE, np.zeros(model.n_modes), 0.0, carried=carried)
+    resumed = Tracker(model, _settings(), **_resumed_tracker_state(read_json(tmp_path / "state.json")))
+    assert resumed.carried() == carried
+    assert Tracker(model, _settings(), **_resumed_tracker_state(older)).carried()["look_for_cover"]
+    for damaged in ({"trend": list(trend[:3])}, {"interior": [60.0, "x"]}):
+        _write_state(tmp_path, {0}, TRUE_POSE, np.zeros(model.n_modes), 0.0, carried=damaged)
+        with pytest.raises(BemtrackError, match=f"{next(iter(damaged))} is not a list"):
+            _resume_state(tmp_path, model, {"config_digest": None, "sequence": None})

@@ -114,6 +114,10 @@ class TemplateProblem:
         # the tracker): the hold then keeps what the outline cannot see there (core/prior.py
         # FrameHold.init_pose_factor)
         self.from_init = False
+        # (m,) the modes' change over the last kept frame (set by the tracker), or None: the hold
+        # of a covered part where loads act is centred on the previous deformation plus this
+        # (core/prior.py FrameHold.centre)
+        self.trend = None
         # the compiled per-point pass where it applies (core/fastfit.py); False = numpy only
         self.compiled = True
 

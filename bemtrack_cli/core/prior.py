@@ -189,7 +189,8 @@ class FrameHold:
       the previous frame's as well, with the stiffness the covered points give it,
       Σ_i (1 − v_i) (∂(n_iᵀ r'_i)/∂S)² (:meth:`scale_factor`): the covered part is where the
       body's length shows, and the fitted scale shrank 0.5 % a frame (block occlusion
-      1.349 → 1.197 px, better on all five draws of README "Forces").
+      1.349 → 1.197 px, better on all five draws of README "Forces"). The held deformation is
+      the previous one plus its last change (``problem.trend``, :meth:`centre`): 0.951 px.
 
     Under an occluder, on a frame with weak directions (a weak-direction energy term), the full
     stage also starts from the previous frame's values along them (:meth:`weak_restart`; the
@@ -372,7 +373,8 @@ class FrameHold:
             J = np.hstack([J_pose, J_modes])
             F = self.factor(J, visibility, eig)
             if F.size:
-                terms.append((self.columns, F, self.centre(J, visibility, z, start)))
+                trend = problem.trend if self._covers_loads(problem) else None
+                terms.append((self.columns, F, self.centre(J, visibility, z, start, trend)))
             if problem.covered is not None and start is not None:
                 terms.append((self.columns, self.scale_factor(J, visibility),
                               np.array(start, dtype=np.float64)))
@@ -419,10 +421,14 @@ class FrameHold:
     def observed_weights(self, problem) -> np.ndarray:
         """The point weights O is summed with: the fit's, without the covered points, when
         none of them lies where loads may act; otherwise with them (see the class docstring)."""
+        return problem.full_weights if self._covers_loads(problem) else problem.point_weights
+
+    def _covers_loads(self, problem) -> bool:
+        """True when points the tracker found covered lie where loads may act (their part is
+        then held, not completed by the model; see the class docstring)."""
         covered = problem.covered
-        if covered is None or problem.full_weights is None or not (covered & self.contact_points).any():
-            return problem.point_weights
-        return problem.full_weights
+        return covered is not None and problem.full_weights is not None \
+            and bool((covered & self.contact_points).any())
 
     def jacobian(self, problem, z: np.ndarray, weights: np.ndarray | None = None
                  ) -> tuple[np.ndarray, np.ndarray]:
@@ -465,9 +471,13 @@ class FrameHold:
         return self._mode_cache
 
     def centre(self, J: np.ndarray, visibility: np.ndarray, z: np.ndarray,
-               start: np.ndarray | None) -> np.ndarray:
+               start: np.ndarray | None, trend: np.ndarray | None = None) -> np.ndarray:
         """Where the held directions are held: the previous frame's deformation and scale, moved
-        rigidly to where this frame's visible points put the body.
+        rigidly to where this frame's visible points put the body. With ``trend`` (m,), the
+        modes' change over the last frame, the deformation is the previous one plus that change:
+        a covered part where loads act keeps deforming as it did (constant rate). On block
+        occlusion, where the hidden corner of the indented face grows with the load, 1.197 →
+        0.951 px, better on four of five draws (README "Forces").
 
         z_c = start with (θ, X, Y) from the pose-only stage's z, corrected by the rigid motion Δ
         that keeps the visible points' normal motion unchanged when the scale goes back to
@@ -482,6 +492,8 @@ class FrameHold:
             return np.array(z, dtype=np.float64)
         centre = np.array(start, dtype=np.float64)
         centre[[0, 2, 3]] = z[[0, 2, 3]]
+        if trend is not None:
+            centre[4:] += trend
         offset = (centre - z)[self.columns]              # the scale (and modes) put back
         root_v = np.sqrt(np.clip(visibility, 0.0, 1.0))
         rigid = J[:, [0, 2, 3]] * root_v[:, None]         # pose columns come first in J

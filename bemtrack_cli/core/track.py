@@ -315,12 +315,16 @@ class Tracker:
         Deformation to start from (zero: the undeformed template).
     previous_image, frame_shape
         When resuming: the image the starting solution belongs to, and the sequence's frame size.
+    trend, interior, look_for_cover : optional
+        When resuming: what :meth:`carried` recorded (the modes' last change, the first frame's
+        interior level and contrast, whether the next frame looks for an occluder).
     """
 
     def __init__(self, model: Model, settings: TrackSettings, init: Pose,
                  edge_filter: EdgeFilter | None = None, coeffs: np.ndarray | None = None,
                  previous_image: np.ndarray | None = None, frame_shape: tuple | None = None,
-                 from_init: bool | None = None):
+                 from_init: bool | None = None, trend: np.ndarray | None = None,
+                 interior: tuple[float, float] | None = None, look_for_cover: bool = True):
         self.model = model
         self.edge_filter = edge_filter
         self.pose = init
@@ -331,11 +335,25 @@ class Tracker:
         self.problem = make_problem(model, settings)
         self.edge_offset_known = True   # False: measure it on the first frame (edges.offset: auto)
         self._template = (None, None)   # (key, template points) of the kept solution
-        self._interior = None           # (level, contrast) of the first frame, for covered points
-        self._look_for_cover = True     # whether the last frame leaves anything to cover
+        # (level, contrast) of the first frame, for covered points
+        self._interior = None if interior is None else (float(interior[0]), float(interior[1]))
+        self._look_for_cover = bool(look_for_cover)    # whether the last frame leaves anything to cover
         # no frame kept yet: fits start from the configured pose (None: when no coeffs are given;
         # a resumed run passes what its state recorded)
         self.from_init = coeffs is None if from_init is None else bool(from_init)
+        # the modes' change over the last kept frame (its solution minus the one it started
+        # from); None before the first kept frame and after a lost or skipped one. Where an
+        # occluder covers a loaded part, the hold follows it (core/prior.py FrameHold.centre)
+        self.trend = None if trend is None else np.asarray(trend, dtype=np.float64)
+
+    def carried(self) -> dict:
+        """What the next frame's fit depends on besides the kept pose, deformation and image,
+        as JSON-ready values (``bemtrack track`` keeps it in state.json so that ``--resume``
+        tracks as an uninterrupted run): the keyword arguments of the same names."""
+        return {"from_init": bool(self.from_init),
+                "trend": None if self.trend is None else [float(v) for v in self.trend],
+                "interior": None if self._interior is None else list(self._interior),
+                "look_for_cover": bool(self._look_for_cover)}
 
     def use_compiled(self, compiled: bool) -> None:
         """Fit (and refine edges) with the compiled loops or the numpy code from now on."""
@@ -360,20 +378,22 @@ class Tracker:
             # covered points leave the fit; the hold still counts them (core/prior.py FrameHold)
             self.problem.covered, self.problem.full_weights = covered, fitted_weights
             self.problem.point_weights = fitted_weights * ~covered
-        self.problem.from_init = self.from_init
+        self.problem.from_init, self.problem.trend = self.from_init, self.trend
         try:
             result = track_one(image, label, self.model, self.problem, self.settings, self.pose,
                                self.coeffs, self.edge_filter, self.previous_image, template=template)
         finally:
             self.problem.point_weights = fitted_weights
-            self.problem.covered = self.problem.full_weights = None
+            self.problem.covered = self.problem.full_weights = self.problem.trend = None
             self.problem.from_init = False
         # The next frame's test reads this frame: an occluder over the body leaves points
         # without an edge (the hold's hidden ones) or covered ones; with neither, it is skipped.
         self._look_for_cover = covered is not None or getattr(self.problem.frame_prior, "saw_hidden", True)
         if result.lost:
             self.previous_image = None     # the kept solution is an older frame's: no flow from it
+            self.trend = None
         else:
+            self.trend = np.asarray(result.coeffs, dtype=np.float64) - self.coeffs
             self.pose, self.coeffs, self.previous_image = result.pose, result.coeffs, image
             self.from_init = False
             # a copy: the result is the caller's to change
@@ -409,7 +429,7 @@ class Tracker:
 
     def skip(self, label: int, reason: str) -> FrameResult:
         """Record an unreadable frame: a lost result at the kept solution, no flow across it."""
-        self.previous_image = None
+        self.previous_image, self.trend = None, None
         template, nodes, fiducials, tractions, turn = frame_geometry(
             self.model, self.pose, self.coeffs, self.settings.support_nodes)
         return FrameResult(label=label, pose=self.pose, coeffs=self.coeffs.copy(), cost=float("nan"),
