@@ -59,7 +59,7 @@ def build_model_from_config(config: Config) -> Model:
     model = build_model(mesh, material_from_config(config),
                         equilibrium=config.material.equilibrium, spacing=config.template.spacing,
                         match=config.template.match, fiducials=config.fiducials, load_mask=load_mask)
-    if config.loads.support and config.loads.clamp:
+    if config.loads.clamped:
         model = forces.clamp_modes(model, config.loads.support)
     return model
 
@@ -215,7 +215,7 @@ def _load_elements(config: Config, mesh: Mesh | None) -> tuple | None:
 def _support_nodes(config: Config, mesh: Mesh | None) -> tuple | None:
     """The mesh nodes of a clamped loads.support, whose axes the loads are reported in
     (core/forces.py support_rotation), or None without a clamp."""
-    if not (config.loads.support and config.loads.clamp):
+    if not config.loads.clamped:
         return None
     return tuple(int(n) for n in forces.region_nodes(mesh, config.loads.support))
 

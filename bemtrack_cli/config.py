@@ -207,6 +207,12 @@ class LoadsConfig:
         return self.contact is not None or self.support is not None
 
     @property
+    def clamped(self) -> bool:
+        """A support is declared and clamped: it moves only rigidly, and loads are reported in
+        its axes (core/forces.py clamp_modes, support_rotation)."""
+        return bool(self.support) and self.clamp
+
+    @property
     def ranges(self) -> tuple[tuple[int, int], ...]:
         return (self.contact or ()) + (self.support or ())
 

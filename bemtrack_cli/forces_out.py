@@ -65,7 +65,7 @@ class ForceWriter:
         self.force_factor, self.moment_factor, self.force_unit, self.moment_unit = unit_factors(config)
         # which axes fx, fy are turned with (FrameResult.axes_turn is 0 without a clamped support)
         self.axes = ("the clamped loads.support's: image axes turned by rotation_deg + omega "
-                     "(poses.csv body_rotation_deg)" if config.loads.support and config.loads.clamp
+                     "(poses.csv body_rotation_deg)" if config.loads.clamped
                      else "the pose's: image axes turned by poses.csv rotation_deg")
         self.writer = files.CsvWriter(run_dir / FORCES_CSV, COLUMNS, append=append)
 

@@ -34,7 +34,7 @@ from .core.edges import detect_edges
 from .core.mesh import boundary_from_nodes
 from .core.model import Model
 from .core.optimize import Pose
-from .core.track import FrameResult, TrackSettings, template_xy
+from .core.track import FrameResult, Tracker, TrackSettings, template_xy
 from .errors import BadFrameError, BemtrackError, InputError, OutputError
 from .forces_out import ForceWriter
 
@@ -448,13 +448,11 @@ def _resumed_tracker_state(state: dict | None) -> dict:
     if state is None:
         return {}
     shape = state.get("frame_shape")
-    trend, interior = state.get("trend"), state.get("interior")
+    # what Tracker.carried() recorded, as it gave it (the Tracker converts; a key an older state
+    # file lacks takes the Tracker's default, as an uninterrupted run of that version had)
+    carried = {key: state[key] for key in Tracker.CARRIED if key in state}
     return {"init": Pose(*state["pose"]), "coeffs": np.asarray(state["coeffs"], float),
-            "frame_shape": tuple(shape) if shape else None,
-            "from_init": bool(state.get("from_init", False)),
-            "trend": None if trend is None else np.asarray(trend, float),
-            "interior": None if interior is None else tuple(float(v) for v in interior),
-            "look_for_cover": bool(state.get("look_for_cover", True))}
+            "frame_shape": tuple(shape) if shape else None, **carried}
 
 
 def _record_edge_offset(run_info: dict, tracker, config: Config) -> None:
@@ -594,7 +592,7 @@ def _resumed_previous_image(source, flow_from, settings: TrackSettings):
     """On --resume, the image of the frame the saved solution belongs to (state.json flow_from),
     when flow or the covered-point test (which reads the kept solution over its own image) needs
     it, so that a resumed run tracks exactly as an uninterrupted one."""
-    needed = settings.flow_weight > 0 or (settings.hold > 0 and settings.occlusion > 0)
+    needed = settings.flow_weight > 0 or settings.finds_cover
     if not needed or flow_from is None or flow_from not in source.labels:
         return None
     try:

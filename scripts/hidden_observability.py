@@ -31,6 +31,7 @@ except ImportError:  # run from a checkout without installing
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bemtrack_cli import build
 from bemtrack_cli.config import load_config
+from bemtrack_cli.core import prior
 from bemtrack_cli.core.track import make_problem
 
 
@@ -40,8 +41,7 @@ def normal_rows(problem) -> np.ndarray:
     n = problem.ref_normals
     turn = n[:, 0] * -centred[:, 1] + n[:, 1] * centred[:, 0]
     stretch = np.einsum("ij,ij->i", n, centred)
-    modes = n[:, :1] * problem.Bx + n[:, 1:] * problem.By
-    return np.column_stack([turn, stretch, n[:, 0], n[:, 1], modes])
+    return np.column_stack([turn, stretch, n, prior.normal_rows(problem.B_flat, n)])
 
 
 def pose_deviations(problem, visible: np.ndarray) -> np.ndarray:

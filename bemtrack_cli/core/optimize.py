@@ -330,14 +330,17 @@ class TemplateProblem:
     def _objective(self, sq: np.ndarray, z: np.ndarray) -> float:
         return float(np.dot(self.point_weights, self.measure.rho(sq))) + self._prior_cost(z)
 
+    def quadratic_terms(self) -> list:
+        """The priors added as |Fᵀ(z − z_c)|² terms (core/prior.py Hold): the per-frame hold and
+        the contact-traction prior, those that are on."""
+        return [term for term in (self.hold, self.load_prior) if term is not None]
+
     def _prior_cost(self, z: np.ndarray) -> float:
         """The objective's terms besides the edges: strain energy, the hold, motion targets."""
         c = z[4:]
         value = float(self.alpha * np.dot(self.energy * c, c))
-        if self.hold is not None:
-            value += self.hold.cost(z)
-        if self.load_prior is not None:
-            value += self.load_prior.cost(z)
+        for term in self.quadratic_terms():
+            value += term.cost(z)
         if self.targets is not None:
             miss = self.transform(z) - self.targets
             value += self.target_weight * float(np.einsum("ij,ij->", miss, self._metric(miss)))
@@ -399,9 +402,8 @@ class TemplateProblem:
         w = self.measure.weight(sq) * self.point_weights
         grad = 2.0 * self.directional_gradient(z, w[:, None] * self.in_image_axes(r, frame))
         grad[4:] += 2.0 * self.alpha * self.energy * z[4:]
-        for term in (self.hold, self.load_prior):
-            if term is not None:
-                grad += 2.0 * term.normal_terms(z, len(z))[1]
+        for term in self.quadratic_terms():
+            grad += 2.0 * term.normal_terms(z, len(z))[1]
         if self.has_targets:
             grad += 2.0 * self.target_terms(z, len(z))[1]
         return self._objective(sq, z), grad
@@ -473,11 +475,10 @@ def _lm_stage(problem, edges, z, n_active, budget, tol, stats, max_retries: int 
         H, g = _normal_equations(problem, edges, z, n_active)
         _diagonal(H)[:] += alpha_diag
         g += alpha_diag * z[:n_active]
-        for term in (problem.hold, problem.load_prior):
-            if term is not None:
-                H_term, g_term = term.normal_terms(z, n_active)
-                H += H_term
-                g += g_term
+        for term in problem.quadratic_terms():
+            H_term, g_term = term.normal_terms(z, n_active)
+            H += H_term
+            g += g_term
         if problem.has_targets:               # edges only (the default): nothing to add
             H_target, g_target = problem.target_terms(z, n_active)
             H += H_target

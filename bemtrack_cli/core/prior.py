@@ -28,15 +28,21 @@ from .linalg import gram
 from .model import Model
 
 __all__ = ["HOLD_THRESHOLD", "INIT_HOLD", "NULL_THRESHOLD", "FrameHold", "Hold",
-           "contact_traction_gram", "in_mode_basis", "load_prior", "observability",
+           "contact_traction_gram", "in_mode_basis", "load_prior", "normal_rows", "observability",
            "unobserved_prior"]
+
+
+def normal_rows(template_map: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """(M, m): n_iᵀ B_i, each template point's normal motion per mode, for template map B (2M, m)
+    and unit normals (M, 2)."""
+    B = np.asarray(template_map, dtype=np.float64).reshape(len(normals), 2, -1)
+    return np.einsum("ik,ikm->im", normals, B)
 
 
 def observability(template_map: np.ndarray, normals: np.ndarray) -> np.ndarray:
     """O (m, m) = Σ_i B_iᵀ n_i n_iᵀ B_i for template map B (2M, m) and unit normals (M, 2)."""
-    B = np.asarray(template_map, dtype=np.float64).reshape(len(normals), 2, -1)
-    normal_rows = np.einsum("ik,ikm->im", normals, B)        # (M, m): n_iᵀ B_i
-    return normal_rows.T @ normal_rows
+    rows = normal_rows(template_map, normals)
+    return rows.T @ rows
 
 
 def in_mode_basis(model: Model, rotation: np.ndarray, energy: np.ndarray) -> Model:

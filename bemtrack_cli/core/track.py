@@ -104,6 +104,11 @@ class TrackSettings:
     # decides per run (api.track_iter, fastfit.worth_compiling).
     compiled: bool = True
 
+    @property
+    def finds_cover(self) -> bool:
+        """The covered-point test runs (core/occlusion.py): it comes with the hold."""
+        return self.hold > 0 and self.occlusion > 0
+
 
 # classifier hook: (image, edges) -> boolean keep mask
 EdgeFilter = Callable[[np.ndarray, EdgeMap], np.ndarray]
@@ -346,6 +351,9 @@ class Tracker:
         # occluder covers a loaded part, the hold follows it (core/prior.py FrameHold.centre)
         self.trend = None if trend is None else np.asarray(trend, dtype=np.float64)
 
+    #: the keyword arguments :meth:`carried` gives back (state.json keeps them for --resume)
+    CARRIED = ("from_init", "trend", "interior", "look_for_cover")
+
     def carried(self) -> dict:
         """What the next frame's fit depends on besides the kept pose, deformation and image,
         as JSON-ready values (``bemtrack track`` keeps it in state.json so that ``--resume``
@@ -411,7 +419,7 @@ class Tracker:
         the body, and a fit on the rest would have too little to stand on. Skipped after a
         frame whose fit saw every point and had none covered (the control sets' frames): the
         test reads that frame, and an occluder over it would have hidden some."""
-        if self.settings.hold <= 0 or self.settings.occlusion <= 0 or not self._look_for_cover:
+        if not self.settings.finds_cover or not self._look_for_cover:
             return None
         source = image if self.previous_image is None else self.previous_image
         if self._interior is None:
