@@ -17,18 +17,23 @@ def _point_rows(frame: int, points) -> list[list]:
     return [[frame, i, COORD_FORMAT.format(x), COORD_FORMAT.format(y)] for i, (x, y) in enumerate(points)]
 
 
-def write_synthetic_set(body: str, set_name: str, folder: Path, seed: int = 0) -> int:
-    """Render one set and write 000.png…, poses.csv, fiducials.csv, contour.csv, truth.json."""
+def write_synthetic_set(body: str, set_name: str, folder: Path, seed: int = 0,
+                        noise: float | None = None) -> int:
+    """Render one set and write 000.png…, poses.csv, fiducials.csv, contour.csv, truth.json.
+
+    ``noise``: the pixel noise's standard deviation in grey levels (None: the generator's
+    default, ``synth.sequences.NOISE_SIGMA``)."""
     try:
         from .synth import sequences as synthetic
-        frames = synthetic.make_sequence(body, set_name, seed)
+        noise = synthetic.NOISE_SIGMA if noise is None else float(noise)
+        frames = synthetic.make_sequence(body, set_name, seed, noise=noise)
     except ImportError as exc:
         raise BemtrackError(f"synthetic sets need scikit-fem ({exc.name} missing): "
                             "pip install 'bemtrack[test]'") from None
     folder.mkdir(parents=True, exist_ok=True)
     for stale in folder.glob("*.png"):
         stale.unlink()
-    parameters = synthetic.sequence_parameters(body, set_name, seed)
+    parameters = synthetic.sequence_parameters(body, set_name, seed, noise=noise)
     parameters["package_version"] = __version__
     parameters["regenerate"] = REGENERATE
     for k, frame in enumerate(frames):

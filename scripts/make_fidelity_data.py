@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Write the deformation-fidelity sets (issue 11) and their FEM truth, loads included.
 
-    python scripts/make_fidelity_data.py --out data/fidelity [--frames 8]
+    python scripts/make_fidelity_data.py --out data/fidelity [--seed 0] [--noise 3]
 
 writes ``<out>/<body>/<set>/`` for the bodies block, cell-push, cell-aspiration and beam and the
 sets control, occlusion and spurious (the layout configs/fidelity.yaml expects). Deterministic.
@@ -29,10 +29,12 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--bodies", nargs="*", default=list(BODIES))
     parser.add_argument("--sets", nargs="*", default=list(SETS))
+    parser.add_argument("--noise", type=float, default=None,
+                        help="pixel noise in grey levels (default: the generator's 3; 0 = none)")
     args = parser.parse_args(argv)
     for body in args.bodies:
         for set_name in args.sets:
-            n = write_synthetic_set(body, set_name, args.out / body / set_name, args.seed)
+            n = write_synthetic_set(body, set_name, args.out / body / set_name, args.seed, args.noise)
             print(f"{body}/{set_name}: {n} frames", flush=True)
     return 0
 

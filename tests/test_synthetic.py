@@ -7,10 +7,14 @@ Coarse meshes keep the whole file fast.
 
 from __future__ import annotations
 
+import json
+
 import cv2
 import numpy as np
 import pytest
+from click.testing import CliRunner
 
+from bemtrack_cli.cli import main
 from bemtrack_cli.synth import fem
 from bemtrack_cli.synth import sequences as synthetic
 
@@ -191,6 +195,29 @@ def test_frames_are_deterministic_for_a_seed(control_set):
         assert np.array_equal(a.image, b.image) and np.array_equal(a.contour_xy, b.contour_xy)
     assert not np.array_equal(control_set[-1].image, other[-1].image)
     assert control_set[0].image.shape == (480, 640) and control_set[0].image.dtype == np.uint8
+
+
+def test_the_noise_level_changes_the_pixels_only(control_set):
+    """``noise=0`` renders the same scene (poses, contours) without the pixel noise: the far
+    background is exactly its grey there, and about 3 grey levels off it at the default."""
+    clean = synthetic.make_sequence("gripper", "control", seed=0, mesh_size=COARSE_H, noise=0.0)
+    corner = (slice(0, 40), slice(0, 40))           # background, far from the body
+    for noisy, quiet in zip(control_set, clean):
+        assert np.array_equal(noisy.contour_xy, quiet.contour_xy) and noisy.pose == quiet.pose
+        assert np.all(quiet.image[corner] == synthetic.BACKGROUND_GREY)
+        assert 2.5 < noisy.image[corner].std() < 3.5
+    parameters = synthetic.sequence_parameters("gripper", "control", seed=0, mesh_size=COARSE_H, noise=0.0)
+    assert parameters["noise_sigma_grey"] == 0.0
+
+
+def test_synth_cli_writes_a_noise_free_set(tmp_path):
+    out = tmp_path / "clean"
+    result = CliRunner().invoke(main, ["synth", "cell", "control", "-o", str(out), "--noise", "0"])
+    assert result.exit_code == 0, result.output
+    assert json.loads((out / "truth.json").read_text())["noise_sigma_grey"] == 0.0
+    assert np.all(cv2.imread(str(out / "000.png"), cv2.IMREAD_GRAYSCALE)[:40, :40] == 200)
+    result = CliRunner().invoke(main, ["synth", "cell", "control", "-o", str(out), "--noise", "-1"])
+    assert result.exit_code == 2 and "--noise" in result.output
 
 
 def test_rendered_body_occupies_the_true_contour(control_set):

@@ -753,7 +753,8 @@ def _probe_layers(model: BodyModel, pose: Pose, load: float) -> list[tuple[np.nd
     return []
 
 
-def _plan_sequence(body_name: str, set_name: str, seed: int, mesh_size: float | None) -> _SequencePlan:
+def _plan_sequence(body_name: str, set_name: str, seed: int, mesh_size: float | None,
+                   noise: float = NOISE_SIGMA) -> _SequencePlan:
     _check_names(body_name, set_name)
     model = body_model(body_name, mesh_size)
     body = model.body
@@ -814,7 +815,7 @@ def _plan_sequence(body_name: str, set_name: str, seed: int, mesh_size: float | 
         "object_grey": OBJECT_GREY,
         "background_grey": BACKGROUND_GREY,
         "blur_sigma_px": BLUR_SIGMA,
-        "noise_sigma_grey": NOISE_SIGMA,
+        "noise_sigma_grey": float(noise),
         "supersample": SUPERSAMPLE,
         "contour_spacing_px": CONTOUR_SPACING,
         "pose_model": "r' = X + S R(theta) (r + u), R = [[cos, -sin], [sin, cos]] on (x, y)",
@@ -850,17 +851,22 @@ def _plan_sequence(body_name: str, set_name: str, seed: int, mesh_size: float | 
     return _SequencePlan(frames, noise_rng, parameters)
 
 
-def make_sequence(body_name: str, set_name: str, seed: int = 0, *, mesh_size: float | None = None) -> list[FrameTruth]:
+def make_sequence(body_name: str, set_name: str, seed: int = 0, *, mesh_size: float | None = None,
+                  noise: float = NOISE_SIGMA) -> list[FrameTruth]:
     """Render one set (``control`` | ``occlusion`` | ``spurious`` | ``training``) of a body.
 
     ``mesh_size`` overrides the body's FEM element size (coarser is faster, for tests).
+    ``noise``: the pixel noise's standard deviation in grey levels (0: none). The scene (poses,
+    loads, clutter) does not depend on it, so one seed at two noise levels shows the same
+    motion: what the noise alone changes.
     Frame 0 of every set shows the undeformed body at the init pose (320, 240, 0°, 1).
     """
-    plan = _plan_sequence(body_name, set_name, seed, mesh_size)
-    return [FrameTruth(render(f.layers, IMAGE_SHAPE, BLUR_SIGMA, NOISE_SIGMA, plan.noise_rng), f.pose, f.load,
+    plan = _plan_sequence(body_name, set_name, seed, mesh_size, noise)
+    return [FrameTruth(render(f.layers, IMAGE_SHAPE, BLUR_SIGMA, noise, plan.noise_rng), f.pose, f.load,
                        f.fiducials_xy, f.contour_xy, f.covered_fraction) for f in plan.frames]
 
 
-def sequence_parameters(body_name: str, set_name: str, seed: int = 0, *, mesh_size: float | None = None) -> dict:
+def sequence_parameters(body_name: str, set_name: str, seed: int = 0, *, mesh_size: float | None = None,
+                        noise: float = NOISE_SIGMA) -> dict:
     """The generator's parameters for one set (JSON-ready): seed, material, load, poses, clutter."""
-    return _plan_sequence(body_name, set_name, seed, mesh_size).parameters
+    return _plan_sequence(body_name, set_name, seed, mesh_size, noise).parameters
