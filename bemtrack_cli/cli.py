@@ -455,17 +455,20 @@ def _run_suite_on(jobs, scheduler, spec, out, force, progress):
 @click.option("--noise", default=None, type=click.FloatRange(0, 100), metavar="GREY",
               help="Pixel noise, standard deviation in grey levels (0 = none; default 3, the "
                    "sets' own; body 60, background 200). Motion and clutter depend on --seed only.")
+@click.option("--still", multiple=True, type=click.Choice(["x", "y", "rotation", "scale"]),
+              help="Keep this pose parameter at frame 0's value (repeatable); the others drift "
+                   "as they would without it.")
 @click.option("--force", is_flag=True, help="Overwrite a non-empty output folder.")
 @json_option
 @user_errors
-def synth(body, set_name, output, seed, noise, force, as_json):
+def synth(body, set_name, output, seed, noise, still, force, as_json):
     """Render a synthetic sequence with FEM ground truth (needs scikit-fem: pip install
     'bemtrack[synth]')."""
     from .synth_cmd import write_synthetic_set
     folder = Path(output)
     if folder.is_dir() and any(folder.iterdir()) and not force:
         raise BemtrackError(f"{folder}: not empty; pass --force to overwrite it or choose another -o")
-    n = write_synthetic_set(body, set_name, folder, seed=seed, noise=noise)
+    n = write_synthetic_set(body, set_name, folder, seed=seed, noise=noise, still=tuple(still))
     _finish(as_json, f"{n} frames with truth -> {output}",
             {"command": "synth", "output": str(output), "frames": n})
 

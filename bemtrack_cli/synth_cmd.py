@@ -18,22 +18,23 @@ def _point_rows(frame: int, points) -> list[list]:
 
 
 def write_synthetic_set(body: str, set_name: str, folder: Path, seed: int = 0,
-                        noise: float | None = None) -> int:
+                        noise: float | None = None, still: tuple[str, ...] = ()) -> int:
     """Render one set and write 000.png…, poses.csv, fiducials.csv, contour.csv, truth.json.
 
     ``noise``: the pixel noise's standard deviation in grey levels (None: the generator's
-    default, ``synth.sequences.NOISE_SIGMA``)."""
+    default, ``synth.sequences.NOISE_SIGMA``); ``still``: pose parameters kept at frame 0's
+    values (``synth.sequences.POSE_PARAMETERS``)."""
     try:
         from .synth import sequences as synthetic
         noise = synthetic.NOISE_SIGMA if noise is None else float(noise)
-        frames = synthetic.make_sequence(body, set_name, seed, noise=noise)
+        frames = synthetic.make_sequence(body, set_name, seed, noise=noise, still=still)
     except ImportError as exc:
         raise BemtrackError(f"synthetic sets need scikit-fem ({exc.name} missing): "
                             "pip install 'bemtrack[test]'") from None
     folder.mkdir(parents=True, exist_ok=True)
     for stale in folder.glob("*.png"):
         stale.unlink()
-    parameters = synthetic.sequence_parameters(body, set_name, seed, noise=noise)
+    parameters = synthetic.sequence_parameters(body, set_name, seed, noise=noise, still=still)
     parameters["package_version"] = __version__
     parameters["regenerate"] = REGENERATE
     for k, frame in enumerate(frames):

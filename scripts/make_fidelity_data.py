@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Write the deformation-fidelity sets (issue 11) and their FEM truth, loads included.
 
-    python scripts/make_fidelity_data.py --out data/fidelity [--seed 0] [--noise 3]
+    python scripts/make_fidelity_data.py --out data/fidelity [--seed 0] [--noise 3] [--still rotation]
 
 writes ``<out>/<body>/<set>/`` for the bodies block, cell-push, cell-aspiration and beam and the
 sets control, occlusion and spurious (the layout configs/fidelity.yaml expects). Deterministic.
@@ -31,10 +31,13 @@ def main(argv=None) -> int:
     parser.add_argument("--sets", nargs="*", default=list(SETS))
     parser.add_argument("--noise", type=float, default=None,
                         help="pixel noise in grey levels (default: the generator's 3; 0 = none)")
+    parser.add_argument("--still", nargs="*", default=[], choices=["x", "y", "rotation", "scale"],
+                        help="pose parameters kept at frame 0's values (the others drift as drawn)")
     args = parser.parse_args(argv)
     for body in args.bodies:
         for set_name in args.sets:
-            n = write_synthetic_set(body, set_name, args.out / body / set_name, args.seed, args.noise)
+            n = write_synthetic_set(body, set_name, args.out / body / set_name, args.seed, args.noise,
+                                    tuple(args.still))
             print(f"{body}/{set_name}: {n} frames", flush=True)
     return 0
 

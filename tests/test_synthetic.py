@@ -15,6 +15,7 @@ import pytest
 from click.testing import CliRunner
 
 from bemtrack_cli.cli import main
+from bemtrack_cli.cli import synth as synth_command
 from bemtrack_cli.synth import fem
 from bemtrack_cli.synth import sequences as synthetic
 
@@ -208,6 +209,26 @@ def test_the_noise_level_changes_the_pixels_only(control_set):
         assert 2.5 < noisy.image[corner].std() < 3.5
     parameters = synthetic.sequence_parameters("gripper", "control", seed=0, mesh_size=COARSE_H, noise=0.0)
     assert parameters["noise_sigma_grey"] == 0.0
+
+
+def test_a_still_pose_parameter_stays_at_frame_0_and_the_rest_drift_as_drawn(control_set):
+    still = synthetic.make_sequence("gripper", "control", seed=0, mesh_size=COARSE_H,
+                                    still=("rotation", "scale"))
+    for drifting, kept in zip(control_set, still):
+        assert kept.pose.theta == 0.0 and kept.pose.scale == 1.0
+        assert (kept.pose.x, kept.pose.y) == (drifting.pose.x, drifting.pose.y)
+    assert control_set[-1].pose.theta != 0.0 and control_set[-1].pose.scale != 1.0
+    parameters = synthetic.sequence_parameters("gripper", "control", seed=0, mesh_size=COARSE_H,
+                                               still=("scale", "rotation"))
+    assert parameters["still"] == ["rotation", "scale"]
+    assert all(p["rotation_deg"] == 0.0 and p["scale"] == 1.0 for p in parameters["poses"])
+    with pytest.raises(ValueError, match="expected any of x, y, rotation, scale"):
+        synthetic.make_sequence("gripper", "control", seed=0, mesh_size=COARSE_H, still=("turn",))
+
+
+def test_the_cli_offers_the_generators_pose_parameters():
+    still = next(p for p in synth_command.params if p.name == "still")
+    assert tuple(still.type.choices) == synthetic.POSE_PARAMETERS
 
 
 def test_synth_cli_writes_a_noise_free_set(tmp_path):

@@ -370,6 +370,23 @@ def _drifting_poses(rng: np.random.Generator, n_frames: int) -> list[Pose]:
             for k in range(n_frames)]
 
 
+#: the pose parameters a set can keep still (``still=``): x, y (px), rotation, scale
+POSE_PARAMETERS = ("x", "y", "rotation", "scale")
+
+
+def _held_still(poses: list[Pose], still: Sequence[str]) -> list[Pose]:
+    """``poses`` with the ``still`` parameters at frame 0's values (the init pose's). Applied
+    after the draws, so the other parameters are those of the set without ``still``."""
+    unknown = sorted(set(still) - set(POSE_PARAMETERS))
+    if unknown:
+        raise ValueError(f"still: unknown pose parameter(s) {', '.join(unknown)}; "
+                         f"expected any of {', '.join(POSE_PARAMETERS)}")
+    first = poses[0]
+    return [Pose(first.x if "x" in still else p.x, first.y if "y" in still else p.y,
+                 first.theta if "rotation" in still else p.theta,
+                 first.scale if "scale" in still else p.scale) for p in poses]
+
+
 def _random_poses(rng: np.random.Generator, n_frames: int) -> list[Pose]:
     """Frame 0 at the init pose, the others independent draws within the drift limits."""
     x0, y0 = INIT_POSE_XY
@@ -754,7 +771,7 @@ def _probe_layers(model: BodyModel, pose: Pose, load: float) -> list[tuple[np.nd
 
 
 def _plan_sequence(body_name: str, set_name: str, seed: int, mesh_size: float | None,
-                   noise: float = NOISE_SIGMA) -> _SequencePlan:
+                   noise: float = NOISE_SIGMA, still: Sequence[str] = ()) -> _SequencePlan:
     _check_names(body_name, set_name)
     model = body_model(body_name, mesh_size)
     body = model.body
@@ -769,6 +786,7 @@ def _plan_sequence(body_name: str, set_name: str, seed: int, mesh_size: float | 
         n_frames = SEQUENCE_FRAMES
         poses = _drifting_poses(plan_rng, n_frames)
         loads = np.linspace(0.0, 1.0, n_frames)
+    poses = _held_still(poses, still)
 
     clutter: list[_Clutter] = []
     clutter_log: list[list[dict]] = []
@@ -816,6 +834,7 @@ def _plan_sequence(body_name: str, set_name: str, seed: int, mesh_size: float | 
         "background_grey": BACKGROUND_GREY,
         "blur_sigma_px": BLUR_SIGMA,
         "noise_sigma_grey": float(noise),
+        "still": [name for name in POSE_PARAMETERS if name in still],
         "supersample": SUPERSAMPLE,
         "contour_spacing_px": CONTOUR_SPACING,
         "pose_model": "r' = X + S R(theta) (r + u), R = [[cos, -sin], [sin, cos]] on (x, y)",
@@ -852,21 +871,23 @@ def _plan_sequence(body_name: str, set_name: str, seed: int, mesh_size: float | 
 
 
 def make_sequence(body_name: str, set_name: str, seed: int = 0, *, mesh_size: float | None = None,
-                  noise: float = NOISE_SIGMA) -> list[FrameTruth]:
+                  noise: float = NOISE_SIGMA, still: Sequence[str] = ()) -> list[FrameTruth]:
     """Render one set (``control`` | ``occlusion`` | ``spurious`` | ``training``) of a body.
 
     ``mesh_size`` overrides the body's FEM element size (coarser is faster, for tests).
     ``noise``: the pixel noise's standard deviation in grey levels (0: none). The scene (poses,
     loads, clutter) does not depend on it, so one seed at two noise levels shows the same
-    motion: what the noise alone changes.
+    motion: what the noise alone changes. ``still``: pose parameters (:data:`POSE_PARAMETERS`)
+    kept at frame 0's values, the others drifting as without it (e.g. ``("rotation",)``: a
+    body that does not turn).
     Frame 0 of every set shows the undeformed body at the init pose (320, 240, 0°, 1).
     """
-    plan = _plan_sequence(body_name, set_name, seed, mesh_size, noise)
+    plan = _plan_sequence(body_name, set_name, seed, mesh_size, noise, still)
     return [FrameTruth(render(f.layers, IMAGE_SHAPE, BLUR_SIGMA, noise, plan.noise_rng), f.pose, f.load,
                        f.fiducials_xy, f.contour_xy, f.covered_fraction) for f in plan.frames]
 
 
 def sequence_parameters(body_name: str, set_name: str, seed: int = 0, *, mesh_size: float | None = None,
-                        noise: float = NOISE_SIGMA) -> dict:
+                        noise: float = NOISE_SIGMA, still: Sequence[str] = ()) -> dict:
     """The generator's parameters for one set (JSON-ready): seed, material, load, poses, clutter."""
-    return _plan_sequence(body_name, set_name, seed, mesh_size, noise).parameters
+    return _plan_sequence(body_name, set_name, seed, mesh_size, noise, still).parameters
