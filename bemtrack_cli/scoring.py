@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from . import force_scoring
-from .core.evaluate import contour_metrics, fiducial_errors, self_crossing, shape_errors
+from .core.evaluate import contour_metrics, fiducial_errors, placement_error, self_crossing, shape_errors
 from .errors import InputError
 from .files import CsvWriter, read_csv_columns, read_json
 from .readers import parse_frame_spec
@@ -42,7 +42,10 @@ class EvalResult:
     Row keys: ``frame``, ``lost``; with fiducial truth ``fiducial_mean_px``,
     ``fiducial_max_px``, ``fiducial_shape_px`` (the mean after the best similarity per frame:
     the shape's error apart from where the body is placed; core/evaluate.py ``shape_errors``)
-    (and ``_mm``); with contour truth ``contour_mean_px``,
+    (and ``_mm``), and where the body is placed, ``placement_turn_deg``, ``placement_scale``
+    (scale − 1) and ``placement_shift_px`` (core/evaluate.py ``placement_error``; their largest
+    absolute values in the summary as ``placement_turn_max_deg``, ``placement_scale_max``,
+    ``placement_shift_max_px``); with contour truth ``contour_mean_px``,
     ``hausdorff_px``, ``dice``, ``area_px2``, ``truth_area_px2`` (and ``_mm``/``_mm2``).
     ``summary["fiducial_mean_px"]`` is the mean over every fiducial of every frame (the
     paper's Table 1 entry).  Missing values are NaN (e.g. a lost frame with no contour).
@@ -110,6 +113,7 @@ def evaluate_run(run_dir: str | Path, truth_path: str | Path, *,
                                                  pixel_size)
         columns += _fiducial_columns(pixel_size)
         summary.update(_fiducial_summary(all_errors, all_shape, pixel_size))
+        summary.update(_placement_summary(rows))
     if truth.contour is not None:
         truth_files["contour"] = truth.contour
         _score_contours(run_dir, truth.contour, selected, rows, pixel_size)
@@ -258,7 +262,13 @@ def _recorded_pixel_size(run_dir: Path) -> float | None:
 
 def _fiducial_columns(pixel_size: float | None) -> list[str]:
     columns = ["fiducial_mean_px", "fiducial_max_px", "fiducial_shape_px"]
-    return columns + (["fiducial_mean_mm", "fiducial_max_mm", "fiducial_shape_mm"] if pixel_size else [])
+    columns += ["fiducial_mean_mm", "fiducial_max_mm", "fiducial_shape_mm"] if pixel_size else []
+    return columns + list(PLACEMENT_COLUMNS)
+
+
+#: per-frame columns of where the whole body sits against the truth (core/evaluate.py
+#: ``placement_error``): the turn (deg, predicted minus true), the scale − 1 and the shift (px)
+PLACEMENT_COLUMNS = ("placement_turn_deg", "placement_scale", "placement_shift_px")
 
 
 def _score_fiducials(run_dir: Path, truth_path: Path, selected: Sequence[int],
@@ -288,6 +298,7 @@ def _score_fiducials(run_dir: Path, truth_path: Path, selected: Sequence[int],
         row["fiducial_mean_px"] = _nanmean(errors)
         row["fiducial_max_px"] = _nanmax(errors)
         row["fiducial_shape_px"] = _nanmean(shape)
+        row.update(zip(PLACEMENT_COLUMNS, placement_error(run_xy, truth_xy)))
         if pixel_size:
             for unit in ("mean", "max", "shape"):
                 row[f"fiducial_{unit}_mm"] = row[f"fiducial_{unit}_px"] * pixel_size
@@ -310,6 +321,15 @@ def _fiducial_summary(errors: np.ndarray, shape: np.ndarray, pixel_size: float |
         for unit in ("mean", "max", "shape"):
             summary[f"fiducial_{unit}_mm"] = summary[f"fiducial_{unit}_px"] * pixel_size
     return summary
+
+
+def _placement_summary(rows: list[dict]) -> dict[str, float]:
+    """The largest turn, scale and shift of the whole body against the truth over the frames
+    (absolute values; NaN frames left out)."""
+    turn, scale, shift = (np.abs(np.array([row[key] for row in rows], dtype=np.float64))
+                          for key in PLACEMENT_COLUMNS)
+    return {"placement_turn_max_deg": _nanmax(turn), "placement_scale_max": _nanmax(scale),
+            "placement_shift_max_px": _nanmax(shift)}
 
 
 # ----------------------------------------------------------------------------- contours
@@ -412,11 +432,11 @@ def write_errors(result: EvalResult, out_path: str | Path) -> Path:
 
 _TABLE_COLUMNS = [  # (row key, header, number format)
     ("fiducial_mean_px", "fid px", "{:.3f}"), ("fiducial_max_px", "fid max", "{:.3f}"),
-    ("fiducial_shape_px", "shape px", "{:.3f}"),
+    ("fiducial_shape_px", "shape px", "{:.3f}"), ("placement_turn_deg", "turn deg", "{:+.3f}"),
     ("contour_mean_px", "contour px", "{:.3f}"), ("hausdorff_px", "hausdorff", "{:.3f}"),
     ("dice", "dice", "{:.4f}")]
 _SUMMARY_OF = {"fiducial_mean_px": "fiducial_mean_px", "fiducial_max_px": "fiducial_max_px",
-               "fiducial_shape_px": "fiducial_shape_px",
+               "fiducial_shape_px": "fiducial_shape_px", "placement_turn_deg": "placement_turn_max_deg",
                "contour_mean_px": "contour_mean_px", "hausdorff_px": "hausdorff_max_px",
                "dice": "dice_mean"}
 

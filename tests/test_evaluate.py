@@ -18,6 +18,7 @@ from bemtrack_cli.core.evaluate import (
     distance_to_polygon,
     fiducial_errors,
     overlap_areas,
+    placement_error,
     polygon_area,
     shape_errors,
 )
@@ -78,6 +79,22 @@ def test_shape_errors_ignore_the_placement_and_keep_the_shape(scale, degrees, sh
                                0.0, atol=1e-12)
     if (scale, degrees) != (1.0, 0.0):
         assert fiducial_errors(moved, corners).min() > 1.0     # placed wrong, shaped right
+
+
+@pytest.mark.parametrize("scale, degrees, shift", [(1.0, 0.0, (4.0, -2.0)), (1.07, 33.0, (0.0, 0.0)),
+                                                   (0.5, -170.0, (-30.0, 12.0))])
+def test_the_placement_is_the_similarity_from_the_truth_onto_the_prediction(scale, degrees, shift):
+    """A turn of the pose's sign (R(θ) on (x, y)) about the origin, a scale and a shift: the turn
+    and scale come back exactly, the shift as the centroids' distance."""
+    truth = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 5.0], [0.0, 5.0], [4.0, 9.0]]) + (50.0, 20.0)
+    moved = _similarity(truth, scale, degrees, shift)
+    turn, scale_error, moved_by = placement_error(moved, truth)
+    assert turn == pytest.approx(degrees, abs=1e-9) and scale_error == pytest.approx(scale - 1.0, abs=1e-12)
+    assert moved_by == pytest.approx(np.linalg.norm(moved.mean(axis=0) - truth.mean(axis=0)), rel=1e-12)
+    # 0.01 px of shape error on a body ~10 px across moves the fitted turn by ~0.01 / 5 rad
+    noisy = moved + np.random.default_rng(1).normal(0.0, 0.01 * scale, moved.shape)
+    assert placement_error(noisy, truth)[0] == pytest.approx(degrees, abs=0.3)
+    assert all(math.isnan(v) for v in placement_error(moved[:2], truth[:2]))
 
 
 def test_shape_errors_never_exceed_the_raw_errors_in_mean_square():
@@ -241,6 +258,17 @@ def test_fiducial_error_of_a_hand_made_run(tmp_path, truth):
     assert [row["lost"] for row in result.rows] == [f == 5 for f in range(8)]
     assert "contour_mean_px" not in result.columns          # fiducials file only
     assert "fiducial_mean_mm" not in result.columns         # pixel size unknown
+
+
+def test_a_shifted_run_is_placed_off_by_its_shift_only(tmp_path, truth):
+    result = evaluate_run(write_run(tmp_path / "run", offset=(0.3, 0.4)), truth / "fiducials.csv")
+    row = result.rows[4]
+    assert row["placement_turn_deg"] == pytest.approx(0.0, abs=1e-9)
+    assert row["placement_scale"] == pytest.approx(0.0, abs=1e-12)
+    assert row["placement_shift_px"] == pytest.approx(0.5)
+    assert result.summary["placement_shift_max_px"] == pytest.approx(0.5)
+    assert result.summary["placement_turn_max_deg"] == pytest.approx(0.0, abs=1e-9)
+    assert "turn deg" in format_table(result)
 
 
 def test_truth_folder_gives_fiducial_and_contour_metrics_and_mm(tmp_path, truth):

@@ -25,12 +25,15 @@ Accuracy of each metric (documented because tests and users compare against clos
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from . import geometry
 from .geometry import signed_area as polygon_area  # one shoelace area, re-exported for scoring
 
-__all__ = ["DEFAULT_SPACING", "fiducial_errors", "shape_errors", "contour_metrics", "polygon_area",
+__all__ = ["DEFAULT_SPACING", "fiducial_errors", "shape_errors", "placement_error", "contour_metrics",
+           "polygon_area",
            "boundary_samples", "distance_to_polygon", "overlap_areas"]
 
 #: Boundary sampling step for contour distances, px.
@@ -126,22 +129,58 @@ def shape_errors(pred, truth) -> np.ndarray:
     >>> np.round(shape_errors(turned, truth), 12)
     array([0., 0., 0., 0.])
     """
-    pred = np.asarray(pred, dtype=np.float64)
-    truth = np.asarray(truth, dtype=np.float64)
-    fiducial_errors(pred, truth)                       # the same shape checks
-    usable = np.isfinite(pred).all(axis=1) & np.isfinite(truth).all(axis=1)
-    errors = np.full(len(pred), np.nan)
-    if usable.sum() < 3:
+    usable, p, t = _usable_complex(pred, truth)
+    errors = np.full(len(usable), np.nan)
+    if p is None:
         return errors
     # As complex numbers the similarity is q ↦ a q + b; least squares in closed form about the
     # centroids: a = Σ conj(p̃) t̃ / Σ |p̃|²
-    p = pred[usable, 0] + 1j * pred[usable, 1]
-    t = truth[usable, 0] + 1j * truth[usable, 1]
     p_centred, t_centred = p - p.mean(), t - t.mean()
     spread = np.vdot(p_centred, p_centred).real
     a = np.vdot(p_centred, t_centred) / spread if spread > 0 else 0.0
     errors[usable] = np.abs(a * p_centred - t_centred)
     return errors
+
+
+def placement_error(pred, truth) -> tuple[float, float, float]:
+    """Where the whole prediction sits against the truth: the least-squares similarity
+    q ↦ a q + b from ``truth`` onto ``pred`` as (turn deg, scale − 1, shift px).
+
+    The turn has the sign of the pose's ``rotation_deg`` (counter-clockwise in (x, y) numbers),
+    so it is the predicted body's turn minus the true one; the shift is the distance between
+    the two centroids. What :func:`shape_errors` leaves out: a round cell turned about its
+    centre, an occluded body shrunk as a whole. NaN for all three with fewer than three usable
+    rows (rows with a NaN in either array are left out).
+
+    Examples
+    --------
+    >>> truth = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 5.0], [0.0, 5.0]])
+    >>> turned = truth @ np.array([[0.0, 1.1], [-1.1, 0.0]]) + [2.0, 0.0]  # +90°, 10 % larger
+    >>> [round(v, 9) for v in placement_error(turned, truth)]
+    [90.0, 0.1, 6.485560886]
+    """
+    _, p, t = _usable_complex(pred, truth)
+    if p is None:
+        return math.nan, math.nan, math.nan
+    p_centred, t_centred = p - p.mean(), t - t.mean()
+    spread = np.vdot(t_centred, t_centred).real
+    if not spread > 0:
+        return math.nan, math.nan, math.nan
+    a = np.vdot(t_centred, p_centred) / spread
+    return float(np.degrees(np.angle(a))), float(abs(a) - 1.0), float(abs(p.mean() - t.mean()))
+
+
+def _usable_complex(pred, truth):
+    """(usable rows (n,), pred and truth of those rows as complex x + iy) after the shape checks
+    of :func:`fiducial_errors`; the complex arrays are None with fewer than three usable rows
+    (two points fit any similarity exactly)."""
+    pred = np.asarray(pred, dtype=np.float64)
+    truth = np.asarray(truth, dtype=np.float64)
+    fiducial_errors(pred, truth)                       # the same shape checks
+    usable = np.isfinite(pred).all(axis=1) & np.isfinite(truth).all(axis=1)
+    if usable.sum() < 3:
+        return usable, None, None
+    return usable, pred[usable, 0] + 1j * pred[usable, 1], truth[usable, 0] + 1j * truth[usable, 1]
 
 
 # ----------------------------------------------------------------------------- areas
