@@ -444,7 +444,9 @@ def _run_suite_on(jobs, scheduler, spec, out, force, progress):
 # --- synth -------------------------------------------------------------------------------------------
 
 @main.command(short_help="Render a synthetic sequence with FEM ground truth.",
-              epilog=_example("bemtrack synth cell control -o runs/cell-control"))
+              epilog=_example("bemtrack synth cell control -o runs/cell-control",
+                              "bemtrack synth block occlusion --seed 3 --still scale -o runs/block-still",
+                              "bemtrack synth cell-push control --noise 0 -o runs/cell-push-clean"))
 @click.argument("body", type=click.Choice(["gripper", "cell", "block", "cell-push",
                                                                 "cell-aspiration", "beam"]))
 @click.argument("set_name", metavar="SET",
