@@ -337,19 +337,22 @@ def _view_of(points: np.ndarray, image: np.ndarray | None) -> tuple[tuple, tuple
 
 def write_error_plot(result, out_path: str | Path) -> Path | None:
     """``errors.png``: the per-frame errors of a :class:`bemtrack_cli.scoring.EvalResult`
-    against frame (fiducial mean/max, contour mean distance and Hausdorff in px, Dice on its
-    own axis); None when matplotlib is missing."""
+    against frame (fiducial mean/max/shape, contour mean distance and Hausdorff in px; Dice,
+    and with fiducial truth where the whole body sits, its turn in deg and scale − 1 in %, on
+    their own axes); None when matplotlib is missing."""
     out_path = Path(out_path)
     plt = _pyplot()
     if plt is None:
         log.info("%s skipped: matplotlib is not installed (pip install 'bemtrack[plot]')", out_path.name)
         return None
     frame = np.array([row["frame"] for row in result.rows], float)
-    lengths = [c for c in ("fiducial_mean_px", "fiducial_max_px", "contour_mean_px", "hausdorff_px")
-               if c in result.columns]
+    lengths = [c for c in ("fiducial_mean_px", "fiducial_max_px", "fiducial_shape_px",
+                           "contour_mean_px", "hausdorff_px") if c in result.columns]
     with_dice = "dice" in result.columns
-    fig, axes = plt.subplots(1, 2 if with_dice else 1, figsize=(10 if with_dice else 6, 3.8),
-                             layout="constrained", squeeze=False)
+    with_placement = "placement_turn_deg" in result.columns
+    panels = 1 + with_dice + with_placement
+    fig, axes = plt.subplots(1, panels, figsize=(2 + 4 * panels, 3.8), layout="constrained",
+                             squeeze=False)
     ax = axes[0, 0]
     for column in lengths:
         ax.plot(frame, _row_values(result.rows, column), marker=".", label=column.removesuffix("_px"))
@@ -367,11 +370,27 @@ def write_error_plot(result, out_path: str | Path) -> Path | None:
         axes[0, 1].set_title("Dice", fontsize="medium")
         axes[0, 1].set_xlabel("frame")
         axes[0, 1].grid(alpha=0.3)
+    if with_placement:
+        _placement_panel(axes[0, -1], frame, result.rows)
     fig.suptitle(f"{Path(result.run_dir).name} vs truth")
     try:
         return _save_matplotlib(fig, out_path)
     finally:
         plt.close(fig)
+
+
+def _placement_panel(ax, frame: np.ndarray, rows: Sequence[dict[str, Any]]) -> None:
+    """The whole body's turn (deg, left axis) and scale − 1 (%, right axis) against the truth:
+    what the fiducial error has beyond the shape error."""
+    ax.plot(frame, _row_values(rows, "placement_turn_deg"), marker=".", color="tab:green", label="turn")
+    ax.set_ylabel("turn, tracked − truth (deg)", color="tab:green")
+    ax.axhline(0.0, color="0.5", lw=0.8)
+    scale = ax.twinx()
+    scale.plot(frame, 100 * _row_values(rows, "placement_scale"), marker=".", color="tab:orange")
+    scale.set_ylabel("scale − 1 (%)", color="tab:orange")
+    ax.set_title("placement of the whole body", fontsize="medium")
+    ax.set_xlabel("frame")
+    ax.grid(alpha=0.3)
 
 
 def _row_values(rows: Sequence[dict[str, Any]], column: str) -> np.ndarray:

@@ -107,6 +107,18 @@ def test_error_plot_without_matplotlib_is_skipped_with_an_info_line(run_dir, tmp
         "e.png skipped: matplotlib is not installed (pip install 'bemtrack[plot]')"]
 
 
+def test_error_plot_gains_a_placement_panel_with_fiducial_truth(run_dir, tmp_path):
+    """With fiducial truth errors.png has the body's turn and scale in a panel of their own;
+    with a contour truth only there is none (the same figure, one panel narrower)."""
+    with_fiducials = scoring.evaluate_run(run_dir, CONTROL)          # fiducials + contours
+    contour_only = scoring.evaluate_run(run_dir, CONTROL / "contour.csv")
+    assert "placement_turn_deg" in with_fiducials.columns
+    assert "placement_turn_deg" not in contour_only.columns
+    wide = read_png(plots.write_error_plot(with_fiducials, tmp_path / "wide.png"))
+    narrow = read_png(plots.write_error_plot(contour_only, tmp_path / "narrow.png"))
+    assert wide.shape[0] == narrow.shape[0] and wide.shape[1] > 1.3 * narrow.shape[1]
+
+
 def test_summary_without_the_sequence_still_draws(run_dir, tmp_path):
     """read_frame None and an unreadable sequence: the trajectories are drawn without the image."""
     copy = tmp_path / "copy"
