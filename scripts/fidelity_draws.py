@@ -5,12 +5,11 @@
 
 For each seed, the sets of configs/fidelity.yaml are drawn (``bemtrack synth`` with that
 ``--seed``; ``--noise`` and ``--still`` as there) into ``--data`` (default data/fidelity_draws,
-``seed<S>/<body>/<set>``; existing folders are reused) and tracked with the suite's configs,
-``--set`` overrides applied to every set, into ``--out`` (default results/fidelity_draws). It
-prints, per set, the mean / worst fiducial error (px) of each draw, the mean over the draws and
-how many draws meet the issue-11 limits (a control set 0.3 px mean and 1.0 px worst, the
-others 0.6 px mean).
-Seed 0 is the set `make_fidelity_data.py` writes by default, the one configs/fidelity.yaml
+``seed<S>/<body>/<set>``; existing folders are reused, one drawn otherwise is refused) and
+tracked with the suite's configs, ``--set`` overrides applied to every set, into ``--out``
+(default results/fidelity_draws). It prints, per set, the mean / worst fiducial error (px) of
+each draw, the mean over the draws and how many draws meet the issue-11 limits (a control set
+0.3 px mean and 1.0 px worst, the others 0.6 px mean). Seed 0 is the set `make_fidelity_data.py` writes by default, the one configs/fidelity.yaml
 checks. The suite's thresholds are not checked here: they were set on seed 0.
 """
 
@@ -28,6 +27,7 @@ try:
     import bemtrack_cli  # noqa: F401
 except ImportError:  # run from a checkout without installing
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from bemtrack_cli.synth.sequences import NOISE_SIGMA, POSE_PARAMETERS
 from bemtrack_cli.synth_cmd import write_synthetic_set
 
 REPO = Path(__file__).resolve().parents[1]
@@ -37,12 +37,22 @@ CONTROL_LIMIT, CONTROL_WORST, OTHER_LIMIT = 0.3, 1.0, 0.6
 
 
 def draw_sets(root: Path, seed: int, sets: list[dict], noise: float | None, still: tuple[str, ...]) -> None:
-    """Write every suite set for ``seed`` under root that is not there yet."""
+    """Write every suite set for ``seed`` under root that is not there yet; one drawn with
+    another seed, noise or still parameters is refused (SystemExit with an Error line)."""
+    wanted = {"seed": seed, "noise_sigma_grey": NOISE_SIGMA if noise is None else float(noise),
+              "still": [name for name in POSE_PARAMETERS if name in still]}
     for entry in sets:
         body, kind = Path(entry["path"]).parts[-2:]
         folder = root / body / kind
-        if not (folder / "truth.json").is_file():
+        truth = folder / "truth.json"
+        if not truth.is_file():
             write_synthetic_set(body, kind, folder, seed, noise, still)
+            continue
+        drawn = json.loads(truth.read_text())
+        differs = {key: drawn.get(key, []) for key, value in wanted.items() if drawn.get(key, []) != value}
+        if differs:
+            raise SystemExit(f"Error: {folder} was drawn with {differs}, not {wanted}; "
+                             "remove it or give another --data")
 
 
 def seed_suite(base: dict, root: Path, overrides: list[str]) -> dict:

@@ -62,3 +62,7 @@ def test_two_draws_of_one_set_are_tracked_and_tabled(script, tmp_path, capsys):
     # the two draws differ, and the tracked beam meets the control limits on both
     means = [float(row[k]) for k in (1, 4)]
     assert means[0] != means[1] and max(means) <= 0.3 and row[8] == "2/2"
+    # the same folder asked for with another noise level is refused, not silently reused
+    with pytest.raises(SystemExit, match="Error: .*was drawn with .*noise_sigma_grey.*remove it"):
+        script.main(["--seeds", "0", "--sets", "beam-control", "--data", str(data), "--out", str(out),
+                     "--noise", "0"])
