@@ -10,7 +10,8 @@ tracked with the suite's configs, ``--set`` overrides applied to every set, into
 (default results/fidelity_draws). It prints, per set, the mean / worst fiducial error (px) of
 each draw, the mean over the draws and how many draws meet the issue-11 limits (a control set
 0.3 px mean and 1.0 px worst, the others 0.6 px mean). Seed 0 is the set
-`make_fidelity_data.py` writes by default, the one configs/fidelity.yaml checks. The suite's thresholds are not checked here: they were set on seed 0.
+`make_fidelity_data.py` writes by default, the one configs/fidelity.yaml checks. The suite's
+thresholds are not checked here: they were set on seed 0.
 """
 
 from __future__ import annotations
