@@ -97,7 +97,7 @@ def main(argv=None) -> int:
                         help="config override KEY=VALUE for every set, as `bemtrack track --set`")
     parser.add_argument("--sets", nargs="*", help="only these suite sets (names, e.g. beam-control)")
     parser.add_argument("--noise", type=float, default=None, help="as `bemtrack synth --noise`")
-    parser.add_argument("--still", nargs="*", default=[], choices=["x", "y", "rotation", "scale"],
+    parser.add_argument("--still", nargs="*", default=[], choices=POSE_PARAMETERS,
                         help="as `bemtrack synth --still`")
     parser.add_argument("-j", "--jobs", type=int, default=1)
     args = parser.parse_args(argv)

@@ -17,6 +17,7 @@ try:
     import bemtrack_cli  # noqa: F401
 except ImportError:  # run from a checkout without installing
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from bemtrack_cli.synth.sequences import POSE_PARAMETERS
 from bemtrack_cli.synth_cmd import write_synthetic_set
 
 BODIES = ("block", "cell-push", "cell-aspiration", "beam")
@@ -31,7 +32,7 @@ def main(argv=None) -> int:
     parser.add_argument("--sets", nargs="*", default=list(SETS))
     parser.add_argument("--noise", type=float, default=None,
                         help="pixel noise in grey levels (default: the generator's 3; 0 = none)")
-    parser.add_argument("--still", nargs="*", default=[], choices=["x", "y", "rotation", "scale"],
+    parser.add_argument("--still", nargs="*", default=[], choices=POSE_PARAMETERS,
                         help="pose parameters kept at frame 0's values (the others drift as drawn)")
     args = parser.parse_args(argv)
     for body in args.bodies:
