@@ -133,12 +133,8 @@ def shape_errors(pred, truth) -> np.ndarray:
     errors = np.full(len(usable), np.nan)
     if p is None:
         return errors
-    # As complex numbers the similarity is q ↦ a q + b; least squares in closed form about the
-    # centroids: a = Σ conj(p̃) t̃ / Σ |p̃|²
-    p_centred, t_centred = p - p.mean(), t - t.mean()
-    spread = np.vdot(p_centred, p_centred).real
-    a = np.vdot(p_centred, t_centred) / spread if spread > 0 else 0.0
-    errors[usable] = np.abs(a * p_centred - t_centred)
+    a, p_centred, t_centred = _similarity(p, t)
+    errors[usable] = np.abs((0.0 if a is None else a) * p_centred - t_centred)
     return errors
 
 
@@ -160,14 +156,20 @@ def placement_error(pred, truth) -> tuple[float, float, float]:
     [90.0, 0.1, 6.485560886]
     """
     _, p, t = _usable_complex(pred, truth)
-    if p is None:
+    a = None if p is None else _similarity(t, p)[0]
+    if a is None:
         return math.nan, math.nan, math.nan
-    p_centred, t_centred = p - p.mean(), t - t.mean()
-    spread = np.vdot(t_centred, t_centred).real
-    if not spread > 0:
-        return math.nan, math.nan, math.nan
-    a = np.vdot(t_centred, p_centred) / spread
     return float(np.degrees(np.angle(a))), float(abs(a) - 1.0), float(abs(p.mean() - t.mean()))
+
+
+def _similarity(source: np.ndarray, target: np.ndarray):
+    """(a, source − its mean, target − its mean) of the least-squares similarity q ↦ a q + b
+    from ``source`` onto ``target`` (complex x + iy), in closed form about the centroids:
+    a = Σ conj(s̃) t̃ / Σ |s̃|²; a is None when the source has no spread."""
+    source_centred, target_centred = source - source.mean(), target - target.mean()
+    spread = np.vdot(source_centred, source_centred).real
+    a = np.vdot(source_centred, target_centred) / spread if spread > 0 else None
+    return a, source_centred, target_centred
 
 
 def _usable_complex(pred, truth):
