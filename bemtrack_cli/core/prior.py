@@ -374,6 +374,8 @@ class FrameHold:
             problem.hold = None          # the block's control frames (k = 35): no eigh at all
             return z
         eig = np.linalg.eigh(seen)
+        # where the pose holds below are held: the fit's start (shared, read only by Hold)
+        held_at = None if start is None else np.array(start, dtype=np.float64)
         terms = []
         if hidden:
             J = np.hstack([J_pose, J_modes])
@@ -381,21 +383,19 @@ class FrameHold:
             if F.size:
                 trend = problem.trend if self._covers_loads(problem) else None
                 terms.append((self.columns, F, self.centre(J, visibility, z, start, trend)))
-            if problem.covered is not None and start is not None:
-                terms.append((self.columns, self.scale_factor(J, visibility),
-                              np.array(start, dtype=np.float64)))
+            if problem.covered is not None and held_at is not None:
+                terms.append((self.columns, self.scale_factor(J, visibility), held_at))
         weak = self.weak_factor(eig, problem.alpha)
         self.had_weak = bool(weak.size)
-        if problem.from_init and start is not None:
+        if problem.from_init and held_at is not None:
             unseen = self.init_pose_factor(eig)
             if unseen.size:
-                terms.append((self.columns, unseen, np.array(start, dtype=np.float64)))
+                terms.append((self.columns, unseen, held_at))
         if weak.size:
             terms.append((self.columns, weak, np.zeros(len(z))))
-            if problem.covered is not None and start is not None:
-                terms.append((self.columns, self.weak_pose_factor(eig),
-                              np.array(start, dtype=np.float64)))
-                z = self.weak_restart(eig, z, start)
+            if problem.covered is not None and held_at is not None:
+                terms.append((self.columns, self.weak_pose_factor(eig), held_at))
+                z = self.weak_restart(eig, z, held_at)
         problem.hold = Hold(terms) if terms else None
         return z
 
